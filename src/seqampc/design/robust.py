@@ -1,0 +1,610 @@
+"""Offline robust ingredients of the tube-based NMPC (paper, section II-A), computed from LMIs and verified.
+
+Everything is discrete time (the model is the discretised ``System.step``):
+
+* **Pre-stabilisation and contraction.** ``K_delta`` and an incremental metric ``P_delta`` with
+  ``(A_i + B_i K_delta)^T P_delta (A_i + B_i K_delta) <= rho^2 P_delta`` at every grid point ``i`` of
+  linearisations ``A_i = df/dx``, ``B_i = df/du`` over the operating region. In ``X = P_delta^-1``,
+  ``Y = K_delta X``: ``[[rho^2 X, (A_i X + B_i Y)^T], [A_i X + B_i Y, X]] >= 0``.
+* **Disturbance.** ``w_bar = max ||P_delta^(1/2) B d||`` over the vertices ``d`` of the input-disturbance box
+  ``||d||_inf <= epsilon`` (LMI: ``[[gamma, (B_i d)^T], [B_i d, X]] >= 0``, ``gamma = w_bar^2`` minimised).
+* **Tube.** ``s_0 = 0``, ``s_{k+1} = rho s_k + w_bar``, so ``s_k = w_bar (1 - rho^k)/(1 - rho)``.
+* **Tightening.** ``c_j = max ||P_delta^(-1/2) [I, K_delta^T] grad g_j||`` over the region (exact for linear
+  constraints and for the distance-form obstacle constraints); the tightened constraints are
+  ``g_j(x_k, u_k) + c_j s_k <= 0``. LMI rows ``[[1, L_j [X; Y]], [., X]] >= 0`` bound each ``c_j`` relative to
+  the constraint's slack at the set point, so minimising ``gamma`` minimises the relative tightening.
+* ``rho`` is chosen from ``DesignConfig.rates`` (continuous rates ``lambda``, ``rho = exp(-lambda Ts)``) as the
+  feasible value with the smallest worst relative asymptotic tightening ``c_j s_inf / slack_j``. When no
+  ``rho < 1`` is feasible (the vehicles: at standstill the lateral direction cannot be stabilised), the design
+  falls back to a non-expansive metric ``rho = 1``; the tube then grows linearly and the tightening holds over
+  the horizon (``s_N``) rather than forever. The artefact says so in ``notes``.
+* **Terminal ingredients** (``terminal == "ellipsoid"``): ``P``, ``K_f`` from
+  ``[[X, (A_i X + B_i Y)^T, (Q^.5 X)^T, (R^.5 Y)^T], [., X, 0, 0], [., 0, I, 0], [., 0, 0, I]] >= 0``,
+  maximising ``log det X``; ``alpha`` the largest level with the ellipsoid inside the constraints tightened by
+  ``c_j s_inf``, then shrunk until the *nonlinear* model passes the decrease condition
+  ``V_f(f(x, K_f x)) - V_f(x) <= -l(x, K_f x)`` on ``n_verify`` samples. ``alpha_s = ||P^.5 P_delta^-.5||``; the
+  OCP uses the tightened terminal set ``||x_N - x_ref||_P <= sqrt(alpha) - alpha_s s_N``.
+  (``terminal == "stop"``): a safe-stop set (the system's terminal equalities, path constraints tightened with
+  the terminal tube size) with the system's hold input as terminal controller; ``P = stop_cost_scale * Q``.
+
+Verification on the nonlinear model (``n_verify`` fresh samples, never the grid): contraction factor of the
+Jacobians, disturbance bound of the true one-step map, terminal decrease/invariance. Worst margins are stored
+in the artefact; a negative margin beyond the tolerance raises :class:`~seqampc.errors.VerificationError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import time
+from dataclasses import dataclass, field
+
+import cvxpy as cp
+import numpy as np
+import scipy.linalg as sla
+
+from seqampc.errors import DesignInfeasibleError, SeqampcError, VerificationError
+from seqampc.systems.base import System
+
+__all__ = ["DesignConfig", "RobustDesign", "compute_design"]
+
+
+@dataclass(frozen=True)
+class DesignConfig:
+    """How the offline design is computed. Part of the artefact's cache key."""
+
+    rates: tuple[float, ...] = (0.5, 1.0, 2.0)
+    """Continuous-time contraction rates lambda [1/s] tried; rho = exp(-lambda Ts)."""
+    growth_rates: tuple[float, ...] = (0.0, 0.1, 0.25, 0.5, 1.0, 2.0, 4.0)
+    """Tried in order when no contraction rate is feasible: rho = exp(+lambda Ts) >= 1 (a growing tube)."""
+    n_grid: int = 30
+    """Linearisation points (random in the operating region, plus box corners where cheap) for the LMIs."""
+    n_grid_disturbance: int = 5
+    """Grid points used for the disturbance LMI (each contributes 2^nu vertices)."""
+    n_verify: int = 10_000
+    """Fresh samples of the nonlinear model used to verify every condition."""
+    rho_margin: float = 0.02
+    """LMIs are solved for rho_lmi = rho - rho_margin (1 - rho) ... so sampled points between grid points pass."""
+    verify_tol: float = 1e-6
+    """Allowed negative verification margin (round-off)."""
+    stop_cost_scale: float = 10.0
+    """Stop-set systems: terminal cost P = stop_cost_scale * Q (a cost-to-go proxy for the stopped state)."""
+    seed: int = 0
+    """Seed of the grid and verification samples."""
+    # (rates are overridden per system by System.contraction_rates(), e.g. the vehicles have none < 1)
+
+    def __post_init__(self) -> None:
+        if not self.rates or min(self.rates) <= 0:
+            raise SeqampcError("design: rates must be a non-empty tuple of positive contraction rates [1/s]")
+        if self.n_grid < 4 or self.n_verify < 100 or self.n_grid_disturbance < 1:
+            raise SeqampcError("design: need n_grid >= 4, n_grid_disturbance >= 1 and n_verify >= 100")
+        if not 0 <= self.rho_margin < 1:
+            raise SeqampcError("design: rho_margin must be in [0, 1)")
+        if self.stop_cost_scale <= 0:
+            raise SeqampcError("design: stop_cost_scale must be > 0")
+
+
+@dataclass
+class RobustDesign:
+    """The offline ingredients of one system config (NumPy arrays; JSON via :meth:`to_dict`).
+
+    Shapes: ``K_delta [nu, nx]``, ``P_delta [nx, nx]``, ``c [n_g]``, ``s [N+1]``, ``P [nx, nx]``,
+    ``K_f [nu, nx]`` (zeros for stop sets), scalars ``rho``, ``w_bar``, ``s_inf``, ``alpha``, ``alpha_s``.
+    """
+
+    system: str
+    system_hash: str
+    terminal: str
+    K_delta: np.ndarray
+    P_delta: np.ndarray
+    rho: float
+    w_bar: float
+    c: np.ndarray
+    s: np.ndarray
+    s_inf: float
+    P: np.ndarray
+    K_f: np.ndarray
+    alpha: float
+    alpha_s: float
+    constraint_labels: tuple[str, ...]
+    verification: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+    config: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+    # --- derived quantities used by the expert, the checks and the safety wrapper -----------------------
+    def tightening(self, k: int) -> np.ndarray:
+        """``c_j s_k`` for stage ``k`` (``[n_g]``); stages past ``N`` use the terminal tube size."""
+        return self.c * self.s_term(k)
+
+    def s_term(self, k: int) -> float:
+        N = len(self.s) - 1
+        if k <= N:
+            return float(self.s[k])
+        return self.s_inf if np.isfinite(self.s_inf) else float(self.s[N])
+
+    @property
+    def terminal_tightening(self) -> np.ndarray:
+        """Tightening used for the terminal (stop) set: ``c * s_inf`` (or ``c * s_N`` for rho = 1)."""
+        return self.c * (self.s_inf if np.isfinite(self.s_inf) else self.s[-1])
+
+    @property
+    def terminal_level(self) -> float:
+        """``(sqrt(alpha) - alpha_s s_N)^2``: the tightened terminal level used in the OCP (ellipsoid)."""
+        return float(max(np.sqrt(self.alpha) - self.alpha_s * self.s[-1], 0.0) ** 2)
+
+    def to_dict(self) -> dict:
+        d = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            d[f.name] = v.tolist() if isinstance(v, np.ndarray) else (list(v) if isinstance(v, tuple) else v)
+        d["s_inf"] = None if not np.isfinite(self.s_inf) else self.s_inf
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RobustDesign":
+        kw = dict(d)
+        for k in ("K_delta", "P_delta", "c", "s", "P", "K_f"):
+            kw[k] = np.asarray(kw[k], dtype=float)
+        kw["s_inf"] = float("inf") if kw.get("s_inf") is None else float(kw["s_inf"])
+        kw["constraint_labels"] = tuple(kw["constraint_labels"])
+        return cls(**kw)
+
+    def summary(self) -> str:
+        lines = [
+            f"system {self.system} ({self.system_hash}), terminal set: {self.terminal}",
+            f"  rho = {self.rho:.6f}, w_bar = {self.w_bar:.3e}, s_N = {self.s[-1]:.3e}, "
+            f"s_inf = {self.s_inf:.3e}",
+            "  K_delta = " + np.array2string(self.K_delta, precision=3, max_line_width=200).replace("\n", "\n" + " " * 12),
+            "  tightening c_j * s_N per constraint:",
+        ]
+        for lab, cj in zip(self.constraint_labels, self.c):
+            lines.append(f"    {lab:<14s} c = {cj:9.4f}   c*s_N = {cj * self.s[-1]:.3e}")
+        if self.terminal == "ellipsoid":
+            lines.append(f"  terminal: alpha = {self.alpha:.4e}, alpha_s = {self.alpha_s:.4f}, tightened level "
+                         f"{self.terminal_level:.4e}")
+            lines.append("  K_f = " + np.array2string(self.K_f, precision=3, max_line_width=200).replace("\n", "\n" + " " * 8))
+        else:
+            lines.append("  terminal: safe stop (hold input), P = stop_cost_scale * Q")
+        lines.append("  verification (worst margins, >= 0 passes):")
+        for k, v in self.verification.items():
+            lines.append(f"    {k}: {v}")
+        for n in self.notes:
+            lines.append(f"  note: {n}")
+        return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# sampling and linearisation helpers
+# ------------------------------------------------------------------------------------------------------------
+def _sample_region(system: System, rng: np.random.Generator, n: int):
+    """``n`` samples ``(x [n,nx], u [n,nu], p [n,n_p])`` uniformly in the system's operating box."""
+    xlo, xhi, ulo, uhi = system.operating_box()
+    x = rng.uniform(xlo, xhi, size=(n, system.nx))
+    u = rng.uniform(ulo, uhi, size=(n, system.nu))
+    p = np.repeat(system.default_params()[None], n, axis=0)
+    return x, u, p
+
+
+def _jacobians(system: System, x: np.ndarray, u: np.ndarray, p: np.ndarray):
+    """Discrete Jacobians ``A [n,nx,nx]``, ``B [n,nx,nu]`` (CasADi, mapped over samples)."""
+    cm = system.casadi
+    n = x.shape[0]
+    Af = cm.A.map(n)
+    Bf = cm.B.map(n)
+    A = np.asarray(Af(x.T, u.T, p.T)).reshape(system.nx, n, system.nx).transpose(1, 0, 2)
+    B = np.asarray(Bf(x.T, u.T, p.T)).reshape(system.nx, n, system.nu).transpose(1, 0, 2)
+    return A, B
+
+
+def _constraint_gradients(system: System, x, u, p):
+    """``dg/dx [n, n_g, nx]``, ``dg/du [n, n_g, nu]``."""
+    n = x.shape[0]
+    f = system.casadi.dg.map(n)
+    gx, gu = f(x.T, u.T, p.T)
+    gx = np.asarray(gx).reshape(system.n_g, n, system.nx).transpose(1, 0, 2)
+    gu = np.asarray(gu).reshape(system.n_g, n, system.nu).transpose(1, 0, 2)
+    return gx, gu
+
+
+def _sqrtm_psd(M: np.ndarray) -> np.ndarray:
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    return (V * np.sqrt(np.clip(w, 0, None))) @ V.T
+
+
+def _box_vertices(eps: float, nu: int) -> np.ndarray:
+    return np.array(list(itertools.product([-eps, eps], repeat=nu)), dtype=float)
+
+
+def _solve(prob: cp.Problem) -> str:
+    try:
+        prob.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError:
+        return "solver_error"
+    return prob.status
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the tube LMI
+# ------------------------------------------------------------------------------------------------------------
+def _slack_scales(system: System) -> np.ndarray:
+    """Per-constraint normaliser: the slack ``-g_j`` at the set point (>= 1e-3), or ``r_safe`` for obstacles."""
+    p0 = system.default_params()
+    xr, ur = system.reference(p0 if system.n_p else None)
+    g0 = system.constraints(xr, ur, p0 if system.n_p else None)
+    scale = np.maximum(-g0, 1e-3)
+    for j, lab in enumerate(system.constraint_labels):
+        if lab.startswith("obstacle"):
+            scale[j] = getattr(system, "r_safe", 1.0)
+    return scale
+
+
+def _tube_lmi(system, rho_lmi, A, B, rows, Bd_grid, eps):
+    nx, nu = system.nx, system.nu
+    X = cp.Variable((nx, nx), symmetric=True)
+    Y = cp.Variable((nu, nx))
+    gamma = cp.Variable(nonneg=True)
+    cons = [X >> 1e-8 * np.eye(nx)]
+    for Ai, Bi in zip(A, B):
+        AXBY = Ai @ X + Bi @ Y
+        cons.append(cp.bmat([[rho_lmi**2 * X, AXBY.T], [AXBY, X]]) >> 0)
+    for Lx, Lu in rows:
+        r = cp.reshape(Lx @ X + Lu @ Y, (1, nx), order="C")
+        cons.append(cp.bmat([[np.ones((1, 1)), r], [r.T, X]]) >> 0)
+    verts = _box_vertices(eps, nu)
+    for Bi in Bd_grid:
+        for d in verts:
+            w = (Bi @ d).reshape(nx, 1)
+            cons.append(cp.bmat([[cp.reshape(gamma, (1, 1), order="C"), w.T], [w, X]]) >> 0)
+    prob = cp.Problem(cp.Minimize(gamma), cons)
+    status = _solve(prob)
+    if status not in ("optimal", "optimal_inaccurate") or X.value is None:
+        return None
+    Xv = 0.5 * (X.value + X.value.T)
+    if np.min(np.linalg.eigvalsh(Xv)) <= 0:
+        return None
+    P_delta = np.linalg.inv(Xv)
+    K = Y.value @ P_delta
+    return P_delta, K, status
+
+
+def _rows_for_lmi(system, gx, gu, scale):
+    """Distinct normalised constraint gradient rows ``(L_x [nx], L_u [nu])`` from the grid."""
+    rows, seen = [], set()
+    for j in range(system.n_g):
+        for i in range(gx.shape[0]):
+            Lx, Lu = gx[i, j] / scale[j], gu[i, j] / scale[j]
+            key = tuple(np.round(np.concatenate([Lx, Lu]), 9))
+            if key in seen:
+                continue
+            seen.add(key)
+            rows.append((Lx, Lu))
+            if len(seen) > 0 and system.constraint_labels[j].startswith("obstacle") is False:
+                break  # a linear constraint: one row suffices
+            if sum(1 for _ in rows) > 12 * system.n_g:
+                break
+    return rows
+
+
+def _contraction_factor(P_delta, K, A, B) -> np.ndarray:
+    """``|| P^.5 (A + B K) P^-.5 ||_2`` per sample ``[n]``."""
+    Ph = _sqrtm_psd(P_delta)
+    Phi = np.linalg.inv(Ph)
+    M = Ph @ (A + B @ K) @ Phi
+    return np.linalg.norm(M, ord=2, axis=(1, 2))
+
+
+def _tightening_constants(P_delta, K, gx, gu) -> np.ndarray:
+    """``c_j = max_i || P^-.5 (grad_x g_j + K^T grad_u g_j) ||`` over samples ``i`` -> ``[n_g]``."""
+    Phi = np.linalg.inv(_sqrtm_psd(P_delta))
+    G = gx + np.einsum("inu,ux->inx", gu, K)  # [n, n_g, nx]
+    return np.linalg.norm(G @ Phi, axis=-1).max(axis=0)
+
+
+def _w_bar(system, P_delta, x, u, p, eps) -> float:
+    """max over samples and disturbance vertices of ``||P^.5 (f(x, u + d) - f(x, u))||`` (true model)."""
+    if eps == 0:
+        return 0.0
+    Ph = _sqrtm_psd(P_delta)
+    f0 = system.step(x, u, p if system.n_p else None)
+    best = 0.0
+    for d in _box_vertices(eps, system.nu):
+        f1 = system.step(x, u + d, p if system.n_p else None)
+        best = max(best, float(np.linalg.norm((f1 - f0) @ Ph.T, axis=-1).max()))
+    return best
+
+
+def _tube_sizes(rho, w_bar, N):
+    k = np.arange(N + 1)
+    if rho < 1:
+        return w_bar * (1 - rho**k) / (1 - rho), w_bar / (1 - rho)
+    return w_bar * k.astype(float), float("inf")
+
+
+# ------------------------------------------------------------------------------------------------------------
+# terminal ingredients
+# ------------------------------------------------------------------------------------------------------------
+def _terminal_lmi(system, A, B):
+    nx, nu = system.nx, system.nu
+    Qh = _sqrtm_psd(system.Q)
+    Rh = _sqrtm_psd(system.R)
+    X = cp.Variable((nx, nx), symmetric=True)
+    Y = cp.Variable((nu, nx))
+    cons = []
+    Z = lambda a, b: np.zeros((a, b))  # noqa: E731
+    for Ai, Bi in zip(A, B):
+        AXBY = Ai @ X + Bi @ Y
+        M = cp.bmat([
+            [X, AXBY.T, (Qh @ X).T, (Rh @ Y).T],
+            [AXBY, X, Z(nx, nx), Z(nx, nu)],
+            [Qh @ X, Z(nx, nx), np.eye(nx), Z(nx, nu)],
+            [Rh @ Y, Z(nu, nx), Z(nu, nx), np.eye(nu)],
+        ])
+        cons.append(0.5 * (M + M.T) >> 0)
+    prob = cp.Problem(cp.Maximize(cp.log_det(X)), cons)
+    status = _solve(prob)
+    if status not in ("optimal", "optimal_inaccurate") or X.value is None:
+        raise DesignInfeasibleError(
+            f"{system.name}: terminal LMI infeasible ({status}); the linearisations are not uniformly "
+            f"stabilisable with this cost - shrink the operating region or change Q/R")
+    Xv = 0.5 * (X.value + X.value.T)
+    P = np.linalg.inv(Xv)
+    return 0.5 * (P + P.T), Y.value @ P
+
+
+def _alpha_from_constraints(system, P, K_f, tight, p0):
+    """Largest level with the ellipsoid inside ``g + tight <= 0`` (linearised; exact for linear g)."""
+    xr, ur = system.reference(p0)
+    g0 = system.constraints(xr, ur, p0)
+    gx, gu = _constraint_gradients(system, xr[None], ur[None], (np.zeros((1, 0)) if p0 is None else p0[None]))
+    G = gx[0] + gu[0] @ K_f
+    Phi = np.linalg.inv(_sqrtm_psd(P))
+    nrm = np.linalg.norm(G @ Phi, axis=-1)
+    slack = -(g0 + tight)
+    if np.any(slack <= 0):
+        bad = [lab for lab, s in zip(system.constraint_labels, slack) if s <= 0]
+        raise DesignInfeasibleError(f"{system.name}: the set point violates the tightened constraints {bad}; "
+                                    f"reduce the disturbance bound")
+    ratios = np.where(nrm > 1e-12, slack / np.maximum(nrm, 1e-300), np.inf)
+    return float(np.min(ratios) ** 2)
+
+
+def _sample_ellipsoid(rng, P, alpha, n):
+    nx = P.shape[0]
+    z = rng.standard_normal((n, nx))
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    r = rng.uniform(0, 1, size=(n, 1)) ** (1.0 / nx)
+    r[: n // 4] = 1.0  # a quarter exactly on the boundary
+    Phi = np.linalg.inv(_sqrtm_psd(P))
+    return (np.sqrt(alpha) * r * z) @ Phi.T
+
+
+def _verify_terminal(system, P, K_f, alpha, tight, rng, n):
+    p0 = None
+    xr, ur = system.reference(None)
+    e = _sample_ellipsoid(rng, P, alpha, n)
+    x = xr + e
+    u = ur + e @ K_f.T
+    xn = system.step(x, u)
+    Vf = np.einsum("ni,ij,nj->n", e, P, e)
+    en = xn - xr
+    Vn = np.einsum("ni,ij,nj->n", en, P, en)
+    ell = system.stage_cost(x, u)
+    dec = -(Vn - Vf + ell)  # >= 0 required
+    g = system.constraints(x, u, p0) + tight
+    return float(dec.min() / max(alpha, 1e-300)), float((-g).min())
+
+
+def _verify_stop(system, design_tight, rng, n):
+    """Stopped states stay stopped and in place under the hold input."""
+    xlo, xhi, _, _ = system.operating_box()
+    x = rng.uniform(xlo, xhi, size=(n, system.nx))
+    # project onto the stop set: zero the terminal-equality states by the system's own rule
+    x = system.project_stopped(x)
+    p = np.repeat(system.default_params()[None], n, axis=0)
+    u = system.hold_input(x, p)
+    xn = system.step(x, u, p)
+    h = system.terminal_equalities(xn, p)
+    moved = np.abs(xn[:, :2] - x[:, :2]).max()
+    return float(-np.abs(h).max()), float(-moved)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# main entry point
+# ------------------------------------------------------------------------------------------------------------
+def compute_design(system: System, config: DesignConfig | None = None, progress=None) -> RobustDesign:
+    """Compute and verify the robust design of ``system``. Raises on infeasibility or failed verification."""
+    cfg = config or DesignConfig()
+    say = progress or (lambda msg: None)
+    rng = np.random.default_rng(cfg.seed)
+    t0 = time.perf_counter()
+    eps = float(system.disturbance)
+    N = system.N
+    p0 = system.default_params() if system.n_p else None
+
+    xg, ug, pg = _sample_region(system, rng, cfg.n_grid)
+    xg, ug = _with_corners(system, xg, ug)
+    extra = system.structured_grid()
+    if extra is not None:
+        xg = np.concatenate([xg, extra[:, : system.nx]])
+        ug = np.concatenate([ug, extra[:, system.nx :]])
+    pg = np.repeat(system.default_params()[None], xg.shape[0], axis=0)
+    A, B = _jacobians(system, xg, ug, pg)
+    gx, gu = _constraint_gradients(system, xg, ug, pg)
+    scale = _slack_scales(system)
+    rows = _rows_for_lmi(system, gx, gu, scale)
+    Bd = B[rng.choice(B.shape[0], size=min(cfg.n_grid_disturbance, B.shape[0]), replace=False)]
+
+    xv, uv, pv = _sample_region(system, rng, cfg.n_verify)
+    Av, Bv = _jacobians(system, xv, uv, pv)
+    gxv, guv = _constraint_gradients(system, xv, uv, pv)
+
+    candidates = []
+    notes: list[str] = []
+    rates = system.contraction_rates()
+    rates = cfg.rates if rates is None else rates
+    for lam in sorted(rates):
+        rho = float(np.exp(-lam * system.Ts))
+        rho_lmi = rho - cfg.rho_margin * (1 - rho)
+        say(f"tube LMI: rho = {rho:.5f} (lambda = {lam:g} 1/s)")
+        sol = _tube_lmi(system, rho_lmi, A, B, rows, Bd, eps)
+        if sol is None:
+            continue
+        P_delta, K, _ = sol
+        rho_v = float(_contraction_factor(P_delta, K, Av, Bv).max())
+        if rho_v >= 1:
+            say(f"  rejected: contraction verified only to {rho_v:.5f} on the nonlinear samples")
+            continue
+        rho_used = max(rho, rho_v)
+        c = _tightening_constants(P_delta, K, np.concatenate([gx, gxv]), np.concatenate([gu, guv]))
+        w_bar = _w_bar(system, P_delta, xv, uv, pv, eps)
+        s, s_inf = _tube_sizes(rho_used, w_bar, N)
+        score = float(np.max(c * s_inf / scale))
+        candidates.append((score, rho_used, rho, P_delta, K, rho_v, c, w_bar, s, s_inf))
+    if not candidates:
+        # No contraction: find the slowest *growth* rate lambda >= 0 (rho = exp(lambda Ts) >= 1) for which an
+        # incremental metric exists. The tube then grows geometrically, and the tightening is valid over the
+        # horizon (k <= N) rather than for all time.
+        for lam in cfg.growth_rates:
+            rho = float(np.exp(lam * system.Ts))
+            say(f"tube LMI: no contraction; trying growth rate {lam:g} 1/s (rho = {rho:.5f})")
+            sol = _tube_lmi(system, rho, A, B, rows, Bd, eps)
+            if sol is None:
+                continue
+            P_delta, K, _ = sol
+            rho_v = float(_contraction_factor(P_delta, K, Av, Bv).max())
+            rho_used = max(rho, rho_v)
+            c = _tightening_constants(P_delta, K, np.concatenate([gx, gxv]), np.concatenate([gu, guv]))
+            w_bar = _w_bar(system, P_delta, xv, uv, pv, eps)
+            s, s_inf = _tube_sizes(rho_used, w_bar, N)
+            candidates.append((float(np.max(c * s[-1] / scale)), rho_used, rho, P_delta, K, rho_v, c, w_bar, s,
+                               s_inf))
+            notes.append(
+                f"no contraction rate < 1 exists over the operating region (at standstill the lateral position "
+                f"cannot be influenced); the smallest feasible growth rate is {lam:g} 1/s (rho = {rho_used:.5f} "
+                f"after verification), so the tube grows over the horizon and robust constraint satisfaction "
+                f"is guaranteed for the predicted horizon (tightening c_j s_k, k <= N), not for all time")
+            break
+        if not candidates:
+            raise DesignInfeasibleError(
+                f"{system.name}: no incremental metric found for any rate in DesignConfig.rates or growth_rates; "
+                f"shrink the operating region or the constraint set, or reduce the disturbance bound "
+                f"(currently {eps})")
+    score, rho, rho_lmi_target, P_delta, K, rho_v, c, w_bar, s, s_inf = min(candidates, key=lambda t: t[0])
+    t_tube = time.perf_counter() - t0
+
+    # The tube uses rho = max(LMI rate, worst rate measured on the nonlinear samples), so the margin below is
+    # >= 0 by construction; how far the grid design was off is recorded too.
+    verification = {
+        "contraction_rho_lmi": rho_lmi_target,
+        "contraction_rho_sampled_max": rho_v,
+        "contraction_margin": rho - rho_v,
+        "contraction_samples": int(xv.shape[0]),
+    }
+    if rho_v > rho_lmi_target + cfg.verify_tol:
+        notes.append(f"the grid LMI rate {rho_lmi_target:.5f} was exceeded between grid points (worst sampled "
+                     f"{rho_v:.5f}); the tube uses the sampled rate")
+    # the disturbance bound is computed on the verification samples of the true map (not the grid)
+    verification["disturbance_w_bar"] = w_bar
+
+    tight_term = c * (s_inf if np.isfinite(s_inf) else s[-1])
+    t1 = time.perf_counter()
+    if system.terminal == "ellipsoid":
+        # Jacobians at the set point region: use the grid restricted to a neighbourhood is conservative; the
+        # whole operating grid is used (valid for any alpha inside the region).
+        xt, ut = _terminal_grid(system)
+        At, Bt = _jacobians(system, xt, ut, np.zeros((xt.shape[0], 0)))
+        P, K_f = _terminal_lmi(system, At, Bt)
+        alpha = _alpha_from_constraints(system, P, K_f, tight_term, p0)
+        for _ in range(40):
+            dec, gmarg = _verify_terminal(system, P, K_f, alpha, tight_term, rng, cfg.n_verify)
+            if dec >= -cfg.verify_tol and gmarg >= -cfg.verify_tol:
+                break
+            alpha *= 0.7
+        else:
+            raise VerificationError(f"{system.name}: terminal decrease fails on the nonlinear model for every "
+                                    f"alpha tried; check the model or increase DesignConfig.n_grid")
+        verification["terminal_decrease_margin"] = dec
+        verification["terminal_constraint_margin"] = gmarg
+        alpha_s = float(np.linalg.norm(_sqrtm_psd(P) @ np.linalg.inv(_sqrtm_psd(P_delta)), ord=2))
+        if np.sqrt(alpha) <= alpha_s * s[-1]:
+            raise DesignInfeasibleError(
+                f"{system.name}: the terminal set (sqrt(alpha) = {np.sqrt(alpha):.3e}) is smaller than the tube "
+                f"(alpha_s s_N = {alpha_s * s[-1]:.3e}); reduce the disturbance bound")
+    else:
+        P = cfg.stop_cost_scale * system.Q
+        K_f = np.zeros((system.nu, system.nx))
+        alpha, alpha_s = 0.0, 0.0
+        hmarg, moved = _verify_stop(system, tight_term, rng, cfg.n_verify)
+        verification["stop_set_equality_margin"] = hmarg
+        verification["stop_set_motion_margin"] = moved
+        if min(hmarg, moved) < -1e-9:
+            raise VerificationError(f"{system.name}: the hold input does not keep stopped states in place")
+        lo = [lab for lab, t in zip(system.constraint_labels, tight_term) if lab == "v>=min"]
+        if lo:
+            j = system.constraint_labels.index("v>=min")
+            if system.v_min + tight_term[j] > 0:
+                raise DesignInfeasibleError(
+                    f"{system.name}: tightened lower speed bound {system.v_min + tight_term[j]:.3e} m/s > 0 makes "
+                    f"the stopped terminal state inadmissible; lower v_min or the disturbance bound")
+    t_term = time.perf_counter() - t1
+
+    return RobustDesign(
+        system=system.name,
+        system_hash=system.config_hash(),
+        terminal=system.terminal,
+        K_delta=K,
+        P_delta=P_delta,
+        rho=rho,
+        w_bar=w_bar,
+        c=c,
+        s=s,
+        s_inf=s_inf,
+        P=P,
+        K_f=K_f,
+        alpha=float(alpha),
+        alpha_s=float(alpha_s),
+        constraint_labels=tuple(system.constraint_labels),
+        verification=verification,
+        notes=notes,
+        config={"system": system.config_dict(), "design": dataclasses.asdict(cfg)},
+        timings={"tube_s": t_tube, "terminal_s": t_term, "total_s": time.perf_counter() - t0},
+    )
+
+
+def _with_corners(system, x, u):
+    """Add the corners of the box of the coordinates the Jacobians depend on (cheap: <= 2^6 corners)."""
+    dep = system.jacobian_dependence()
+    if not dep or len(dep) > 6:
+        return x, u
+    xlo, xhi, ulo, uhi = system.operating_box()
+    lo = np.concatenate([xlo, ulo])
+    hi = np.concatenate([xhi, uhi])
+    mid = 0.5 * (lo + hi)
+    corners = []
+    for bits in itertools.product([0, 1], repeat=len(dep)):
+        z = mid.copy()
+        for b, i in zip(bits, dep):
+            z[i] = hi[i] if b else lo[i]
+        corners.append(z)
+    corners = np.array(corners)
+    return np.concatenate([x, corners[:, : system.nx]]), np.concatenate([u, corners[:, system.nx :]])
+
+
+def _terminal_grid(system):
+    """Set point plus a {low, set point, high} grid over the coordinates the Jacobians depend on."""
+    xr, ur = system.reference(None)
+    z0 = np.concatenate([xr, ur])
+    dep = system.jacobian_dependence() or ()
+    xlo, xhi, ulo, uhi = system.operating_box()
+    lo = np.concatenate([xlo, ulo])
+    hi = np.concatenate([xhi, uhi])
+    levels = 3 if len(dep) <= 3 else 2
+    pts = []
+    for combo in itertools.product(range(levels), repeat=len(dep)):
+        z = z0.copy()
+        for lev, i in zip(combo, dep):
+            z[i] = [lo[i], hi[i]][lev] if levels == 2 else [lo[i], z0[i], hi[i]][lev]
+        pts.append(z)
+    pts = np.array(pts) if pts else z0[None]
+    return pts[:, : system.nx], pts[:, system.nx :]

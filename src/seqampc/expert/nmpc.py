@@ -1,0 +1,290 @@
+"""The robust NMPC expert (paper, eq. (1)-(4)) on CasADi's ``Opti``, with fatrop or IPOPT.
+
+Decision variables ``x_0..x_N`` (multiple shooting) and ``v_0..v_{N-1}``; applied inputs
+``u_k = K_delta x_k + v_k``; dynamics ``x_{k+1} = f(x_k, u_k, p)``; tightened constraints
+``g(x_k, u_k, p) + c s_k + backoff <= 0``; terminal set (tightened ellipsoid or safe stop); cost
+``sum_k l(x_k, u_k, p) + (x_N - x_ref)^T P (x_N - x_ref)``.
+
+The problem is written stage by stage (per stage: dynamics first, then the path constraints) so fatrop's
+structure detection finds the OCP structure. The *description* (:class:`ExpertConfig`) is separate from the
+built solver (:class:`RobustNMPC`), which is built once and reused for every solve.
+
+A solution counts as feasible only after the independent NumPy check of
+:func:`seqampc.expert.feasibility.check_sequences` passes; a solver failure is a status, never an exception.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from seqampc.design.robust import RobustDesign
+from seqampc.errors import SeqampcError
+from seqampc.expert.feasibility import CONSTRAINT_TOL, check_sequences
+from seqampc.systems.base import System
+
+__all__ = ["ExpertConfig", "ExpertResult", "RobustNMPC", "BACKENDS", "STATUSES"]
+
+BACKENDS = ("fatrop", "ipopt")
+STATUSES = ("success", "acceptable", "max_iter", "infeasible", "failed", "invalid_input")
+"""Normalised solver statuses (the raw solver string is kept in ``ExpertResult.raw_status``)."""
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Description of the expert solver."""
+
+    backend: str = "fatrop"
+    """"fatrop" (structure-exploiting interior point, default) or "ipopt" (reference)."""
+    max_iter: int = 300
+    """Iteration limit of the NLP solver."""
+    tol: float = 1e-8
+    """Solver optimality tolerance."""
+    backoff: float = 1e-5
+    """Extra constraint back-off inside the solver, so its solutions pass the NumPy check (tolerance 1e-6)."""
+    accept_max_iter: bool = True
+    """Treat "max iterations" as a candidate (it is still accepted only if the NumPy check passes)."""
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise SeqampcError(f"unknown expert backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
+        if not (isinstance(self.max_iter, int) and self.max_iter > 0):
+            raise SeqampcError(f"expert max_iter must be a positive integer; got {self.max_iter!r}")
+        if not (0 < self.tol < 1):
+            raise SeqampcError(f"expert tol must be in (0, 1); got {self.tol!r}")
+        if not (0 <= self.backoff < 1e-2):
+            raise SeqampcError(f"expert backoff must be in [0, 1e-2); got {self.backoff!r}")
+
+
+@dataclass
+class ExpertResult:
+    """One solve. Arrays: ``X [N+1, nx]``, ``U [N, nu]`` (applied), ``V [N, nu]`` (``U = K_delta X + V``)."""
+
+    x0: np.ndarray
+    p: np.ndarray
+    X: np.ndarray
+    U: np.ndarray
+    V: np.ndarray
+    cost: float
+    status: str
+    raw_status: str
+    iterations: int
+    solve_time: float
+    feasible: bool
+    """True iff the solver returned a candidate and the independent NumPy check passed."""
+    max_violation: float = float("nan")
+    terminal_violation: float = float("nan")
+    info: dict = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.feasible
+
+
+class RobustNMPC:
+    """The robust NMPC expert of one system and design; build once, call :meth:`solve` many times."""
+
+    def __init__(self, system: System, design: RobustDesign, config: ExpertConfig | None = None) -> None:
+        if design.system_hash != system.config_hash():
+            raise SeqampcError(f"the design was computed for another {design.system} config; recompute it with "
+                               f"`seqampc design --system {system.name}` for this config")
+        self.system = system
+        self.design = design
+        self.config = config or ExpertConfig()
+        self._build()
+
+    # ----------------------------------------------------------------------------------------------------
+    def _build(self) -> None:
+        s, d, cfg = self.system, self.design, self.config
+        cm = s.casadi
+        N, nx, nu, n_p = s.N, s.nx, s.nu, s.n_p
+        if len(d.s) != N + 1:
+            raise SeqampcError(f"design horizon {len(d.s) - 1} != system horizon {N}; recompute the design")
+        opti = ca.Opti()
+        X, V = [], []
+        for k in range(N):
+            X.append(opti.variable(nx))
+            V.append(opti.variable(nu))
+        X.append(opti.variable(nx))
+        x0 = opti.parameter(nx)
+        p = opti.parameter(n_p) if n_p else ca.DM.zeros(0, 1)
+        K = ca.DM(d.K_delta)
+        xr, ur = cm.ref(p)
+        cost = 0
+        for k in range(N):
+            uk = K @ X[k] + V[k]
+            opti.subject_to(X[k + 1] == cm.step(X[k], uk, p))
+            if k == 0:
+                opti.subject_to(X[0] == x0)
+            tight = ca.DM(d.tightening(k) + cfg.backoff)
+            opti.subject_to(cm.g(X[k], uk, p) <= -tight)
+            cost = cost + cm.cost(X[k], uk, p)
+        eN = X[N] - xr
+        Pm = ca.DM(d.P)
+        cost = cost + ca.bilin(Pm, eN, eN)
+        if s.terminal == "ellipsoid":
+            level = d.terminal_level
+            if level <= 0:
+                raise SeqampcError(f"{s.name}: the tightened terminal set is empty; reduce the disturbance bound")
+            opti.subject_to(ca.bilin(Pm, eN, eN) <= level * (1 - 1e-6) - cfg.backoff)
+        else:
+            h = cm.h(X[N], p)
+            opti.subject_to(h == 0)
+            opti.subject_to(cm.g(X[N], cm.hold(X[N], p), p) <= -ca.DM(d.terminal_tightening + cfg.backoff))
+        opti.minimize(cost)
+        if cfg.backend == "fatrop":
+            opts = {"expand": True, "structure_detection": "auto", "print_time": False, "debug": False,
+                    "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "mu_init": 1e-1}}
+            opti.solver("fatrop", opts)
+        else:
+            opti.solver("ipopt", {"expand": True, "print_time": False},
+                        {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "sb": "yes",
+                         "constr_viol_tol": 1e-9, "mu_strategy": "adaptive"})
+        self._opti, self._X, self._V, self._x0, self._p = opti, X, V, x0, p
+
+    # ----------------------------------------------------------------------------------------------------
+    def initial_guess(self, x0: np.ndarray, p: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """A cold-start guess: hold the reference input with ``v = u_ref - K_delta x`` along a rollout."""
+        s, K = self.system, self.design.K_delta
+        pp = p if s.n_p else None
+        _, ur = s.reference(pp)
+        X = np.empty((s.N + 1, s.nx))
+        V = np.empty((s.N, s.nu))
+        X[0] = x0
+        for k in range(s.N):
+            if s.terminal == "stop":
+                u = s.hold_input(X[k], pp)
+            else:
+                u = ur
+            V[k] = u - K @ X[k]
+            X[k + 1] = s.step(X[k], u, pp)
+            if not np.all(np.isfinite(X[k + 1])):
+                X[k + 1] = X[k]
+        return X, V
+
+    def _validate(self, x0, p):
+        s = self.system
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        if x0.shape != (s.nx,):
+            raise SeqampcError(f"x0 must have {s.nx} entries for {s.name}; got shape {np.shape(x0)}")
+        if s.n_p:
+            if p is None:
+                raise SeqampcError(f"{s.name} needs scenario parameters p ({s.n_p} entries); e.g. "
+                                   f"system.default_params()")
+            p = np.asarray(p, dtype=float).reshape(-1)
+            if p.shape != (s.n_p,):
+                raise SeqampcError(f"p must have {s.n_p} entries for {s.name}; got shape {p.shape}")
+        else:
+            p = np.zeros(0)
+        return x0, p
+
+    def solve(self, x0, p=None, warm_start=None) -> ExpertResult:
+        """Solve the robust OCP from ``x0 [nx]`` with scenario ``p [n_p]``.
+
+        Args:
+            warm_start: ``None`` (cold start), an :class:`ExpertResult`, or ``(X [N+1, nx], V [N, nu])``.
+                A previous closed-loop solution should be shifted first (:meth:`shift`).
+        Returns:
+            An :class:`ExpertResult`; ``feasible`` is True only if the NumPy check passed. NaN/inf inputs give
+            status ``invalid_input`` instead of an exception.
+        """
+        s = self.system
+        x0, p = self._validate(x0, p)
+        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(p))):
+            return self._failed(x0, p, "invalid_input", "non-finite x0 or p", 0, 0.0)
+        if warm_start is None:
+            Xg, Vg = self.initial_guess(x0, p)
+        elif isinstance(warm_start, ExpertResult):
+            Xg, Vg = warm_start.X, warm_start.V
+        else:
+            Xg, Vg = warm_start
+        opti = self._opti
+        opti.set_value(self._x0, x0)
+        if s.n_p:
+            opti.set_value(self._p, p)
+        for k in range(s.N + 1):
+            opti.set_initial(self._X[k], Xg[k])
+        for k in range(s.N):
+            opti.set_initial(self._V[k], Vg[k])
+        t0 = time.perf_counter()
+        try:
+            sol = opti.solve_limited()
+            getter = sol.value
+        except RuntimeError as exc:  # the solver itself crashed (e.g. NaN in evaluation)
+            return self._failed(x0, p, "failed", str(exc).splitlines()[0][:200], 0, time.perf_counter() - t0)
+        wall = time.perf_counter() - t0
+        stats = opti.stats()
+        raw = str(stats.get("return_status", stats.get("success", "")))
+        iters = int(stats.get("iter_count", -1))
+        status = self._normalise(raw, bool(stats.get("success", False)))
+        X = np.array([np.asarray(getter(self._X[k])).reshape(-1) for k in range(s.N + 1)])
+        V = np.array([np.asarray(getter(self._V[k])).reshape(-1) for k in range(s.N)])
+        U = X[:-1] @ self.design.K_delta.T + V
+        solve_time = float(stats.get("t_wall_total", wall)) if "t_wall_total" in stats else wall
+        return self._finish(x0, p, X, U, V, status, raw, iters, solve_time)
+
+    def _finish(self, x0, p, X, U, V, status, raw, iters, solve_time) -> ExpertResult:
+        s = self.system
+        candidate = status in ("success", "acceptable") or (status == "max_iter" and self.config.accept_max_iter)
+        chk = check_sequences(s, self.design, x0, U, p if s.n_p else None)
+        dyn_err = float(np.max(np.abs(chk.X - X))) if np.all(np.isfinite(X)) else float("inf")
+        feasible = bool(candidate and chk.feasible and dyn_err <= 1e-5)
+        return ExpertResult(x0=x0, p=p, X=chk.X, U=U, V=V, cost=float(chk.cost), status=status, raw_status=raw,
+                            iterations=iters, solve_time=solve_time, feasible=feasible,
+                            max_violation=float(chk.max_violation), terminal_violation=float(chk.terminal_violation),
+                            info={"dynamics_error": dyn_err, "backend": self.config.backend})
+
+    def _failed(self, x0, p, status, raw, iters, t) -> ExpertResult:
+        s = self.system
+        nanX = np.full((s.N + 1, s.nx), np.nan)
+        nanU = np.full((s.N, s.nu), np.nan)
+        return ExpertResult(x0=x0, p=p, X=nanX, U=nanU, V=nanU.copy(), cost=float("inf"), status=status,
+                            raw_status=raw, iterations=iters, solve_time=t, feasible=False,
+                            info={"backend": self.config.backend})
+
+    @staticmethod
+    def _normalise(raw: str, success: bool) -> str:
+        r = raw.lower()
+        if "acceptable" in r:
+            return "acceptable"
+        if success or r in ("solve_succeeded", "success", "true"):
+            return "success"
+        if "maximum_iterations" in r or "max_iter" in r or "maxiter" in r or "maximum iterations" in r:
+            return "max_iter"
+        if "infeasib" in r:
+            return "infeasible"
+        return "failed"
+
+    def shift(self, result: ExpertResult) -> tuple[np.ndarray, np.ndarray]:
+        """Warm start for the next step: drop stage 0 and append the terminal controller's input."""
+        s, d = self.system, self.design
+        X, V = result.X, result.V
+        xN = X[-1]
+        pp = result.p if s.n_p else None
+        if s.terminal == "stop":
+            uN = s.hold_input(xN, pp)
+        else:
+            xr, ur = s.reference(pp)
+            uN = ur + d.K_f @ (xN - xr)
+        vN = uN - d.K_delta @ xN
+        xN1 = s.step(xN, uN, pp)
+        return np.vstack([X[1:], xN1[None]]), np.vstack([V[1:], vN[None]])
+
+    def closed_loop(self, x0, p=None, steps: int = 10, progress=None) -> list[ExpertResult]:
+        """Receding-horizon simulation on the nominal model with warm starts; stops early on failure."""
+        x0, p = self._validate(x0, p)
+        out: list[ExpertResult] = []
+        x, warm = x0, None
+        for t in range(steps):
+            r = self.solve(x, p if self.system.n_p else None, warm_start=warm)
+            out.append(r)
+            if progress:
+                progress(t, r)
+            if not r.feasible:
+                break
+            x = r.X[1]
+            warm = self.shift(r)
+        return out

@@ -1,0 +1,521 @@
+"""The shared :class:`System` definition: one model, three evaluators.
+
+A system is written **once**, as functions over *lists of scalar components* and a small math namespace
+``ops`` (``sin``, ``cos``, ``tan``, ``sqrt``, ...). The same function is then evaluated
+
+* in **CasADi** (symbolic, for the solver and for Jacobians): components are scalar ``SX``/``MX`` entries,
+* in **NumPy** (batched over any leading dimensions, for simulation and checks): components are arrays
+  ``x[..., i]``,
+* in **PyTorch** (batched and differentiable, for training): components are tensors ``x[..., i]``.
+
+Because all three evaluate the same Python expression tree, they agree to floating-point round-off.
+
+Conventions (acados-like names):
+
+* ``nx``, ``nu``, ``n_p``: state, input and scenario-parameter sizes; ``N`` horizon, ``Ts`` sampling time [s].
+* Constraints are ``g(x, u, p) <= 0`` (a vector of ``n_g`` values), untightened; robust tightening adds
+  ``c_j * s_k`` to ``g_j`` (see :mod:`seqampc.design`).
+* Stage cost ``l(x, u, p) = (x - x_ref)^T Q (x - x_ref) + (u - u_ref)^T R (u - u_ref)``.
+* ``terminal`` is ``"ellipsoid"`` (``X_f = {(x - x_ref)^T P (x - x_ref) <= alpha}`` with controller
+  ``u = u_ref + K_f (x - x_ref)``) or ``"stop"`` (a safe-stop set: the equalities
+  :meth:`System._terminal_equalities` hold, the tightened path constraints hold at the stopped state, and the
+  terminal controller :meth:`System._hold_input` keeps the state where it is).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any, ClassVar, Sequence
+
+import casadi as ca
+import numpy as np
+
+from seqampc.errors import SeqampcError
+
+__all__ = ["System", "NUMPY", "CASADI", "TORCH", "Ops"]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# math namespaces
+# --------------------------------------------------------------------------------------------------------------
+class Ops:
+    """A math namespace: the functions a model definition may use. One instance per back-end."""
+
+    name: str = "abstract"
+
+    def __getattr__(self, item: str) -> Any:  # pragma: no cover - only hit by a typo in a model
+        raise AttributeError(f"ops.{item} is not available to model definitions; use one of {self.available}")
+
+    available = ("sin", "cos", "tan", "atan", "atan2", "sqrt", "exp", "tanh", "fmin", "fmax", "clip", "square")
+
+
+class _NumpyOps(Ops):
+    name = "numpy"
+    sin = staticmethod(np.sin)
+    cos = staticmethod(np.cos)
+    tan = staticmethod(np.tan)
+    atan = staticmethod(np.arctan)
+    atan2 = staticmethod(np.arctan2)
+    sqrt = staticmethod(np.sqrt)
+    exp = staticmethod(np.exp)
+    tanh = staticmethod(np.tanh)
+    fmin = staticmethod(np.minimum)
+    fmax = staticmethod(np.maximum)
+    square = staticmethod(np.square)
+
+    @staticmethod
+    def clip(a, lo, hi):
+        return np.minimum(np.maximum(a, lo), hi)
+
+
+class _CasadiOps(Ops):
+    name = "casadi"
+    sin = staticmethod(ca.sin)
+    cos = staticmethod(ca.cos)
+    tan = staticmethod(ca.tan)
+    atan = staticmethod(ca.atan)
+    atan2 = staticmethod(ca.atan2)
+    sqrt = staticmethod(ca.sqrt)
+    exp = staticmethod(ca.exp)
+    tanh = staticmethod(ca.tanh)
+    fmin = staticmethod(ca.fmin)
+    fmax = staticmethod(ca.fmax)
+
+    @staticmethod
+    def square(a):
+        return a * a
+
+    @staticmethod
+    def clip(a, lo, hi):
+        return ca.fmin(ca.fmax(a, lo), hi)
+
+
+class _TorchOps(Ops):
+    """PyTorch functions; imported lazily so the core works without touching torch."""
+
+    name = "torch"
+
+    def __init__(self) -> None:
+        self._torch = None
+
+    @property
+    def t(self):
+        if self._torch is None:
+            import torch
+
+            self._torch = torch
+        return self._torch
+
+    def _as(self, a, like=None):
+        torch = self.t
+        if isinstance(a, torch.Tensor):
+            return a
+        dtype = like.dtype if isinstance(like, torch.Tensor) else torch.get_default_dtype()
+        device = like.device if isinstance(like, torch.Tensor) else None
+        return torch.as_tensor(a, dtype=dtype, device=device)
+
+    def sin(self, a):
+        return self.t.sin(self._as(a))
+
+    def cos(self, a):
+        return self.t.cos(self._as(a))
+
+    def tan(self, a):
+        return self.t.tan(self._as(a))
+
+    def atan(self, a):
+        return self.t.atan(self._as(a))
+
+    def atan2(self, a, b):
+        a = self._as(a, b)
+        return self.t.atan2(a, self._as(b, a))
+
+    def sqrt(self, a):
+        return self.t.sqrt(self._as(a))
+
+    def exp(self, a):
+        return self.t.exp(self._as(a))
+
+    def tanh(self, a):
+        return self.t.tanh(self._as(a))
+
+    def square(self, a):
+        return a * a
+
+    def fmin(self, a, b):
+        a = self._as(a, b)
+        return self.t.minimum(a, self._as(b, a))
+
+    def fmax(self, a, b):
+        a = self._as(a, b)
+        return self.t.maximum(a, self._as(b, a))
+
+    def clip(self, a, lo, hi):
+        return self.fmin(self.fmax(a, lo), hi)
+
+
+NUMPY = _NumpyOps()
+CASADI = _CasadiOps()
+TORCH = _TorchOps()
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the System definition
+# --------------------------------------------------------------------------------------------------------------
+def _as_float_array(name: str, a: Any, last: int) -> np.ndarray:
+    try:
+        arr = np.asarray(a, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise SeqampcError(f"{name} must be a numeric array with last dimension {last}: {exc}") from None
+    if last == 0:
+        return arr if arr.ndim else arr.reshape(0)
+    if arr.ndim == 0 or arr.shape[-1] != last:
+        raise SeqampcError(f"{name} must have shape (..., {last}); got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise SeqampcError(f"{name} contains NaN or inf; pass finite values")
+    return arr
+
+
+@dataclass(frozen=True)
+class System:
+    """Abstract base of a benchmark system. Subclasses are frozen dataclasses whose fields are the config.
+
+    Subclasses set the class attributes below and implement the ``_``-prefixed component functions. Everything
+    public (NumPy, CasADi and PyTorch evaluators, rollouts, hashing) is derived here.
+    """
+
+    # --- class-level description (set by subclasses) -------------------------------------------------------
+    name: ClassVar[str] = "abstract"
+    version: ClassVar[int] = 1  # bump when the model equations change: it enters the config hash
+    state_labels: ClassVar[tuple[str, ...]] = ()
+    state_units: ClassVar[tuple[str, ...]] = ()
+    input_labels: ClassVar[tuple[str, ...]] = ()
+    input_units: ClassVar[tuple[str, ...]] = ()
+    terminal: ClassVar[str] = "ellipsoid"  # "ellipsoid" | "stop"
+    integrator: ClassVar[str] = "rk4"  # "rk4" (continuous-time _rhs) | "euler" (paper's forward Euler)
+
+    # --- sizes ----------------------------------------------------------------------------------------------
+    @property
+    def nx(self) -> int:
+        return len(self.state_labels)
+
+    @property
+    def nu(self) -> int:
+        return len(self.input_labels)
+
+    @property
+    def n_p(self) -> int:
+        return len(self.param_labels)
+
+    @property
+    def param_labels(self) -> tuple[str, ...]:
+        return ()
+
+    @property
+    def constraint_labels(self) -> tuple[str, ...]:
+        """One label per entry of ``g``; subclasses override."""
+        raise NotImplementedError
+
+    @property
+    def n_g(self) -> int:
+        return len(self.constraint_labels)
+
+    # The fields ``N``, ``Ts`` and ``substeps`` are defined by every subclass as dataclass fields.
+    N: int = 10
+    Ts: float = 0.1
+    substeps: int = 1
+
+    # --- model definition: subclasses implement these on component lists ----------------------------------
+    def _rhs(self, x: Sequence, u: Sequence, p: Sequence, ops: Ops) -> list:
+        """Continuous-time right-hand side dx/dt (``integrator == "rk4"``) or the Euler increment rate."""
+        raise NotImplementedError
+
+    def _constraints(self, x: Sequence, u: Sequence, p: Sequence, ops: Ops) -> list:
+        """Constraint values ``g(x, u, p)``; ``g <= 0`` is satisfied. Units follow ``constraint_labels``."""
+        raise NotImplementedError
+
+    def _reference(self, p: Sequence, ops: Ops) -> tuple[list, list]:
+        """Set point ``(x_ref, u_ref)`` as component lists (may depend on the scenario ``p``)."""
+        raise NotImplementedError
+
+    def _terminal_equalities(self, x: Sequence, p: Sequence, ops: Ops) -> list:
+        """For ``terminal == "stop"``: equalities ``h(x) = 0`` that define the stopped state."""
+        return []
+
+    def _hold_input(self, x: Sequence, p: Sequence, ops: Ops) -> list:
+        """For ``terminal == "stop"``: the input that keeps a stopped state where it is."""
+        raise NotImplementedError
+
+    @property
+    def Q(self) -> np.ndarray:
+        raise NotImplementedError
+
+    @property
+    def R(self) -> np.ndarray:
+        raise NotImplementedError
+
+    # --- validation and identity ---------------------------------------------------------------------------
+    def __post_init__(self) -> None:
+        if not isinstance(self.N, (int, np.integer)) or isinstance(self.N, bool) or self.N < 1:
+            raise SeqampcError(f"{self.name}: N must be a positive integer; got {self.N!r}")
+        if not (isinstance(self.Ts, (int, float)) and np.isfinite(self.Ts) and self.Ts > 0):
+            raise SeqampcError(f"{self.name}: Ts must be a positive number of seconds; got {self.Ts!r}")
+        if not isinstance(self.substeps, (int, np.integer)) or self.substeps < 1:
+            raise SeqampcError(f"{self.name}: substeps must be a positive integer; got {self.substeps!r}")
+
+    def config_dict(self) -> dict:
+        """The full resolved config, JSON-serialisable, including the system name and model version."""
+        d = {"system": self.name, "model_version": self.version}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            d[f.name] = list(v) if isinstance(v, tuple) else v
+        return d
+
+    def config_hash(self) -> str:
+        """A stable 16-hex-digit hash of :meth:`config_dict` (names cached designs, datasets, checkpoints)."""
+        blob = json.dumps(self.config_dict(), sort_keys=True, default=_json_default)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def replace(self, **overrides) -> "System":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **overrides)
+
+    def __getstate__(self):  # drop cached CasADi functions when pickled into worker processes
+        state = dict(self.__dict__)
+        for key in [k for k in state if k.startswith("_cached_") or k in _CACHED_PROPS]:
+            state.pop(key)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    # --- generic discretisation on components ---------------------------------------------------------------
+    def _step(self, x: Sequence, u: Sequence, p: Sequence, ops: Ops) -> list:
+        """One sampling period, input held constant (zero-order hold)."""
+        h = self.Ts / self.substeps
+        xs = list(x)
+        for _ in range(self.substeps):
+            if self.integrator == "euler":
+                k1 = self._rhs(xs, u, p, ops)
+                xs = [a + h * b for a, b in zip(xs, k1)]
+            else:
+                k1 = self._rhs(xs, u, p, ops)
+                k2 = self._rhs([a + 0.5 * h * b for a, b in zip(xs, k1)], u, p, ops)
+                k3 = self._rhs([a + 0.5 * h * b for a, b in zip(xs, k2)], u, p, ops)
+                k4 = self._rhs([a + h * b for a, b in zip(xs, k3)], u, p, ops)
+                xs = [a + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(xs, k1, k2, k3, k4)]
+        return xs
+
+    def _stage_cost(self, x, u, p, ops) -> Any:
+        xr, ur = self._reference(p, ops)
+        Q, R = self.Q, self.R
+        dx = [a - b for a, b in zip(x, xr)]
+        du = [a - b for a, b in zip(u, ur)]
+        return _quad(dx, Q) + _quad(du, R)
+
+    # --- NumPy evaluators (batched over leading dims) -------------------------------------------------------
+    def _np_args(self, x, u=None, p=None):
+        xa = _as_float_array("x", x, self.nx)
+        ua = None if u is None else _as_float_array("u", u, self.nu)
+        if self.n_p:
+            if p is None:
+                raise SeqampcError(f"{self.name} needs scenario parameters p of shape (..., {self.n_p}); use "
+                                   f"system.default_params() or a scenario sampler")
+            pa = _as_float_array("p", p, self.n_p)
+        else:
+            pa = np.zeros(xa.shape[:-1] + (0,))
+        shapes = [xa.shape[:-1], pa.shape[:-1]] + ([] if ua is None else [ua.shape[:-1]])
+        try:
+            batch = np.broadcast_shapes(*shapes)
+        except ValueError:
+            raise SeqampcError(f"batch shapes of x {xa.shape}, u {None if ua is None else ua.shape} and p {pa.shape} "
+                               f"do not broadcast; give them the same leading dimensions") from None
+        return xa, ua, pa, batch
+
+    @staticmethod
+    def _split(a: np.ndarray) -> list:
+        return [a[..., i] for i in range(a.shape[-1])]
+
+    @staticmethod
+    def _np_stack(comps: list, batch: tuple) -> np.ndarray:
+        return np.stack([np.broadcast_to(np.asarray(c, dtype=float), batch) for c in comps], axis=-1)
+
+    def step(self, x, u, p=None) -> np.ndarray:
+        """One sampling period of the nominal model. ``x [..., nx]``, ``u [..., nu]``, ``p [..., n_p]`` -> ``[..., nx]``."""
+        xa, ua, pa, batch = self._np_args(x, u, p)
+        return self._np_stack(self._step(self._split(xa), self._split(ua), self._split(pa), NUMPY), batch)
+
+    def rhs(self, x, u, p=None) -> np.ndarray:
+        """Continuous-time right-hand side ``dx/dt`` (NumPy, batched)."""
+        xa, ua, pa, batch = self._np_args(x, u, p)
+        return self._np_stack(self._rhs(self._split(xa), self._split(ua), self._split(pa), NUMPY), batch)
+
+    def constraints(self, x, u, p=None) -> np.ndarray:
+        """Untightened constraint values ``g(x, u, p) [..., n_g]``; ``g <= 0`` means satisfied."""
+        xa, ua, pa, batch = self._np_args(x, u, p)
+        return self._np_stack(self._constraints(self._split(xa), self._split(ua), self._split(pa), NUMPY), batch)
+
+    def stage_cost(self, x, u, p=None) -> np.ndarray:
+        """Stage cost ``l(x, u, p) [...]``."""
+        xa, ua, pa, batch = self._np_args(x, u, p)
+        c = self._stage_cost(self._split(xa), self._split(ua), self._split(pa), NUMPY)
+        return np.broadcast_to(np.asarray(c, dtype=float), batch).copy()
+
+    def reference(self, p=None) -> tuple[np.ndarray, np.ndarray]:
+        """Set point ``(x_ref [..., nx], u_ref [..., nu])`` for scenario ``p``."""
+        if self.n_p:
+            pa = _as_float_array("p", p, self.n_p)
+        else:
+            pa = np.zeros((0,))
+        batch = pa.shape[:-1]
+        xr, ur = self._reference(self._split(pa), NUMPY)
+        return self._np_stack(xr, batch), self._np_stack(ur, batch)
+
+    def terminal_equalities(self, x, p=None) -> np.ndarray:
+        """``h(x) [..., n_h]`` of the safe-stop terminal set (empty for ellipsoidal terminal sets)."""
+        xa, _, pa, batch = self._np_args(x, None, p)
+        comps = self._terminal_equalities(self._split(xa), self._split(pa), NUMPY)
+        if not comps:
+            return np.zeros(batch + (0,))
+        return self._np_stack(comps, batch)
+
+    def hold_input(self, x, p=None) -> np.ndarray:
+        """Terminal "hold still" input of a safe-stop system ``[..., nu]``."""
+        xa, _, pa, batch = self._np_args(x, None, p)
+        return self._np_stack(self._hold_input(self._split(xa), self._split(pa), NUMPY), batch)
+
+    def rollout(self, x0, U, p=None) -> np.ndarray:
+        """Open-loop simulation: ``x0 [..., nx]``, ``U [..., T, nu]`` -> ``X [..., T+1, nx]``."""
+        Ua = _as_float_array("U", U, self.nu)
+        if Ua.ndim < 2:
+            raise SeqampcError(f"U must have shape (..., T, {self.nu}); got {Ua.shape}")
+        x = _as_float_array("x0", x0, self.nx)
+        out = [np.broadcast_to(x, np.broadcast_shapes(x.shape, Ua.shape[:-2] + (self.nx,)))]
+        for k in range(Ua.shape[-2]):
+            out.append(self.step(out[-1], Ua[..., k, :], p))
+        return np.stack(out, axis=-2)
+
+    def operating_box(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(x_lo, x_hi, u_lo, u_hi)``: the region the offline design covers (grid and verification samples)."""
+        raise NotImplementedError
+
+    def jacobian_dependence(self) -> tuple[int, ...] | None:
+        """Indices into ``[x; u]`` the Jacobians mainly depend on; their box corners join the LMI grid."""
+        return None
+
+    def structured_grid(self) -> np.ndarray | None:
+        """Extra linearisation points ``[n, nx + nu]`` for the design grid (e.g. a circle of headings), or None."""
+        return None
+
+    def contraction_rates(self) -> tuple[float, ...] | None:
+        """Contraction rates [1/s] worth trying for this system (None: the design config's default); an
+        empty tuple says no contraction rate < 1 exists and the design goes straight to a non-expansive metric."""
+        return None
+
+    def default_params(self) -> np.ndarray:
+        """A representative scenario ``p [n_p]`` (the paper's figure for the vehicles; empty otherwise)."""
+        return np.zeros(self.n_p)
+
+    # --- PyTorch evaluators (batched, differentiable) --------------------------------------------------------
+    def _torch_stack(self, comps, like):
+        torch = TORCH.t
+        ts = [TORCH._as(c, like) for c in comps]
+        ts = torch.broadcast_tensors(*ts, like[..., 0])[:-1]
+        return torch.stack(list(ts), dim=-1)
+
+    def _torch_p(self, x, p):
+        torch = TORCH.t
+        if self.n_p == 0:
+            return []
+        if p is None:
+            raise SeqampcError(f"{self.name} needs scenario parameters p of shape (..., {self.n_p})")
+        return [p[..., i] for i in range(p.shape[-1])]
+
+    def step_torch(self, x, u, p=None):
+        """:meth:`step` in PyTorch: tensors ``[..., nx]``, ``[..., nu]``, ``[..., n_p]`` -> ``[..., nx]``."""
+        comps = self._step(self._split(x), self._split(u), self._torch_p(x, p), TORCH)
+        return self._torch_stack(comps, x)
+
+    def constraints_torch(self, x, u, p=None):
+        """:meth:`constraints` in PyTorch."""
+        comps = self._constraints(self._split(x), self._split(u), self._torch_p(x, p), TORCH)
+        return self._torch_stack(comps, x)
+
+    def stage_cost_torch(self, x, u, p=None):
+        """:meth:`stage_cost` in PyTorch."""
+        c = self._stage_cost(self._split(x), self._split(u), self._torch_p(x, p), TORCH)
+        return TORCH._as(c, x).expand(x.shape[:-1]) if not hasattr(c, "shape") or c.shape != x.shape[:-1] else c
+
+    def rollout_torch(self, x0, U, p=None):
+        """:meth:`rollout` in PyTorch: ``x0 [..., nx]``, ``U [..., T, nu]`` -> ``X [..., T+1, nx]``."""
+        torch = TORCH.t
+        xs = [x0]
+        for k in range(U.shape[-2]):
+            xs.append(self.step_torch(xs[-1], U[..., k, :], p))
+        return torch.stack(xs, dim=-2)
+
+    # --- CasADi evaluators ----------------------------------------------------------------------------------
+    @cached_property
+    def casadi(self) -> "CasadiModel":
+        """Symbolic ``casadi.Function`` objects built from the same definition (cached per instance)."""
+        return CasadiModel(self)
+
+
+_CACHED_PROPS = ("casadi",)
+
+
+class CasadiModel:
+    """CasADi functions of a :class:`System`: ``step(x,u,p)``, ``rhs``, ``g``, ``cost``, ``ref``, ``h``, ``hold``.
+
+    Every function takes column vectors ``x (nx)``, ``u (nu)``, ``p (n_p)`` (``p`` is empty for ``n_p == 0``).
+    """
+
+    def __init__(self, system: System) -> None:
+        s = system
+        x = ca.SX.sym("x", s.nx)
+        u = ca.SX.sym("u", s.nu)
+        p = ca.SX.sym("p", s.n_p)
+        xs, us, ps = ca.vertsplit(x), ca.vertsplit(u), ca.vertsplit(p) if s.n_p else []
+        vc = lambda comps: ca.vertcat(*[ca.SX(c) if not isinstance(c, ca.SX) else c for c in comps])  # noqa: E731
+        self.x, self.u, self.p = x, u, p
+        self.step = ca.Function("step", [x, u, p], [vc(s._step(xs, us, ps, CASADI))], ["x", "u", "p"], ["x_next"])
+        self.rhs = ca.Function("rhs", [x, u, p], [vc(s._rhs(xs, us, ps, CASADI))], ["x", "u", "p"], ["xdot"])
+        self.g = ca.Function("g", [x, u, p], [vc(s._constraints(xs, us, ps, CASADI))], ["x", "u", "p"], ["g"])
+        self.cost = ca.Function("cost", [x, u, p], [s._stage_cost(xs, us, ps, CASADI)], ["x", "u", "p"], ["l"])
+        xr, ur = s._reference(ps, CASADI)
+        self.ref = ca.Function("ref", [p], [vc(xr), vc(ur)], ["p"], ["x_ref", "u_ref"])
+        h = s._terminal_equalities(xs, ps, CASADI)
+        self.h = ca.Function("h", [x, p], [vc(h) if h else ca.SX(0, 1)], ["x", "p"], ["h"])
+        if s.terminal == "stop":
+            self.hold = ca.Function("hold", [x, p], [vc(s._hold_input(xs, ps, CASADI))], ["x", "p"], ["u"])
+        else:
+            self.hold = None
+        self.A = ca.Function("A", [x, u, p], [ca.jacobian(self.step(x, u, p), x)], ["x", "u", "p"], ["A"])
+        self.B = ca.Function("B", [x, u, p], [ca.jacobian(self.step(x, u, p), u)], ["x", "u", "p"], ["B"])
+        self.dg = ca.Function(
+            "dg", [x, u, p], [ca.jacobian(self.g(x, u, p), x), ca.jacobian(self.g(x, u, p), u)], ["x", "u", "p"],
+            ["dg_dx", "dg_du"],
+        )
+
+
+def _quad(d: list, W: np.ndarray):
+    total = 0.0
+    n = len(d)
+    for i in range(n):
+        for j in range(n):
+            w = float(W[i, j])
+            if w != 0.0:
+                total = total + w * d[i] * d[j]
+    return total
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")

@@ -1,0 +1,182 @@
+"""Shared scenario definition of the two single-track vehicle benchmarks.
+
+Both vehicles drive in a rectangular arena from a start window to a target, avoiding ``n_obs`` circular
+obstacles. The paper leaves ``v_max``, ``p_min``, ``p_max``, ``r_safe`` and ``n_obs`` open (written ``<...>``);
+our choices, and why:
+
+* **Arena** ``p_x in [-0.5, 5.2] m``, ``p_y in [-0.5, 3.6] m``: the paper's trajectory figure shows a
+  5.2 m x 3.6 m area starting on its lower-left border; the 0.5 m margin keeps the start window inside the
+  (tightened) arena. Separate x/y bounds generalise the paper's single ``[p_min, p_max]``.
+* **Obstacles** ``n_obs = 2``, ``r_safe = 1.0 m``: the figure's two obstacles have radii 1.0 m and 1.05 m.
+  Centres are *scenario parameters* ``p``; an inactive obstacle sits at ``inactive_obstacle``, far outside.
+* **Target** ``(3, 2)`` at rest, heading ``0``; it is a scenario parameter too.
+* **Speed** ``v in [v_min, v_max]`` with ``v_max = 3 m/s``: the terminal set is a *safe stop* (``v = 0``), which
+  the car must be able to reach within the horizon from any admissible speed; braking at 6 m/s^2 from 3 m/s
+  takes 0.5 s, a quarter of the default 2 s horizon. ``v_min = -0.05 m/s`` instead of the paper's 0: the
+  nominal plan never reverses, but under the input disturbance the true speed may drift below the nominal one
+  by the tube's extent in ``v`` (about 1e-3 m/s); the tightened lower bound must stay <= 0 for the stopped
+  terminal state to be admissible, so the original bound has to allow that tiny creep.
+* **Horizon**: defaults ``Ts = 0.05 s``, ``N = 40`` (2 s). With the paper's ``Ts = 0.01 s``, ``N = 40`` (0.4 s,
+  preset ``"paper"``) the car cannot see past the first obstacle and stalls in front of it; see
+  ``benchmarks/vehicle_horizon.py`` for the measured feasible fractions and closed-loop target rates.
+
+Scenario vector ``p = [o_1x, o_1y, ..., o_nx, o_ny, target_x, target_y]`` (``n_p = 2 n_obs + 2``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from seqampc.errors import SeqampcError
+
+
+@dataclass(frozen=True)
+class VehicleScenarioMixin:
+    """Arena, obstacle, target and speed fields shared by both vehicle systems (a mixin of dataclass fields)."""
+
+    arena: tuple[float, float, float, float] = (-0.5, 5.2, -0.5, 3.6)
+    """Operating region ``(x_min, x_max, y_min, y_max)`` [m]."""
+    n_obs: int = 2
+    """Number of circular obstacles (each may be inactive in a scenario)."""
+    r_safe: float = 1.0
+    """Safety radius of every obstacle [m] (vehicle clearance included)."""
+    inactive_obstacle: tuple[float, float] = (20.0, 20.0)
+    """Centre [m] at which an inactive obstacle is parked (outside the arena)."""
+    default_obstacles: tuple[tuple[float, float], ...] = ((2.6, 3.46), (1.7, 0.9))
+    """Obstacle centres of the representative scenario (the paper's trajectory figure)."""
+    target: tuple[float, float] = (3.0, 2.0)
+    """Default target position [m] (the paper's figure)."""
+    target_heading: float = 0.0
+    """Heading reference at the target [rad]."""
+    v_max: float = 3.0
+    """Upper speed bound [m/s]."""
+    v_min: float = -0.05
+    """Lower speed bound [m/s] (see module docstring for why it is not exactly 0)."""
+    a_min: float = -6.0
+    a_max: float = 3.2
+    """Longitudinal acceleration bounds [m/s^2] (paper)."""
+    delta_max: float = float(np.deg2rad(25.0))
+    """Steering bound [rad] (paper: 25 deg)."""
+    start: tuple[float, float, float, float] = (0.0, 0.2, 1.1, 0.5)
+    """Centre of the initial-state window ``(p_x, p_y, psi, v)`` (the paper's figure starts at (0, 0.2))."""
+    start_window: tuple[float, float, float, float] = (0.2, 0.2, 0.3, 0.5)
+    """Half-widths ``(gamma_px, gamma_py, gamma_psi, gamma_v)`` of the initial-state window."""
+    disturbance: float = 5e-3
+    """Input disturbance bound epsilon, ``||d||_inf <= epsilon`` (same as the quadcopter)."""
+
+    def _validate_scenario(self) -> None:
+        n = self.name  # type: ignore[attr-defined]
+        x0, x1, y0, y1 = self.arena
+        if not (x0 < x1 and y0 < y1):
+            raise SeqampcError(f"{n}: arena must be (x_min, x_max, y_min, y_max) with min < max; got {self.arena}")
+        if not isinstance(self.n_obs, int) or self.n_obs < 0:
+            raise SeqampcError(f"{n}: n_obs must be a non-negative integer; got {self.n_obs!r}")
+        if not self.r_safe > 0:
+            raise SeqampcError(f"{n}: r_safe must be > 0 m; got {self.r_safe!r}")
+        if not (self.v_min <= 0 < self.v_max):
+            raise SeqampcError(f"{n}: need v_min <= 0 < v_max (the terminal set is a stop); got "
+                               f"[{self.v_min}, {self.v_max}]")
+        if not (self.a_min < 0 < self.a_max):
+            raise SeqampcError(f"{n}: need a_min < 0 < a_max; got [{self.a_min}, {self.a_max}]")
+        if not 0 < self.delta_max < np.pi / 2:
+            raise SeqampcError(f"{n}: delta_max must be in (0, pi/2) rad; got {self.delta_max!r}")
+        ix, iy = self.inactive_obstacle
+        if x0 - self.r_safe <= ix <= x1 + self.r_safe and y0 - self.r_safe <= iy <= y1 + self.r_safe:
+            raise SeqampcError(f"{n}: inactive_obstacle {self.inactive_obstacle} must lie outside the arena "
+                               f"by more than r_safe")
+        if len(self.start) != 4 or len(self.start_window) != 4 or min(self.start_window) < 0:
+            raise SeqampcError(f"{n}: start and start_window need 4 entries (p_x, p_y, psi, v), windows >= 0")
+        if not (0 <= self.disturbance < 1):
+            raise SeqampcError(f"{n}: disturbance must be in [0, 1); got {self.disturbance!r}")
+        stop_time = self.stop_time()
+        horizon = self.N * self.Ts  # type: ignore[attr-defined]
+        if stop_time >= horizon:
+            raise SeqampcError(f"{n}: braking from v_max={self.v_max} m/s at a_min={self.a_min} m/s^2 takes "
+                               f"{stop_time:.2f} s, longer than the horizon N*Ts={horizon:.2f} s; lower v_max "
+                               f"or lengthen the horizon")
+
+    def stop_time(self) -> float:
+        """Time [s] to brake from ``v_max`` to the stopped state (must be shorter than the horizon)."""
+        return self.v_max / -self.a_min
+
+    def contraction_rates(self):
+        # At standstill the lateral position cannot be influenced (non-holonomic), so no contraction rate < 1
+        # exists over an operating region containing v = 0 (LMIs for lambda = 0.5, 1, 2 1/s are infeasible).
+        return ()
+
+    def structured_grid(self):
+        """Headings on a 16-point circle x {v_min, v_max} x the corners of the other dependence coordinates."""
+        import itertools
+
+        xlo, xhi, ulo, uhi = self.operating_box()
+        lo, hi = np.concatenate([xlo, ulo]), np.concatenate([xhi, uhi])
+        mid = 0.5 * (lo + hi)
+        others = [i for i in (self.jacobian_dependence() or ()) if i not in (2, 3)]
+        pts = []
+        for psi in np.linspace(-np.pi, np.pi, 16, endpoint=False):
+            for v in (lo[3], hi[3]):
+                for bits in itertools.product([0, 1], repeat=len(others)):
+                    z = mid.copy()
+                    z[2], z[3] = psi, v
+                    for b, i in zip(bits, others):
+                        z[i] = hi[i] if b else lo[i]
+                    pts.append(z)
+        return np.array(pts)
+
+    stop_states: ClassVar[tuple[int, ...]] = ()
+    """State indices that are zero in the stopped (terminal) state."""
+
+    def project_stopped(self, x: np.ndarray) -> np.ndarray:
+        """``x`` with the stop states zeroed: a state in the safe-stop terminal set (``[..., nx]``)."""
+        x = np.array(x, dtype=float, copy=True)
+        x[..., list(self.stop_states)] = 0.0
+        return x
+
+    def _position_box(self):
+        x0, x1, y0, y1 = self.arena
+        return [x0, y0, -np.pi], [x1, y1, np.pi]
+
+    # --- scenario parameters ---------------------------------------------------------------------------
+    @property
+    def param_labels(self) -> tuple[str, ...]:
+        labels = []
+        for i in range(self.n_obs):
+            labels += [f"o{i + 1}x", f"o{i + 1}y"]
+        return tuple(labels) + ("target_x", "target_y")
+
+    def default_params(self) -> np.ndarray:
+        obs = list(self.default_obstacles)[: self.n_obs]
+        obs += [self.inactive_obstacle] * (self.n_obs - len(obs))
+        return np.array([c for o in obs for c in o] + list(self.target), dtype=float)
+
+    def _obstacles(self, p):
+        return [(p[2 * i], p[2 * i + 1]) for i in range(self.n_obs)]
+
+    def _target(self, p):
+        return p[2 * self.n_obs], p[2 * self.n_obs + 1]
+
+    # --- shared constraint pieces (values g <= 0) -----------------------------------------------------
+    def _position_constraints(self, px, py, p, ops) -> list:
+        x0, x1, y0, y1 = self.arena
+        g = [px - x1, x0 - px, py - y1, y0 - py]
+        for ox, oy in self._obstacles(p):
+            # distance form: its gradient in (p_x, p_y) has unit norm, so the tube tightening is exact.
+            g.append(self.r_safe - ops.sqrt((px - ox) ** 2 + (py - oy) ** 2 + 1e-12))
+        return g
+
+    def _position_labels(self) -> tuple[str, ...]:
+        return ("px<=max", "px>=min", "py<=max", "py>=min") + tuple(f"obstacle{i + 1}" for i in range(self.n_obs))
+
+    def obstacle_distance(self, X, p) -> np.ndarray:
+        """Signed clearance to the nearest obstacle boundary ``[...]`` [m] (negative = collision)."""
+        X = np.asarray(X, dtype=float)
+        p = np.asarray(p, dtype=float)
+        px, py = X[..., 0], X[..., 1]
+        d = np.full(px.shape, np.inf)
+        for i in range(self.n_obs):
+            ox, oy = p[..., 2 * i], p[..., 2 * i + 1]
+            d = np.minimum(d, np.hypot(px - ox, py - oy) - self.r_safe)
+        return d

@@ -1,0 +1,1 @@
+"""Small shared helpers: provenance records and atomic file writes."""

@@ -1,0 +1,59 @@
+"""Shared fixtures: an isolated design cache and lazily computed robust designs (one per system per session)."""
+
+from __future__ import annotations
+
+import contextlib
+import warnings
+
+import pytest
+
+SYSTEM_NAMES = ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
+
+
+@contextlib.contextmanager
+def solver_warnings_ignored():
+    """Silence CVXPY's "Solution may be inaccurate" UserWarning.
+
+    The design accepts ``optimal_inaccurate`` LMI solutions on purpose (and verifies them on the nonlinear
+    model), but CVXPY warns about them, and ``pyproject.toml`` turns warnings into errors.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
+        yield
+
+
+@pytest.fixture(scope="session")
+def design_cache(tmp_path_factory):
+    """Point ``$SEQAMPC_CACHE`` at a fresh session directory (restored afterwards); returns that directory."""
+    root = tmp_path_factory.mktemp("seqampc_cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SEQAMPC_CACHE", str(root))
+        yield root
+
+
+class _LazyDesigns(dict):
+    """``name -> RobustDesign``; each design is computed (or loaded from the session cache) on first access."""
+
+    def __missing__(self, name: str):
+        from seqampc import design, systems
+
+        with solver_warnings_ignored():
+            d = design.get(systems.make(name))
+        self[name] = d
+        return d
+
+
+@pytest.fixture(scope="session")
+def designs(design_cache):
+    """Lazy dict of the default designs of the benchmark systems, shared by the whole session."""
+    return _LazyDesigns()
+
+
+@pytest.fixture(scope="session")
+def get_design(designs):
+    """``get_design(name)`` -> the session's (cached) default :class:`RobustDesign` of system ``name``."""
+
+    def _get(name: str):
+        return designs[name]
+
+    return _get
