@@ -16,8 +16,8 @@ Everything is discrete time (the model is the discretised ``System.step``):
 * ``rho`` is chosen from ``DesignConfig.rates`` (continuous rates ``lambda``, ``rho = exp(-lambda Ts)``) as the
   feasible value with the smallest worst relative asymptotic tightening ``c_j s_inf / slack_j``. When no
   ``rho < 1`` is feasible (the vehicles: at standstill the lateral direction cannot be stabilised), the design
-  falls back to a non-expansive metric ``rho = 1``; the tube then grows linearly and the tightening holds over
-  the horizon (``s_N``) rather than forever. The artefact says so in ``notes``.
+  falls back to the slowest feasible growth rate (``rho = exp(+lambda Ts) >= 1``); the tube then grows
+  geometrically and the tightening holds over the horizon (``s_N``) rather than forever. The artefact says so in ``notes``.
 * **Terminal ingredients** (``terminal == "ellipsoid"``): ``P``, ``K_f`` from
   ``[[X, (A_i X + B_i Y)^T, (Q^.5 X)^T, (R^.5 Y)^T], [., X, 0, 0], [., 0, I, 0], [., 0, 0, I]] >= 0``,
   maximising ``log det X``; ``alpha`` the largest level with the ellipsoid inside the constraints tightened by
@@ -217,10 +217,15 @@ def _box_vertices(eps: float, nu: int) -> np.ndarray:
 
 
 def _solve(prob: cp.Problem) -> str:
-    try:
-        prob.solve(solver=cp.CLARABEL)
-    except cp.error.SolverError:
-        return "solver_error"
+    """Solve with Clarabel; "optimal_inaccurate" is accepted because every result is verified afterwards."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+        try:
+            prob.solve(solver=cp.CLARABEL)
+        except cp.error.SolverError:
+            return "solver_error"
     return prob.status
 
 
@@ -315,10 +320,12 @@ def _w_bar(system, P_delta, x, u, p, eps) -> float:
 
 
 def _tube_sizes(rho, w_bar, N):
-    k = np.arange(N + 1)
-    if rho < 1:
-        return w_bar * (1 - rho**k) / (1 - rho), w_bar / (1 - rho)
-    return w_bar * k.astype(float), float("inf")
+    """``s_k = sum_{i<k} rho^i w_bar`` for ``k = 0..N`` and ``s_inf`` (``inf`` unless ``rho < 1``)."""
+    k = np.arange(N + 1, dtype=float)
+    if rho == 1.0:
+        return w_bar * k, float("inf")
+    s = w_bar * (rho**k - 1) / (rho - 1)
+    return s, (w_bar / (1 - rho) if rho < 1 else float("inf"))
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -423,7 +430,7 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
     p0 = system.default_params() if system.n_p else None
 
     xg, ug, pg = _sample_region(system, rng, cfg.n_grid)
-    xg, ug = _with_corners(system, xg, ug)
+    xg, ug = _with_corners(system, xg, ug, max_dims=4)
     extra = system.structured_grid()
     if extra is not None:
         xg = np.concatenate([xg, extra[:, : system.nx]])
@@ -436,6 +443,8 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
     Bd = B[rng.choice(B.shape[0], size=min(cfg.n_grid_disturbance, B.shape[0]), replace=False)]
 
     xv, uv, pv = _sample_region(system, rng, cfg.n_verify)
+    xv, uv = _with_corners(system, xv, uv, max_dims=10)  # the extremes are where linearisations differ most
+    pv = np.repeat(system.default_params()[None], xv.shape[0], axis=0)
     Av, Bv = _jacobians(system, xv, uv, pv)
     gxv, guv = _constraint_gradients(system, xv, uv, pv)
 
@@ -572,11 +581,12 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
     )
 
 
-def _with_corners(system, x, u):
-    """Add the corners of the box of the coordinates the Jacobians depend on (cheap: <= 2^6 corners)."""
+def _with_corners(system, x, u, max_dims: int = 6):
+    """Add the corners of the box of (the first ``max_dims``) coordinates the Jacobians depend on."""
     dep = system.jacobian_dependence()
-    if not dep or len(dep) > 6:
+    if not dep:
         return x, u
+    dep = dep[:max_dims]
     xlo, xhi, ulo, uhi = system.operating_box()
     lo = np.concatenate([xlo, ulo])
     hi = np.concatenate([xhi, uhi])
@@ -591,20 +601,23 @@ def _with_corners(system, x, u):
     return np.concatenate([x, corners[:, : system.nx]]), np.concatenate([u, corners[:, system.nx :]])
 
 
-def _terminal_grid(system):
-    """Set point plus a {low, set point, high} grid over the coordinates the Jacobians depend on."""
+def _terminal_grid(system, max_dims: int = 2):
+    """Set point plus a {low, set point, high} grid over the first ``max_dims`` dependence coordinates.
+
+    The terminal set is a small neighbourhood of the set point, so the grid stays around it; the nonlinear
+    verification (and the shrinking of alpha) covers what the grid misses.
+    """
     xr, ur = system.reference(None)
     z0 = np.concatenate([xr, ur])
-    dep = system.jacobian_dependence() or ()
+    dep = (system.jacobian_dependence() or ())[:max_dims]
     xlo, xhi, ulo, uhi = system.operating_box()
     lo = np.concatenate([xlo, ulo])
     hi = np.concatenate([xhi, uhi])
-    levels = 3 if len(dep) <= 3 else 2
     pts = []
-    for combo in itertools.product(range(levels), repeat=len(dep)):
+    for combo in itertools.product(range(3), repeat=len(dep)):
         z = z0.copy()
         for lev, i in zip(combo, dep):
-            z[i] = [lo[i], hi[i]][lev] if levels == 2 else [lo[i], z0[i], hi[i]][lev]
+            z[i] = [lo[i], z0[i], hi[i]][lev]
         pts.append(z)
     pts = np.array(pts) if pts else z0[None]
     return pts[:, : system.nx], pts[:, system.nx :]

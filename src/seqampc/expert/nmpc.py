@@ -144,6 +144,11 @@ class RobustNMPC:
                         {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "sb": "yes",
                          "constr_viol_tol": 1e-9, "mu_strategy": "adaptive"})
         self._opti, self._X, self._V, self._x0, self._p = opti, X, V, x0, p
+        # One Function (x0, p, z_init) -> z over all stage-ordered variables z = [x_0, v_0, ..., x_N]: calling it
+        # skips Opti's per-solve bookkeeping (measured ~20 ms on the kinematic vehicle vs 0.4 ms here).
+        z = ca.vertcat(*[ca.vertcat(X[k], V[k]) for k in range(N)], X[N])
+        p_in = p if n_p else opti.parameter(0)
+        self._fn = opti.to_function("robust_nmpc", [x0, p_in, z], [z], ["x0", "p", "z_init"], ["z"])
 
     # ----------------------------------------------------------------------------------------------------
     def initial_guess(self, x0: np.ndarray, p: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -201,29 +206,23 @@ class RobustNMPC:
             Xg, Vg = warm_start.X, warm_start.V
         else:
             Xg, Vg = warm_start
-        opti = self._opti
-        opti.set_value(self._x0, x0)
-        if s.n_p:
-            opti.set_value(self._p, p)
-        for k in range(s.N + 1):
-            opti.set_initial(self._X[k], Xg[k])
-        for k in range(s.N):
-            opti.set_initial(self._V[k], Vg[k])
+        z_init = np.concatenate([np.concatenate([Xg[k], Vg[k]]) for k in range(s.N)] + [Xg[s.N]])
         t0 = time.perf_counter()
         try:
-            sol = opti.solve_limited()
-            getter = sol.value
-        except RuntimeError as exc:  # the solver itself crashed (e.g. NaN in evaluation)
+            z = np.asarray(self._fn(x0, p, z_init)).reshape(-1)
+        except RuntimeError as exc:  # the solver itself crashed (e.g. NaN in an evaluation)
             return self._failed(x0, p, "failed", str(exc).splitlines()[0][:200], 0, time.perf_counter() - t0)
-        wall = time.perf_counter() - t0
-        stats = opti.stats()
-        raw = str(stats.get("return_status", stats.get("success", "")))
+        solve_time = time.perf_counter() - t0
+        stats = self._fn.stats()
+        raw = str(stats.get("return_status", ""))
+        unified = str(stats.get("unified_return_status", ""))
         iters = int(stats.get("iter_count", -1))
-        status = self._normalise(raw, bool(stats.get("success", False)))
-        X = np.array([np.asarray(getter(self._X[k])).reshape(-1) for k in range(s.N + 1)])
-        V = np.array([np.asarray(getter(self._V[k])).reshape(-1) for k in range(s.N)])
+        status = self._normalise(raw, unified, bool(stats.get("success", False)))
+        nz = s.nx + s.nu
+        stages = z[: s.N * nz].reshape(s.N, nz)
+        X = np.vstack([stages[:, : s.nx], z[s.N * nz :][None]])
+        V = stages[:, s.nx :]
         U = X[:-1] @ self.design.K_delta.T + V
-        solve_time = float(stats.get("t_wall_total", wall)) if "t_wall_total" in stats else wall
         return self._finish(x0, p, X, U, V, status, raw, iters, solve_time)
 
     def _finish(self, x0, p, X, U, V, status, raw, iters, solve_time) -> ExpertResult:
@@ -246,15 +245,15 @@ class RobustNMPC:
                             info={"backend": self.config.backend})
 
     @staticmethod
-    def _normalise(raw: str, success: bool) -> str:
-        r = raw.lower()
+    def _normalise(raw: str, unified: str, success: bool) -> str:
+        r, u = raw.lower(), unified.upper()
         if "acceptable" in r:
             return "acceptable"
-        if success or r in ("solve_succeeded", "success", "true"):
+        if success or u == "SOLVER_RET_SUCCESS":
             return "success"
-        if "maximum_iterations" in r or "max_iter" in r or "maxiter" in r or "maximum iterations" in r:
+        if u == "SOLVER_RET_LIMITED" or "maximum_iterations" in r:
             return "max_iter"
-        if "infeasib" in r:
+        if u == "SOLVER_RET_INFEASIBLE" or "infeasib" in r:
             return "infeasible"
         return "failed"
 

@@ -272,7 +272,9 @@ class System:
         d = {"system": self.name, "model_version": self.version}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            d[f.name] = list(v) if isinstance(v, tuple) else v
+            if isinstance(v, (int, np.integer)) and not isinstance(v, bool) and str(f.type).startswith("float"):
+                v = float(v)  # Ts=1 and Ts=1.0 are the same config
+            d[f.name] = _plain(v)
         return d
 
     def config_hash(self) -> str:
@@ -511,6 +513,14 @@ def _quad(d: list, W: np.ndarray):
             if w != 0.0:
                 total = total + w * d[i] * d[j]
     return total
+
+
+def _plain(v):
+    if isinstance(v, tuple):
+        return [_plain(a) for a in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
 
 
 def _json_default(o):

@@ -8,8 +8,9 @@ command [m/s^2-equivalent]). Continuous-time dynamics (paper, section "Quadcopte
     dphi_i = -d1 phi_i + omega_i,   domega_i = -d0 phi_i + n0 u_i   (i = 1,2)
 
 Discretisation: the paper does not name one. We hold the input constant over each period (zero-order hold)
-and integrate with classical RK4 on ``substeps`` sub-intervals (default 4, h = 25 ms); the one-step error
-against a tight-tolerance ODE solution is < 1e-6 over the sampling box (``tests/test_systems.py``).
+and integrate with classical RK4 on ``substeps`` sub-intervals (default 6, h = 16.7 ms); the one-step error
+against a tight-tolerance ODE solution is below 1e-4 over the sampling box (``tests/test_systems.py`` prints
+it; 4 sub-intervals gave 1.3e-4, 8 gave 7e-6), almost all of it in the omega states.
 
 The set point is hover at the origin, ``u_ref = [0, 0, g m / kT]``.
 """
@@ -41,8 +42,8 @@ class Quadcopter(System):
     """Prediction horizon [steps] (paper: 10)."""
     Ts: float = 0.1
     """Sampling time [s] (paper: 0.1)."""
-    substeps: int = 4
-    """RK4 sub-intervals per sampling period."""
+    substeps: int = 6
+    """RK4 sub-intervals per sampling period (6: one-step error ~2.5e-5 over the sampling box; 4 gave 1.3e-4)."""
     d0: float = 80.0
     d1: float = 8.0
     n0: float = 40.0
@@ -115,7 +116,9 @@ class Quadcopter(System):
         return lo, hi, ulo, uhi
 
     def jacobian_dependence(self):
-        return (6, 8)  # phi1, phi2: the only nonlinearity is tan(phi)
+        # tan(phi) is the only nonlinearity, but within one RK4 step phi moves with omega and u: phi1, phi2,
+        # u1, u2 (corners in the LMI grid), then omega1, omega2 (corners in the verification samples too)
+        return (6, 8, 10, 11, 7, 9)
 
     def _rhs(self, x, u, p, ops):
         _, _, _, v1, v2, v3, ph1, om1, ph2, om2 = x

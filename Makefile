@@ -1,0 +1,27 @@
+# Two commands on a fresh machine (Python 3.11, nothing installed by hand):
+#   make run    sets up .venv and runs the main job on a small default
+#   make test   sets up .venv and runs the test suite
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: run test bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(VENV)/bin/seqampc run
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) benchmarks/expert_speed.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache
