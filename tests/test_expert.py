@@ -177,3 +177,14 @@ def test_check_sequences_rejects_perturbed_nan_and_batched(get_design):
     assert not batch.terminal_ok[3]
     assert np.isinf(batch.cost[2])
     assert sequence_cost(s, d, batch.X[:1], np.stack([r.U]), p[None])[0] == pytest.approx(r.cost)
+
+
+def test_fallback_backend_is_used_when_the_first_fails(get_design):
+    s = systems.make("quadcopter")
+    mpc = RobustNMPC(s, get_design("quadcopter"), ExpertConfig(backend="fatrop", fallback="ipopt", max_iter=3))
+    x0, _ = start_state(s)
+    r = mpc.solve(x0)  # 3 iterations are too few for either back-end: both statuses are reported
+    assert not r.feasible
+    assert r.info["backend"] == "ipopt" and r.info["fallback_from"]["backend"] == "fatrop"
+    with pytest.raises(SeqampcError, match="fallback"):
+        ExpertConfig(fallback="acados")

@@ -448,28 +448,35 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
     Av, Bv = _jacobians(system, xv, uv, pv)
     gxv, guv = _constraint_gradients(system, xv, uv, pv)
 
-    candidates = []
     notes: list[str] = []
-    rates = system.contraction_rates()
-    rates = cfg.rates if rates is None else rates
-    for lam in sorted(rates):
-        rho = float(np.exp(-lam * system.Ts))
-        rho_lmi = rho - cfg.rho_margin * (1 - rho)
-        say(f"tube LMI: rho = {rho:.5f} (lambda = {lam:g} 1/s)")
+    g_all = (np.concatenate([gx, gxv]), np.concatenate([gu, guv]))
+
+    def candidate(rho_target: float, rho_lmi: float):
+        """Solve the tube LMI at ``rho_lmi`` and evaluate it on the verification samples (None if infeasible)."""
         sol = _tube_lmi(system, rho_lmi, A, B, rows, Bd, eps)
         if sol is None:
-            continue
+            return None
         P_delta, K, _ = sol
         rho_v = float(_contraction_factor(P_delta, K, Av, Bv).max())
-        if rho_v >= 1:
-            say(f"  rejected: contraction verified only to {rho_v:.5f} on the nonlinear samples")
-            continue
-        rho_used = max(rho, rho_v)
-        c = _tightening_constants(P_delta, K, np.concatenate([gx, gxv]), np.concatenate([gu, guv]))
+        rho_used = max(rho_target, rho_v)
+        c = _tightening_constants(P_delta, K, *g_all)
         w_bar = _w_bar(system, P_delta, xv, uv, pv, eps)
         s, s_inf = _tube_sizes(rho_used, w_bar, N)
-        score = float(np.max(c * s_inf / scale))
-        candidates.append((score, rho_used, rho, P_delta, K, rho_v, c, w_bar, s, s_inf))
+        s_score = s_inf if np.isfinite(s_inf) else s[-1]
+        return dict(score=float(np.max(c * s_score / scale)), rho=rho_used, rho_lmi=rho_target, P_delta=P_delta,
+                    K=K, rho_v=rho_v, c=c, w_bar=w_bar, s=s, s_inf=s_inf)
+
+    candidates = []
+    rates = system.contraction_rates()
+    for lam in sorted(cfg.rates if rates is None else rates):
+        rho = float(np.exp(-lam * system.Ts))
+        say(f"tube LMI: rho = {rho:.5f} (lambda = {lam:g} 1/s)")
+        cand = candidate(rho, rho - cfg.rho_margin * (1 - rho))
+        if cand is not None and cand["rho_v"] >= 1:
+            say(f"  rejected: contraction verified only to {cand['rho_v']:.5f} on the nonlinear samples")
+            cand = None
+        if cand is not None:
+            candidates.append(cand)
     if not candidates:
         # No contraction: find the slowest *growth* rate lambda >= 0 (rho = exp(lambda Ts) >= 1) for which an
         # incremental metric exists. The tube then grows geometrically, and the tightening is valid over the
@@ -477,20 +484,13 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
         for lam in cfg.growth_rates:
             rho = float(np.exp(lam * system.Ts))
             say(f"tube LMI: no contraction; trying growth rate {lam:g} 1/s (rho = {rho:.5f})")
-            sol = _tube_lmi(system, rho, A, B, rows, Bd, eps)
-            if sol is None:
+            cand = candidate(rho, rho)
+            if cand is None:
                 continue
-            P_delta, K, _ = sol
-            rho_v = float(_contraction_factor(P_delta, K, Av, Bv).max())
-            rho_used = max(rho, rho_v)
-            c = _tightening_constants(P_delta, K, np.concatenate([gx, gxv]), np.concatenate([gu, guv]))
-            w_bar = _w_bar(system, P_delta, xv, uv, pv, eps)
-            s, s_inf = _tube_sizes(rho_used, w_bar, N)
-            candidates.append((float(np.max(c * s[-1] / scale)), rho_used, rho, P_delta, K, rho_v, c, w_bar, s,
-                               s_inf))
+            candidates.append(cand)
             notes.append(
                 f"no contraction rate < 1 exists over the operating region (at standstill the lateral position "
-                f"cannot be influenced); the smallest feasible growth rate is {lam:g} 1/s (rho = {rho_used:.5f} "
+                f"cannot be influenced); the smallest feasible growth rate is {lam:g} 1/s (rho = {cand['rho']:.5f} "
                 f"after verification), so the tube grows over the horizon and robust constraint satisfaction "
                 f"is guaranteed for the predicted horizon (tightening c_j s_k, k <= N), not for all time")
             break
@@ -499,7 +499,9 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
                 f"{system.name}: no incremental metric found for any rate in DesignConfig.rates or growth_rates; "
                 f"shrink the operating region or the constraint set, or reduce the disturbance bound "
                 f"(currently {eps})")
-    score, rho, rho_lmi_target, P_delta, K, rho_v, c, w_bar, s, s_inf = min(candidates, key=lambda t: t[0])
+    best = min(candidates, key=lambda t: t["score"])
+    rho, rho_lmi_target, P_delta, K, rho_v = best["rho"], best["rho_lmi"], best["P_delta"], best["K"], best["rho_v"]
+    c, w_bar, s, s_inf = best["c"], best["w_bar"], best["s"], best["s_inf"]
     t_tube = time.perf_counter() - t0
 
     # The tube uses rho = max(LMI rate, worst rate measured on the nonlinear samples), so the margin below is

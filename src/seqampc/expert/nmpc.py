@@ -15,6 +15,7 @@ A solution counts as feasible only after the independent NumPy check of
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -37,8 +38,9 @@ STATUSES = ("success", "acceptable", "max_iter", "infeasible", "failed", "invali
 class ExpertConfig:
     """Description of the expert solver."""
 
-    backend: str = "fatrop"
-    """"fatrop" (structure-exploiting interior point, default) or "ipopt" (reference)."""
+    backend: str = "auto"
+    """"fatrop" (structure-exploiting interior point), "ipopt" (reference), or "auto": the system's
+    ``preferred_backend``, chosen per system by speed x verified success in ``benchmarks/expert_speed.py``."""
     max_iter: int = 300
     """Iteration limit of the NLP solver."""
     tol: float = 1e-8
@@ -47,14 +49,20 @@ class ExpertConfig:
     """Extra constraint back-off inside the solver, so its solutions pass the NumPy check (tolerance 1e-6)."""
     accept_max_iter: bool = True
     """Treat "max iterations" as a candidate (it is still accepted only if the NumPy check passes)."""
+    fallback: str | None = None
+    """Back-end retried when the first one returns no verified solution (e.g. "ipopt" behind fatrop: on the
+    kinematic vehicle it lifts the verified rate from 97.5% to 99%, but on mostly-infeasible quadcopter samples
+    each infeasible state then costs an extra IPOPT run of up to max_iter iterations). None disables it."""
 
     def __post_init__(self) -> None:
-        if self.backend not in BACKENDS:
-            raise SeqampcError(f"unknown expert backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
+        if self.backend not in BACKENDS + ("auto",):
+            raise SeqampcError(f"unknown expert backend {self.backend!r}; choose one of auto, {', '.join(BACKENDS)}")
         if not (isinstance(self.max_iter, int) and self.max_iter > 0):
             raise SeqampcError(f"expert max_iter must be a positive integer; got {self.max_iter!r}")
         if not (0 < self.tol < 1):
             raise SeqampcError(f"expert tol must be in (0, 1); got {self.tol!r}")
+        if self.fallback is not None and self.fallback not in BACKENDS:
+            raise SeqampcError(f"unknown fallback backend {self.fallback!r}; choose one of {', '.join(BACKENDS)} or None")
         if not (0 <= self.backoff < 1e-2):
             raise SeqampcError(f"expert backoff must be in [0, 1e-2); got {self.backoff!r}")
 
@@ -93,7 +101,11 @@ class RobustNMPC:
                                f"`seqampc design --system {system.name}` for this config")
         self.system = system
         self.design = design
-        self.config = config or ExpertConfig()
+        cfg = config or ExpertConfig()
+        if cfg.backend == "auto":
+            cfg = dataclasses.replace(cfg, backend=getattr(system, "preferred_backend", "fatrop"))
+        self.config = cfg
+        self._fallback_solver: RobustNMPC | None = None
         self._build()
 
     # ----------------------------------------------------------------------------------------------------
@@ -196,6 +208,19 @@ class RobustNMPC:
             An :class:`ExpertResult`; ``feasible`` is True only if the NumPy check passed. NaN/inf inputs give
             status ``invalid_input`` instead of an exception.
         """
+        r = self._solve_once(x0, p, warm_start)
+        fb = self.config.fallback
+        if not r.feasible and r.status != "invalid_input" and fb is not None and fb != self.config.backend:
+            if self._fallback_solver is None:
+                self._fallback_solver = RobustNMPC(self.system, self.design,
+                                                   dataclasses.replace(self.config, backend=fb, fallback=None))
+            r2 = self._fallback_solver._solve_once(x0, p, warm_start)
+            r2.solve_time += r.solve_time
+            r2.info["fallback_from"] = {"backend": self.config.backend, "status": r.status}
+            return r2
+        return r
+
+    def _solve_once(self, x0, p, warm_start) -> ExpertResult:
         s = self.system
         x0, p = self._validate(x0, p)
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(p))):

@@ -197,6 +197,7 @@ class System:
     input_units: ClassVar[tuple[str, ...]] = ()
     terminal: ClassVar[str] = "ellipsoid"  # "ellipsoid" | "stop"
     integrator: ClassVar[str] = "rk4"  # "rk4" (continuous-time _rhs) | "euler" (paper's forward Euler)
+    preferred_backend: ClassVar[str] = "fatrop"  # expert back-end for ExpertConfig(backend="auto")
 
     # --- sizes ----------------------------------------------------------------------------------------------
     @property
@@ -408,6 +409,14 @@ class System:
     def jacobian_dependence(self) -> tuple[int, ...] | None:
         """Indices into ``[x; u]`` the Jacobians mainly depend on; their box corners join the LMI grid."""
         return None
+
+    def sample_initial_states(self, rng: np.random.Generator, n: int, p: np.ndarray | None = None) -> np.ndarray:
+        """``n`` candidate initial states ``[n, nx]`` from the system's sampling region (feasibility unchecked)."""
+        raise NotImplementedError
+
+    def sample_scenarios(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` scenario parameter vectors ``[n, n_p]`` (empty rows when ``n_p == 0``)."""
+        return np.zeros((n, self.n_p))
 
     def structured_grid(self) -> np.ndarray | None:
         """Extra linearisation points ``[n, nx + nu]`` for the design grid (e.g. a circle of headings), or None."""

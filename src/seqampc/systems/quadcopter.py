@@ -115,6 +115,11 @@ class Quadcopter(System):
         uhi = np.array([self.u12_max, self.u12_max, self.u3_max])
         return lo, hi, ulo, uhi
 
+    def sample_initial_states(self, rng, n, p=None):
+        """Uniform in ``sample_box`` (Hose et al.'s box); most such states are infeasible for the NMPC."""
+        box = np.array(self.sample_box, dtype=float)
+        return rng.uniform(box[:, 0], box[:, 1], size=(n, self.nx))
+
     def jacobian_dependence(self):
         # tan(phi) is the only nonlinearity, but within one RK4 step phi moves with omega and u: phi1, phi2,
         # u1, u2 (corners in the LMI grid), then omega1, omega2 (corners in the verification samples too)

@@ -91,6 +91,8 @@ class VehicleScenarioMixin:
             raise SeqampcError(f"{n}: start and start_window need 4 entries (p_x, p_y, psi, v), windows >= 0")
         if not (0 <= self.disturbance < 1):
             raise SeqampcError(f"{n}: disturbance must be in [0, 1); got {self.disturbance!r}")
+        if not (0 <= self.obstacle_active_prob <= 1) or self.obstacle_clearance < 0:
+            raise SeqampcError(f"{n}: need 0 <= obstacle_active_prob <= 1 and obstacle_clearance >= 0")
         stop_time = self.stop_time()
         horizon = self.N * self.Ts  # type: ignore[attr-defined]
         if stop_time >= horizon:
@@ -151,6 +153,49 @@ class VehicleScenarioMixin:
         obs = list(self.default_obstacles)[: self.n_obs]
         obs += [self.inactive_obstacle] * (self.n_obs - len(obs))
         return np.array([c for o in obs for c in o] + list(self.target), dtype=float)
+
+    obstacle_active_prob: float = 0.8
+    """Probability that each obstacle is active (placed in the arena) in a sampled scenario."""
+    obstacle_clearance: float = 0.3
+    """Sampled obstacles keep r_safe + this clearance [m] from the start window and the target."""
+
+    def sample_scenarios(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` scenarios ``[n, n_p]``: obstacle centres uniform in the arena, each active with
+        ``obstacle_active_prob`` and rejected (redrawn) if it covers the start window or the target; inactive
+        obstacles at ``inactive_obstacle``; the target fixed at ``target``."""
+        x0, x1, y0, y1 = self.arena
+        sx, sy = self.start[0], self.start[1]
+        wx, wy = self.start_window[0], self.start_window[1]
+        tx, ty = self.target
+        keep = self.r_safe + self.obstacle_clearance
+        out = np.empty((n, self.n_p))
+        for i in range(n):
+            row = []
+            for _ in range(self.n_obs):
+                if rng.uniform() >= self.obstacle_active_prob:
+                    row += list(self.inactive_obstacle)
+                    continue
+                for _attempt in range(1000):
+                    o = rng.uniform([x0, y0], [x1, y1])
+                    # distance from the start window (a box) and from the target
+                    dxs = max(abs(o[0] - sx) - wx, 0.0)
+                    dys = max(abs(o[1] - sy) - wy, 0.0)
+                    if np.hypot(dxs, dys) > keep and np.hypot(o[0] - tx, o[1] - ty) > keep:
+                        break
+                else:  # pragma: no cover - only with an arena too small for the obstacles
+                    o = np.array(self.inactive_obstacle)
+                row += list(o)
+            out[i] = row + [tx, ty]
+        return out
+
+    def sample_initial_states(self, rng: np.random.Generator, n: int, p: np.ndarray | None = None) -> np.ndarray:
+        """Uniform in the start window ``start +- start_window`` (speed clipped to ``[0, v_max]``); the remaining
+        states of the dynamic model start consistently at rest values (r = beta = vdot = delta = 0)."""
+        c, w = np.array(self.start), np.array(self.start_window)
+        x = np.zeros((n, self.nx))
+        x[:, :4] = rng.uniform(c - w, c + w, size=(n, 4))
+        x[:, 3] = np.clip(x[:, 3], 0.0, self.v_max)
+        return x
 
     def _obstacles(self, p):
         return [(p[2 * i], p[2 * i + 1]) for i in range(self.n_obs)]
