@@ -273,21 +273,22 @@ def _tube_lmi(system, rho_lmi, A, B, rows, Bd_grid, eps):
     return P_delta, K, status
 
 
-def _rows_for_lmi(system, gx, gu, scale):
-    """Distinct normalised constraint gradient rows ``(L_x [nx], L_u [nu])`` from the grid."""
-    rows, seen = [], set()
+def _rows_for_lmi(system, gx, gu, scale, max_rows: int = 8):
+    """Normalised constraint gradient rows ``(L_x [nx], L_u [nu])`` for the LMI.
+
+    A constraint whose gradient is the same at every grid point (a linear constraint) contributes one row; a
+    nonlinear one (e.g. an obstacle, whose gradient direction varies) contributes up to ``max_rows`` rows
+    taken evenly over the grid.
+    """
+    rows = []
+    n = gx.shape[0]
     for j in range(system.n_g):
-        for i in range(gx.shape[0]):
-            Lx, Lu = gx[i, j] / scale[j], gu[i, j] / scale[j]
-            key = tuple(np.round(np.concatenate([Lx, Lu]), 9))
-            if key in seen:
-                continue
-            seen.add(key)
-            rows.append((Lx, Lu))
-            if len(seen) > 0 and system.constraint_labels[j].startswith("obstacle") is False:
-                break  # a linear constraint: one row suffices
-            if sum(1 for _ in rows) > 12 * system.n_g:
-                break
+        G = np.concatenate([gx[:, j], gu[:, j]], axis=1) / scale[j]  # [n, nx + nu]
+        if np.allclose(G, G[0], rtol=1e-9, atol=1e-12):
+            picks = [0]
+        else:
+            picks = np.unique(np.linspace(0, n - 1, min(max_rows, n)).astype(int))
+        rows += [(G[i, : system.nx], G[i, system.nx :]) for i in picks]
     return rows
 
 
