@@ -4,6 +4,9 @@
     seqampc design --system NAME            compute (or load), verify and print the robust design
     seqampc solve  --system NAME            a few closed-loop steps of the robust NMPC expert
     seqampc run                             the main job on a small default: design + closed loop for every system
+    seqampc generate --system NAME --samples M --out DIR   a verified, resumable dataset of expert solutions
+    seqampc inspect DIR                     size, config, acceptance, solve times; re-verifies samples
+    seqampc train --data DIR --val DIR --policy mlp|rnn --out RUN   train AMPC / Seq-AMPC
 
 Config overrides: ``--set FIELD=VALUE`` (repeatable; values are Python literals such as ``2.5`` or
 ``(0.0, 1.0)``, parsed with ``ast.literal_eval``, never ``eval``). ``--preset paper`` selects the paper's literal
@@ -145,10 +148,89 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_generate(args) -> int:
+    from seqampc import data
+    from seqampc.expert import ExpertConfig
+
+    samples = _int_arg("--samples", args.samples)
+    s = _system(args)
+    from seqampc import design
+
+    if not design.artefact_path(s).exists():
+        print(f"{s.name}: computing the robust design (cached for later runs) ...", file=sys.stderr, flush=True)
+    d = design.get(s)
+    summary = data.generate(s, samples, args.out, seed=_int_arg("--seed", args.seed, minimum=0), split=args.split,
+                            chunk_size=_int_arg("--chunk-size", args.chunk_size),
+                            workers=None if args.workers is None else _int_arg("--workers", args.workers),
+                            executor=args.executor, ray_address=args.ray_address,
+                            expert_config=ExpertConfig() if args.backend is None else ExpertConfig(backend=args.backend), design=d, progress=not args.quiet)
+    print(summary.line())
+    return 0
+
+
+def _pct(a, q):
+    return float(np.percentile(a, q)) if len(a) else float("nan")
+
+
+def cmd_inspect(args) -> int:
+    from seqampc import data
+
+    ds = data.open_dataset(args.dir)
+    a = ds.attrs
+    c = a["counts"]
+    n = len(ds)
+    print(f"{ds.path}: {a['format']} v{a['format_version']}, {a['system']} ({a['system_hash']}), split {a['split']}, "
+          f"seed {a['seed']}, chunk size {a['chunk_size']}, expert {a['expert']['backend']}")
+    print(f"  samples {n} (target {a.get('target_samples', '?')}, {'complete' if a.get('complete') else 'INCOMPLETE: rerun generate'}), "
+          f"{a['committed_chunks']} chunks, {c['attempts']} attempts, acceptance "
+          f"{100 * n / max(1, c['attempts'] - c['surplus']):.1f}%, surplus dropped {c['surplus']}")
+    rej = {k: v for k, v in c["rejected"].items() if v}
+    print(f"  rejected {ds.n_rejected}: {', '.join(f'{k} {v}' for k, v in rej.items()) or 'none'}")
+    sizes = a["sizes"]
+    print(f"  arrays: x0 {ds.x0.shape}, p {ds.p.shape}, U {ds.U.shape}, V {ds.V.shape}, X {ds.X.shape} "
+          f"(nx={sizes['nx']}, nu={sizes['nu']}, n_p={sizes['n_p']}, N={sizes['N']})")
+    cfg = {k: v for k, v in a["system_config"].items()}
+    print(f"  system config: {json.dumps(cfg, separators=(',', ':'))}")
+    dz = a["design"]
+    print(f"  design {a['design_hash']}: rho={dz['rho']:.6f}, w_bar={dz['w_bar']:.3e}, alpha={dz['alpha']:.4e}")
+    prov = a.get("provenance", {})
+    print(f"  created {prov.get('date', '?')} on {prov.get('machine', '?')}, git {prov.get('git_commit', '?')}")
+    if n:
+        t = np.asarray(ds.solve_time[:]) * 1e3
+        it = np.asarray(ds.iterations[:])
+        cost = np.asarray(ds.cost[:])
+        print(f"  solve time [ms] accepted: median {_pct(t, 50):.2f}, p90 {_pct(t, 90):.2f}, p99 {_pct(t, 99):.2f}, "
+              f"max {t.max():.2f}; iterations median {_pct(it, 50):.0f}, max {it.max()}; cost median "
+              f"{_pct(cost, 50):.4g}, max {cost.max():.4g}")
+        print(f"  accepted statuses: {', '.join(f'{k} {v}' for k, v in ds.status_counts().items())}")
+    if ds.n_rejected:
+        tr = np.asarray(ds.rejected.solve_time[:]) * 1e3
+        print(f"  solve time [ms] rejected: median {_pct(tr, 50):.2f}, p90 {_pct(tr, 90):.2f}, max {tr.max():.2f}")
+    if n == 0:
+        return 0
+    if args.all:
+        idx = np.arange(n)
+    else:
+        k = min(_int_arg("--n", args.n), n)
+        idx = np.sort(np.random.default_rng(args.seed).choice(n, size=k, replace=False))
+    ok = ds.verify(idx)
+    bad = idx[~ok]
+    print(f"  re-verified {idx.size} {'(all)' if args.all else 'random'} samples: {int(ok.sum())} pass"
+          + (f", {bad.size} FAIL (first indices {bad[:10].tolist()})" if bad.size else ""))
+    return 0 if ok.all() else 1
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage mistake is one line ``error: ...`` (exit status 2) like every other user error."""
+
+    def error(self, message):
+        raise SeqampcError(f"{self.prog}: {message}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from seqampc import __version__
 
-    ap = argparse.ArgumentParser(prog="seqampc", description="Safe learning-based nonlinear MPC.")
+    ap = _Parser(prog="seqampc", description="Safe learning-based nonlinear MPC.")
     ap.add_argument("--version", action="version", version=f"seqampc {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -169,16 +251,54 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("solve", help="run the robust NMPC expert in closed loop for a few steps")
     add_system(p)
     p.add_argument("--steps", type=_positive_int, default=20)
-    p.add_argument("--backend", default="fatrop", choices=["fatrop", "ipopt"])
+    p.add_argument("--backend", default="auto", choices=["auto", "fatrop", "ipopt"])
     p.set_defaults(func=cmd_solve)
 
     p = sub.add_parser("run", help="main job (small default): design + expert closed loop for every system")
     p.add_argument("--systems", nargs="*", default=None, help="subset of systems (default: all)")
     p.add_argument("--preset", default=None)
     p.add_argument("--steps", type=_positive_int, default=10)
-    p.add_argument("--backend", default="fatrop", choices=["fatrop", "ipopt"])
+    p.add_argument("--backend", default="auto", choices=["auto", "fatrop", "ipopt"])
     p.set_defaults(func=cmd_run, set=None)
+
+    p = sub.add_parser("generate", help="generate a verified dataset of expert solutions (parallel, resumable)")
+    add_system(p)
+    p.add_argument("--samples", required=True, metavar="M", help="number of verified-feasible samples")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset directory (Zarr v3 group)")
+    p.add_argument("--workers", default=None, metavar="K", help="worker processes / Ray CPUs (default: all cores)")
+    p.add_argument("--executor", default="local", choices=["local", "ray"])
+    p.add_argument("--ray-address", default=None, metavar="ADDR", help="running Ray cluster (HOST:PORT or auto)")
+    p.add_argument("--seed", default="0", metavar="S")
+    p.add_argument("--split", default="train", choices=["train", "val", "test"])
+    p.add_argument("--chunk-size", default=str(DEFAULT_CHUNK_SIZE), metavar="C", help="attempts per chunk")
+    p.add_argument("--backend", default=None, help="expert back-end (default: the ExpertConfig default)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_generate)
+
+    from seqampc.training.command import add_parser as add_train_parser
+
+    add_train_parser(sub)
+
+    p = sub.add_parser("inspect", help="summarise a dataset and re-verify a random subset of its samples")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--all", action="store_true", help="re-verify every sample")
+    p.add_argument("--n", default="100", help="size of the random subset to re-verify (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random subset")
+    p.set_defaults(func=cmd_inspect)
     return ap
+
+
+DEFAULT_CHUNK_SIZE = 32  # keep equal to seqampc.data.DEFAULT_CHUNK_SIZE (not imported: the CLI starts fast)
+
+
+def _int_arg(name: str, v, minimum: int = 1) -> int:
+    try:
+        n = int(v)
+    except (TypeError, ValueError):
+        raise SeqampcError(f"{name} expects an integer, got {v!r}") from None
+    if n < minimum:
+        raise SeqampcError(f"{name} must be {'positive' if minimum == 1 else f'>= {minimum}'}; got {n}")
+    return n
 
 
 def _positive_int(v: str) -> int:
@@ -193,8 +313,8 @@ def _positive_int(v: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        args = parser.parse_args(argv)
         return int(args.func(args) or 0)
     except SeqampcError as exc:
         print(f"error: {exc}", file=sys.stderr)

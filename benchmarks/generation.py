@@ -1,0 +1,177 @@
+"""Dataset generation throughput: verified samples/s per system with 1 and 2 local workers and Ray (same machine).
+
+    python benchmarks/generation.py [--samples quadcopter=5 kinematic_vehicle=400 dynamic_vehicle=16]
+                                    [--chunk-sizes quadcopter=4 kinematic_vehicle=8 dynamic_vehicle=1]
+                                    [--ray-cpus 2] [--seed 0]
+
+Every run generates a fresh dataset with ``seqampc.data.generate`` (designs come from the cache), so the wall
+time includes starting the workers (spawned processes or a local Ray instance), the parent's re-verification and
+the Zarr writes. "steady" rates exclude the start-up: attempts committed after the first ``workers`` commits
+(by then every worker has delivered a chunk) divided by the time since then (times the acceptance rate for
+samples/s); chunk sizes are chosen so that every worker solves many chunks. Projections for the paper's dataset sizes use the steady per-worker rate, times the measured 1 -> 2
+worker efficiency, for 2 cores and for a 100-core cluster (Ray). Writes benchmarks/results/generation.{md,json}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import single_thread, write_results  # noqa: E402
+
+single_thread()
+
+import numpy as np  # noqa: E402
+
+from seqampc import data, design, systems  # noqa: E402
+
+PAPER_SIZES = {"quadcopter": 9_600_000, "kinematic_vehicle": 55_000, "dynamic_vehicle": 116_000}
+DEFAULT_SAMPLES = {"quadcopter": 5, "kinematic_vehicle": 400, "dynamic_vehicle": 16}
+DEFAULT_CHUNKS = {"quadcopter": 4, "kinematic_vehicle": 8, "dynamic_vehicle": 1}
+
+
+class _Probe:
+    """Wraps the dataset writer's commit to timestamp every commit (for steady-state rates)."""
+
+    def __init__(self):
+        from seqampc.data import storage
+
+        self.events = []
+        self._orig = storage.DatasetWriter.commit
+        probe = self
+
+        def commit(w, accepted, rejected, recs, extra):
+            self._orig(w, accepted, rejected, recs, extra)
+            probe.events.append((time.perf_counter(), w.n_samples, w.counts["attempts"]))
+
+        storage.DatasetWriter.commit = commit
+
+    def reset(self):
+        self.events = []
+
+
+def one_run(probe, s, d, n, chunk, seed, executor, workers):
+    with tempfile.TemporaryDirectory() as tmp:
+        probe.reset()
+        t0 = time.perf_counter()
+        summ = data.generate(s, n, Path(tmp) / "ds", seed=seed, chunk_size=chunk, workers=workers, executor=executor,
+                             design=d, progress=False)
+        wall = time.perf_counter() - t0
+        ev = probe.events
+        first = ev[min(len(ev) - 1, max(1, workers) - 1)]
+        if ev[-1][0] > first[0]:
+            steady_att = (ev[-1][2] - first[2]) / (ev[-1][0] - first[0])
+        else:
+            steady_att = float("nan")
+        # attempts/s x acceptance: stable even when a run has only a few accepted samples (quadcopter)
+        steady = steady_att * summ.acceptance
+        ds = data.open_dataset(Path(tmp) / "ds")
+        verified = bool(ds.verify().all())
+        return {"executor": executor, "workers": workers, "samples": summ.samples, "attempts": summ.attempts,
+                "acceptance": summ.acceptance, "wall_s": wall, "samples_per_s": summ.samples / wall,
+                "startup_s": ev[0][0] - t0, "chunk_size": chunk, "steady_samples_per_s": steady, "steady_attempts_per_s": steady_att,
+                "rejected": summ.rejected, "all_verified": verified, "commits": len(ev)}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", nargs="*", default=[f"{k}={v}" for k, v in DEFAULT_SAMPLES.items()])
+    ap.add_argument("--chunk-sizes", nargs="*", default=[f"{k}={v}" for k, v in DEFAULT_CHUNKS.items()])
+    ap.add_argument("--ray-cpus", type=int, default=2)
+    ap.add_argument("--no-ray", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--render-only", action="store_true", help="rewrite the .md from the committed .json")
+    args = ap.parse_args()
+    if args.render_only:
+        import json
+
+        from _common import RESULTS
+
+        js = json.loads((RESULTS / "generation.json").read_text())
+        print(render(js["results"], js["chunk_sizes"], js["seed"], js.get("wall_s", float("nan"))))
+        return
+    todo = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.samples}
+    chunks = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.chunk_sizes}
+    probe = _Probe()
+    t_all = time.time()
+    results = {}
+    for name, n in todo.items():
+        s = systems.make(name)
+        d = design.get(s, progress=lambda m: print(f"  design: {m}", flush=True))
+        runs = []
+        configs = [("local", 1), ("local", 2)] + ([] if args.no_ray else [("ray", args.ray_cpus)])
+        for ex, w in configs:
+            print(f"{name}: {n} samples, {ex} x{w} ...", flush=True)
+            r = one_run(probe, s, d, n, chunks.get(name, 8), args.seed, ex, w)
+            print(f"  {r['samples_per_s']:.3f} samples/s overall, {r['steady_samples_per_s']:.3f} steady, "
+                  f"start-up {r['startup_s']:.1f} s, acceptance {100 * r['acceptance']:.1f}%", flush=True)
+            runs.append(r)
+        one, two = runs[0], runs[1]
+        speedup = two["steady_samples_per_s"] / one["steady_samples_per_s"]
+        entry = {"n": n, "runs": runs, "speedup_1_to_2": speedup,
+                 "speedup_1_to_2_overall": two["samples_per_s"] / one["samples_per_s"]}
+        if not args.no_ray:
+            ray = runs[2]
+            entry["ray_vs_local_steady"] = ray["steady_samples_per_s"] / two["steady_samples_per_s"]
+            entry["ray_vs_local_overall"] = ray["samples_per_s"] / two["samples_per_s"]
+        per_worker = one["steady_samples_per_s"]
+        eff = min(1.0, speedup / 2)
+        M = PAPER_SIZES[name]
+        entry["paper_size"] = M
+        entry["projection_2_cores_h"] = M / two["steady_samples_per_s"] / 3600
+        entry["projection_100_cores_h"] = M / (per_worker * 100 * eff) / 3600
+        results[name] = entry
+
+    table = render(results, chunks, args.seed, time.time() - t_all)
+    print(table)
+    md, js = write_results("generation", table, {"results": results, "seed": args.seed, "chunk_sizes": chunks,
+                                                         "wall_s": time.time() - t_all})
+    print(f"wrote {md} and {js}")
+
+
+def render(results: dict, chunks: dict, seed: int, wall: float) -> str:
+    """The Markdown tables of a run (also used by ``--render-only`` on the committed JSON)."""
+    lines = ["| system | n | executor | workers | attempts | acceptance [%] | wall [s] | start-up [s] | samples/s (overall) "
+             "| samples/s (steady) | attempts/s (steady) | all verified |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, e in results.items():
+        for r in e["runs"]:
+            lines.append(f"| {name} | {r['samples']} | {r['executor']} | {r['workers']} | {r['attempts']} | "
+                         f"{100 * r['acceptance']:.1f} | {r['wall_s']:.1f} | {r['startup_s']:.1f} | "
+                         f"{r['samples_per_s']:.3f} | {r['steady_samples_per_s']:.3f} | {r['steady_attempts_per_s']:.2f} | "
+                         f"{r['all_verified']} |")
+    lines += ["", "| system | speed-up 1 -> 2 workers (steady / overall) | Ray / local, 2 CPUs (steady / overall) | "
+              "paper size | projected wall time, 2 cores | projected wall time, 100 cores |", "|---|---|---|---|---|---|"]
+    for name, e in results.items():
+        ray = (f"{e['ray_vs_local_steady']:.2f} / {e['ray_vs_local_overall']:.2f}" if "ray_vs_local_steady" in e else "-")
+        lines.append(f"| {name} | {e['speedup_1_to_2']:.2f}x / {e['speedup_1_to_2_overall']:.2f}x | {ray} | "
+                     f"{e['paper_size']:,} | {_fmt_h(e['projection_2_cores_h'])} | {_fmt_h(e['projection_100_cores_h'])} |")
+    table = "\n".join(lines) + (
+        f"\n\nchunk sizes {chunks}, seed {seed}, default system and expert configs (quadcopter: the full "
+        f"sampling box of Hose et al.), cold starts, one BLAS thread per worker; wall time {wall:.0f} s. "
+        "Start-up = time to the first commit (spawning workers or a local Ray instance, building the solver, the first "
+        "chunk). "
+        "Projections: paper size / steady rate (2 cores: the measured 2-worker rate; 100 cores: the 1-worker rate "
+        "x 100 x the measured 1 -> 2 efficiency, capped at 1), assuming the acceptance rate measured here and a parent "
+        "process (re-verification + Zarr append, batched over consecutive chunks) that keeps up, which is not measured "
+        "beyond 2 workers.\n")
+    return table
+
+
+def _fmt_h(h: float) -> str:
+    if not np.isfinite(h):
+        return "-"
+    if h < 1 / 60:
+        return f"{h * 3600:.0f} s"
+    if h < 1:
+        return f"{h * 60:.0f} min"
+    if h < 48:
+        return f"{h:.1f} h"
+    return f"{h / 24:.1f} days"
+
+
+if __name__ == "__main__":
+    main()

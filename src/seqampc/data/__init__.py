@@ -1,0 +1,23 @@
+"""Datasets of verified expert demonstrations: seeded sampling, parallel generation, Zarr storage, loading.
+
+>>> from seqampc import data, systems
+>>> s = systems.make("kinematic_vehicle")
+>>> data.generate(s, 100, "runs/kin-train", workers=2)            # doctest: +SKIP
+>>> ds = data.open_dataset("runs/kin-train")                      # doctest: +SKIP
+>>> ds.U[:10].shape, ds.system.name, ds.attrs["split"]            # doctest: +SKIP
+((10, 40, 2), 'kinematic_vehicle', 'train')
+>>> data.check_compatible(ds, data.open_dataset("runs/kin-val"))  # doctest: +SKIP
+
+Format: :mod:`seqampc.data.storage`; determinism: :mod:`seqampc.data.sampling`; process model:
+:mod:`seqampc.data.executors`; the generation loop: :mod:`seqampc.data.generate`.
+"""
+
+from seqampc.data.executors import STATUS_NAMES, make_executor, solve_chunk
+from seqampc.data.generate import DEFAULT_CHUNK_SIZE, GenerationSummary, generate
+from seqampc.data.sampling import SPLITS, chunk_rng, sample_chunk
+from seqampc.data.storage import FORMAT, FORMAT_VERSION, Dataset, check_compatible, design_hash, open_dataset
+from seqampc.data.verify import verify_samples
+
+__all__ = ["generate", "GenerationSummary", "DEFAULT_CHUNK_SIZE", "open_dataset", "check_compatible", "Dataset",
+           "FORMAT", "FORMAT_VERSION", "STATUS_NAMES", "SPLITS", "chunk_rng", "sample_chunk", "solve_chunk",
+           "make_executor", "verify_samples", "design_hash"]

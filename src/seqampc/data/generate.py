@@ -1,0 +1,261 @@
+"""``seqampc generate``: verified expert demonstrations, in parallel, resumable, deterministic.
+
+The dataset of ``(seed, split, chunk_size)`` is the first ``M`` verified-feasible samples in chunk order, where
+chunk ``i`` holds the ``chunk_size`` attempts drawn from its own stream (:mod:`seqampc.data.sampling`); the
+accepted surplus of the last chunk is dropped (and counted). Workers (:mod:`seqampc.data.executors`) solve
+chunks in any order; the parent
+
+1. re-draws the chunk's ``x0, p`` from its seed and compares them (a chunk from another version is refused),
+2. re-verifies every expert-feasible sample (:func:`seqampc.data.verify.verify_samples`); a failure moves it to
+   ``rejected/`` with status ``failed_check``,
+3. appends chunks strictly in order; a chunk that finished early waits as ``DIR/pending/chunk_<i>.npz``
+   (atomic write) and is picked up again after a crash.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from seqampc.data.executors import STATUS_NAMES, make_executor
+from seqampc.data.sampling import check_seed, check_split, sample_chunk
+from seqampc.data.storage import FORMAT_VERSION, REJECTED_ARRAYS, SAMPLE_ARRAYS, DatasetWriter, design_hash, trailing_shapes
+from seqampc.data.verify import verify_samples
+from seqampc.errors import SeqampcError
+
+__all__ = ["generate", "GenerationSummary", "DEFAULT_CHUNK_SIZE"]
+
+DEFAULT_CHUNK_SIZE = 32
+"""Attempts per chunk (part of the dataset's identity: changing it changes which samples are drawn)."""
+
+
+@dataclass
+class GenerationSummary:
+    path: str
+    system: str
+    split: str
+    samples: int
+    attempts: int
+    rejected: dict
+    surplus: int
+    new_samples: int
+    wall_time: float
+    workers: int
+    executor: str
+    regenerated_corrupt: int = 0
+
+    @property
+    def acceptance(self) -> float:
+        return self.samples / max(1, self.attempts - self.surplus)
+
+    @property
+    def rate(self) -> float:
+        return self.new_samples / self.wall_time if self.wall_time > 0 else float("nan")
+
+    def line(self) -> str:
+        rej = sum(self.rejected.values())
+        by = ", ".join(f"{k} {v}" for k, v in self.rejected.items() if v)
+        return (f"{self.samples} verified samples ({self.system}, {self.split}) from {self.attempts} attempts "
+                f"(acceptance {100 * self.acceptance:.1f}%, {rej} rejected{': ' + by if by else ''}; surplus "
+                f"{self.surplus}); {self.new_samples} new in {self.wall_time:.1f} s = {self.rate:.2f} samples/s "
+                f"({self.executor}, {self.workers} workers) -> {self.path}")
+
+
+def _positive_int(name: str, v) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise SeqampcError(f"{name} must be a positive integer; got {v!r}")
+    return int(v)
+
+
+def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", chunk_size: int = DEFAULT_CHUNK_SIZE,
+             workers: int | None = None, executor: str = "local", ray_address: str | None = None,
+             expert_config=None, design=None, progress: bool = True, report=None) -> GenerationSummary:
+    """Generate (or continue) the dataset in ``out``; returns a :class:`GenerationSummary`.
+
+    Args:
+        system: a :class:`seqampc.systems.System`.
+        samples: number ``M`` of verified-feasible samples wanted (the dataset grows to exactly ``M``).
+        out: dataset directory (created; an existing dataset of the same config is continued).
+        seed, split, chunk_size: define the content (with the system config, design and expert config).
+        workers: processes (local; default ``os.cpu_count()``, ``1`` runs in-process) or local Ray CPUs.
+        executor: ``"local"`` or ``"ray"`` (``ray_address``: a running cluster; default a local instance).
+        expert_config: :class:`seqampc.expert.ExpertConfig` (default fatrop).
+        design: the :class:`RobustDesign` (default ``seqampc.design.get(system)``).
+    """
+    from seqampc import design as design_mod
+    from seqampc.expert import ExpertConfig
+    from seqampc.utils.provenance import provenance
+
+    samples = _positive_int("--samples", samples)
+    chunk_size = _positive_int("--chunk-size", chunk_size)
+    seed = check_seed(seed)
+    check_split(split)
+    if executor not in ("local", "ray"):
+        raise SeqampcError(f"unknown executor {executor!r}; choose local or ray")
+    if workers is not None:
+        workers = _positive_int("--workers", workers)
+    say = report or (lambda m: print(m, file=sys.stderr, flush=True))
+    cfg = expert_config or ExpertConfig()
+    d = design if design is not None else design_mod.get(system)
+    if d.system_hash != system.config_hash():
+        raise SeqampcError("the design was computed for another system config; pass the design of this config")
+    ddict = d.to_dict()
+    identity = {"format_version": FORMAT_VERSION, "system_config": system.config_dict(),
+                "system_hash": system.config_hash(), "design_hash": design_hash(ddict),
+                "expert": dataclasses.asdict(cfg), "seed": seed, "split": split, "chunk_size": chunk_size}
+    meta = {"system": system.name, "design": ddict, "status_names": list(STATUS_NAMES),
+            "sizes": {"nx": system.nx, "nu": system.nu, "n_p": system.n_p, "N": system.N},
+            "provenance": provenance(seed)}
+    shapes = trailing_shapes(system.nx, system.nu, system.n_p, system.N)
+    t0 = time.perf_counter()
+    old = DatasetWriter.existing(out, identity)
+    have = 0 if old is None else int(old["n_samples"])
+    if have > samples:
+        raise SeqampcError(f"{out} already holds {have} samples, more than --samples {samples}; pass "
+                           f"--samples {have} or more, or choose another --out")
+    ex = make_executor(executor, workers, ray_address) if have < samples else None
+    bar = None
+    try:
+        writer = DatasetWriter(out, identity, meta, shapes)
+        start_n = writer.n_samples
+        if writer.n_samples < samples and writer.counts["surplus"] > 0:
+            writer.rollback_last_chunk()  # its dropped surplus belongs to the larger dataset: redo that chunk
+        pending = writer.load_pending(chunk_size, report=say) if writer.n_samples < samples else {}
+        corrupt = writer.n_corrupt
+
+        def check_result(res: dict, from_disk: bool) -> bool:
+            x0, p = sample_chunk(system, seed, split, int(res["index"]), chunk_size)
+            if np.array_equal(res["x0"], x0) and np.array_equal(res["p"], p):
+                return True
+            if from_disk:
+                return False
+            raise SeqampcError(f"a worker returned chunk {int(res['index'])} with other initial states than this "
+                               f"process draws; run the same seqampc version on every worker")
+
+        for i in sorted(pending):
+            if not check_result(pending[i], True):
+                say(f"pending chunk {i} does not match its seed (corrupt); regenerating it")
+                writer.delete_pending(i)
+                corrupt += 1
+                del pending[i]
+
+        key = hashlib.sha256(json.dumps(identity["expert"], sort_keys=True).encode()).hexdigest()[:8]
+        task_base = {"key": f"{identity['system_hash']}-{identity['design_hash']}-{key}",
+                     "system_config": identity["system_config"], "design": ddict, "expert": identity["expert"],
+                     "seed": seed, "split": split, "size": chunk_size, "system_module": type(system).__module__}
+        if writer.n_samples < samples:
+            from tqdm import tqdm
+
+            bar = tqdm(total=samples, initial=writer.n_samples, unit="sample", desc=f"{system.name}/{split}",
+                       disable=not progress, dynamic_ncols=True, smoothing=0.1)
+            _run(writer, ex, pending, samples, task_base, system, d, bar, check_result)
+        writer.set_attrs(complete=writer.n_samples >= samples, target_samples=samples)
+        writer.finish()
+    finally:
+        if bar is not None:
+            bar.close()
+        if ex is not None:
+            ex.close()
+    c = writer.counts
+    return GenerationSummary(path=str(out), system=system.name, split=split, samples=writer.n_samples,
+                             attempts=c["attempts"], rejected={k: v for k, v in c["rejected"].items()},
+                             surplus=c["surplus"], new_samples=writer.n_samples - start_n,
+                             wall_time=time.perf_counter() - t0, workers=getattr(ex, "workers", 0) if ex else 0,
+                             executor=executor, regenerated_corrupt=corrupt)
+
+
+def _split_chunk(system, design, res: dict, need: int):
+    """Verify one chunk result; -> (accepted rows dict, rejected rows dict, record) taking at most ``need``."""
+    feas = res["feasible"].astype(bool)
+    ok = np.zeros_like(feas)
+    if feas.any():
+        j = np.flatnonzero(feas)
+        ok[j] = verify_samples(system, design, res["x0"][j], res["p"][j], res["X"][j], res["U"][j], res["V"][j],
+                               res["cost"][j])
+    status = res["status"].astype(np.int8).copy()
+    status[feas & ~ok] = STATUS_NAMES.index("failed_check")
+    acc = np.flatnonzero(ok)
+    taken, surplus = acc[:need], acc[need:]
+    rej = np.flatnonzero(~ok)
+    accepted = {k: res[k][taken] for k in SAMPLE_ARRAYS if k != "status"}
+    accepted["status"] = status[taken]
+    rejected = {k: res[k][rej] for k in REJECTED_ARRAYS if k != "status"}
+    rejected["status"] = status[rej]
+    by = {}
+    for code in status[rej]:
+        by[STATUS_NAMES[code]] = by.get(STATUS_NAMES[code], 0) + 1
+    rec = {"index": int(res["index"]), "accepted": int(taken.size), "rejected": int(rej.size),
+           "surplus": int(surplus.size), "rejected_by_status": by}
+    return accepted, rejected, rec
+
+
+def _concat(parts: list[dict]) -> dict:
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _run(writer: DatasetWriter, ex, pending: dict, samples: int, task_base: dict, system, design, bar, check_result):
+    inflight: dict = {}  # handle -> chunk index
+    in_flight_idx: set = set()
+    next_submit = writer.committed_chunks
+    max_inflight = 2 * max(1, ex.workers)
+    t_rate = {"attempts": 0, "accepted": 0}
+
+    def commit_ready():
+        parts_a, parts_r, recs = [], [], []
+        n = writer.n_samples
+        while writer.committed_chunks + len(recs) in pending and n < samples:
+            i = writer.committed_chunks + len(recs)
+            res = pending.pop(i)
+            a, r, rec = _split_chunk(system, design, res, samples - n)
+            t_rate["attempts"] += int(res["x0"].shape[0])
+            t_rate["accepted"] += rec["accepted"] + rec["surplus"]
+            n += rec["accepted"]
+            parts_a.append(a)
+            parts_r.append(r)
+            recs.append(rec)
+        if not recs:
+            return
+        writer.commit(_concat(parts_a), _concat(parts_r), recs, {"target_samples": samples})
+        for rec in recs:
+            writer.delete_pending(rec["index"])
+        c = writer.counts
+        bar.set_postfix(accepted=c["accepted"], rejected=sum(c["rejected"].values()), chunks=writer.committed_chunks,
+                        refresh=False)
+        bar.update(writer.n_samples - bar.n)
+
+    def expected_accepted() -> float:
+        rate = t_rate["accepted"] / t_rate["attempts"] if t_rate["attempts"] else 0.0
+        in_pending = sum(int(r["feasible"].sum()) for r in pending.values())
+        return writer.n_samples + in_pending + rate * task_base["size"] * len(inflight)
+
+    try:
+        while True:
+            commit_ready()
+            if writer.n_samples >= samples:
+                break
+            while len(inflight) < max_inflight and (not inflight or expected_accepted() < samples):
+                while next_submit in pending or next_submit in in_flight_idx:
+                    next_submit += 1
+                h = ex.submit({**task_base, "index": next_submit})
+                inflight[h] = next_submit
+                in_flight_idx.add(next_submit)
+                next_submit += 1
+            if not inflight:  # pragma: no cover - nothing to wait for would be a logic error
+                raise RuntimeError("generation stalled")
+            for h, res in ex.wait(set(inflight)):
+                i = inflight.pop(h)
+                in_flight_idx.discard(i)
+                check_result(res, False)
+                res = {k: v for k, v in res.items()}
+                pending[i] = res
+                if i != writer.committed_chunks:
+                    writer.save_pending(res)  # finished early: keep it safe until its turn
+    finally:
+        ex.cancel(list(inflight))

@@ -1,0 +1,162 @@
+"""Policies: AMPC (a horizon-wide MLP) and Seq-AMPC (an RNN unrolled over the horizon), one interface.
+
+>>> from seqampc import policies, systems
+>>> s = systems.make("quadcopter")
+>>> net = policies.make("mlp", s)                  # untrained torch.nn.Module
+>>> net.n_parameters(), policies.make("rnn", s).n_parameters()
+(1010430, 532739)
+>>> pol = policies.load("runs/quad-rnn")           # doctest: +SKIP
+>>> pol.predict(x, p=None).shape                   # doctest: +SKIP
+(..., 10, 3)
+
+Networks: :mod:`seqampc.policies.mlp`, :mod:`seqampc.policies.rnn`; normalisation:
+:mod:`seqampc.policies.normalize`; files: :mod:`seqampc.policies.checkpoint`; the target choice:
+:mod:`seqampc.policies.base`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from seqampc.errors import SeqampcError
+from seqampc.policies.base import TARGETS, PolicyNet
+from seqampc.policies.mlp import MLPConfig, MLPPolicy
+from seqampc.policies.normalize import Normalization
+from seqampc.policies.rnn import STEP_INPUTS, RNNConfig, RNNPolicy
+
+__all__ = ["make", "load", "Policy", "KINDS", "CONFIGS", "MLPConfig", "RNNConfig", "MLPPolicy", "RNNPolicy",
+           "PolicyNet", "Normalization", "STEP_INPUTS", "TARGETS", "make_config"]
+
+KINDS = {"mlp": (MLPConfig, MLPPolicy), "rnn": (RNNConfig, RNNPolicy)}
+CONFIGS = {k: v[0] for k, v in KINDS.items()}
+
+
+def make_config(kind: str, **config):
+    """The validated config dataclass of policy ``kind`` (unknown fields raise :class:`SeqampcError`)."""
+    if kind not in KINDS:
+        raise SeqampcError(f"unknown policy {kind!r}; choose one of {', '.join(KINDS)}")
+    cls = KINDS[kind][0]
+    valid = {f.name for f in dataclasses.fields(cls)}
+    bad = sorted(set(config) - valid)
+    if bad:
+        raise SeqampcError(f"{kind} policy has no config field(s) {', '.join(bad)}; valid: {', '.join(sorted(valid))}")
+    if "widths" in config and config["widths"] is not None:
+        config = {**config, "widths": tuple(config["widths"])}
+    return cls(**config)
+
+
+def make(kind: str, system, K_delta=None, **config) -> PolicyNet:
+    """An untrained policy network (a ``torch.nn.Module``) for ``system``.
+
+    Args:
+        kind: ``"mlp"`` (AMPC) or ``"rnn"`` (Seq-AMPC).
+        system: a :class:`seqampc.systems.System` (sizes ``nx, nu, n_p, N`` and, for the RNN's rollout step
+            input, the PyTorch model ``step_torch``).
+        K_delta: the design's pre-stabilising gain ``[nu, nx]`` (used inside the RNN's model rollout; the
+            trainer sets it from the dataset's design; default zeros).
+        **config: fields of :class:`MLPConfig` / :class:`RNNConfig`.
+    """
+    cfg = make_config(kind, **config)
+    net = KINDS[kind][1](system, cfg)
+    if K_delta is not None:
+        net.set_K_delta(K_delta)
+    return net
+
+
+class Policy:
+    """A trained policy: ``predict(x, p=None) -> U`` (NumPy, batched), whichever network it holds.
+
+    ``net`` predicts the target (``v`` or ``u``). For target ``v`` the applied inputs are obtained by rolling
+    out ``u_k = K_delta x_k + v_k``, ``x_(k+1) = f(x_k, u_k, p)`` on the nominal model from ``x_0 = x``: the
+    pre-stabilising feedback acts on the *predicted* states along the rollout (it is part of the tube
+    controller the expert optimised ``v`` for), so ``K_delta x_0`` alone would not reproduce the expert's
+    ``u_k`` for ``k > 0``. The returned ``U`` therefore satisfies ``U = K_delta X + V`` along its own nominal
+    rollout ``X``, exactly like the stored expert data.
+    """
+
+    def __init__(self, net: PolicyNet, system, K_delta, meta: dict | None = None) -> None:
+        self.net = net.eval()
+        self.system = system
+        self.K_delta = np.asarray(K_delta, dtype=float)
+        self.meta = meta or {}
+        self.kind = net.kind
+        self.target = net.config.target
+
+    @property
+    def device(self):
+        return next(self.net.parameters()).device
+
+    def _inputs(self, x, p):
+        s = self.system
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 0 or x.shape[-1] != s.nx:
+            raise SeqampcError(f"x must have shape (..., {s.nx}); got {x.shape}")
+        lead = x.shape[:-1]
+        if s.n_p:
+            if p is None:
+                raise SeqampcError(f"{s.name} policies need scenario parameters p of shape (..., {s.n_p})")
+            p = np.asarray(p, dtype=float)
+            if p.shape[-1:] != (s.n_p,):
+                raise SeqampcError(f"p must have shape (..., {s.n_p}); got {p.shape}")
+            p = np.broadcast_to(p, lead + (s.n_p,))
+        else:
+            p = None
+        return x, p, lead
+
+    def predict_target(self, x, p=None) -> np.ndarray:
+        """The network's raw output in physical units (``V`` or ``U`` per ``target``): ``[..., N, nu]``."""
+        import torch
+
+        x, p, lead = self._inputs(x, p)
+        dev = self.device
+        xt = torch.as_tensor(np.array(x.reshape(-1, self.system.nx), dtype=np.float32), device=dev)
+        pt = None if p is None else torch.as_tensor(np.array(p.reshape(-1, self.system.n_p), dtype=np.float32),
+                                                    device=dev)
+        with torch.no_grad():
+            out = self.net.target(xt, pt).double().cpu().numpy()
+        return out.reshape(lead + (self.system.N, self.system.nu))
+
+    def predict_rollout(self, x, p=None) -> dict:
+        """``{"U", "V", "X"}``: applied inputs, decision inputs and the nominal rollout ``[..., N+1, nx]``."""
+        x, p, lead = self._inputs(x, p)
+        T = self.predict_target(x, p)
+        s, K = self.system, self.K_delta
+        X = np.empty(lead + (s.N + 1, s.nx))
+        U = np.empty(lead + (s.N, s.nu))
+        V = np.empty_like(U)
+        X[..., 0, :] = x
+        with np.errstate(all="ignore"):
+            for k in range(s.N):
+                fb = X[..., k, :] @ K.T
+                if self.target == "v":
+                    V[..., k, :] = T[..., k, :]
+                    U[..., k, :] = fb + V[..., k, :]
+                else:
+                    U[..., k, :] = T[..., k, :]
+                    V[..., k, :] = U[..., k, :] - fb
+                X[..., k + 1, :] = s.step(X[..., k, :], U[..., k, :], p)
+        return {"U": U, "V": V, "X": X}
+
+    def predict(self, x, p=None) -> np.ndarray:
+        """Applied input sequences ``U [..., N, nu]`` for states ``x [..., nx]`` (and scenarios ``p [..., n_p]``)."""
+        if self.target == "u":
+            return self.predict_target(x, p)
+        return self.predict_rollout(x, p)["U"]
+
+    def __repr__(self) -> str:
+        return (f"Policy({self.kind}, {self.system.name}, target={self.target}, "
+                f"{self.net.n_parameters()} parameters)")
+
+
+def load(run_dir, system=None, device: str = "cpu") -> Policy:
+    """The trained policy in ``run_dir`` (``seqampc train --out RUN``).
+
+    With ``system`` given, refuse a checkpoint trained for another system config; otherwise the system is
+    rebuilt from the config stored in the checkpoint.
+    """
+    from seqampc.policies.checkpoint import load_policy
+
+    net, meta, system = load_policy(run_dir, system)
+    return Policy(net.to(device), system, np.asarray(meta["K_delta"], dtype=float), meta)

@@ -1,0 +1,146 @@
+"""Policy checkpoints: weights in ``safetensors``, everything else in a JSON file next to them.
+
+A run folder holds (written atomically: temporary file + fsync + rename)::
+
+    policy.safetensors   the network's state dict (parameters and buffers: normalisation, K_delta), float32
+    policy.json          format, kind, policy config, normalisation, K_delta (float64), system config + hash,
+                         design hash, dataset manifest + hash, seed, training config, best epoch, provenance
+                         (versions, git commit)
+    last.pt              resume state (see seqampc.training.loop); loaded with torch.load(weights_only=True)
+
+:func:`load_policy` refuses a checkpoint whose system config differs from the system it is used with.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from seqampc.errors import SeqampcError
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "WEIGHTS", "META", "save_policy", "read_meta", "load_policy",
+           "save_torch_state", "load_torch_state", "atomic_path"]
+
+FORMAT = "seqampc-policy"
+FORMAT_VERSION = 1
+WEIGHTS = "policy.safetensors"
+META = "policy.json"
+
+
+class atomic_path:
+    """``with atomic_path(p) as tmp: write(tmp)`` -> ``tmp`` is fsynced and renamed to ``p`` on success."""
+
+    def __init__(self, path) -> None:
+        self.path = Path(path)
+
+    def __enter__(self) -> str:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, self.tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+        os.close(fd)
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            with open(self.tmp, "rb") as f:
+                os.fsync(f.fileno())
+            os.replace(self.tmp, self.path)
+        elif os.path.exists(self.tmp):
+            os.unlink(self.tmp)
+
+
+def _state_tensors(net) -> dict:
+    return {k: v.detach().cpu().contiguous().clone() for k, v in net.state_dict().items()}
+
+
+def save_policy(run_dir, net, meta: dict) -> None:
+    """Write ``policy.safetensors`` and ``policy.json`` (``meta`` plus format, kind, config, normalisation)."""
+    import dataclasses
+
+    from safetensors.torch import save_file
+
+    run_dir = Path(run_dir)
+    full = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": net.kind,
+            "policy_config": dataclasses.asdict(net.config), "normalization": net.normalization().to_dict(),
+            "n_parameters": net.n_parameters(), **meta}
+    with atomic_path(run_dir / WEIGHTS) as tmp:
+        save_file(_state_tensors(net), tmp, metadata={"format": FORMAT, "kind": net.kind})
+    with atomic_path(run_dir / META) as tmp:
+        Path(tmp).write_text(json.dumps(full, indent=1, allow_nan=False))
+
+
+def read_meta(run_dir) -> dict:
+    path = Path(run_dir) / META
+    if not path.exists():
+        raise SeqampcError(f"{run_dir} holds no trained policy ({META} missing); train one with `seqampc train`")
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise SeqampcError(f"{path} is corrupt ({exc}); retrain or restore the run folder") from None
+    if meta.get("format") != FORMAT:
+        raise SeqampcError(f"{path} is not a seqampc policy checkpoint")
+    if int(meta.get("format_version", -1)) > FORMAT_VERSION:
+        raise SeqampcError(f"{path} has policy format version {meta.get('format_version')}; this seqampc reads "
+                           f"up to {FORMAT_VERSION}: upgrade seqampc")
+    return meta
+
+
+def check_system(meta: dict, system, where) -> None:
+    if system.config_hash() != meta["system_hash"]:
+        raise SeqampcError(f"{where} was trained for another {meta['system_config'].get('system')} config "
+                           f"({meta['system_hash']} != {system.name} {system.config_hash()}); use the system "
+                           f"config it was trained for or retrain")
+
+
+def load_policy(run_dir, system=None):
+    """-> ``(net, meta, system)``: the network with the checkpoint's weights, its metadata and system."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from seqampc import systems
+    from seqampc.policies import make
+
+    meta = read_meta(run_dir)
+    if system is None:
+        system = systems.from_config(meta["system_config"])
+        if system.config_hash() != meta["system_hash"]:
+            raise SeqampcError(f"{run_dir} was trained with another version of the {system.name} model "
+                               f"(hash {meta['system_hash']} != {system.config_hash()}); retrain")
+    else:
+        check_system(meta, system, run_dir)
+    net = make(meta["kind"], system, **meta["policy_config"])
+    try:
+        state = load_file(str(Path(run_dir) / WEIGHTS))
+    except (FileNotFoundError, SafetensorError, OSError) as exc:
+        raise SeqampcError(f"{run_dir}/{WEIGHTS} is missing or corrupt ({exc}); retrain") from None
+    try:
+        net.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise SeqampcError(f"{run_dir}/{WEIGHTS} does not match its {META} ({str(exc).splitlines()[0]})") from None
+    net.eval()
+    return net, meta, system
+
+
+def save_torch_state(path, state: dict) -> None:
+    """``torch.save`` of plain containers of tensors/numbers/strings (atomic)."""
+    import torch
+
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_torch_state(path) -> dict:
+    """Load a :func:`save_torch_state` file with ``weights_only=True`` (no arbitrary code from pickles)."""
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, ValueError) as exc:
+        raise SeqampcError(f"resume state {path} is corrupt ({type(exc).__name__}); delete it to start over") from None
+
+
+def as_float_list(a) -> list:
+    return np.asarray(a, dtype=float).tolist()

@@ -1,0 +1,493 @@
+"""The training loop, in one readable function (CleanRL style): :func:`train`.
+
+Per epoch: shuffle (a generator seeded by ``(seed, epoch)``, so a resumed run draws the same batches), Adam steps
+on the MSE in normalised target units, a validation pass, the learning-rate schedule, one curve row
+``(epoch, train_loss, val_loss, lr, wall_time)`` written to ``curves.csv``/``curves.json``, a resume checkpoint
+``last.pt`` every ``checkpoint_every`` epochs, and early stopping when the validation loss has not improved for
+``patience`` epochs. At the end the best weights are restored and written as ``policy.safetensors`` +
+``policy.json`` (:mod:`seqampc.policies.checkpoint`), and the curves are plotted to ``curves.png``.
+
+Row 0 of the curve is the untrained network (train and validation loss before the first step).
+
+Run folder ``RUN``: ``run.json`` (identity and status), ``policy.*``, ``last.pt``, ``curves.{csv,json,png}``.
+Calling :func:`train` again with the same settings on the same ``RUN`` resumes from ``last.pt`` (after a crash or
+to train further with a larger ``epochs``) and continues the same curve; other settings are refused.
+
+Data: the training subset (``fraction``) is the first ``ceil(fraction * M)`` indices of a permutation seeded by
+``seed`` (so smaller fractions are nested in larger ones). If it fits in ``memory_limit_gb`` it is loaded once
+(on the GPU when training there); otherwise it is streamed from Zarr in blocks of ``stream_block`` rows (block
+order and rows within a block shuffled per epoch).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import io
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from seqampc.errors import SeqampcError
+
+__all__ = ["TrainConfig", "TrainResult", "train", "dataset_manifest", "resolve_device", "LR_SCHEDULES"]
+
+LR_SCHEDULES = ("plateau", "cosine", "constant")
+_STATE = "last.pt"
+_RUN = "run.json"
+_NOT_IDENTITY = ("epochs", "device", "progress", "checkpoint_every", "memory_limit_gb")
+"""TrainConfig fields that may change when a run is resumed."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines a training run (validated on construction)."""
+
+    policy: str = "rnn"
+    """Policy kind: "mlp" (AMPC) or "rnn" (Seq-AMPC)."""
+    policy_config: dict = field(default_factory=dict)
+    """Fields of MLPConfig / RNNConfig (e.g. {"step_input": "rollout", "target": "v"})."""
+    epochs: int = 1000
+    """Maximum number of epochs."""
+    patience: int = 100
+    """Early stopping: stop after this many epochs without a new best validation loss (the paper: 1000)."""
+    min_delta: float = 0.0
+    """A validation loss counts as a new best only if it is below best * (1 - min_delta)."""
+    batch_size: int = 256
+    """Minibatch size."""
+    lr: float = 1e-3
+    """Initial Adam learning rate."""
+    weight_decay: float = 0.0
+    """Adam weight decay."""
+    lr_schedule: str = "plateau"
+    """"plateau" (multiply by lr_factor after lr_patience epochs without improvement), "cosine" (to min_lr over
+    ``epochs``) or "constant"."""
+    lr_factor: float = 0.5
+    """Plateau schedule: factor applied to the learning rate."""
+    lr_patience: int = 20
+    """Plateau schedule: epochs without improvement before the learning rate is reduced."""
+    min_lr: float = 1e-5
+    """Lower bound of the learning rate (plateau and cosine)."""
+    grad_clip: float = 0.0
+    """Clip the global gradient norm to this value (0: off)."""
+    fraction: float = 1.0
+    """Fraction in (0, 1] of the training split to use (reproducible, nested subsets)."""
+    seed: int = 0
+    """Seed of the initialisation, the subset and the per-epoch shuffling."""
+    device: str = "auto"
+    """"auto" (CUDA when available), "cpu" or "cuda"."""
+    checkpoint_every: int = 1
+    """Write the resume checkpoint every this many epochs (and at the end)."""
+    memory_limit_gb: float = 4.0
+    """Load the datasets into memory if their float32 arrays take at most this much; stream from Zarr otherwise."""
+    stream_block: int = 65536
+    """Streaming: rows read from Zarr at a time (the shuffle buffer)."""
+    progress: bool = True
+    """Show a tqdm progress bar (epoch, losses, best epoch)."""
+
+    def __post_init__(self) -> None:
+        from seqampc import policies
+
+        if self.policy not in policies.KINDS:
+            raise SeqampcError(f"unknown policy {self.policy!r}; choose one of {', '.join(policies.KINDS)}")
+        object.__setattr__(self, "policy_config", dict(self.policy_config))
+        policies.make_config(self.policy, **self.policy_config)  # validates the fields
+        for name in ("epochs", "patience", "batch_size", "lr_patience", "checkpoint_every", "stream_block"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise SeqampcError(f"{name} must be a positive integer; got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise SeqampcError(f"seed must be a non-negative integer; got {self.seed!r}")
+        if not (isinstance(self.fraction, (int, float)) and 0 < self.fraction <= 1):
+            raise SeqampcError(f"fraction must be in (0, 1]; got {self.fraction!r}")
+        for name in ("lr", "memory_limit_gb"):
+            if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) > 0):
+                raise SeqampcError(f"{name} must be positive; got {getattr(self, name)!r}")
+        for name in ("weight_decay", "min_delta", "grad_clip", "min_lr"):
+            if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) >= 0):
+                raise SeqampcError(f"{name} must be >= 0; got {getattr(self, name)!r}")
+        if not 0 < self.lr_factor < 1:
+            raise SeqampcError(f"lr_factor must be in (0, 1); got {self.lr_factor!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise SeqampcError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}; got {self.lr_schedule!r}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise SeqampcError(f"device must be auto, cpu or cuda; got {self.device!r}")
+
+    def identity(self) -> dict:
+        d = dataclasses.asdict(self)
+        return {k: v for k, v in d.items() if k not in _NOT_IDENTITY}
+
+
+@dataclass
+class TrainResult:
+    run_dir: str
+    policy: str
+    n_parameters: int
+    best_epoch: int
+    best_val_loss: float
+    epochs_run: int
+    stopped: str
+    """"early_stopping" or "max_epochs"."""
+    n_train: int
+    n_val: int
+    wall_time: float
+    curve: list = field(repr=False, default_factory=list)
+
+    @property
+    def initial_train_loss(self) -> float:
+        return self.curve[0]["train_loss"]
+
+    def line(self) -> str:
+        return (f"{self.policy}: {self.n_parameters} parameters, {self.n_train} train / {self.n_val} val samples, "
+                f"{self.epochs_run} epochs ({self.stopped.replace('_', ' ')}), best val loss {self.best_val_loss:.4g} "
+                f"at epoch {self.best_epoch} (untrained {self.curve[0]['val_loss']:.4g}), {self.wall_time:.1f} s "
+                f"-> {self.run_dir}")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# helpers
+# ----------------------------------------------------------------------------------------------------------------
+def resolve_device(device: str):
+    import torch
+
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise SeqampcError("--device cuda requested but no CUDA device is available; use --device cpu or auto")
+    return torch.device(device)
+
+
+def dataset_manifest(ds) -> dict:
+    """What identifies a dataset's content (and its hash): system, design, expert, seed, split, size."""
+    a = ds.attrs
+    m = {k: a.get(k) for k in ("system", "system_hash", "design_hash", "expert", "seed", "split", "chunk_size",
+                                "format_version")}
+    m["n_samples"] = len(ds)
+    m["hash"] = hashlib.sha256(json.dumps(m, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    m["path"] = str(Path(ds.path).resolve())
+    return m
+
+
+def _open(path, what: str):
+    from seqampc import data
+
+    if path is None:
+        raise SeqampcError(f"{what} dataset missing; pass --{what} DIR")
+    if not Path(path).exists():
+        raise SeqampcError(f"{what} dataset {path} does not exist; create it with `seqampc generate`")
+    ds = data.open_dataset(path)
+    if len(ds) == 0:
+        raise SeqampcError(f"{what} dataset {path} is empty; (re)run `seqampc generate` for it")
+    return ds
+
+
+def subset_indices(M: int, fraction: float, seed: int) -> np.ndarray:
+    """Sorted indices of the ``fraction`` subset: a prefix of a seeded permutation (nested across fractions)."""
+    n = max(1, math.ceil(fraction * M - 1e-9))
+    if n >= M:
+        return np.arange(M)
+    return np.sort(np.random.default_rng([seed, 0x5EB]).permutation(M)[:n])
+
+
+class _Source:
+    """Minibatches ``(x, p, y)`` of one split (float32 tensors on ``device``), in memory or streamed."""
+
+    def __init__(self, ds, idx: np.ndarray, target: str, device, in_memory: bool, block: int) -> None:
+        self.ds, self.idx, self.key, self.device, self.in_memory, self.block = ds, idx, target, device, in_memory, block
+        self.n = int(idx.size)
+        self.n_p = ds.p.shape[1]
+        if in_memory:
+            self.tensors = self._read(idx)
+
+    def _read(self, idx: np.ndarray):
+        import torch
+
+        full = idx.size == len(self.ds) and idx.size and idx[0] == 0 and idx[-1] == idx.size - 1
+        sel = slice(None) if full else idx
+        arrs = [np.asarray(self.ds.x0[sel]), np.asarray(self.ds.p[sel]), np.asarray(getattr(self.ds, self.key)[sel])]
+        return [torch.as_tensor(a, dtype=torch.float32).to(self.device) for a in arrs]
+
+    def _blocks(self, gen):
+        import torch
+
+        if self.in_memory:
+            yield self.tensors
+            return
+        starts = list(range(0, self.n, self.block))
+        if gen is not None:
+            starts = [starts[i] for i in torch.randperm(len(starts), generator=gen).tolist()]
+        for s in starts:
+            yield self._read(self.idx[s: s + self.block])
+
+    def batches(self, batch_size: int, gen=None):
+        """Yield ``(x, p or None, y)``; shuffled with ``gen`` (a CPU torch.Generator), in order without."""
+        import torch
+
+        for x, p, y in self._blocks(gen):
+            n = x.shape[0]
+            order = torch.randperm(n, generator=gen).to(x.device) if gen is not None else None
+            for s in range(0, n, batch_size):
+                j = order[s: s + batch_size] if order is not None else slice(s, s + batch_size)
+                yield x[j], (p[j] if self.n_p else None), y[j]
+
+    def moments(self):
+        """Streaming input/target moments of this split (for the normalisation; float64)."""
+        import torch
+
+        from seqampc.policies.normalize import RunningMoments
+
+        mi = RunningMoments(self.ds.x0.shape[1] + self.n_p)
+        mo = RunningMoments(self.ds.U.shape[2])
+        for x, p, y in self._blocks(None):
+            z = x if not self.n_p else torch.cat([x, p], dim=1)
+            mi.update(z.double().cpu().numpy())
+            mo.update(y.double().cpu().numpy())
+        return mi, mo
+
+
+def _mean_loss(net, source: _Source, batch_size: int) -> float:
+    import torch
+
+    net.eval()
+    total, n = 0.0, 0
+    with torch.no_grad():
+        for x, p, y in source.batches(max(batch_size, 4096)):
+            err = net(x, p) - net.normalize_target(y)
+            total += float(err.double().square().mean(dim=(-1, -2)).sum())
+            n += x.shape[0]
+    return total / max(n, 1)
+
+
+def _write_curves(run: Path, rows: list[dict]) -> None:
+    from seqampc.utils.io import atomic_write_text
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=["epoch", "train_loss", "val_loss", "lr", "wall_time"], lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in r.items()})
+    atomic_write_text(run / "curves.csv", buf.getvalue())
+    atomic_write_text(run / "curves.json", json.dumps(rows, indent=0))
+
+
+def plot_curves(run, rows: list[dict], best_epoch: int | None = None, title: str = "") -> Path:
+    """``curves.png``: train and validation loss (log scale) over epochs (matplotlib Agg, no pyplot state)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6, 4), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    ep = [r["epoch"] for r in rows]
+    ax.semilogy(ep, [r["train_loss"] for r in rows], label="train")
+    ax.semilogy(ep, [r["val_loss"] for r in rows], label="validation")
+    if best_epoch is not None:
+        ax.axvline(best_epoch, color="k", lw=0.8, ls="--", label=f"best (epoch {best_epoch})")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE (normalised target)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path = Path(run) / "curves.png"
+    fig.savefig(path)
+    return path
+
+
+def _lr_at(cfg: TrainConfig, epoch: int) -> float:
+    """Cosine / constant schedules: learning rate of epoch ``epoch`` (1-based)."""
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    t = min(1.0, (epoch - 1) / max(1, cfg.epochs - 1))
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * t))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the loop
+# ----------------------------------------------------------------------------------------------------------------
+def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[dict], None] | None = None,
+          report: Callable[[str], None] | None = None) -> TrainResult:
+    """Train (or resume training) a policy on ``data_dir``, early-stopping on ``val_dir``; writes ``out``.
+
+    ``on_epoch_end(row)`` is called after each epoch's row is recorded (an exception there aborts the run as a
+    crash would; the run resumes from its last checkpoint).
+    """
+    import torch
+    from tqdm import tqdm
+
+    from seqampc import data, policies
+    from seqampc.policies.checkpoint import load_torch_state, save_policy, save_torch_state
+    from seqampc.policies.normalize import Normalization
+    from seqampc.utils.io import atomic_write_text
+    from seqampc.utils.provenance import provenance
+
+    say = report or (lambda m: None)
+    device = resolve_device(cfg.device)
+    tr_ds, va_ds = _open(data_dir, "data"), _open(val_dir, "val")
+    data.check_compatible(tr_ds, va_ds)
+    system, design = tr_ds.system, tr_ds.design
+    if design.system_hash != system.config_hash():
+        raise SeqampcError(f"{data_dir}: its design belongs to another system config; regenerate the dataset")
+    manifests = {"train": dataset_manifest(tr_ds), "val": dataset_manifest(va_ds)}
+    identity = {"config": cfg.identity(), "system_hash": system.config_hash(),
+                "train": manifests["train"]["hash"], "val": manifests["val"]["hash"]}
+
+    # --- the run folder: new, or the same run to resume ------------------------------------------------------
+    run = Path(out)
+    run_json = run / _RUN
+    state = None
+    if run_json.exists():
+        old = json.loads(run_json.read_text())
+        if old.get("identity", {}).get("system_hash") != identity["system_hash"]:
+            raise SeqampcError(f"--out {run} holds a run for another system config ({old.get('system')} "
+                               f"{old.get('identity', {}).get('system_hash')}); choose another --out")
+        if old.get("identity") != json.loads(json.dumps(identity)):
+            diff = sorted(k for k in identity if old["identity"].get(k) != json.loads(json.dumps(identity[k])))
+            if "config" in diff:
+                oc, nc = old["identity"]["config"], json.loads(json.dumps(identity["config"]))
+                diff = [k for k in nc if oc.get(k) != nc[k]] + [d for d in diff if d != "config"]
+            raise SeqampcError(f"--out {run} holds a run with other settings (different {', '.join(diff)}); "
+                               f"choose another --out or delete it")
+        if (run / _STATE).exists():
+            state = load_torch_state(run / _STATE)
+    elif run.exists() and (not run.is_dir() or any(run.iterdir())):
+        raise SeqampcError(f"--out {run} exists and is not a training run; choose another --out or delete it")
+    run.mkdir(parents=True, exist_ok=True)
+
+    # --- data ------------------------------------------------------------------------------------------------
+    key = policies.make_config(cfg.policy, **cfg.policy_config).target.upper()  # "V" or "U"
+    idx_tr = subset_indices(len(tr_ds), cfg.fraction, cfg.seed)
+    idx_va = np.arange(len(va_ds))
+    row_bytes = 4 * (system.nx + system.n_p + system.N * system.nu)
+    in_memory = (idx_tr.size + idx_va.size) * row_bytes <= cfg.memory_limit_gb * 2**30
+    train_src = _Source(tr_ds, idx_tr, key, device, in_memory, cfg.stream_block)
+    val_src = _Source(va_ds, idx_va, key, device, in_memory, cfg.stream_block)
+    say(f"{system.name}: {train_src.n} train / {val_src.n} val samples "
+        f"({'in memory' if in_memory else 'streamed from Zarr'}, {device})")
+
+    # --- network, optimiser, schedule --------------------------------------------------------------------------
+    torch.manual_seed(cfg.seed)
+    net = policies.make(cfg.policy, system, K_delta=design.K_delta, **cfg.policy_config)
+    net.set_normalization(Normalization.from_moments(*train_src.moments()))
+    net.to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    plateau = (torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=cfg.lr_factor, patience=cfg.lr_patience,
+                                                          min_lr=cfg.min_lr) if cfg.lr_schedule == "plateau" else None)
+
+    if state is not None:  # resume: weights, optimiser, schedule, counters and curve of the last checkpoint
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        if plateau is not None:
+            plateau.load_state_dict(state["plateau"])
+        rows, epoch, best = state["rows"], int(state["epoch"]), dict(state["best"])
+        best_state = state["best_model"]
+        wall0 = float(state["wall_time"])
+        if state.get("stopped") == "early_stopping" or epoch >= cfg.epochs:
+            say(f"{run}: already finished at epoch {epoch}; nothing to do")
+        else:
+            say(f"{run}: resuming after epoch {epoch}")
+    else:
+        rows, epoch, wall0 = [], 0, 0.0
+        t_init = time.perf_counter()
+        l_tr, l_va = _mean_loss(net, train_src, cfg.batch_size), _mean_loss(net, val_src, cfg.batch_size)
+        rows.append({"epoch": 0, "train_loss": l_tr, "val_loss": l_va, "lr": cfg.lr, "wall_time": 0.0})
+        best = {"epoch": 0, "val_loss": l_va, "bad_epochs": 0}
+        best_state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
+        wall0 = time.perf_counter() - t_init
+
+    meta_run = {"format": "seqampc-run", "system": system.name, "identity": identity, "train_config":
+                dataclasses.asdict(cfg), "datasets": manifests, "n_train": train_src.n, "n_val": val_src.n,
+                "in_memory": in_memory, "device": str(device), "provenance": provenance(cfg.seed)}
+
+    def write_run(status: str, **kw) -> None:
+        atomic_write_text(run_json, json.dumps({**meta_run, "status": status, **kw}, indent=1, default=str))
+
+    def checkpoint(stopped: str | None) -> None:
+        save_torch_state(run / _STATE, {
+            "epoch": epoch, "model": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+            "optimizer": opt.state_dict(), "plateau": plateau.state_dict() if plateau is not None else {},
+            "best": best, "best_model": best_state, "rows": rows, "wall_time": wall, "stopped": stopped})
+
+    write_run("running")
+    _write_curves(run, rows)
+    stopped = state.get("stopped") if state is not None else None
+    if stopped != "early_stopping" and epoch >= cfg.epochs:
+        stopped = "max_epochs"
+    elif stopped == "max_epochs":
+        stopped = None  # more epochs were asked for: continue
+    wall = wall0
+    t_start = time.perf_counter() - wall0
+    bar = tqdm(total=cfg.epochs, initial=epoch, desc=f"{cfg.policy}/{system.name}", unit="epoch",
+               disable=not cfg.progress or stopped is not None, dynamic_ncols=True, leave=False)
+    try:
+        while stopped is None:
+            epoch += 1
+            # ---- learning rate of this epoch
+            if plateau is None:
+                for g in opt.param_groups:
+                    g["lr"] = _lr_at(cfg, epoch)
+            lr = opt.param_groups[0]["lr"]
+            # ---- one pass over the (shuffled) training subset
+            net.train()
+            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+            tot, n = 0.0, 0
+            for x, p, y in train_src.batches(cfg.batch_size, gen):
+                loss = (net(x, p) - net.normalize_target(y)).square().mean()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+                opt.step()
+                tot += float(loss.detach()) * x.shape[0]
+                n += x.shape[0]
+            train_loss = tot / max(n, 1)
+            # ---- validation, schedule, early stopping
+            val_loss = _mean_loss(net, val_src, cfg.batch_size)
+            if not math.isfinite(val_loss):
+                val_loss = float("inf")
+            if plateau is not None:
+                plateau.step(val_loss)
+            if val_loss < best["val_loss"] * (1 - cfg.min_delta):
+                best = {"epoch": epoch, "val_loss": val_loss, "bad_epochs": 0}
+                best_state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
+            else:
+                best["bad_epochs"] += 1
+            wall = time.perf_counter() - t_start
+            rows.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr, "wall_time": wall})
+            _write_curves(run, rows)
+            if best["bad_epochs"] >= cfg.patience:
+                stopped = "early_stopping"
+            elif epoch >= cfg.epochs:
+                stopped = "max_epochs"
+            if stopped is not None or epoch % cfg.checkpoint_every == 0:
+                checkpoint(stopped)
+            bar.update(1)
+            bar.set_postfix(train=f"{train_loss:.3g}", val=f"{val_loss:.3g}", best=best["epoch"], refresh=False)
+            if on_epoch_end is not None:
+                on_epoch_end(rows[-1])
+    finally:
+        bar.close()
+
+    # --- restore the best weights, write the policy, plot ---------------------------------------------------
+    net.load_state_dict(best_state)
+    net.to("cpu")
+    save_policy(run, net, {
+        "system": system.name, "system_config": system.config_dict(), "system_hash": system.config_hash(),
+        "design_hash": data.design_hash(design.to_dict()), "K_delta": np.asarray(design.K_delta).tolist(),
+        "datasets": manifests, "dataset_manifest_hash": manifests["train"]["hash"], "seed": cfg.seed,
+        "fraction": cfg.fraction, "n_train": train_src.n, "train_config": dataclasses.asdict(cfg),
+        "best_epoch": best["epoch"], "best_val_loss": best["val_loss"], "epochs_run": epoch, "stopped": stopped,
+        "provenance": provenance(cfg.seed)})
+    plot_curves(run, rows, best["epoch"], f"{cfg.policy} on {system.name}: {train_src.n} samples, best epoch "
+                                          f"{best['epoch']}")
+    write_run("done", stopped=stopped, best_epoch=best["epoch"], best_val_loss=best["val_loss"], epochs_run=epoch,
+              wall_time=wall)
+    return TrainResult(run_dir=str(run), policy=cfg.policy, n_parameters=net.n_parameters(), best_epoch=best["epoch"],
+                       best_val_loss=best["val_loss"], epochs_run=epoch, stopped=stopped, n_train=train_src.n,
+                       n_val=val_src.n, wall_time=wall, curve=rows)

@@ -1,0 +1,178 @@
+"""Training: both policies overfit a tiny dataset, early stopping, resume after a crash continues the same curve,
+same seed -> identical training on CPU, nested fractions, run-folder files, the `train` command and its bad
+input. Datasets: the real generator and loader, kinematic vehicle (16 train / 8 val samples, a few seconds)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from seqampc import data, policies, systems
+from seqampc.errors import SeqampcError
+from seqampc.training import TrainConfig, train
+from seqampc.training import command as train_command
+from seqampc.training.loop import subset_indices
+
+FAST = dict(progress=False, batch_size=8, lr_schedule="constant", checkpoint_every=1000)
+RNN_SMALL = {"hidden": 32, "encoder_hidden": 32, "layers": 2}  # the loop's behaviour, not the network's size
+
+
+@pytest.fixture(scope="module")
+def kin(get_design, tmp_path_factory):
+    get_design("kinematic_vehicle")
+    root = tmp_path_factory.mktemp("kin_train")
+    s = systems.make("kinematic_vehicle")
+    for split, n in (("train", 16), ("val", 8)):
+        data.generate(s, n, root / split, split=split, workers=1, chunk_size=8, progress=False)
+    return root / "train", root / "val"
+
+
+def _curve(r):
+    return [(row["epoch"], row["train_loss"], row["val_loss"], row["lr"]) for row in r.curve]
+
+
+@pytest.mark.parametrize("kind", ["mlp", "rnn"])
+def test_overfits_tiny_dataset(kin, tmp_path, kind):
+    """MLP: 16 samples, 150 epochs (~15 s). RNN (default size, "state" step input): 8 samples, 300 epochs of 2
+    steps at lr 3e-4 (~25 s; measured 167x; lr 3e-3 with "rollout" oscillated and reached only ~28x)."""
+    tr, _ = kin
+    torch.set_num_threads(1)
+    cfg = (TrainConfig(policy="mlp", epochs=150, patience=1000, batch_size=16, lr=1e-3, progress=False,
+                       checkpoint_every=1000) if kind == "mlp" else
+           TrainConfig(policy="rnn", policy_config={"step_input": "state"}, epochs=300, patience=1000, batch_size=4,
+                       lr=3e-4, fraction=0.5, lr_schedule="constant", progress=False, checkpoint_every=1000))
+    r = train(cfg, tr, tr, tmp_path / "run")
+    assert r.curve[-1]["train_loss"] <= r.initial_train_loss / 100, (r.initial_train_loss, r.curve[-1])
+    if kind == "mlp":
+        assert r.best_val_loss <= r.curve[0]["val_loss"] / 100
+    # the restored best weights reproduce the expert's stored inputs closely on the training set
+    pol = policies.load(tmp_path / "run")
+    ds = data.open_dataset(tr)
+    R = pol.predict_rollout(ds.x0[:], ds.p[:])
+    np.testing.assert_allclose(R["U"], R["X"][:, :-1] @ ds.design.K_delta.T + R["V"], atol=1e-12)
+    if kind == "mlp":
+        rel = np.abs(R["V"] - ds.V[:]).mean() / np.abs(ds.V[:]).mean()
+        assert rel < 0.1
+    for f in ("policy.safetensors", "policy.json", "run.json", "last.pt", "curves.csv", "curves.json", "curves.png"):
+        assert (tmp_path / "run" / f).stat().st_size > 0
+    meta = json.loads((tmp_path / "run" / "policy.json").read_text())
+    assert meta["system_hash"] == ds.system.config_hash() and meta["design_hash"] == ds.attrs["design_hash"]
+    assert meta["dataset_manifest_hash"] and meta["provenance"]["git_commit"] and meta["normalization"]
+    lines = (tmp_path / "run" / "curves.csv").read_text().splitlines()
+    assert lines[0] == "epoch,train_loss,val_loss,lr,wall_time" and len(lines) == r.epochs_run + 2
+
+
+def test_early_stopping_stops_and_restores_best(kin, tmp_path):
+    tr, va = kin
+    cfg = TrainConfig(policy="mlp", epochs=500, patience=3, min_delta=0.5, lr=1e-3, **FAST)
+    r = train(cfg, tr, va, tmp_path / "run")
+    assert r.stopped == "early_stopping" and r.epochs_run == r.best_epoch + 3 < 500
+    pol = policies.load(tmp_path / "run")
+    assert pol.meta["best_epoch"] == r.best_epoch
+    best = r.curve[r.best_epoch]["val_loss"]
+    ds = data.open_dataset(va)
+    T = pol.predict_target(ds.x0[:], ds.p[:])
+    net = pol.net
+    err = ((torch.as_tensor(T) - torch.as_tensor(np.asarray(ds.V[:]))) / net.out_std.double()).square().mean()
+    assert math.isclose(float(err), best, rel_tol=1e-4)
+
+
+def test_resume_continues_same_curve_and_seed_determinism(kin, tmp_path):
+    tr, va = kin
+    cfg = TrainConfig(policy="rnn", policy_config={**RNN_SMALL, "step_input": "state"}, epochs=10, patience=100,
+                      seed=1, **{**FAST, "lr_schedule": "plateau", "checkpoint_every": 3})
+    ref = train(cfg, tr, va, tmp_path / "ref")
+
+    class Crash(RuntimeError):
+        pass
+
+    def crash(row):
+        if row["epoch"] == 8:
+            raise Crash
+
+    with pytest.raises(Crash):
+        train(cfg, tr, va, tmp_path / "crashed", on_epoch_end=crash)
+    assert json.loads((tmp_path / "crashed" / "run.json").read_text())["status"] == "running"
+    resumed = train(cfg, tr, va, tmp_path / "crashed")  # continues after epoch 6 (the last checkpoint)
+    assert _curve(resumed) == _curve(ref)
+    a, b = policies.load(tmp_path / "ref"), policies.load(tmp_path / "crashed")
+    for k, v in a.net.state_dict().items():
+        assert torch.equal(v, b.net.state_dict()[k]), k
+    # same seed, fresh folder: identical; more epochs on a finished run: continues it
+    again = train(cfg, tr, va, tmp_path / "again")
+    assert _curve(again) == _curve(ref)
+    longer = train(TrainConfig(**{**cfg.__dict__, "epochs": 12}), tr, va, tmp_path / "again")
+    assert _curve(longer)[:11] == _curve(ref) and len(longer.curve) == 13
+    other = train(TrainConfig(**{**cfg.__dict__, "seed": 2}), tr, va, tmp_path / "seed2")
+    assert _curve(other) != _curve(ref)
+    with pytest.raises(SeqampcError, match="other settings.*lr"):
+        train(TrainConfig(**{**cfg.__dict__, "lr": 3e-3}), tr, va, tmp_path / "ref")
+
+
+def test_fraction_subsets_nested_and_reproducible(kin, tmp_path):
+    a, b = subset_indices(1000, 0.1, 0), subset_indices(1000, 0.25, 0)
+    assert a.size == 100 and b.size == 250 and set(a) <= set(b)
+    np.testing.assert_array_equal(a, subset_indices(1000, 0.1, 0))
+    assert subset_indices(1000, 1.0, 0).tolist() == list(range(1000))
+    tr, va = kin
+    r = train(TrainConfig(policy="mlp", fraction=0.25, epochs=1, **FAST), tr, va, tmp_path / "run")
+    assert r.n_train == 4 and policies.load(tmp_path / "run").meta["n_train"] == 4
+
+
+def _parser():
+    ap = argparse.ArgumentParser(prog="seqampc")
+    train_command.add_parser(ap.add_subparsers(dest="command", required=True))
+    return ap
+
+
+def test_train_command_end_to_end(kin, tmp_path, capsys):
+    tr, va = kin
+    args = _parser().parse_args(["train", "--data", str(tr), "--val", str(va), "--policy", "rnn", "--out",
+                                 str(tmp_path / "run"), "--epochs", "2", "--batch-size", "8", "--step-input",
+                                 "prev_input", "--device", "cpu", "--seed", "3", "--quiet"])
+    assert args.func(args) == 0
+    assert "rnn: " in capsys.readouterr().out
+    pol = policies.load(tmp_path / "run")
+    assert pol.net.config.step_input == "prev_input" and pol.meta["seed"] == 3
+
+
+def test_bad_input(kin, tmp_path):
+    tr, va = kin
+    ap = _parser()
+
+    def run(*extra, data_dir=tr, val=va, policy="mlp"):
+        args = ap.parse_args(["train", "--data", str(data_dir), "--val", str(val), "--policy", policy, "--out",
+                              str(tmp_path / "bad"), "--epochs", "1", "--quiet", *extra])
+        with pytest.raises(SeqampcError) as e:
+            args.func(args)
+        assert "\n" not in str(e.value)
+        return str(e.value)
+
+    assert "does not exist" in run(data_dir=tmp_path / "missing")
+    assert "fraction" in run("--fraction", "0")
+    assert "fraction" in run("--fraction", "1.5")
+    assert "unknown policy" in run(policy="cnn")
+    assert "integer" in run("--epochs", "many")
+    if not torch.cuda.is_available():
+        assert "no CUDA device" in run("--device", "cuda")
+    # an empty dataset and a dataset of another system config
+    import zarr
+
+    empty, foreign = tmp_path / "empty", tmp_path / "foreign"
+    shutil.copytree(va, empty)
+    shutil.copytree(va, foreign)
+    zarr.open_group(str(empty), mode="r+").attrs.update({"n_samples": 0})
+    zarr.open_group(str(foreign), mode="r+").attrs.update({"system_hash": "0" * 16})
+    assert "empty" in run(val=empty)
+    assert "different" in run(val=foreign) and "system" in run(val=foreign)
+    # a run folder of another system config is refused
+    r = tmp_path / "bad"
+    r.mkdir(exist_ok=True)
+    (r / "run.json").write_text(json.dumps({"system": "kinematic_vehicle", "identity": {"system_hash": "x"}}))
+    assert "another system config" in run()
