@@ -84,6 +84,8 @@ def main():
     ap.add_argument("--ray-cpus", type=int, default=2)
     ap.add_argument("--no-ray", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--preset", default=None, help="system preset, e.g. 'compact' (a quadcopter box that is ~27%% "
+                    "feasible instead of Hose et al.'s ~1-2.5%%)")
     ap.add_argument("--render-only", action="store_true", help="rewrite the .md from the committed .json")
     args = ap.parse_args()
     if args.render_only:
@@ -92,7 +94,7 @@ def main():
         from _common import RESULTS
 
         js = json.loads((RESULTS / "generation.json").read_text())
-        print(render(js["results"], js["chunk_sizes"], js["seed"], js.get("wall_s", float("nan"))))
+        print(render(js["results"], js["chunk_sizes"], js["seed"], js.get("wall_s", float("nan")), js.get("preset")))
         return
     todo = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.samples}
     chunks = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.chunk_sizes}
@@ -100,7 +102,7 @@ def main():
     t_all = time.time()
     results = {}
     for name, n in todo.items():
-        s = systems.make(name)
+        s = systems.make(name, preset=args.preset)
         d = design.get(s, progress=lambda m: print(f"  design: {m}", flush=True))
         runs = []
         configs = [("local", 1), ("local", 2)] + ([] if args.no_ray else [("ray", args.ray_cpus)])
@@ -126,14 +128,14 @@ def main():
         entry["projection_100_cores_h"] = M / (per_worker * 100 * eff) / 3600
         results[name] = entry
 
-    table = render(results, chunks, args.seed, time.time() - t_all)
+    table = render(results, chunks, args.seed, time.time() - t_all, args.preset)
     print(table)
     md, js = write_results("generation", table, {"results": results, "seed": args.seed, "chunk_sizes": chunks,
-                                                         "wall_s": time.time() - t_all})
+                                                         "wall_s": time.time() - t_all, "preset": args.preset})
     print(f"wrote {md} and {js}")
 
 
-def render(results: dict, chunks: dict, seed: int, wall: float) -> str:
+def render(results: dict, chunks: dict, seed: int, wall: float, preset: str | None = None) -> str:
     """The Markdown tables of a run (also used by ``--render-only`` on the committed JSON)."""
     lines = ["| system | n | executor | workers | attempts | acceptance [%] | wall [s] | start-up [s] | samples/s (overall) "
              "| samples/s (steady) | attempts/s (steady) | all verified |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -150,8 +152,8 @@ def render(results: dict, chunks: dict, seed: int, wall: float) -> str:
         lines.append(f"| {name} | {e['speedup_1_to_2']:.2f}x / {e['speedup_1_to_2_overall']:.2f}x | {ray} | "
                      f"{e['paper_size']:,} | {_fmt_h(e['projection_2_cores_h'])} | {_fmt_h(e['projection_100_cores_h'])} |")
     table = "\n".join(lines) + (
-        f"\n\nchunk sizes {chunks}, seed {seed}, default system and expert configs (quadcopter: the full "
-        f"sampling box of Hose et al.), cold starts, one BLAS thread per worker; wall time {wall:.0f} s. "
+        f"\n\nchunk sizes {chunks}, seed {seed}, system preset {preset or 'none (quadcopter: the full sampling box of '
+        'Hose et al.)'}, default expert config, cold starts, one BLAS thread per worker; wall time {wall:.0f} s. "
         "Start-up = time to the first commit (spawning workers or a local Ray instance, building the solver, the first "
         "chunk). "
         "Projections: paper size / steady rate (2 cores: the measured 2-worker rate; 100 cores: the 1-worker rate "

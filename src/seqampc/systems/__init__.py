@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Callable
 
 from seqampc.errors import SeqampcError
@@ -32,6 +33,12 @@ PRESETS: dict[str, dict[str, dict]] = {
         "dynamic_vehicle": {"Ts": 0.01, "N": 40, "v_max": 1.4, "substeps": 4},
     },
     "wall": {"quadcopter": {"wall": 0.145}},
+    # Hose et al.'s box is only ~1-2.5% feasible for this NMPC (large |omega| tips the attitude past 20 deg, and
+    # distant states cannot reach the terminal set in 1 s), so rejection sampling there costs ~50 solves per
+    # sample. This box (positions and velocities halved, |omega| <= pi) was measured 27% feasible (60 states).
+    "compact": {"quadcopter": {"sample_box": (
+        (-1.25, 0.5), (-1.25, 1.25), (-1.5, 1.25), (-1.5, 1.5), (-1.5, 1.5), (-2.5, 2.5),
+        (-math.pi / 9, math.pi / 9), (-math.pi, math.pi), (-math.pi / 9, math.pi / 9), (-math.pi, math.pi))}},
 }
 
 
