@@ -151,9 +151,10 @@ def render(results: dict, chunks: dict, seed: int, wall: float, preset: str | No
         ray = (f"{e['ray_vs_local_steady']:.2f} / {e['ray_vs_local_overall']:.2f}" if "ray_vs_local_steady" in e else "-")
         lines.append(f"| {name} | {e['speedup_1_to_2']:.2f}x / {e['speedup_1_to_2_overall']:.2f}x | {ray} | "
                      f"{e['paper_size']:,} | {_fmt_h(e['projection_2_cores_h'])} | {_fmt_h(e['projection_100_cores_h'])} |")
+    preset_txt = preset or "none (quadcopter: the full sampling box of Hose et al.)"
     table = "\n".join(lines) + (
-        f"\n\nchunk sizes {chunks}, seed {seed}, system preset {preset or 'none (quadcopter: the full sampling box of '
-        'Hose et al.)'}, default expert config, cold starts, one BLAS thread per worker; wall time {wall:.0f} s. "
+        f"\n\nchunk sizes {chunks}, seed {seed}, system preset {preset_txt}, default expert config, cold starts, "
+        f"one BLAS thread per worker; wall time {wall:.0f} s. "
         "Start-up = time to the first commit (spawning workers or a local Ray instance, building the solver, the first "
         "chunk). "
         "Projections: paper size / steady rate (2 cores: the measured 2-worker rate; 100 cores: the 1-worker rate "
