@@ -16,6 +16,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import single_thread, write_results  # noqa: E402
@@ -44,11 +45,8 @@ def closed_loop(mpc, x0, p, steps):
             X, V = cand
         else:
             return {"ok": False, "reached": False, "fallbacks": fallbacks, "traj": np.array(traj), "t": None}
-        u = s.step  # noqa: F841 (clarity: the plant is the nominal model)
-        x = X[1]
+        x = X[1]  # the plant is the nominal model
         traj.append(x)
-        from types import SimpleNamespace
-
         cand = mpc.shift(SimpleNamespace(X=X, V=V, p=p))
         warm = cand
         if np.linalg.norm(x[:2] - xr[:2]) <= 0.1 and abs(x[3]) <= 0.1:

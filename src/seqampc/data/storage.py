@@ -26,7 +26,6 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 import zipfile
 from functools import cached_property
 from pathlib import Path
@@ -34,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.utils.io import atomic_open
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "SAMPLE_ARRAYS", "REJECTED_ARRAYS", "Dataset", "DatasetWriter",
            "open_dataset", "check_compatible", "design_hash"]
@@ -333,17 +333,8 @@ class DatasetWriter:
         """Atomically write a chunk result (tmp file + fsync + ``os.replace``)."""
         self.pending_dir.mkdir(exist_ok=True)
         path = self.pending_path(int(result["index"]))
-        fd, tmp = tempfile.mkstemp(dir=self.pending_dir, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, fingerprint=np.array(self.fingerprint), **result)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_open(path, "wb") as f:
+            np.savez(f, fingerprint=np.array(self.fingerprint), **result)
 
     @cached_property
     def fingerprint(self) -> str:

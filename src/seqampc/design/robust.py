@@ -41,7 +41,6 @@ from dataclasses import dataclass, field
 
 import cvxpy as cp
 import numpy as np
-import scipy.linalg as sla
 
 from seqampc.errors import DesignInfeasibleError, SeqampcError, VerificationError
 from seqampc.systems.base import System

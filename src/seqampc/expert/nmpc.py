@@ -24,7 +24,7 @@ import numpy as np
 
 from seqampc.design.robust import RobustDesign
 from seqampc.errors import SeqampcError
-from seqampc.expert.feasibility import CONSTRAINT_TOL, check_sequences
+from seqampc.expert.feasibility import check_sequences
 from seqampc.systems.base import System
 
 __all__ = ["ExpertConfig", "ExpertResult", "RobustNMPC", "BACKENDS", "STATUSES"]

@@ -439,7 +439,6 @@ class System:
         return torch.stack(list(ts), dim=-1)
 
     def _torch_p(self, x, p):
-        torch = TORCH.t
         if self.n_p == 0:
             return []
         if p is None:
