@@ -176,3 +176,21 @@ def test_bad_input(kin, tmp_path):
     r.mkdir(exist_ok=True)
     (r / "run.json").write_text(json.dumps({"system": "kinematic_vehicle", "identity": {"system_hash": "x"}}))
     assert "another system config" in run()
+
+
+def test_streaming_from_zarr_matches_in_memory_statistics(kin, tmp_path):
+    """A dataset that does not fit the memory limit is streamed in blocks: same normalisation, and it learns."""
+    tr, va = kin
+    base = dict(policy="mlp", epochs=20, patience=100, lr=1e-3, **FAST)
+    mem = train(TrainConfig(**base), tr, va, tmp_path / "mem")
+    streamed = train(TrainConfig(**base, memory_limit_gb=1e-9, stream_block=5), tr, va, tmp_path / "stream")
+    run = json.loads((tmp_path / "stream" / "run.json").read_text())
+    assert run["in_memory"] is False
+    assert json.loads((tmp_path / "mem" / "run.json").read_text())["in_memory"] is True
+    n_mem = json.loads((tmp_path / "mem" / "policy.json").read_text())["normalization"]
+    n_str = json.loads((tmp_path / "stream" / "policy.json").read_text())["normalization"]
+    for key in n_mem:
+        np.testing.assert_allclose(np.asarray(n_str[key], dtype=float), np.asarray(n_mem[key], dtype=float),
+                                   rtol=1e-6, atol=1e-9)
+    assert streamed.curve[-1]["train_loss"] < 0.5 * streamed.initial_train_loss
+    assert mem.curve[0]["val_loss"] == pytest.approx(streamed.curve[0]["val_loss"], rel=1e-5)
