@@ -11,9 +11,9 @@ Architecture (defaults: ``hidden = 256``, ``layers = 3``, ``encoder_hidden = 256
 
 Step inputs ``a_k`` (what the first cell receives at step ``k``):
 
-* ``"state"``: ``z`` repeated at every step;
+* ``"state"`` (default): ``z`` repeated at every step;
 * ``"prev_input"``: the previous predicted step ``y_(k-1)`` (normalised; zeros at ``k = 0``);
-* ``"rollout"`` (default): ``[x_k, p]`` normalised, where ``x_k`` is the state predicted by rolling the known
+* ``"rollout"``: ``[x_k, p]`` normalised, where ``x_k`` is the state predicted by rolling the known
   model (``system.step_torch``) forward from ``x`` with the inputs generated so far (``u_j = K_delta x_j + v_j``
   for target ``v``) — the paper's Proposition 2. With ``rollout_grad = False`` (default) the predicted states
   are treated as inputs (no gradient through the model), which is cheaper; normalised states are clipped to
@@ -54,8 +54,11 @@ class RNNConfig:
     """Number of stacked ``nn.RNNCell`` cells."""
     encoder_hidden: int = 256
     """Width of the encoder's hidden layer (0: a single linear layer z -> initial hidden states)."""
-    step_input: str = "rollout"
-    """What the first cell receives at each step: state | prev_input | rollout (see the module docstring)."""
+    step_input: str = "state"
+    """What the first cell receives at each step: state | prev_input | rollout (see the module docstring).
+    Default "state": lowest validation loss in ``benchmarks/results/step_input.md`` (kinematic vehicle, 400
+    samples, 40 epochs: state 0.264, prev_input 0.294, rollout 0.297) and ~9x cheaper than "rollout" on the
+    dynamic vehicle (``benchmarks/results/training.md``)."""
     target: str = "v"
     """What the network predicts: "v" (u - K_delta x, default) or "u" (see :mod:`seqampc.policies.base`)."""
     rollout_grad: bool = False
