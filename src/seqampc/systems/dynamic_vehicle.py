@@ -52,6 +52,9 @@ class DynamicVehicle(VehicleScenarioMixin, System):
     terminal: ClassVar[str] = "stop"
     integrator: ClassVar[str] = "rk4"
     stop_states: ClassVar[tuple[int, ...]] = (3, 6)
+    # benchmarks/results/expert_speed.md: same verified rate (99%), IPOPT median 414 ms / p90 575 ms vs fatrop
+    # 425 / 673 ms (the exact Hessian of the 8-substep RK4 dominates both; IPOPT needs fewer iterations)
+    preferred_backend: ClassVar[str] = "ipopt"
 
     N: int = 40
     """Prediction horizon [steps] (paper: 40)."""
