@@ -56,7 +56,7 @@ def _design(system, args, quiet=False):
     return design.get(system, recompute=getattr(args, "recompute", False), progress=say), path
 
 
-def _sample_start(system, rng):
+def _sample_start(system):
     """A start state: the vehicles' start window centre, or a small quadcopter offset from hover."""
     if system.name == "quadcopter":
         x0 = np.zeros(system.nx)
@@ -95,7 +95,7 @@ def _closed_loop(s, d, backend, steps, quiet=False):
     from seqampc.expert import ExpertConfig, RobustNMPC
 
     mpc = RobustNMPC(s, d, ExpertConfig(backend=backend))
-    x0, p = _sample_start(s, np.random.default_rng(0))
+    x0, p = _sample_start(s)
     bar = tqdm(total=steps, desc=f"{s.name} ({backend})", unit="step", disable=quiet, leave=False)
     results = mpc.closed_loop(x0, p, steps=steps, progress=lambda t, r: bar.update(1))
     bar.close()

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from seqampc.design.robust import RobustDesign
-from seqampc.systems.base import System
+from seqampc.systems.base import NUMPY, System
 
 __all__ = ["SequenceCheck", "check_sequences", "sequence_cost", "CONSTRAINT_TOL"]
 
@@ -53,23 +53,18 @@ class SequenceCheck:
 
 
 def _rollout(system: System, x0: np.ndarray, U: np.ndarray, p) -> np.ndarray:
+    """Like ``System.rollout`` but without input validation: NaN/inf proposals must propagate, not raise."""
     xs = [x0]
     with np.errstate(all="ignore"):
         for k in range(U.shape[-2]):
             xs.append(system._np_stack(system._step(system._split(xs[-1]), system._split(U[..., k, :]),
-                                                    system._split(p), _numpy_ops()), xs[-1].shape[:-1]))
+                                                    system._split(p), NUMPY), xs[-1].shape[:-1]))
     return np.stack(xs, axis=-2)
-
-
-def _numpy_ops():
-    from seqampc.systems.base import NUMPY
-
-    return NUMPY
 
 
 def _g(system: System, x, u, p):
     with np.errstate(all="ignore"):
-        comps = system._constraints(system._split(x), system._split(u), system._split(p), _numpy_ops())
+        comps = system._constraints(system._split(x), system._split(u), system._split(p), NUMPY)
         return system._np_stack(comps, x.shape[:-1])
 
 
