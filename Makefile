@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/seqampc run
+	$(VENV)/bin/seqampc demo --out demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

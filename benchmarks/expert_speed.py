@@ -17,15 +17,15 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import single_thread, write_results  # noqa: E402
+from _common import single_thread, write_results
 
 single_thread()
 
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
+import numpy as np
+from tqdm import tqdm
 
-from seqampc import design, systems  # noqa: E402
-from seqampc.expert import ExpertConfig, RobustNMPC  # noqa: E402
+from seqampc import design, systems
+from seqampc.expert import ExpertConfig, RobustNMPC
 
 
 def run(name, backends, n, seed, scale=1.0):

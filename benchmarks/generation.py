@@ -21,13 +21,13 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import single_thread, write_results  # noqa: E402
+from _common import single_thread, write_results
 
 single_thread()
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from seqampc import data, design, systems  # noqa: E402
+from seqampc import data, design, systems
 
 PAPER_SIZES = {"quadcopter": 9_600_000, "kinematic_vehicle": 55_000, "dynamic_vehicle": 116_000}
 DEFAULT_SAMPLES = {"quadcopter": 5, "kinematic_vehicle": 400, "dynamic_vehicle": 16}

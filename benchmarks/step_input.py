@@ -18,16 +18,16 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import single_thread, write_results  # noqa: E402
+from _common import single_thread, write_results
 
 single_thread()
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-from seqampc import data, policies, systems  # noqa: E402
-from seqampc.expert import check_sequences  # noqa: E402
-from seqampc.training import TrainConfig, train  # noqa: E402
+from seqampc import data, policies, systems
+from seqampc.expert import check_sequences
+from seqampc.training import TrainConfig, train
 
 
 def main():

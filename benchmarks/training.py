@@ -17,14 +17,14 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import single_thread, write_results  # noqa: E402
+from _common import single_thread, write_results
 
 single_thread()
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-from seqampc import policies, systems  # noqa: E402
+from seqampc import policies, systems
 
 VARIANTS = [("mlp", {}), ("rnn", {"step_input": "rollout"}), ("rnn", {"step_input": "state"}),
             ("rnn", {"step_input": "prev_input"})]

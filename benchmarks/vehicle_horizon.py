@@ -19,15 +19,15 @@ from pathlib import Path
 from types import SimpleNamespace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import single_thread, write_results  # noqa: E402
+from _common import single_thread, write_results
 
 single_thread()
 
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
+import numpy as np
+from tqdm import tqdm
 
-from seqampc import design, systems  # noqa: E402
-from seqampc.expert import ExpertConfig, RobustNMPC  # noqa: E402
+from seqampc import design, systems
+from seqampc.expert import ExpertConfig, RobustNMPC
 
 
 def closed_loop(mpc, x0, p, steps):
@@ -111,7 +111,7 @@ def main():
              "reached target [%] (n rollouts) | median time to target [s] | collisions | min clearance [m] | "
              "rollouts with fallback [%] |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        fmt = lambda v, f="{:.1f}": "-" if v is None else f.format(v)  # noqa: E731
+        fmt = lambda v, f="{:.1f}": "-" if v is None else f.format(v)
         lines.append(f"| {r['system']} | {r['preset']} | {r['Ts']} | {r['N']} | {r['horizon_s']:.2f} | {r['v_max']} | "
                      f"{r['feasible_pct']:.1f} ({r['n_starts']}) | {fmt(r['reached_pct'])} ({r['n_rollouts']}) | "
                      f"{fmt(r['median_time_to_target_s'], '{:.2f}')} | {r['collisions']} | "

@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import solver_warnings_ignored
+
 from seqampc import cli, data, systems
 from seqampc.errors import SeqampcError
 

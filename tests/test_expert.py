@@ -60,8 +60,14 @@ def independent_checks(mpc, r):
     if s.terminal == "ellipsoid":
         assert e @ d.P @ e <= d.terminal_level * (1 + 1e-9)
     else:
-        assert np.abs(s.terminal_equalities(r.X[-1], p)).max() <= CONSTRAINT_TOL
-        gN = s.constraints(r.X[-1], s.hold_input(r.X[-1], p), p) + d.terminal_tightening
+        # braking rollout of the terminal controller: constraints hold all the way and it ends at rest
+        z = r.X[-1]
+        for _ in range(s.terminal_brake_steps):
+            uz = s.hold_input(z, p)
+            assert (s.constraints(z, uz, p) + d.terminal_tightening).max() <= CONSTRAINT_TOL
+            z = s.step(z, uz, p)
+        assert np.abs(s.terminal_equalities(z, p)).max() <= CONSTRAINT_TOL
+        gN = s.constraints(z, s.hold_input(z, p), p) + d.terminal_tightening
         assert gN.max() <= CONSTRAINT_TOL
     # cost recomputed from its definition
     stage = sum(float(s.stage_cost(r.X[k], r.U[k], p)) for k in range(s.N))

@@ -69,7 +69,7 @@ def test_torch_batched_matches_numpy(sys_):
     s = sys_
     rng = np.random.default_rng(2)
     X, U, P = _sample(s, rng, 20)
-    t = lambda a: torch.tensor(a, dtype=torch.float64)  # noqa: E731
+    t = lambda a: torch.tensor(a, dtype=torch.float64)
     pt = t(P) if s.n_p else None
     np.testing.assert_allclose(s.step_torch(t(X), t(U), pt).numpy(), s.step(X, U, _np_p(s, P)), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(s.stage_cost_torch(t(X), t(U), pt).numpy(), s.stage_cost(X, U, _np_p(s, P)),

@@ -5,5 +5,5 @@ Pipeline: ``systems`` -> ``design`` -> ``expert`` -> data -> policies -> trainin
 
 __version__ = "0.1.0"
 
-from seqampc import systems  # noqa: E402,F401
-from seqampc.errors import SeqampcError  # noqa: E402,F401
+from seqampc import systems  # noqa: F401
+from seqampc.errors import SeqampcError  # noqa: F401

@@ -7,6 +7,10 @@
     seqampc generate --system NAME --samples M --out DIR   a verified, resumable dataset of expert solutions
     seqampc inspect DIR                     size, config, acceptance, solve times; re-verifies samples
     seqampc train --data DIR --val DIR --policy mlp|rnn --out RUN   train AMPC / Seq-AMPC
+    seqampc evaluate --run RUN --data TEST --out EVAL   open/closed-loop studies -> metrics.json + figures
+    seqampc report EVAL... --out REPORT.md   the paper's tables side by side with its numbers
+    seqampc study --preset demo|ci|full --out DIR   the whole study (resumable)
+    seqampc demo                            the README's run command: the demo study on the kinematic vehicle
 
 Config overrides: ``--set FIELD=VALUE`` (repeatable; values are Python literals such as ``2.5`` or
 ``(0.0, 1.0)``, parsed with ``ast.literal_eval``, never ``eval``). ``--preset paper`` selects the paper's literal
@@ -278,6 +282,12 @@ def build_parser() -> argparse.ArgumentParser:
     from seqampc.training.command import add_parser as add_train_parser
 
     add_train_parser(sub)
+
+    from seqampc.evaluation.command import add_parsers as add_eval_parsers
+    from seqampc.study.command import add_parsers as add_study_parsers
+
+    add_eval_parsers(sub)
+    add_study_parsers(sub)
 
     p = sub.add_parser("inspect", help="summarise a dataset and re-verify a random subset of its samples")
     p.add_argument("dir", metavar="DIR")

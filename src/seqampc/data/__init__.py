@@ -18,6 +18,21 @@ from seqampc.data.sampling import SPLITS, chunk_rng, sample_chunk
 from seqampc.data.storage import FORMAT, FORMAT_VERSION, Dataset, check_compatible, design_hash, open_dataset
 from seqampc.data.verify import verify_samples
 
-__all__ = ["generate", "GenerationSummary", "DEFAULT_CHUNK_SIZE", "open_dataset", "check_compatible", "Dataset",
-           "FORMAT", "FORMAT_VERSION", "STATUS_NAMES", "SPLITS", "chunk_rng", "sample_chunk", "solve_chunk",
-           "make_executor", "verify_samples", "design_hash"]
+__all__ = [
+           "DEFAULT_CHUNK_SIZE",
+           "FORMAT",
+           "FORMAT_VERSION",
+           "SPLITS",
+           "STATUS_NAMES",
+           "Dataset",
+           "GenerationSummary",
+           "check_compatible",
+           "chunk_rng",
+           "design_hash",
+           "generate",
+           "make_executor",
+           "open_dataset",
+           "sample_chunk",
+           "solve_chunk",
+           "verify_samples",
+]

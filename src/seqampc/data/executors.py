@@ -20,13 +20,14 @@ import multiprocessing as mp
 import os
 import socket
 import time
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["solve_chunk", "make_executor", "InlineExecutor", "LocalExecutor", "RayExecutor", "STATUS_NAMES"]
+__all__ = ["STATUS_NAMES", "InlineExecutor", "LocalExecutor", "RayExecutor", "make_executor", "solve_chunk"]
 
 STATUS_NAMES: tuple[str, ...] = ("success", "acceptable", "max_iter", "infeasible", "failed", "invalid_input",
                                  "unverified", "failed_check")

@@ -25,11 +25,18 @@ import numpy as np
 
 from seqampc.data.executors import STATUS_NAMES, make_executor
 from seqampc.data.sampling import check_seed, check_split, sample_chunk
-from seqampc.data.storage import FORMAT_VERSION, REJECTED_ARRAYS, SAMPLE_ARRAYS, DatasetWriter, design_hash, trailing_shapes
+from seqampc.data.storage import (
+    FORMAT_VERSION,
+    REJECTED_ARRAYS,
+    SAMPLE_ARRAYS,
+    DatasetWriter,
+    design_hash,
+    trailing_shapes,
+)
 from seqampc.data.verify import verify_samples
 from seqampc.errors import SeqampcError
 
-__all__ = ["generate", "GenerationSummary", "DEFAULT_CHUNK_SIZE"]
+__all__ = ["DEFAULT_CHUNK_SIZE", "GenerationSummary", "generate"]
 
 DEFAULT_CHUNK_SIZE = 32
 """Attempts per chunk (part of the dataset's identity: changing it changes which samples are drawn)."""

@@ -19,7 +19,7 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
 
-__all__ = ["SPLITS", "chunk_rng", "sample_chunk", "check_split", "check_seed"]
+__all__ = ["SPLITS", "check_seed", "check_split", "chunk_rng", "sample_chunk"]
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
 """Split name -> first spawn-key entry of its streams."""

@@ -35,8 +35,17 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.utils.io import atomic_open
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "SAMPLE_ARRAYS", "REJECTED_ARRAYS", "Dataset", "DatasetWriter",
-           "open_dataset", "check_compatible", "design_hash"]
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "REJECTED_ARRAYS",
+    "SAMPLE_ARRAYS",
+    "Dataset",
+    "DatasetWriter",
+    "check_compatible",
+    "design_hash",
+    "open_dataset",
+]
 
 FORMAT = "seqampc-dataset"
 FORMAT_VERSION = 1

@@ -18,7 +18,7 @@ from seqampc.design.robust import RobustDesign
 from seqampc.expert.feasibility import check_sequences
 from seqampc.systems.base import System
 
-__all__ = ["verify_samples", "REL_TOL"]
+__all__ = ["REL_TOL", "verify_samples"]
 
 REL_TOL = 1e-9
 """Relative tolerance of the equality checks (rollout, ``U = K X + V``, cost)."""

@@ -21,10 +21,10 @@ from pathlib import Path
 from seqampc.design.robust import DesignConfig, RobustDesign, compute_design
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
-from seqampc.utils.provenance import provenance
 from seqampc.utils.io import atomic_write_text
+from seqampc.utils.provenance import provenance
 
-__all__ = ["DesignConfig", "RobustDesign", "compute_design", "get", "cache_dir", "artefact_path", "load"]
+__all__ = ["DesignConfig", "RobustDesign", "artefact_path", "cache_dir", "compute_design", "get", "load"]
 
 
 def cache_dir() -> Path:

@@ -141,7 +141,7 @@ class RobustDesign:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "RobustDesign":
+    def from_dict(cls, d: dict) -> RobustDesign:
         kw = dict(d)
         for k in ("K_delta", "P_delta", "c", "s", "P", "K_f"):
             kw[k] = np.asarray(kw[k], dtype=float)
@@ -338,7 +338,7 @@ def _terminal_lmi(system, A, B):
     X = cp.Variable((nx, nx), symmetric=True)
     Y = cp.Variable((nu, nx))
     cons = []
-    Z = lambda a, b: np.zeros((a, b))  # noqa: E731
+    Z = lambda a, b: np.zeros((a, b))
     for Ai, Bi in zip(A, B):
         AXBY = Ai @ X + Bi @ Y
         M = cp.bmat([
@@ -413,7 +413,12 @@ def _verify_stop(system, design_tight, rng, n):
     xn = system.step(x, u, p)
     h = system.terminal_equalities(xn, p)
     moved = np.abs(xn[:, :2] - x[:, :2]).max()
-    return float(-np.abs(h).max()), float(-moved)
+    # the braking controller brings any state of the operating box to rest in terminal_brake_steps steps
+    z = rng.uniform(xlo, xhi, size=(n, system.nx))
+    for _ in range(system.terminal_brake_steps):
+        z = system.step(z, system.hold_input(z, p), p)
+    h_brake = np.abs(system.terminal_equalities(z, p)).max() if system.terminal_brake_steps else 0.0
+    return float(-max(np.abs(h).max(), h_brake)), float(-moved)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -550,7 +555,7 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
         verification["stop_set_equality_margin"] = hmarg
         verification["stop_set_motion_margin"] = moved
         if min(hmarg, moved) < -1e-9:
-            raise VerificationError(f"{system.name}: the hold input does not keep stopped states in place")
+            raise VerificationError(f"{system.name}: the terminal controller does not bring states to rest and hold them there")
         lo = [lab for lab, t in zip(system.constraint_labels, tight_term) if lab == "v>=min"]
         if lo:
             j = system.constraint_labels.index("v>=min")

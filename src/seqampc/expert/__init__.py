@@ -10,5 +10,14 @@
 from seqampc.expert.feasibility import CONSTRAINT_TOL, SequenceCheck, check_sequences, sequence_cost
 from seqampc.expert.nmpc import BACKENDS, STATUSES, ExpertConfig, ExpertResult, RobustNMPC
 
-__all__ = ["RobustNMPC", "ExpertConfig", "ExpertResult", "BACKENDS", "STATUSES", "check_sequences",
-           "SequenceCheck", "sequence_cost", "CONSTRAINT_TOL"]
+__all__ = [
+           "BACKENDS",
+           "CONSTRAINT_TOL",
+           "STATUSES",
+           "ExpertConfig",
+           "ExpertResult",
+           "RobustNMPC",
+           "SequenceCheck",
+           "check_sequences",
+           "sequence_cost",
+]

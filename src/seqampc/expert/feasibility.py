@@ -9,7 +9,13 @@ forward (``X [..., N+1, nx]``),
 
 * every stage ``k < N`` satisfies the tightened constraints ``g(X_k, U_k, p) + c s_k <= tol``;
 * the terminal state is in the tightened terminal set: ``||X_N - x_ref||_P^2 <= (sqrt(alpha) - alpha_s s_N)^2``
-  (ellipsoid), or ``|h(X_N)| <= tol`` and ``g(X_N, u_hold, p) + c s_term <= tol`` (safe stop).
+  (ellipsoid); or, for a safe stop with ``M = system.terminal_brake_steps``, the ``M``-step rollout of the
+  terminal controller ``z_{j+1} = f(z_j, K_f(z_j))`` from ``z_0 = X_N`` satisfies
+  ``g(z_j, K_f(z_j), p) + c s_term <= tol`` for ``j = 0..M`` and ends at rest, ``|h(z_M)| <= tol``.
+
+:func:`check_sequences` takes applied inputs ``U``; :func:`check_decisions` takes the tube controller's decision
+inputs ``V`` and applies ``u_k = K_delta x_k + v_k`` along the rollout (the safety wrapper's coordinates: a
+shifted ``V`` stays robustly feasible under disturbances, a shifted ``U`` does not).
 """
 
 from __future__ import annotations
@@ -21,7 +27,16 @@ import numpy as np
 from seqampc.design.robust import RobustDesign
 from seqampc.systems.base import NUMPY, System
 
-__all__ = ["SequenceCheck", "check_sequences", "sequence_cost", "CONSTRAINT_TOL"]
+__all__ = [
+    "CONSTRAINT_TOL",
+    "SequenceCheck",
+    "check_decisions",
+    "check_sequences",
+    "input_bounds",
+    "rollout_decisions",
+    "sequence_cost",
+    "terminal_input",
+]
 
 CONSTRAINT_TOL = 1e-6
 """Absolute tolerance on tightened constraint values and terminal equalities (the expert backs off 1e-5)."""
@@ -46,6 +61,8 @@ class SequenceCheck:
     cost: np.ndarray
     max_violation: np.ndarray
     terminal_violation: np.ndarray
+    U: np.ndarray | None = None
+    """Applied inputs ``[..., N, nu]`` (set by :func:`check_decisions`, which computes them)."""
 
     @property
     def feasible(self) -> np.ndarray:
@@ -60,6 +77,34 @@ def _rollout(system: System, x0: np.ndarray, U: np.ndarray, p) -> np.ndarray:
             xs.append(system._np_stack(system._step(system._split(xs[-1]), system._split(U[..., k, :]),
                                                     system._split(p), NUMPY), xs[-1].shape[:-1]))
     return np.stack(xs, axis=-2)
+
+
+def rollout_decisions(system: System, K_delta: np.ndarray, x0: np.ndarray, V: np.ndarray, p,
+                      u_lo: np.ndarray | None = None, u_hi: np.ndarray | None = None):
+    """Nominal rollout of decision inputs: ``u_k = K_delta x_k + v_k`` -> ``(X [..., N+1, nx], U [..., N, nu])``.
+
+    With ``u_lo``, ``u_hi`` (``[N, nu]``) the applied inputs are clipped to them stage by stage (NaN stays NaN).
+    No input validation (NaN/inf propagate); ``p`` must already be broadcast to the batch.
+    """
+    xs, us = [x0], []
+    with np.errstate(all="ignore"):
+        for k in range(V.shape[-2]):
+            u = xs[-1] @ K_delta.T + V[..., k, :]
+            if u_lo is not None:
+                u = np.minimum(np.maximum(u, u_lo[k]), u_hi[k])
+            us.append(u)
+            xs.append(system._np_stack(system._step(system._split(xs[-1]), system._split(u), system._split(p),
+                                                    NUMPY), xs[-1].shape[:-1]))
+    return np.stack(xs, axis=-2), np.stack(us, axis=-2)
+
+
+def terminal_input(system: System, design: RobustDesign, xN, p) -> np.ndarray:
+    """The terminal controller ``K_f(x_N)`` ``[..., nu]`` (ellipsoid: ``u_ref + K_f (x - x_ref)``; safe stop:
+    the system's braking/hold controller)."""
+    if system.terminal == "stop":
+        return system.hold_input(xN, p if system.n_p else None)
+    xr, ur = system.reference(p if system.n_p else None)
+    return ur + (xN - xr) @ design.K_f.T
 
 
 def _g(system: System, x, u, p):
@@ -108,6 +153,68 @@ def check_sequences(system: System, design: RobustDesign, x0, U, p=None, tol: fl
     p_b = _broadcast_p(system, p, batch)
 
     X = _rollout(system, x0, U, p_b)
+    return _check_rollout(system, design, X, U, p_b, batch, tol)
+
+
+def input_bounds(system: System, design: RobustDesign) -> tuple[np.ndarray, np.ndarray]:
+    """Tightened input box ``(u_lo, u_hi)`` ``[N, nu]`` per stage, from the constraint rows that are pure input
+    bounds (``g_j = +-(u_i - b)``: no state dependence, unit slope in one input), tightened by ``c_j s_k``;
+    ``-inf``/``inf`` for inputs without such rows. Detected numerically from the CasADi Jacobians at random points."""
+    cached = design.__dict__.get("_input_bounds")
+    if cached is not None and cached[0] is system:
+        return cached[1]
+    rng = np.random.default_rng(0)
+    xlo, xhi, ulo, uhi = system.operating_box()
+    p = system.default_params() if system.n_p else np.zeros(0)
+    rows = None
+    for _ in range(3):
+        x, u = rng.uniform(xlo, xhi), rng.uniform(ulo, uhi)
+        gx, gu = (np.asarray(a) for a in system.casadi.dg(x, u, p))
+        g = np.asarray(system.casadi.g(x, u, p)).ravel()
+        here = {}
+        for j in range(g.size):
+            nz = np.flatnonzero(gu[j])
+            if np.any(gx[j]) or nz.size != 1 or abs(abs(gu[j, nz[0]]) - 1) > 1e-12:
+                continue
+            i, sgn = int(nz[0]), float(np.sign(gu[j, nz[0]]))
+            here[j] = (i, sgn, round(float(u[i] - sgn * g[j]), 12))  # g = sgn (u_i - b)  ->  b = u_i - sgn g
+        rows = here if rows is None else {j: v for j, v in rows.items() if here.get(j) == v}
+    N = design.s.shape[0] - 1
+    lo, hi = np.full((N, system.nu), -np.inf), np.full((N, system.nu), np.inf)
+    for j, (i, sgn, b) in rows.items():
+        tight = design.c[j] * design.s[:-1]
+        if sgn > 0:
+            hi[:, i] = np.minimum(hi[:, i], b - tight)
+        else:
+            lo[:, i] = np.maximum(lo[:, i], b + tight)
+    design.__dict__["_input_bounds"] = (system, (lo, hi))  # per-design cache (not a dataclass field)
+    return lo, hi
+
+
+def check_decisions(system: System, design: RobustDesign, x0, V, p=None, tol: float = CONSTRAINT_TOL,
+                    project: bool = False) -> SequenceCheck:
+    """Like :func:`check_sequences` for decision inputs ``V [..., N, nu]`` (``u_k = K_delta x_k + v_k`` along the
+    rollout); the applied inputs are returned in ``SequenceCheck.U``. NaN/inf decisions are inadmissible.
+
+    ``project``: clip every applied input to the tightened input box of its stage first (:func:`input_bounds`),
+    so a proposal that overshoots a saturated input by a little is repaired instead of rejected; the check then
+    judges the clipped sequence (``U``; its decisions are ``U - K_delta X``)."""
+    V = np.asarray(V, dtype=float)
+    x0 = np.asarray(x0, dtype=float)
+    N = design.s.shape[0] - 1
+    if V.shape[-2:] != (N, system.nu):
+        raise ValueError(f"V must have shape (..., {N}, {system.nu}); got {V.shape}")
+    batch = np.broadcast_shapes(x0.shape[:-1], V.shape[:-2])
+    x0 = np.broadcast_to(x0, batch + (system.nx,))
+    V = np.broadcast_to(V, batch + (N, system.nu))
+    p_b = _broadcast_p(system, p, batch)
+    lo, hi = input_bounds(system, design) if project else (None, None)
+    X, U = rollout_decisions(system, design.K_delta, x0, V, p_b, lo, hi)
+    return _check_rollout(system, design, X, U, p_b, batch, tol)
+
+
+def _check_rollout(system, design, X, U, p_b, batch, tol) -> SequenceCheck:
+    N = U.shape[-2]
     p_stage = np.broadcast_to(p_b[..., None, :], batch + (N, system.n_p))
     g = _g(system, X[..., :-1, :], U, p_stage) + design.c * design.s[:-1, None]  # [..., N, n_g]
     g = np.where(np.isnan(g), np.inf, g)
@@ -122,13 +229,23 @@ def check_sequences(system: System, design: RobustDesign, x0, U, p=None, tol: fl
         term_viol = np.where(finite_N, val - design.terminal_level, np.inf)
         terminal_ok = term_viol <= tol * max(1.0, design.terminal_level)
     else:
-        h = system.terminal_equalities(xN_safe, p_b)
-        uh = system.hold_input(xN_safe, p_b)
-        gN = _g(system, xN_safe, uh, p_b) + design.terminal_tightening
-        term_viol = np.maximum(np.abs(h).max(axis=-1) if h.shape[-1] else -np.inf, gN.max(axis=-1))
+        z = xN_safe
+        gmax = np.full(batch, -np.inf)
+        with np.errstate(all="ignore"):
+            for _ in range(system.terminal_brake_steps + 1):
+                uz = system._np_stack(system._hold_input(system._split(z), system._split(p_b), NUMPY), batch)
+                gz = _g(system, z, uz, p_b) + design.terminal_tightening
+                gmax = np.maximum(gmax, np.where(np.isnan(gz), np.inf, gz).max(axis=-1))
+                z_last = z
+                z = system._np_stack(system._step(system._split(z), system._split(uz), system._split(p_b), NUMPY),
+                                     batch)
+        with np.errstate(all="ignore"):
+            hc = system._terminal_equalities(system._split(z_last), system._split(p_b), NUMPY)
+            hmax = (np.abs(system._np_stack(hc, batch)).max(axis=-1) if hc else np.full(batch, -np.inf))
+        term_viol = np.maximum(np.where(np.isnan(hmax), np.inf, hmax), gmax)
         term_viol = np.where(finite_N, term_viol, np.inf)
         terminal_ok = term_viol <= tol
 
     cost = sequence_cost(system, design, X, U, p_b)
     return SequenceCheck(X=X, state_ok=state_ok & np.isfinite(cost), terminal_ok=terminal_ok & finite_N, cost=cost,
-                         max_violation=max_viol, terminal_violation=term_viol)
+                         max_violation=max_viol, terminal_violation=term_viol, U=U)

@@ -27,7 +27,7 @@ from seqampc.errors import SeqampcError
 from seqampc.expert.feasibility import check_sequences
 from seqampc.systems.base import System
 
-__all__ = ["ExpertConfig", "ExpertResult", "RobustNMPC", "BACKENDS", "STATUSES"]
+__all__ = ["BACKENDS", "STATUSES", "ExpertConfig", "ExpertResult", "RobustNMPC"]
 
 BACKENDS = ("fatrop", "ipopt")
 STATUSES = ("success", "acceptable", "max_iter", "infeasible", "failed", "invalid_input")
@@ -143,9 +143,17 @@ class RobustNMPC:
                 raise SeqampcError(f"{s.name}: the tightened terminal set is empty; reduce the disturbance bound")
             opti.subject_to(ca.bilin(Pm, eN, eN) <= level * (1 - 1e-6) - cfg.backoff)
         else:
-            h = cm.h(X[N], p)
-            opti.subject_to(h == 0)
-            opti.subject_to(cm.g(X[N], cm.hold(X[N], p), p) <= -ca.DM(d.terminal_tightening + cfg.backoff))
+            # safe stop: the M-step braking rollout of K_f from x_N keeps the terminally tightened constraints
+            # and ends at rest (for M > 0 the rest state is reached by construction of K_f; M = 0: h(x_N) = 0)
+            tight_f = -ca.DM(d.terminal_tightening + cfg.backoff)
+            z = X[N]
+            for _ in range(s.terminal_brake_steps):
+                uz = cm.hold(z, p)
+                opti.subject_to(cm.g(z, uz, p) <= tight_f)
+                z = cm.step(z, uz, p)
+            if s.terminal_brake_steps == 0:
+                opti.subject_to(cm.h(X[N], p) == 0)
+            opti.subject_to(cm.g(z, cm.hold(z, p), p) <= tight_f)
         opti.minimize(cost)
         if cfg.backend == "fatrop":
             opts = {"expand": True, "structure_detection": "auto", "print_time": False, "debug": False,

@@ -26,8 +26,22 @@ from seqampc.policies.mlp import MLPConfig, MLPPolicy
 from seqampc.policies.normalize import Normalization
 from seqampc.policies.rnn import STEP_INPUTS, RNNConfig, RNNPolicy
 
-__all__ = ["make", "load", "Policy", "KINDS", "CONFIGS", "MLPConfig", "RNNConfig", "MLPPolicy", "RNNPolicy",
-           "PolicyNet", "Normalization", "STEP_INPUTS", "TARGETS", "make_config"]
+__all__ = [
+    "CONFIGS",
+    "KINDS",
+    "STEP_INPUTS",
+    "TARGETS",
+    "MLPConfig",
+    "MLPPolicy",
+    "Normalization",
+    "Policy",
+    "PolicyNet",
+    "RNNConfig",
+    "RNNPolicy",
+    "load",
+    "make",
+    "make_config",
+]
 
 KINDS = {"mlp": (MLPConfig, MLPPolicy), "rnn": (RNNConfig, RNNPolicy)}
 CONFIGS = {k: v[0] for k, v in KINDS.items()}
@@ -138,6 +152,12 @@ class Policy:
                     V[..., k, :] = U[..., k, :] - fb
                 X[..., k + 1, :] = s.step(X[..., k, :], U[..., k, :], p)
         return {"U": U, "V": V, "X": X}
+
+    def decisions(self, x, p=None) -> np.ndarray:
+        """Decision sequences ``V [..., N, nu]`` (the safety wrapper's coordinates), whatever the target."""
+        if self.target == "v":
+            return self.predict_target(x, p)
+        return self.predict_rollout(x, p)["V"]
 
     def predict(self, x, p=None) -> np.ndarray:
         """Applied input sequences ``U [..., N, nu]`` for states ``x [..., nx]`` (and scenarios ``p [..., n_p]``)."""

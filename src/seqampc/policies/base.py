@@ -21,7 +21,7 @@ from torch import nn
 from seqampc.errors import SeqampcError
 from seqampc.policies.normalize import Normalization
 
-__all__ = ["PolicyNet", "TARGETS", "check_choice"]
+__all__ = ["TARGETS", "PolicyNet", "check_choice"]
 
 TARGETS = ("v", "u")
 

@@ -22,8 +22,18 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "WEIGHTS", "META", "save_policy", "read_meta", "load_policy",
-           "save_torch_state", "load_torch_state", "atomic_path"]
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "META",
+    "WEIGHTS",
+    "atomic_path",
+    "load_policy",
+    "load_torch_state",
+    "read_meta",
+    "save_policy",
+    "save_torch_state",
+]
 
 FORMAT = "seqampc-policy"
 FORMAT_VERSION = 1

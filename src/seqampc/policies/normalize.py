@@ -52,11 +52,11 @@ class Normalization:
     out_std: np.ndarray
 
     @staticmethod
-    def identity(n_in: int, nu: int) -> "Normalization":
+    def identity(n_in: int, nu: int) -> Normalization:
         return Normalization(np.zeros(n_in), np.ones(n_in), np.zeros(nu), np.ones(nu))
 
     @staticmethod
-    def fit(z: np.ndarray, Y: np.ndarray) -> "Normalization":
+    def fit(z: np.ndarray, Y: np.ndarray) -> Normalization:
         """Fit on inputs ``z [M, n_in]`` and targets ``Y [M, N, nu]``."""
         mi, mo = RunningMoments(z.shape[-1]), RunningMoments(Y.shape[-1])
         mi.update(z)
@@ -64,7 +64,7 @@ class Normalization:
         return Normalization.from_moments(mi, mo)
 
     @staticmethod
-    def from_moments(mi: RunningMoments, mo: RunningMoments) -> "Normalization":
+    def from_moments(mi: RunningMoments, mo: RunningMoments) -> Normalization:
         a, b = mi.mean_std()
         c, d = mo.mean_std()
         return Normalization(a, b, c, d)
@@ -73,5 +73,5 @@ class Normalization:
         return {k: np.asarray(getattr(self, k), dtype=float).tolist() for k in ("in_mean", "in_std", "out_mean", "out_std")}
 
     @staticmethod
-    def from_dict(d: dict) -> "Normalization":
+    def from_dict(d: dict) -> Normalization:
         return Normalization(*(np.asarray(d[k], dtype=float) for k in ("in_mean", "in_std", "out_mean", "out_std")))

@@ -39,7 +39,7 @@ from torch import nn
 from seqampc.errors import SeqampcError
 from seqampc.policies.base import TARGETS, PolicyNet, check_choice
 
-__all__ = ["RNNConfig", "RNNPolicy", "STEP_INPUTS"]
+__all__ = ["STEP_INPUTS", "RNNConfig", "RNNPolicy"]
 
 STEP_INPUTS = ("state", "prev_input", "rollout")
 

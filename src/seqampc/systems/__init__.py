@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable
+from collections.abc import Callable
 
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import CASADI, NUMPY, TORCH, System
@@ -18,8 +18,19 @@ from seqampc.systems.dynamic_vehicle import DynamicVehicle
 from seqampc.systems.kinematic_vehicle import KinematicVehicle
 from seqampc.systems.quadcopter import Quadcopter
 
-__all__ = ["System", "make", "names", "register", "PRESETS", "NUMPY", "CASADI", "TORCH",
-           "Quadcopter", "KinematicVehicle", "DynamicVehicle"]
+__all__ = [
+    "CASADI",
+    "NUMPY",
+    "PRESETS",
+    "TORCH",
+    "DynamicVehicle",
+    "KinematicVehicle",
+    "Quadcopter",
+    "System",
+    "make",
+    "names",
+    "register",
+]
 
 _REGISTRY: dict[str, Callable[..., System]] = {}
 

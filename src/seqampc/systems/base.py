@@ -27,16 +27,17 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, ClassVar, Sequence
+from typing import Any, ClassVar
 
 import casadi as ca
 import numpy as np
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["System", "NUMPY", "CASADI", "TORCH", "Ops"]
+__all__ = ["CASADI", "NUMPY", "TORCH", "Ops", "System"]
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -248,8 +249,17 @@ class System:
         return []
 
     def _hold_input(self, x: Sequence, p: Sequence, ops: Ops) -> list:
-        """For ``terminal == "stop"``: the input that keeps a stopped state where it is."""
+        """For ``terminal == "stop"``: the terminal controller ``K_f(x)``. It must keep a stopped state where it
+        is, and bring any state to the stopped set in exactly :attr:`terminal_brake_steps` steps (0: the
+        terminal set is the stopped set itself)."""
         raise NotImplementedError
+
+    @property
+    def terminal_brake_steps(self) -> int:
+        """For ``terminal == "stop"``: steps ``M`` in which the terminal controller brings a state to rest. The
+        terminal set is ``{x : the M-step K_f rollout from x satisfies the terminally tightened constraints and
+        ends stopped}`` (``M = 0``: ``h(x) = 0``)."""
+        return int(getattr(self, "brake_steps", 0))
 
     @property
     def Q(self) -> np.ndarray:
@@ -283,7 +293,7 @@ class System:
         blob = json.dumps(self.config_dict(), sort_keys=True, default=_json_default)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
-    def replace(self, **overrides) -> "System":
+    def replace(self, **overrides) -> System:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **overrides)
 
@@ -387,9 +397,16 @@ class System:
         return self._np_stack(comps, batch)
 
     def hold_input(self, x, p=None) -> np.ndarray:
-        """Terminal "hold still" input of a safe-stop system ``[..., nu]``."""
+        """Terminal controller ``K_f(x)`` of a safe-stop system ``[..., nu]`` (brakes to rest, then holds)."""
         xa, _, pa, batch = self._np_args(x, None, p)
         return self._np_stack(self._hold_input(self._split(xa), self._split(pa), NUMPY), batch)
+
+    def target_error(self, x, p=None) -> np.ndarray:
+        """Distance to the set point ``[...]`` used for "target reached" in evaluations: ``||x - x_ref||_2``
+        by default; the benchmarks override it with the position error [m]."""
+        x = np.asarray(x, dtype=float)
+        xr, _ = self.reference(p if self.n_p else None)
+        return np.linalg.norm(x - xr, axis=-1)
 
     def rollout(self, x0, U, p=None) -> np.ndarray:
         """Open-loop simulation: ``x0 [..., nx]``, ``U [..., T, nu]`` -> ``X [..., T+1, nx]``."""
@@ -470,7 +487,7 @@ class System:
 
     # --- CasADi evaluators ----------------------------------------------------------------------------------
     @cached_property
-    def casadi(self) -> "CasadiModel":
+    def casadi(self) -> CasadiModel:
         """Symbolic ``casadi.Function`` objects built from the same definition (cached per instance)."""
         return CasadiModel(self)
 
@@ -490,7 +507,7 @@ class CasadiModel:
         u = ca.SX.sym("u", s.nu)
         p = ca.SX.sym("p", s.n_p)
         xs, us, ps = ca.vertsplit(x), ca.vertsplit(u), ca.vertsplit(p) if s.n_p else []
-        vc = lambda comps: ca.vertcat(*[ca.SX(c) if not isinstance(c, ca.SX) else c for c in comps])  # noqa: E731
+        vc = lambda comps: ca.vertcat(*[ca.SX(c) if not isinstance(c, ca.SX) else c for c in comps])
         self.x, self.u, self.p = x, u, p
         self.step = ca.Function("step", [x, u, p], [vc(s._step(xs, us, ps, CASADI))], ["x", "u", "p"], ["x_next"])
         self.rhs = ca.Function("rhs", [x, u, p], [vc(s._rhs(xs, us, ps, CASADI))], ["x", "u", "p"], ["xdot"])

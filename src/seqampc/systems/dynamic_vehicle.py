@@ -22,8 +22,12 @@ smoothly into a kinematic relaxation (weight ``w(v) = smoothstep((v - v_blend[0]
 
 Measured numbers behind the defaults are in the field docstrings (``v_blend``, ``substeps``) and
 ``tests/test_dynamic_vehicle.py``. Cost ``Q = diag(10, 10, 0.5, 0.5, 0.2, 5, 1, 5)`` (the paper's order equals
-the state order), ``R = diag(2, 4)``; terminal set: a safe stop (``v = vdot = 0``), terminal controller
-``delta_dot = a = 0``. Scenario fields are documented in :mod:`seqampc.systems.vehicle`.
+the state order), ``R = diag(2, 4)``; terminal set: states from which the terminal controller
+``K_f(x) = (0, k_v v + k_a vdot)`` stops the car (``v = vdot = 0``) in two steps with the tightened constraints
+satisfied along the way (``brake_steps = 2``). ``(v, vdot)`` obey the linear lag ``v' = vdot``,
+``vdot' = (a - vdot) / tau_a`` independently of the other states, so the gains are the deadbeat gains of that
+subsystem's exact discrete map under the model's own integrator (computed from :meth:`step`); a stopped car is
+then held (``K_f = 0``). ``brake_steps = 0`` gives the exact stop ``v_N = vdot_N = 0`` (a set without volume). Scenario fields are documented in :mod:`seqampc.systems.vehicle`.
 """
 
 from __future__ import annotations
@@ -103,6 +107,9 @@ class DynamicVehicle(VehicleScenarioMixin, System):
     """State weights, in state order [p_x, p_y, psi, v, r, beta, vdot, delta] (paper)."""
     r_diag: tuple[float, ...] = (2.0, 4.0)
     """Input weights [delta_dot, a] (paper)."""
+    brake_steps: int = 2
+    """Steps in which the terminal controller brings the car to rest: 2 (deadbeat on ``(v, vdot)``; gives the
+    terminal set volume) or 0 (terminal set ``v_N = vdot_N = 0``)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -114,6 +121,8 @@ class DynamicVehicle(VehicleScenarioMixin, System):
                 raise SeqampcError(f"{n}: {fld} must be a positive number; got {val!r}")
         if not (isinstance(self.h_cg, (int, float)) and np.isfinite(self.h_cg) and self.h_cg >= 0):
             raise SeqampcError(f"{n}: h_cg must be a number >= 0 m; got {self.h_cg!r}")
+        if self.brake_steps not in (0, 2):
+            raise SeqampcError(f"{n}: brake_steps must be 0 or 2; got {self.brake_steps!r}")
         if len(self.v_blend) != 2 or not (0 < self.v_blend[0] < self.v_blend[1]):
             raise SeqampcError(f"{n}: v_blend must be (v_lo, v_hi) with 0 < v_lo < v_hi m/s; got {self.v_blend!r}")
         if len(self.q_diag) != 8 or len(self.r_diag) != 2 or min(self.q_diag) < 0 or min(self.r_diag) <= 0:
@@ -215,5 +224,29 @@ class DynamicVehicle(VehicleScenarioMixin, System):
     def _terminal_equalities(self, x, p, ops):
         return [x[3], x[6]]
 
+    def brake_gains(self) -> tuple[float, float]:
+        """Deadbeat gains ``(k_v, k_a)``: ``a = k_v v + k_a vdot`` brings ``(v, vdot)`` to 0 in two steps of
+        the discretised model (Ackermann's formula on the exact discrete map of the linear lag subsystem)."""
+        cached = self.__dict__.get("_cached_brake_gains")
+        if cached is not None:
+            return cached
+        # columns of the (v, vdot) map: v' and vdot' do not depend on the other states
+        z = np.zeros((3, self.nx))
+        z[0, 3] = 1.0
+        z[1, 6] = 1.0
+        u = np.zeros((3, self.nu))
+        u[2, 1] = 1.0
+        xn = self.step(z, u, np.broadcast_to(self.default_params(), (3, self.n_p)))
+        Phi = xn[:2][:, [3, 6]].T
+        Gam = xn[2, [3, 6]].reshape(2, 1)
+        C = np.hstack([Gam, Phi @ Gam])
+        K = -np.array([[0.0, 1.0]]) @ np.linalg.solve(C, Phi @ Phi)
+        gains = (float(K[0, 0]), float(K[0, 1]))
+        object.__setattr__(self, "_cached_brake_gains", gains)
+        return gains
+
     def _hold_input(self, x, p, ops):
-        return [0.0, 0.0]
+        if self.brake_steps == 0:
+            return [0.0, 0.0]
+        kv, ka = self.brake_gains()
+        return [0.0 * x[3], kv * x[3] + ka * x[6]]

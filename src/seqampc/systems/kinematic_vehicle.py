@@ -6,8 +6,11 @@ longitudinal acceleration [m/s^2]::
 
     p_x+ = p_x + Ts v cos(psi),  p_y+ = p_y + Ts v sin(psi),  psi+ = psi + Ts delta,  v+ = v + Ts a
 
-Cost weights ``Q = diag(10, 10, 0.2, 5)``, ``R = diag(2, 4)`` about the target at rest. Terminal set: a safe
-stop (``v = 0``, tightened obstacle/arena constraints), terminal controller "hold still" (``delta = a = 0``).
+Cost weights ``Q = diag(10, 10, 0.2, 5)``, ``R = diag(2, 4)`` about the target at rest. Terminal set: states
+from which the terminal controller ``K_f(x) = (0, -v / Ts)`` stops the car in one step (``brake_steps = 1``)
+with the tightened constraints satisfied before and after (so ``|v| <= Ts (|a_min| - tightening)``, about
+0.29 m/s); a stopped car is then held (``K_f = 0`` at ``v = 0``). ``brake_steps = 0`` gives the exact stop
+``v_N = 0``, a set without volume that no learned proposal can hit.
 Scenario fields are documented in :mod:`seqampc.systems.vehicle`.
 """
 
@@ -44,10 +47,15 @@ class KinematicVehicle(VehicleScenarioMixin, System):
     """Euler steps per period; 1 is the paper's model."""
     q_diag: tuple[float, ...] = (10.0, 10.0, 0.2, 5.0)
     r_diag: tuple[float, ...] = (2.0, 4.0)
+    brake_steps: int = 1
+    """Steps in which the terminal controller brings the car to rest: 1 (``a = -v / Ts``, exact for the
+    Euler model; gives the terminal set volume) or 0 (terminal set ``v_N = 0``)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self._validate_scenario()
+        if self.brake_steps not in (0, 1):
+            raise SeqampcError(f"kinematic_vehicle: brake_steps must be 0 or 1; got {self.brake_steps!r}")
         if len(self.q_diag) != 4 or len(self.r_diag) != 2 or min(self.q_diag) < 0 or min(self.r_diag) <= 0:
             raise SeqampcError("kinematic_vehicle: q_diag needs 4 entries >= 0 and r_diag 2 entries > 0")
 
@@ -93,4 +101,7 @@ class KinematicVehicle(VehicleScenarioMixin, System):
         return [x[3]]
 
     def _hold_input(self, x, p, ops):
-        return [0.0, 0.0]
+        if self.brake_steps == 0:
+            return [0.0, 0.0]
+        # v+ = v + Ts a exactly (v' = a is integrated exactly by any number of Euler sub-steps)
+        return [0.0 * x[3], -x[3] / self.Ts]

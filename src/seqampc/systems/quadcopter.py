@@ -161,3 +161,8 @@ class Quadcopter(System):
 
     def _reference(self, p, ops):
         return [0.0] * 10, [0.0, 0.0, self.u_hover]
+
+    def target_error(self, x, p=None) -> np.ndarray:
+        """Distance [m] of the position ``(x1, x2, x3)`` from the set point (the origin) ``[...]``."""
+        x = np.asarray(x, dtype=float)
+        return np.linalg.norm(x[..., :3], axis=-1)

@@ -66,6 +66,15 @@ class VehicleScenarioMixin:
     """Half-widths ``(gamma_px, gamma_py, gamma_psi, gamma_v)`` of the initial-state window."""
     disturbance: float = 5e-3
     """Input disturbance bound epsilon, ``||d||_inf <= epsilon`` (same as the quadcopter)."""
+    sample_region: str = "arena"
+    """Where dataset initial states are drawn: ``"arena"`` (default) -- position uniform over the arena shrunk
+    by ``sample_margin`` and outside every obstacle, heading uniform in ``[-pi, pi)``, speed uniform in
+    ``[0, v_max]`` -- or ``"start"``, the start window ``start +- start_window``. The paper samples "around the
+    start state" with open window sizes; a learned policy must have seen the states its own closed loop visits
+    (all the way to the target), and a 0.2 m start window covers none of them: policies trained on it leave the
+    data within a second (measured: 100% of naive rollouts left the arena). Hence the arena."""
+    sample_margin: float = 0.1
+    """``sample_region = "arena"``: distance [m] of sampled positions from the arena border."""
 
     def _validate_scenario(self) -> None:
         n = self.name  # type: ignore[attr-defined]
@@ -91,6 +100,11 @@ class VehicleScenarioMixin:
             raise SeqampcError(f"{n}: start and start_window need 4 entries (p_x, p_y, psi, v), windows >= 0")
         if not (0 <= self.disturbance < 1):
             raise SeqampcError(f"{n}: disturbance must be in [0, 1); got {self.disturbance!r}")
+        if self.sample_region not in ("arena", "start"):
+            raise SeqampcError(f"{n}: sample_region must be 'arena' or 'start'; got {self.sample_region!r}")
+        if not (0 <= self.sample_margin < min(x1 - x0, y1 - y0) / 2):
+            raise SeqampcError(f"{n}: sample_margin must be >= 0 m and leave part of the arena; got "
+                               f"{self.sample_margin!r}")
         if not (0 <= self.obstacle_active_prob <= 1) or self.obstacle_clearance < 0:
             raise SeqampcError(f"{n}: need 0 <= obstacle_active_prob <= 1 and obstacle_clearance >= 0")
         stop_time = self.stop_time()
@@ -189,12 +203,30 @@ class VehicleScenarioMixin:
         return out
 
     def sample_initial_states(self, rng: np.random.Generator, n: int, p: np.ndarray | None = None) -> np.ndarray:
-        """Uniform in the start window ``start +- start_window`` (speed clipped to ``[0, v_max]``); the remaining
-        states of the dynamic model start consistently at rest values (r = beta = vdot = delta = 0)."""
-        c, w = np.array(self.start), np.array(self.start_window)
+        """``n`` initial states ``[n, nx]`` by ``sample_region``: uniform over the arena (outside the obstacles of
+        scenario(s) ``p [n_p]`` or ``[n, n_p]``, heading in ``[-pi, pi)``, speed in ``[0, v_max]``) or uniform in
+        the start window ``start +- start_window`` (speed clipped to ``[0, v_max]``). The remaining states of the
+        dynamic model start consistently at rest values (r = beta = vdot = delta = 0)."""
         x = np.zeros((n, self.nx))
-        x[:, :4] = rng.uniform(c - w, c + w, size=(n, 4))
-        x[:, 3] = np.clip(x[:, 3], 0.0, self.v_max)
+        if self.sample_region == "start":
+            c, w = np.array(self.start), np.array(self.start_window)
+            x[:, :4] = rng.uniform(c - w, c + w, size=(n, 4))
+            x[:, 3] = np.clip(x[:, 3], 0.0, self.v_max)
+            return x
+        x0, x1, y0, y1 = self.arena
+        m = self.sample_margin
+        pp = np.broadcast_to(np.asarray(self.default_params() if p is None else p, dtype=float), (n, self.n_p))
+        todo = np.arange(n)
+        for _ in range(1000):
+            k = todo.size
+            x[todo, 0] = rng.uniform(x0 + m, x1 - m, k)
+            x[todo, 1] = rng.uniform(y0 + m, y1 - m, k)
+            clear = self.obstacle_distance(x[todo], pp[todo]) > 0
+            todo = todo[~clear]
+            if todo.size == 0:
+                break
+        x[:, 2] = rng.uniform(-np.pi, np.pi, n)
+        x[:, 3] = rng.uniform(0.0, self.v_max, n)
         return x
 
     def _obstacles(self, p):
@@ -214,6 +246,12 @@ class VehicleScenarioMixin:
 
     def _position_labels(self) -> tuple[str, ...]:
         return ("px<=max", "px>=min", "py<=max", "py>=min") + tuple(f"obstacle{i + 1}" for i in range(self.n_obs))
+
+    def target_error(self, x, p=None) -> np.ndarray:
+        """Distance [m] of the position ``(p_x, p_y)`` from the target ``[...]``."""
+        x = np.asarray(x, dtype=float)
+        p = np.asarray(self.default_params() if p is None else p, dtype=float)
+        return np.hypot(x[..., 0] - p[..., 2 * self.n_obs], x[..., 1] - p[..., 2 * self.n_obs + 1])
 
     def obstacle_distance(self, X, p) -> np.ndarray:
         """Signed clearance to the nearest obstacle boundary ``[...]`` [m] (negative = collision)."""

@@ -10,4 +10,4 @@ The loop: :mod:`seqampc.training.loop`; the ``seqampc train`` command: :mod:`seq
 
 from seqampc.training.loop import LR_SCHEDULES, TrainConfig, TrainResult, dataset_manifest, plot_curves, train
 
-__all__ = ["TrainConfig", "TrainResult", "train", "dataset_manifest", "plot_curves", "LR_SCHEDULES"]
+__all__ = ["LR_SCHEDULES", "TrainConfig", "TrainResult", "dataset_manifest", "plot_curves", "train"]

@@ -40,7 +40,7 @@ def add_parser(subparsers):
     p.add_argument("--device", default="auto", metavar="auto|cpu|cuda")
     p.add_argument("--seed", default="0", metavar="S")
     p.add_argument("--step-input", default=None, metavar="state|prev_input|rollout",
-                   help="rnn: what the cell receives at each step (default rollout)")
+                   help="rnn: what the cell receives at each step (default state)")
     p.add_argument("--target", default=None, metavar="v|u", help="predicted target (default v = u - K_delta x)")
     p.add_argument("--checkpoint-every", default="1", metavar="K", help="resume checkpoint every K epochs")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -28,15 +28,15 @@ import io
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["TrainConfig", "TrainResult", "train", "dataset_manifest", "resolve_device", "LR_SCHEDULES"]
+__all__ = ["LR_SCHEDULES", "TrainConfig", "TrainResult", "dataset_manifest", "resolve_device", "train"]
 
 LR_SCHEDULES = ("plateau", "cosine", "constant")
 _STATE = "last.pt"

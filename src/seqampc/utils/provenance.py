@@ -46,7 +46,7 @@ def machine() -> str:
 def provenance(seed: int | None = None) -> dict:
     """A provenance record: date, machine, versions, git commit (and seed if given)."""
     rec = {
-        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "machine": machine(),
         "versions": versions(),
         "git_commit": git_commit(),

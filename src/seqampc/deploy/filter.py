@@ -1,0 +1,509 @@
+"""The safety step of Algorithm 1 for ONE state as a single CasADi SX function, optionally compiled to C.
+
+:func:`build_safe_step` writes :meth:`seqampc.safety.SafetyFilter.step` (for one state) as one SX expression
+graph::
+
+    safe_step(x [nx], p [n_p], V_candidate [N, nu], V_proposal [N, nu])
+        -> (u [nu], V_next [N, nu], accepted, state_ok, terminal_ok, cheaper, candidate_ok,
+            X [N+1, nx], proposal_cost, candidate_cost)
+
+``state_ok`` / ``terminal_ok`` are the proposal's checks (the ``FilterStep`` fields ``state_fail`` /
+``terminal_fail`` are their negations, ``cost_fail = not cheaper``); the flags are 0/1 doubles. With ``project``
+(default, as in ``SafetyFilter``) the applied inputs are clipped to the tightened input box before the check, so
+a finite overshoot becomes its bound; a proposal with any NaN or inf entry is inadmissible.
+
+**Exactly the same decisions as the NumPy check** (:func:`seqampc.expert.check_decisions`), NaN and inf included.
+Plain CasADi differs from NumPy in three places that matter for non-finite inputs, and the graph is built so that
+none of them changes a decision:
+
+* C's ``fmax``/``fmin`` *ignore* NaN (``fmax(NaN, 1) = 1``), NumPy's ``maximum``/``minimum`` propagate it. The
+  model is therefore evaluated with a NaN-propagating CasADi namespace (:data:`NAN_FAITHFUL`) on the system's own
+  model definition (the component functions ``System._step``, ``_constraints``, ... that ``system.casadi`` is
+  built from), so a NaN reaches the checks exactly where it reaches NumPy's.
+* SX drops products with a structural zero (``0 * x -> 0``), NumPy's ``0 * inf`` is NaN: products with ``K_delta``
+  poison the entries NumPy would make NaN, and the cost is finite only if every predicted state and input is
+  (that is when NumPy's full quadratic forms are finite).
+* Comparisons never use ``fmax``: a check is ``g <= tol`` per entry (false for NaN, like NumPy's NaN -> inf), and
+  "finite" is ``|a| <= DBL_MAX`` (SX simplifies ``a == a`` to 1 and ``a - a`` to 0, so those cannot be used).
+
+One stage of the rollout and check, the terminal check and the terminal controller are SX functions embedded as
+call nodes (``never_inline``): the generated C holds each piece once instead of ``2 N`` times (the dynamic
+vehicle's flat graph would be ~260k instructions; gcc compiles this one in ~10 s).
+
+:func:`compile_filter` generates C code for the function, compiles it with ``gcc``/``cc`` (``-O2``, no fast-math:
+IEEE NaN/inf semantics are needed) into a shared library cached under ``$SEQAMPC_CACHE/deploy`` (or
+``~/.cache/seqampc/deploy``; keyed by system hash, design hash and the hash of the generated source), and loads it
+with ``casadi.external``. :class:`CompiledFilter` calls the library through ``ctypes`` with preallocated
+buffers (a few microseconds of overhead) and falls back to the SX virtual machine without a compiler.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from seqampc.design.robust import RobustDesign
+from seqampc.errors import SeqampcError
+from seqampc.expert.feasibility import CONSTRAINT_TOL, input_bounds
+from seqampc.safety.wrapper import FilterStep
+from seqampc.systems.base import System, _CasadiOps
+
+__all__ = [
+    "NAN_FAITHFUL",
+    "OUTPUTS",
+    "CompiledFilter",
+    "build_safe_step",
+    "compile_filter",
+    "deploy_cache_dir",
+    "find_compiler",
+]
+
+OUTPUTS = ("u", "V_next", "accepted", "state_ok", "terminal_ok", "cheaper", "candidate_ok", "X", "proposal_cost",
+           "candidate_cost")
+"""Output names of ``safe_step``, in order."""
+
+_DBL_MAX = float(np.finfo(float).max)
+_CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-fno-fast-math")
+_FORMAT = 1  # bump when the meaning of the generated function changes (it also enters the cache key)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# NaN-faithful symbolic helpers
+# --------------------------------------------------------------------------------------------------------------
+def _finite(a):
+    """1 iff ``a`` is finite (false for NaN and +-inf); never simplified away by SX."""
+    return ca.fabs(a) <= _DBL_MAX
+
+
+def _not_nan(a):
+    return ca.logic_or(a <= _DBL_MAX, a > _DBL_MAX)
+
+
+def _all(flags):
+    out = ca.SX(1)
+    for f in flags:
+        out = ca.logic_and(out, f)
+    return out
+
+
+def _nan_if_not(cond, a):
+    """``a`` where ``cond`` holds, NaN elsewhere (``if_else`` never mixes the two branches: ``c?a:0 + !c?b:0``)."""
+    return ca.if_else(cond, a, ca.SX(np.nan))
+
+
+class _NanFaithfulCasadiOps(_CasadiOps):
+    """CasADi math namespace whose ``fmin``/``fmax``/``clip`` propagate NaN like NumPy's ``minimum``/``maximum``."""
+
+    @staticmethod
+    def fmin(a, b):
+        return _nan_if_not(ca.logic_and(_not_nan(a), _not_nan(b)), ca.fmin(a, b))
+
+    @staticmethod
+    def fmax(a, b):
+        return _nan_if_not(ca.logic_and(_not_nan(a), _not_nan(b)), ca.fmax(a, b))
+
+    @staticmethod
+    def clip(a, lo, hi):
+        return _NanFaithfulCasadiOps.fmin(_NanFaithfulCasadiOps.fmax(a, lo), hi)
+
+
+NAN_FAITHFUL = _NanFaithfulCasadiOps()
+"""The CasADi namespace used to build ``safe_step`` (NaN propagation as in NumPy)."""
+
+
+def _sx(c):
+    return c if isinstance(c, ca.SX) else ca.SX(float(c))
+
+
+def _matvec(M: np.ndarray, xs: list) -> list:
+    """``M @ x`` on component lists; where ``M`` has zeros the entry is NaN if NumPy's ``0 * x_j`` would be."""
+    out = []
+    for i in range(M.shape[0]):
+        acc = ca.SX(0)
+        zero_cols = []
+        for j in range(M.shape[1]):
+            m = float(M[i, j])
+            if m != 0.0:
+                acc = acc + m * xs[j]
+            else:
+                zero_cols.append(xs[j])
+        if zero_cols:
+            acc = _nan_if_not(_all([_finite(z) for z in zero_cols]), acc)
+        out.append(acc)
+    return out
+
+
+def _quad(d: list, W: np.ndarray):
+    total = ca.SX(0)
+    for i in range(len(d)):
+        for j in range(len(d)):
+            w = float(W[i, j])
+            if w != 0.0:
+                total = total + w * d[i] * d[j]
+    return total
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the symbolic safety step
+# --------------------------------------------------------------------------------------------------------------
+class _Model:
+    """The system's component functions evaluated with :data:`NAN_FAITHFUL` on SX component lists."""
+
+    def __init__(self, system: System, ps: list) -> None:
+        self.s, self.ps = system, ps
+        xr, ur = system._reference(ps, NAN_FAITHFUL)
+        self.xr, self.ur = [_sx(c) for c in xr], [_sx(c) for c in ur]
+
+    def step(self, x, u):
+        return [_sx(c) for c in self.s._step(x, u, self.ps, NAN_FAITHFUL)]
+
+    def g(self, x, u):
+        return [_sx(c) for c in self.s._constraints(x, u, self.ps, NAN_FAITHFUL)]
+
+    def hold(self, x):
+        return [_sx(c) for c in self.s._hold_input(x, self.ps, NAN_FAITHFUL)]
+
+    def h(self, x):
+        return [_sx(c) for c in self.s._terminal_equalities(x, self.ps, NAN_FAITHFUL)]
+
+
+def _syms(system: System):
+    x = ca.SX.sym("x", system.nx)
+    p = ca.SX.sym("p", system.n_p)
+    return x, p, ca.vertsplit(x), (ca.vertsplit(p) if system.n_p else [])
+
+
+_CALL = {"never_inline": True}  # kept as call nodes: the generated C has one copy of each piece, not N
+
+
+def _stage_function(system: System, design: RobustDesign, tol: float, project: bool) -> ca.Function:
+    """``stage(x, v, p, cs, u_lo, u_hi) -> (u, x_next, ok, l, finite, v_applied)``: ``u = K_delta x + v`` (clipped
+    to ``[u_lo, u_hi]`` with ``project``, NaN-propagating like NumPy), the tightened stage check
+    ``g(x, u, p) + cs <= tol`` (every entry), the stage cost, whether ``x`` and ``u`` are finite, and the decision
+    actually applied (``u - K_delta x`` with ``project``, else ``v`` itself)."""
+    x, p, xs, ps = _syms(system)
+    v = ca.SX.sym("v", system.nu)
+    cs = ca.SX.sym("cs", system.n_g)
+    lo = ca.SX.sym("u_lo", system.nu)
+    hi = ca.SX.sym("u_hi", system.nu)
+    m = _Model(system, ps)
+    fb = _matvec(np.asarray(design.K_delta, dtype=float), xs)
+    u = [fb[i] + v[i] for i in range(system.nu)]
+    if project:  # np.minimum(np.maximum(u, lo), hi): +-inf bounds leave u (and NaN) as it is
+        u = [NAN_FAITHFUL.fmin(NAN_FAITHFUL.fmax(u[i], lo[i]), hi[i]) for i in range(system.nu)]
+        v_applied = [u[i] - fb[i] for i in range(system.nu)]
+    else:
+        v_applied = [v[i] for i in range(system.nu)]
+    g = m.g(xs, u)
+    ok = _all([g[j] + cs[j] <= tol for j in range(len(g))])
+    cost = (_quad([a - b for a, b in zip(xs, m.xr)], system.Q)
+            + _quad([a - b for a, b in zip(u, m.ur)], system.R))
+    finite = _all([_finite(a) for a in xs + u])
+    return ca.Function("stage", [x, v, p, cs, lo, hi],
+                       [ca.vertcat(*u), ca.vertcat(*m.step(xs, u)), ok, cost, finite, ca.vertcat(*v_applied)],
+                       ["x", "v", "p", "cs", "u_lo", "u_hi"], ["u", "x_next", "ok", "l", "finite", "v_applied"], _CALL)
+
+
+def _terminal_function(system: System, design: RobustDesign, tol: float) -> ca.Function:
+    """``terminal(x_N, p) -> (ok, V_f, finite)``: terminal-set check of ``x_N`` (false if not finite), terminal
+    cost ``||x_N - x_ref||_P^2`` at the raw ``x_N``, and whether ``x_N`` is finite."""
+    x, p, xs, ps = _syms(system)
+    m = _Model(system, ps)
+    finite_N = _all([_finite(a) for a in xs])
+    xN_safe = [ca.if_else(finite_N, a, 0.0) for a in xs]
+    if system.terminal == "ellipsoid":
+        val = _quad([a - b for a, b in zip(xN_safe, m.xr)], design.P)
+        lvl = float(design.terminal_level)
+        term = (val - lvl) <= tol * max(1.0, lvl)
+    else:
+        tt = np.asarray(design.terminal_tightening, dtype=float)
+        z = xN_safe
+        flags = []
+        z_last = z
+        for _ in range(system.terminal_brake_steps + 1):
+            uz = m.hold(z)
+            gz = m.g(z, uz)
+            flags += [gz[j] + float(tt[j]) <= tol for j in range(len(gz))]
+            z_last = z
+            z = m.step(z, uz)
+        flags += [ca.fabs(hj) <= tol for hj in m.h(z_last)]
+        term = _all(flags)
+    vf = _quad([a - b for a, b in zip(xs, m.xr)], design.P)
+    return ca.Function("terminal", [x, p], [ca.logic_and(term, finite_N), vf, finite_N], ["x", "p"],
+                       ["ok", "V_f", "finite"], _CALL)
+
+
+def _shift_function(system: System, design: RobustDesign) -> ca.Function:
+    """``shift_input(x_N, p) -> v_N = K_f(x_N) - K_delta x_N`` as in :meth:`SafetyFilter.shift` (NaN if ``x_N``
+    is not finite)."""
+    x, p, xs, ps = _syms(system)
+    m = _Model(system, ps)
+    finite = _all([_finite(a) for a in xs])
+    xz = [ca.if_else(finite, a, 0.0) for a in xs]
+    if system.terminal == "stop":
+        kf = m.hold(xz)
+    else:
+        e = [a - b for a, b in zip(xz, m.xr)]
+        kf = [m.ur[i] + d for i, d in enumerate(_matvec(np.asarray(design.K_f, dtype=float), e))]
+    fb = _matvec(np.asarray(design.K_delta, dtype=float), xz)
+    vN = [_nan_if_not(finite, kf[i] - fb[i]) for i in range(system.nu)]
+    return ca.Function("shift_input", [x, p], [ca.vertcat(*vN)], ["x", "p"], ["v_N"], _CALL)
+
+
+def _check(system: System, design: RobustDesign, fns, bounds, x0: ca.SX, p: ca.SX, V: ca.SX):
+    """Rollout and check of one decision sequence: ``(X, U, V_applied, state_ok, terminal_ok, cost)`` (cost inf if
+    not finite)."""
+    stage, terminal = fns
+    lo, hi = bounds
+    cs = np.asarray(design.c, dtype=float)[None, :] * np.asarray(design.s, dtype=float)[:-1, None]  # [N, n_g]
+    X, U, Va, oks, fins = [x0], [], [], [], []
+    total = ca.SX(0)
+    for k in range(system.N):
+        u, xn, ok, l, fin, va = stage(X[-1], V[k, :].T, p, ca.DM(cs[k]), ca.DM(lo[k]), ca.DM(hi[k]))
+        U.append(u)
+        Va.append(va.T)
+        X.append(xn)
+        oks.append(ok)
+        fins.append(fin)
+        total = total + l
+    term_ok, vf, fin_N = terminal(X[-1], p)
+    total = total + vf
+    # NaN/inf anywhere in the rollout -> inf (that is when NumPy's full quadratic forms are not finite)
+    cost_finite = _all([_finite(total), fin_N] + fins)
+    cost = ca.if_else(cost_finite, total, ca.inf)
+    state_ok = ca.logic_and(_all(oks), cost_finite)
+    return X, U, ca.vertcat(*Va), state_ok, term_ok, cost
+
+
+def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAINT_TOL, project: bool = True,
+                    name: str = "safe_step") -> ca.Function:
+    """The single-state safety step as one SX :class:`casadi.Function` (see the module docstring).
+
+    ``tol`` and ``project`` as in :class:`seqampc.safety.SafetyFilter`: with ``project`` both sequences' applied
+    inputs are clipped to the tightened input box of each stage (:func:`seqampc.expert.feasibility.input_bounds`)
+    before the check, and the chosen sequence is shifted in its applied decisions ``U - K_delta X``.
+
+    The model pieces (one stage of the rollout and check, the terminal check, the terminal controller) are SX
+    functions embedded as call nodes, so the generated C holds each once instead of ``2 N`` times.
+    """
+    _check_match(system, design)
+    s = system
+    N, nu, nx = s.N, s.nu, s.nx
+    x = ca.SX.sym("x", nx)
+    p = ca.SX.sym("p", s.n_p)
+    Vc = ca.SX.sym("V_candidate", N, nu)
+    Vp = ca.SX.sym("V_proposal", N, nu)
+    fns = (_stage_function(s, design, tol, project), _terminal_function(s, design, tol))
+    if project:
+        bounds = input_bounds(s, design)
+    else:
+        bounds = (np.full((N, nu), -np.inf), np.full((N, nu), np.inf))
+    shift = _shift_function(s, design)
+    Xc, Uc, Vc_a, state_c, term_c, cost_c = _check(s, design, fns, bounds, x, p, Vc)
+    Xp, Up, Vp_a, state_p, term_p, cost_p = _check(s, design, fns, bounds, x, p, Vp)
+    cand_ok = ca.logic_and(state_c, term_c)
+    # a proposal with any NaN/inf entry is inadmissible as such (as in SafetyFilter; not repaired by projection)
+    fin_p = _all([_finite(Vp[i, j]) for i in range(N) for j in range(nu)])
+    state_p, term_p = ca.logic_and(state_p, fin_p), ca.logic_and(term_p, fin_p)
+    admissible = ca.logic_and(state_p, term_p)
+    cheaper = cost_p < cost_c
+    accepted = ca.logic_and(admissible, ca.logic_or(cheaper, ca.logic_not(cand_ok)))
+    V = ca.if_else(accepted, Vp_a, Vc_a)
+    Xmat = ca.if_else(accepted, ca.horzcat(*Xp).T, ca.horzcat(*Xc).T)  # [N+1, nx]
+    u = ca.if_else(accepted, Up[0], Uc[0])
+    vN = shift(Xmat[N, :].T, p)
+    V_next = ca.vertcat(V[1:, :], vN.T)
+    outs = [u, V_next, accepted, state_p, term_p, cheaper, cand_ok, Xmat, cost_p, cost_c]
+    return ca.Function(name, [x, p, Vc, Vp], outs, ["x", "p", "V_candidate", "V_proposal"], list(OUTPUTS))
+
+
+def _check_match(system: System, design: RobustDesign) -> None:
+    if design.system != system.name or design.system_hash != system.config_hash():
+        raise SeqampcError(f"the design is for {design.system} ({design.system_hash}), not for {system.name} "
+                           f"({system.config_hash()}); compute the design of this system config")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# code generation and the compiled filter
+# --------------------------------------------------------------------------------------------------------------
+def deploy_cache_dir() -> Path:
+    """``$SEQAMPC_CACHE/deploy`` or ``~/.cache/seqampc/deploy``."""
+    root = os.environ.get("SEQAMPC_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "seqampc")
+    return Path(root) / "deploy"
+
+
+def find_compiler() -> str | None:
+    """``$CC``, ``gcc`` or ``cc`` (whichever is found first), or None."""
+    for cand in (os.environ.get("CC"), "gcc", "cc"):
+        if cand and shutil.which(cand):
+            return shutil.which(cand)
+    return None
+
+
+def _design_hash(design: RobustDesign) -> str:
+    blob = json.dumps(design.to_dict(), sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:10]
+
+
+def _compile(fn: ca.Function, directory: Path, compiler: str) -> Path:
+    """Generate C for ``fn`` and compile it into ``directory`` (skipped when the cached library exists)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        cname = f"{fn.name()}.c"
+        gen = ca.CodeGenerator(cname, {"with_header": False})
+        gen.add(fn)
+        gen.generate(str(tmp) + os.sep)  # the prefix is the output directory
+        src = Path(tmp) / cname
+        key = hashlib.sha256(src.read_bytes() + " ".join(_CFLAGS).encode() + compiler.encode()).hexdigest()[:12]
+        so = directory / f"{fn.name()}-{key}.so"
+        if so.exists():
+            return so
+        tmp_so = Path(tmp) / so.name
+        proc = subprocess.run([compiler, *_CFLAGS, str(src), "-o", str(tmp_so), "-lm"], check=False,
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise SeqampcError(f"compiling {src.name} with {compiler} failed (compile_filter(..., codegen=False) "
+                               f"uses the SX virtual machine instead):\n{proc.stderr[-2000:]}")
+        os.replace(tmp_so, so)  # atomic: concurrent builders of the same source write identical files
+    return so
+
+
+class _CtypesCall:
+    """Direct call of a CasADi-generated C function: ``f(const double** arg, double** res, long long* iw,
+    double* w, int mem)`` with preallocated argument/result/work buffers."""
+
+    def __init__(self, so: Path, name: str, fn: ca.Function) -> None:
+        self.lib = ctypes.CDLL(str(so))
+        self.f = getattr(self.lib, name)
+        self.f.restype = ctypes.c_int
+        work = getattr(self.lib, f"{name}_work")
+        sz = [ctypes.c_longlong() for _ in range(4)]
+        work(*[ctypes.byref(v) for v in sz])
+        n_arg, n_res, n_iw, n_w = (max(int(v.value), 1) for v in sz)
+        # inputs / outputs as dense column-major buffers (CasADi's storage order)
+        self.ins = [np.zeros(fn.sparsity_in(i).shape, order="F") for i in range(fn.n_in())]
+        self.outs = [np.zeros(fn.sparsity_out(i).shape, order="F") for i in range(fn.n_out())]
+        for i in range(fn.n_in()):
+            if not fn.sparsity_in(i).is_dense():
+                raise SeqampcError("safe_step inputs must be dense")
+        for i in range(fn.n_out()):
+            if not fn.sparsity_out(i).is_dense():
+                raise SeqampcError("safe_step outputs must be dense")
+        P = ctypes.POINTER(ctypes.c_double)
+        self._arg = (P * n_arg)(*[a.ctypes.data_as(P) for a in self.ins], *([None] * (n_arg - len(self.ins))))
+        self._res = (P * n_res)(*[a.ctypes.data_as(P) for a in self.outs], *([None] * (n_res - len(self.outs))))
+        self._iw = (ctypes.c_longlong * n_iw)()
+        self._w = (ctypes.c_double * n_w)()
+        self.f.argtypes = [type(self._arg), type(self._res), type(self._iw), type(self._w), ctypes.c_int]
+
+    def __call__(self) -> None:
+        if self.f(self._arg, self._res, self._iw, self._w, 0) != 0:
+            raise SeqampcError("the compiled safety step returned an error")
+
+
+class CompiledFilter:
+    """The single-state safety step of :func:`build_safe_step`, compiled or on the SX virtual machine.
+
+    Attributes:
+        function: the :class:`casadi.Function` (``casadi.external`` of the compiled library, or the SX function).
+        sx_function: the SX function it was generated from.
+        compiled: True when the C library is used; ``library``: its path (or None).
+    """
+
+    def __init__(self, system: System, design: RobustDesign, sx_function: ca.Function, library: Path | None,
+                 tol: float, project: bool) -> None:
+        self.system, self.design, self.tol, self.project = system, design, tol, project
+        self.N = system.N
+        self.sx_function = sx_function
+        self.library = library
+        self.compiled = library is not None
+        if library is not None:
+            self.function = ca.external(sx_function.name(), str(library))
+            self._fast = _CtypesCall(library, sx_function.name(), sx_function)
+        else:
+            self.function = sx_function
+            self._fast = None
+        self._p_empty = np.zeros(0)
+
+    def _p(self, p) -> np.ndarray:
+        s = self.system
+        if not s.n_p:
+            return self._p_empty
+        if p is None:
+            raise SeqampcError(f"{s.name} needs scenario parameters p of shape ({s.n_p},)")
+        p = np.asarray(p, dtype=float)
+        if p.shape != (s.n_p,):
+            raise SeqampcError(f"p must have shape ({s.n_p},); got {p.shape}")
+        return p
+
+    def raw(self, x, V_candidate, V_proposal, p=None) -> list[np.ndarray]:
+        """The function's outputs (see :data:`OUTPUTS`) as arrays; fast path, no shape checks beyond NumPy's.
+
+        With the compiled library the returned arrays are the internal result buffers (overwritten by the next
+        call): copy what you keep.
+        """
+        pv = self._p(p)
+        if self._fast is not None:
+            ins = self._fast.ins
+            ins[0][:, 0] = x
+            if pv.size:
+                ins[1][:, 0] = pv
+            ins[2][...] = V_candidate
+            ins[3][...] = V_proposal
+            self._fast()
+            return self._fast.outs
+        res = self.function(np.asarray(x, dtype=float), pv, np.asarray(V_candidate, dtype=float),
+                            np.asarray(V_proposal, dtype=float))
+        return [np.asarray(r) for r in res]
+
+    def step(self, x, V_candidate, V_proposal, p=None) -> FilterStep:
+        """One step of Algorithm 1 from a single state ``x [nx]`` (same fields as :meth:`SafetyFilter.step`)."""
+        s = self.system
+        x = np.asarray(x, dtype=float)
+        Vc = np.asarray(V_candidate, dtype=float)
+        Vp = np.asarray(V_proposal, dtype=float)
+        if x.shape != (s.nx,):
+            raise SeqampcError(f"x must have shape ({s.nx},); got {x.shape}")
+        for name, V in (("V_candidate", Vc), ("V_proposal", Vp)):
+            if V.shape != (self.N, s.nu):
+                raise SeqampcError(f"{name} must have shape ({self.N}, {s.nu}); got {V.shape}")
+        u, V_next, acc, st, te, ch, cok, X, cp, cc = self.raw(x, Vc, Vp, p)
+        return FilterStep(u=np.array(u).reshape(s.nu), V_next=np.array(V_next), X=np.array(X),
+                          accepted=np.bool_(acc.item() != 0), state_fail=np.bool_(st.item() == 0),
+                          terminal_fail=np.bool_(te.item() == 0), cost_fail=np.bool_(ch.item() == 0),
+                          candidate_ok=np.bool_(cok.item() != 0), proposal_cost=np.float64(cp.item()),
+                          candidate_cost=np.float64(cc.item()))
+
+    def __repr__(self) -> str:
+        how = f"compiled {self.library.name}" if self.compiled else "SX virtual machine"
+        return f"CompiledFilter({self.system.name}, {how})"
+
+
+def compile_filter(system: System, design: RobustDesign, codegen: bool = True, tol: float = CONSTRAINT_TOL,
+                   project: bool = True, directory: str | os.PathLike | None = None) -> CompiledFilter:
+    """The single-state safety step of ``system`` with its verified ``design``, ready to call.
+
+    Args:
+        codegen: generate and compile C code (when a C compiler is found; otherwise, or with False, the SX
+            virtual machine evaluates the same function).
+        tol, project: as in :class:`seqampc.safety.SafetyFilter` (same defaults).
+        directory: where compiled libraries are cached (default :func:`deploy_cache_dir`); a sub-directory
+            ``<system>-<system hash>-<design hash>`` holds one library per generated source.
+    """
+    fn = build_safe_step(system, design, tol, project)
+    library = None
+    compiler = find_compiler() if codegen else None
+    if compiler is not None:
+        root = Path(directory) if directory is not None else deploy_cache_dir()
+        sub = root / f"{system.name}-{system.config_hash()}-{_design_hash(design)}-v{_FORMAT}"
+        library = _compile(fn, sub, compiler)
+    return CompiledFilter(system, design, fn, library, tol, project)

@@ -1,0 +1,398 @@
+"""``seqampc evaluate``: open-loop and closed-loop studies of one trained policy on a test dataset.
+
+Writes to ``EVAL/``:
+
+* ``metrics.json`` -- every number with its sample count and 95% interval (schema below), the configs, the
+  provenance (date, machine, versions, git commit, seed) and the wall time of each stage;
+* ``curves.json`` -- the run's training curves (copied, so the directory is self-contained);
+* ``rollouts.npz`` -- a few example rollouts (naive and wrapped, same start) for the figures (plain arrays);
+* ``learning_curve.png``, ``trajectory.png``.
+
+``metrics.json`` keys (percentages have a ``<key>_ci95 = [low, high]`` Wilson twin): ``system``,
+``system_config``, ``policy`` (``mlp``/``rnn``), ``policy_label``, ``seed``, ``training`` {``epochs``,
+``best_epoch``, ``n_train``, ``fraction``, ``best_val_loss``, ``stopped``, ``wall_s``}, ``open_loop`` {``n``,
+``feasible_pct``, ``successor_feasible_pct``, ``state_fail_pct``, ``terminal_fail_pct``}, ``closed_loop`` (and
+``closed_loop_disturbed`` with ``--disturbance``) {``plant``, ``disturbance``, ``n``, ``steps``, ``duration_s``,
+``naive_safe_pct``, ``wrapped_safe_pct``, ``intervention_rollouts_pct``, ``intervention_steps_pct``,
+``target_reached_pct``, ``naive_target_reached_pct``, ``candidate_ok_steps_pct``, ``reasons_pct`` {``n`` =
+intervention steps, ``state``, ``terminal``, ``cost``}, ``reasons_rollouts_pct`` {``n`` = rollouts with an
+intervention; share of them in which the reason occurred}, ``cost_ratio`` {``n``, ``mean``, ``mean_ci95``,
+``median``} (wrapped policy's closed-loop cost over the expert's from the same start and disturbance),
+``expert`` {``n``, ``safe_pct``, ``target_reached_pct``}}.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from seqampc.errors import SeqampcError
+from seqampc.evaluation.closed_loop import ExpertProposer, disturbance_sequence, simulate
+from seqampc.evaluation.open_loop import open_loop
+from seqampc.evaluation.stats import mean_ci, pct, put_pct
+from seqampc.safety import SafetyFilter, initial_candidate
+from seqampc.utils.io import atomic_write_text
+from seqampc.utils.provenance import provenance
+
+__all__ = ["POLICY_LABELS", "EvalConfig", "default_duration", "default_target_tolerance", "evaluate"]
+
+POLICY_LABELS = {"mlp": "AMPC", "rnn": "Seq-AMPC"}
+
+_DURATION = {"quadcopter": 6.0, "kinematic_vehicle": 8.0, "dynamic_vehicle": 8.0}
+_TARGET_TOL = {"quadcopter": 0.1, "kinematic_vehicle": 0.2, "dynamic_vehicle": 0.2}
+
+
+def default_duration(system) -> float:
+    """Closed-loop length [s]: 6 s for the quadcopter (the expert settles within ~4 s from the sampling box), 8 s
+    for the vehicles (the expert reaches the target in ~3.5-5.5 s when it gets there), 5 s otherwise."""
+    return _DURATION.get(system.name, 5.0)
+
+
+def default_target_tolerance(system) -> float:
+    """``system.target_error`` below which the target counts as reached at the end of a rollout: 0.1 m for
+    the quadcopter's position, 0.2 m for a vehicle's (a fifth of the obstacle radius), 0.1 otherwise."""
+    return _TARGET_TOL.get(system.name, 0.1)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What ``seqampc evaluate`` measures.
+
+    Attributes:
+        open_loop_points: test points for the open-loop study (all points if the data has fewer).
+        rollouts: closed-loop rollouts (random test points; the data must hold at least this many).
+        duration: closed-loop length [s] (``None``: :func:`default_duration`).
+        disturbance: also run the closed loop with the bounded input disturbance ``||d||_inf <= eps``.
+        disturbance_bound: ``eps`` (``None``: the system's ``disturbance`` field, which the design assumes).
+        expert_rollouts: rollouts (a prefix of the closed-loop ones) also run with the expert, for the cost
+            ratio and the expert's target rate (each costs ``steps`` NMPC solves).
+        target_tolerance: ``None``: :func:`default_target_tolerance`.
+        examples: example rollouts stored in ``rollouts.npz`` for the figures.
+        naive_saturation: clip the naive policy's inputs to the actuator limits (see
+            :mod:`seqampc.evaluation.closed_loop`).
+        project_inputs: the safety wrapper (and the open-loop check) clip proposals to the tightened input box
+            before checking them (:class:`seqampc.safety.SafetyFilter`).
+        seed: selects the test points and the disturbance sequences.
+        figures: render the PNG figures.
+    """
+
+    open_loop_points: int = 1000
+    rollouts: int = 1000
+    duration: float | None = None
+    disturbance: bool = False
+    disturbance_bound: float | None = None
+    expert_rollouts: int = 20
+    target_tolerance: float | None = None
+    examples: int = 4
+    seed: int = 0
+    naive_saturation: bool = True
+    project_inputs: bool = True
+    figures: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for f in ("open_loop_points", "rollouts"):
+            v = getattr(self, f)
+            if not (isinstance(v, int) and v >= 1):
+                raise SeqampcError(f"{f} must be an integer >= 1; got {v!r}")
+        if not (isinstance(self.expert_rollouts, int) and 0 <= self.expert_rollouts <= self.rollouts):
+            raise SeqampcError(f"expert_rollouts must be an integer in [0, rollouts={self.rollouts}]; got "
+                               f"{self.expert_rollouts!r}")
+        if self.duration is not None and not (isinstance(self.duration, (int, float)) and self.duration > 0):
+            raise SeqampcError(f"duration must be > 0 s; got {self.duration!r}")
+        if self.disturbance_bound is not None and not (0 <= self.disturbance_bound < 1):
+            raise SeqampcError(f"disturbance_bound must be in [0, 1); got {self.disturbance_bound!r}")
+        if self.target_tolerance is not None and not self.target_tolerance > 0:
+            raise SeqampcError(f"target_tolerance must be > 0; got {self.target_tolerance!r}")
+        if not (isinstance(self.examples, int) and self.examples >= 0) or not isinstance(self.seed, int):
+            raise SeqampcError("examples must be an integer >= 0 and seed an integer")
+
+
+def _load(run_dir, data_dir):
+    from seqampc import data as sdata
+    from seqampc import policies
+
+    run_dir, data_dir = Path(run_dir), Path(data_dir)
+    if not run_dir.is_dir():
+        raise SeqampcError(f"run {run_dir} does not exist; pass the --out folder of `seqampc train`")
+    policy = policies.load(run_dir)
+    ds = sdata.open_dataset(data_dir)
+    s = policy.system
+    if ds.system.config_hash() != s.config_hash():
+        raise SeqampcError(f"{data_dir} holds {ds.system.name} data ({ds.system.config_hash()}) but {run_dir} was "
+                           f"trained for {s.name} ({s.config_hash()}); evaluate on test data of the same system "
+                           f"config")
+    dh = sdata.design_hash(ds.attrs["design"])
+    if policy.meta.get("design_hash") not in (None, dh):
+        raise SeqampcError(f"{data_dir} was generated with another robust design ({dh}) than {run_dir}'s training "
+                           f"data ({policy.meta.get('design_hash')}); use test data generated with the same design")
+    if len(ds) == 0:
+        raise SeqampcError(f"{data_dir} has no samples; generate test data first")
+    return policy, ds
+
+
+def _closed_loop_block(s, res: dict, expert: dict | None, p, cfg_tol: float, steps: int, eps: float,
+                       label: str) -> dict:
+    wr, nv = res["wrapped"], res["naive"]
+    B = wr.X.shape[0]
+    out: dict = {"plant": label, "disturbance": float(eps), "n": int(B), "steps": int(steps),
+                 "duration_s": float(steps * s.Ts)}
+    reached_w = wr.safe & (s.target_error(wr.X[:, -1], p) <= cfg_tol)
+    with np.errstate(all="ignore"):
+        reached_n = nv.safe & (s.target_error(nv.X[:, -1], p) <= cfg_tol)
+    acc = wr.flags["accepted"]
+    interv = ~acc
+    put_pct(out, "naive_safe_pct", nv.safe)
+    put_pct(out, "wrapped_safe_pct", wr.safe)
+    put_pct(out, "intervention_rollouts_pct", interv.any(axis=1))
+    put_pct(out, "intervention_steps_pct", interv)
+    out["n_steps"] = int(interv.size)
+    put_pct(out, "target_reached_pct", reached_w)
+    put_pct(out, "naive_target_reached_pct", reached_n)
+    put_pct(out, "candidate_ok_steps_pct", wr.flags["candidate_ok"])
+    out["naive_violations_pct"] = _violations_by_constraint(s, nv, p)
+    out["wrapped_violations_pct"] = _violations_by_constraint(s, wr, p)
+    reasons, reasons_r = {"n": int(interv.sum())}, {"n": int(interv.any(axis=1).sum())}
+    rows = interv.any(axis=1)
+    for key, flag in (("state", "state_fail"), ("terminal", "terminal_fail"), ("cost", "cost_fail")):
+        f = wr.flags[flag]
+        reasons[key], reasons[key + "_ci95"] = pct(f[interv])
+        reasons_r[key], reasons_r[key + "_ci95"] = pct((f & interv).any(axis=1)[rows])
+    out["reasons_pct"], out["reasons_rollouts_pct"] = reasons, reasons_r
+    if expert is not None and expert["wrapped"].X.shape[0]:
+        ex = expert["wrapped"]
+        n_e = ex.X.shape[0]
+        pe = None if p is None else p[:n_e]
+        Jw = wr.stage_cost(s, p)[:n_e]
+        Je = ex.stage_cost(s, pe)
+        with np.errstate(all="ignore"):
+            ratio = np.where(wr.safe[:n_e] & ex.safe & (Je > 0), Jw / Je, np.nan)
+        out["cost_ratio"] = mean_ci(ratio)
+        e_out: dict = {"n": int(n_e)}
+        put_pct(e_out, "safe_pct", ex.safe)
+        put_pct(e_out, "target_reached_pct", ex.safe & (s.target_error(ex.X[:, -1], pe) <= cfg_tol))
+        out["expert"] = e_out
+    else:
+        out["cost_ratio"] = mean_ci([])
+        out["expert"] = {"n": 0}
+    return out
+
+
+def _violations_by_constraint(s, r, p) -> dict:
+    """% of rollouts violating each constraint at least once (``non_finite``: the state blew up)."""
+    from seqampc.systems.base import NUMPY
+
+    B, T = r.U.shape[:2]
+    pp = np.zeros((B, T, 0)) if p is None else np.broadcast_to(p[:, None], (B, T, s.n_p))
+    with np.errstate(all="ignore"):
+        g = s._np_stack(s._constraints(s._split(r.X[:, :-1]), s._split(r.U), s._split(pp), NUMPY), (B, T))
+    out = {lab: 100.0 * float(np.mean(np.any(g[..., j] > r.tol, axis=1))) for j, lab in enumerate(s.constraint_labels)}
+    out["non_finite"] = 100.0 * float(np.mean(~np.all(np.isfinite(r.X), axis=(1, 2))))
+    return out
+
+
+def _examples(s, res: dict, p, k: int, tol: float) -> dict:
+    """Pick up to ``k`` example rollouts, preferring naive-unsafe / wrapped-safe-and-reached ones."""
+    wr, nv = res["wrapped"], res["naive"]
+    reached = wr.safe & (s.target_error(wr.X[:, -1], p) <= tol)
+    score = (~nv.safe).astype(int) * 2 + reached.astype(int) + wr.safe.astype(int)
+    idx = np.argsort(-score, kind="stable")[:k]
+    T = wr.U.shape[1]
+    ex = {"t": np.arange(T + 1) * s.Ts, "index": idx, "naive_X": nv.X[idx], "naive_U": nv.U[idx],
+          "wrapped_X": wr.X[idx], "wrapped_U": wr.U[idx], "naive_violation_step": nv.first_violation[idx],
+          "wrapped_accepted": wr.flags["accepted"][idx], "p": np.zeros((len(idx), 0)) if p is None else p[idx]}
+    if hasattr(s, "obstacle_distance") and p is not None:
+        with np.errstate(all="ignore"):
+            ex["naive_clearance"] = s.obstacle_distance(nv.X[idx], p[idx][:, None])
+            ex["wrapped_clearance"] = s.obstacle_distance(wr.X[idx], p[idx][:, None])
+    return ex
+
+
+def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None,
+             say: Callable[[str], None] = print) -> dict:
+    """Evaluate the policy in ``run_dir`` on the test data ``data_dir``; write ``out_dir`` (see module doc).
+
+    Returns the metrics dict (also written to ``out_dir/metrics.json``).
+    """
+    from tqdm.auto import tqdm
+
+    from seqampc import expert as sexpert
+
+    cfg = cfg or EvalConfig()
+    t0 = time.perf_counter()
+    timings: dict = {}
+    policy, ds = _load(run_dir, data_dir)
+    s, design = policy.system, ds.design
+    M = len(ds)
+    if M < cfg.rollouts:
+        raise SeqampcError(f"{data_dir} has {M} test points, fewer than the {cfg.rollouts} rollouts requested; "
+                           f"generate more test data or lower --rollouts")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    filt = SafetyFilter(s, design, project=cfg.project_inputs)
+    rng = np.random.default_rng(cfg.seed)
+    perm = rng.permutation(M)
+    n_ol = min(cfg.open_loop_points, M)
+    ol_idx = np.sort(perm[:n_ol])
+    cl_idx = np.sort(rng.permutation(M)[:cfg.rollouts])
+
+    def propose(x, p):
+        return policy.decisions(x, p)
+
+    # ---- open loop
+    say(f"open loop: {n_ol} test points")
+    x0 = np.asarray(ds.x0[ol_idx])
+    p0 = np.asarray(ds.p[ol_idx]) if s.n_p else None
+    ol = open_loop(s, design, propose, x0, p0, project=cfg.project_inputs)
+    ol.pop("_masks")
+    timings["open_loop_s"] = time.perf_counter() - t0
+
+    # ---- closed loop: start from the post-action state of the stored expert solution
+    X = np.asarray(ds.X[cl_idx])
+    V = np.asarray(ds.V[cl_idx])
+    p = np.asarray(ds.p[cl_idx]) if s.n_p else None
+    x1, V1 = initial_candidate(s, design, X, V, p)
+    steps = int(round((cfg.duration or default_duration(s)) / s.Ts))
+    tol = cfg.target_tolerance or default_target_tolerance(s)
+    eps = s.disturbance if cfg.disturbance_bound is None else cfg.disturbance_bound
+    plants = [("nominal", 0.0)] + ([("disturbed", float(eps))] if cfg.disturbance else [])
+    mpc = sexpert.RobustNMPC(s, design) if cfg.expert_rollouts else None
+    metrics_cl, examples = {}, None
+    for label, e in plants:
+        t1 = time.perf_counter()
+        D = disturbance_sequence(s, cfg.rollouts, steps, e, cfg.seed + 1)
+        with tqdm(total=steps, desc=f"closed loop ({label}, {cfg.rollouts} rollouts)", unit="step",
+                  disable=not cfg.progress, leave=False) as bar:
+            res = simulate(filt, propose, x1, V1, p, steps, disturbance=D, saturate=cfg.naive_saturation,
+                           progress=lambda t: bar.update(1))
+        ex_res = None
+        if mpc is not None:
+            ne = cfg.expert_rollouts
+            pe = None if p is None else p[:ne]
+            ex_res = _cached_expert(mpc, filt, x1[:ne], V1[:ne], pe, steps, D[:, :ne], cfg.progress, label)
+        key = "closed_loop" if label == "nominal" else "closed_loop_disturbed"
+        metrics_cl[key] = _closed_loop_block(s, res, ex_res, p, tol, steps, e, label)
+        timings[f"{key}_s"] = time.perf_counter() - t1
+        if label == "nominal":
+            examples = _examples(s, res, p, cfg.examples, tol)
+        say(_summary_line(key, metrics_cl[key]))
+
+    # ---- files
+    meta = policy.meta
+    run_json = Path(run_dir) / "run.json"
+    run_info = json.loads(run_json.read_text()) if run_json.exists() else {}
+    metrics = {
+        "schema": 1, "system": s.name, "system_config": s.config_dict(), "system_hash": s.config_hash(),
+        "policy": policy.kind, "policy_label": POLICY_LABELS.get(policy.kind, policy.kind),
+        "seed": int(meta.get("seed", 0)), "eval_seed": cfg.seed, "run": str(run_dir), "data": str(data_dir),
+        "n_parameters": int(policy.net.n_parameters()),
+        "training": {"epochs": int(meta.get("epochs_run", 0)), "best_epoch": int(meta.get("best_epoch", 0)),
+                     "n_train": int(meta.get("n_train", 0)), "fraction": float(meta.get("fraction", 1.0)),
+                     "best_val_loss": float(meta.get("best_val_loss", math.nan)), "stopped": meta.get("stopped"),
+                     "wall_s": float(run_info.get("wall_time", math.nan)),
+                     "device": run_info.get("device")},
+        "test_data": {"n": int(M), "manifest": _manifest(ds)},
+        "open_loop": ol, **metrics_cl,
+        "eval_config": dataclasses.asdict(cfg) | {"steps": steps, "target_tolerance": tol,
+                                                  "disturbance_bound": float(eps)},
+        "provenance": provenance(cfg.seed) | {"command": " ".join(["seqampc"] + sys.argv[1:])
+                                              if Path(sys.argv[0]).name == "seqampc" else " ".join(sys.argv)},
+    }
+    curves = Path(run_dir) / "curves.json"
+    rows = json.loads(curves.read_text()) if curves.exists() else []
+    atomic_write_text(out / "curves.json", json.dumps(rows, indent=0))
+    if examples is not None:
+        tmp = out / "rollouts.tmp.npz"
+        np.savez_compressed(tmp, **examples)
+        tmp.replace(out / "rollouts.npz")
+    figs = {}
+    if cfg.figures:
+        t2 = time.perf_counter()
+        figs = _figures(s, out, rows, metrics, examples, say)
+        timings["figures_s"] = time.perf_counter() - t2
+    metrics["figures"] = figs
+    timings["total_s"] = time.perf_counter() - t0
+    metrics["timings_s"] = timings
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1, default=_json_default))
+    return metrics
+
+
+def _cached_expert(mpc, filt, x1, V1, p, steps, D, progress, label) -> dict:
+    """The expert's wrapped closed loop from ``x1`` (cached on disk: identical for every policy evaluated on the
+    same test points, so a study solves it once per system, seed and plant)."""
+    import hashlib
+
+    from tqdm.auto import tqdm
+
+    from seqampc.design import cache_dir
+    from seqampc.evaluation.closed_loop import ClosedLoopResult
+
+    s = mpc.system
+    h = hashlib.sha256()
+    h.update(json.dumps([s.config_hash(), filt.design.to_dict(), dataclasses.asdict(mpc.config), steps],
+                        sort_keys=True, default=str).encode())
+    for a in (x1, V1, p if p is not None else np.zeros(0), D):
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    path = cache_dir().parent / "expert_closed_loop" / f"{s.name}-{h.hexdigest()[:20]}.npz"
+    if path.exists():
+        with np.load(path, allow_pickle=False) as z:
+            flags = {k[5:]: z[k] for k in z.files if k.startswith("flag_")}
+            return {"wrapped": ClosedLoopResult(X=z["X"], U=z["U"], g_max=z["g_max"], tol=filt.tol, flags=flags)}
+    ne = x1.shape[0]
+    with tqdm(total=ne * steps, desc=f"expert closed loop ({label}, {ne} rollouts)", unit="solve",
+              disable=not progress, leave=False) as bar:
+        prop = ExpertProposer(mpc, on_solve=lambda: bar.update(1))
+        res = simulate(filt, prop, x1, V1, p, steps, disturbance=D, naive=False)
+    r = res["wrapped"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, X=r.X, U=r.U, g_max=r.g_max, **{f"flag_{k}": v for k, v in r.flags.items()})
+    tmp.replace(path)
+    return res
+
+
+def _manifest(ds) -> dict:
+    from seqampc.training.loop import dataset_manifest
+
+    return dataset_manifest(ds)
+
+
+def _figures(s, out: Path, rows, metrics, examples, say) -> dict:
+    from seqampc.evaluation import figures
+
+    figs = {}
+    label = metrics["policy_label"]
+    if rows:
+        figures.learning_curves([(label, rows)], out / "learning_curve.png",
+                                title=f"{label} on {s.name} ({metrics['training']['n_train']} samples)")
+        figs["learning_curve"] = "learning_curve.png"
+    if examples is not None and len(examples["index"]):
+        figures.trajectory_figure(s, examples, out / "trajectory.png", title=f"{label} on {s.name}")
+        figs["trajectory"] = "trajectory.png"
+    return figs
+
+
+def _summary_line(key: str, m: dict) -> str:
+    r = m["reasons_pct"]
+    return (f"{key}: naive safe {m['naive_safe_pct']:.1f}%, wrapped safe {m['wrapped_safe_pct']:.1f}%, "
+            f"interventions {m['intervention_rollouts_pct']:.1f}% of rollouts / {m['intervention_steps_pct']:.1f}% "
+            f"of steps (state {r['state']:.0f}%, term. {r['terminal']:.0f}%, cost {r['cost']:.0f}%), target "
+            f"reached {m['target_reached_pct']:.1f}%")
+
+
+def _json_default(v):
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return str(v)

@@ -1,0 +1,697 @@
+"""Markdown report of several evaluations next to the paper's published numbers.
+
+:func:`build_report` reads the ``metrics.json`` of every EVAL directory written by ``seqampc evaluate``, groups
+them by ``(system, policy, training.fraction)`` (and the closed-loop plant), and writes one Markdown file with
+
+* Table 1, open loop: epochs [10^3], feasibility at the test state and at the successor state;
+* Table 2, closed loop on the nominal plant (Table 2b: the disturbed plant, when evaluated): naive and wrapped
+  safe rollouts, interventions (rollouts and steps), target reached (wrapped, naive, expert), cost ratio;
+* Table 3, data scaling (training fraction < 1; the paper's is the quadcopter Seq-AMPC);
+* Table 4, reasons for applying the safe candidate, per intervention step and per intervention rollout;
+* per system a learning-curve figure (both policies) and the naive-vs-safe trajectory figure (``figures/``);
+* the list of every ``metrics.json`` used (paths relative to the report) with its provenance.
+
+Several EVAL directories of one group with different seeds are seeds of one experiment: a cell shows the mean
+over seeds ``± the sample std over seeds`` and the table's ``n`` is the pooled count. A single-seed cell shows
+the value with its 95 % interval, e.g. ``83.6 [81.2, 85.8]``. The paper's numbers (:data:`PAPER`) stand in the
+``paper`` columns beside ours; they are given for full data only (the scaling table excepted).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from seqampc.errors import SeqampcError
+
+__all__ = ["PAPER", "PAPER_ROW_NAMES", "POLICY_LABELS", "EvalEntry", "build_report", "load_eval"]
+
+# ----------------------------------------------------------------------------------------------------------------
+# The paper's published numbers (LaTeX source: Tables tab:open_loop, tab:closed_loop, tab:quad_scaling_closedloop,
+# tab:veh_reason_closed_loop). Percentages in %, epochs in 10^3.
+# ----------------------------------------------------------------------------------------------------------------
+PAPER_ROW_NAMES = {"quadcopter": "Quadcopter", "kinematic_vehicle": "ST-Vehicle Kinematic",
+                   "dynamic_vehicle": "ST-Vehicle Dynamic"}
+"""Our system name -> the row label of the paper's tables."""
+
+POLICY_LABELS = {"mlp": "AMPC", "rnn": "Seq-AMPC"}
+
+PAPER: dict = {
+    "table1_open_loop": {
+        "source": "Table 1 (tab:open_loop): open loop, 1,000 test points; Epochs [10^3] until early stopping "
+                  "(patience 1,000) or termination; Feas. [%] at the successor state reached by applying the "
+                  "naive policy's first input at the feasible test state",
+        "rows": {
+            "quadcopter": {"paper_row": "Quadcopter",
+                           "mlp": {"epochs_k": 100.0, "feasible_pct": 72.0},
+                           "rnn": {"epochs_k": 2.75, "feasible_pct": 83.6}},
+            "kinematic_vehicle": {"paper_row": "ST-Vehicle Kinematic",
+                                  "mlp": {"epochs_k": 7.9, "feasible_pct": 35.3},
+                                  "rnn": {"epochs_k": 4.1, "feasible_pct": 36.4}},
+            "dynamic_vehicle": {"paper_row": "ST-Vehicle Dynamic",
+                                "mlp": {"epochs_k": 3.7, "feasible_pct": 35.6},
+                                "rnn": {"epochs_k": 7.9, "feasible_pct": 39.5}},
+        },
+    },
+    "table2_closed_loop": {
+        "source": "Table 2 (tab:closed_loop): closed loop from 1,000 random feasible initial states; Safe [%] = "
+                  "rollouts of the naive NN satisfying all constraints; Interv. [%] = rollouts in which the safe "
+                  "candidate was applied",
+        "rows": {
+            "quadcopter": {"paper_row": "Quadcopter",
+                           "mlp": {"safe_pct": 84.8, "interv_pct": 8.2},
+                           "rnn": {"safe_pct": 89.1, "interv_pct": 78.8}},
+            "kinematic_vehicle": {"paper_row": "ST-Vehicle Kinematic",
+                                  "mlp": {"safe_pct": 92.2, "interv_pct": 90.6},
+                                  "rnn": {"safe_pct": 92.9, "interv_pct": 90.0}},
+            "dynamic_vehicle": {"paper_row": "ST-Vehicle Dynamic",
+                                "mlp": {"safe_pct": 54.1, "interv_pct": 94.4},
+                                "rnn": {"safe_pct": 58.7, "interv_pct": 95.6}},
+        },
+    },
+    "table3_quad_scaling": {
+        "source": "Table 3 (tab:quad_scaling_closedloop): quadcopter Seq-AMPC (RNN) with fewer training samples; "
+                  "Epochs [10^3], Feas. [%] (open loop), Safe [%] and Interv. [%] (closed loop)",
+        "system": "quadcopter", "policy": "rnn",
+        "rows": {
+            1.0: {"paper_row": "1x", "epochs_k": 2.75, "feasible_pct": 83.6, "safe_pct": 89.1, "interv_pct": 78.8},
+            0.25: {"paper_row": "1/4x", "epochs_k": 4.92, "feasible_pct": 83.5, "safe_pct": 87.5, "interv_pct": 78.4},
+            0.1: {"paper_row": "1/10x", "epochs_k": 6.59, "feasible_pct": 79.9, "safe_pct": 82.8, "interv_pct": 78.2},
+        },
+    },
+    "table4_reasons": {
+        "source": "Table 4 (tab:veh_reason_closed_loop): reasons for applying the safe candidate (several may "
+                  "apply): State (predicted state/input infeasible), Term. (X_N outside the terminal set), Cost "
+                  "(no cost decrease vs. the shifted candidate). The caption says % over rollouts where the "
+                  "candidate is applied, the text says over time steps where it is applied",
+        "rows": {
+            "quadcopter": {"paper_row": "Quadcopter",
+                           "mlp": {"state": 72.5, "terminal": 2.6, "cost": 40.6},
+                           "rnn": {"state": 9.2, "terminal": 98.5, "cost": 44.5}},
+            "kinematic_vehicle": {"paper_row": "ST-Vehicle Kinematic",
+                                  "mlp": {"state": 0.0, "terminal": 90.5, "cost": 57.7},
+                                  "rnn": {"state": 0.0, "terminal": 89.5, "cost": 64.0}},
+            "dynamic_vehicle": {"paper_row": "ST-Vehicle Dynamic",
+                                "mlp": {"state": 0.0, "terminal": 90.0, "cost": 79.6},
+                                "rnn": {"state": 0.0, "terminal": 90.0, "cost": 71.6}},
+        },
+    },
+}
+"""The paper's published numbers, by table: ``rows[system][policy][metric]`` (Table 3: ``rows[fraction]``)."""
+
+_SYSTEM_ORDER = ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
+_POLICY_ORDER = ("mlp", "rnn")
+_DASH = "—"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# loading
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass
+class EvalEntry:
+    """One EVAL directory: its ``metrics.json`` and the grouping keys read from it."""
+
+    dir: Path
+    metrics: dict
+    id: str = ""
+    system: str = field(init=False)
+    policy: str = field(init=False)
+    seed: int = field(init=False)
+    fraction: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        m = self.metrics
+        self.system = str(m["system"])
+        self.policy = str(m["policy"])
+        self.seed = int(m["seed"])
+        self.fraction = float((m.get("training") or {}).get("fraction", 1.0))
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.dir / "metrics.json"
+
+    @property
+    def label(self) -> str:
+        return self.metrics.get("policy_label") or POLICY_LABELS.get(self.policy, self.policy)
+
+    def closed_loop_sections(self) -> dict[tuple[str, float], dict]:
+        """``{(plant, disturbance): section}`` of the closed-loop evaluations in this directory."""
+        out = {}
+        for key, default_plant in (("closed_loop", "nominal"), ("closed_loop_disturbed", "disturbed")):
+            sec = self.metrics.get(key)
+            if isinstance(sec, dict):
+                out[(str(sec.get("plant", default_plant)), float(sec.get("disturbance", 0.0) or 0.0))] = sec
+        return out
+
+
+def load_eval(eval_dir) -> EvalEntry:
+    """Read ``EVAL/metrics.json`` (``eval_dir`` may also be the metrics file itself) into an :class:`EvalEntry`."""
+    d = Path(eval_dir)
+    if d.is_file() and d.name == "metrics.json":
+        d = d.parent
+    path = d / "metrics.json"
+    if not path.is_file():
+        raise SeqampcError(f"{d}: no metrics.json there; pass the EVAL directory written by `seqampc evaluate` "
+                           f"(run `seqampc evaluate` on the training run first)")
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SeqampcError(f"{path}: unreadable metrics file ({exc}); re-run `seqampc evaluate`") from None
+    if not isinstance(m, dict) or m.get("schema") != 1:
+        got = m.get("schema") if isinstance(m, dict) else type(m).__name__
+        raise SeqampcError(f"{path}: metrics schema {got!r} is not supported (expected 1); re-run `seqampc evaluate` "
+                           f"with this version of seqampc")
+    missing = [k for k in ("system", "policy", "seed") if k not in m]
+    if missing:
+        raise SeqampcError(f"{path}: metrics lack {', '.join(missing)}; re-run `seqampc evaluate`")
+    try:
+        return EvalEntry(d, m)
+    except (TypeError, ValueError) as exc:
+        raise SeqampcError(f"{path}: malformed metrics ({exc}); re-run `seqampc evaluate`") from None
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# aggregation and formatting
+# ----------------------------------------------------------------------------------------------------------------
+def _get(d, *keys):
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass
+class _Agg:
+    values: list[float]
+    cis: list
+    n: int | None
+    n_entries: int
+
+    def cell(self, digits: int = 1, scale: float = 1.0) -> str:
+        if not self.values:
+            return _DASH
+        f = f"{{:.{digits}f}}"
+        if len(self.values) == 1:
+            v = self.values[0] * scale
+            ci = self.cis[0]
+            if ci is not None and len(ci) == 2 and all(_finite(c) for c in ci):
+                return f"{f.format(v)} [{f.format(ci[0] * scale)}, {f.format(ci[1] * scale)}]"
+            return f.format(v)
+        a = np.asarray(self.values, dtype=float) * scale
+        s = f"{f.format(a.mean())} ± {f.format(a.std(ddof=1))}"
+        if len(self.values) < self.n_entries:
+            s += f" ({len(self.values)} seeds)"
+        return s
+
+
+def _agg(entries: list, get) -> _Agg:
+    """Collect ``get(entry) -> (value, ci95 | None, n | None) | None`` over the seeds of a group."""
+    vals, cis, ns = [], [], []
+    for e in entries:
+        r = get(e)
+        if r is None or not _finite(r[0]):
+            continue
+        vals.append(float(r[0]))
+        cis.append(r[1])
+        if r[2] is not None:
+            ns.append(int(r[2]))
+    return _Agg(vals, cis, sum(ns) if ns else None, len(entries))
+
+
+def _pct(section_of, key):
+    """Getter of a percentage ``key`` (and ``key_ci95``) from the dict ``section_of(entry)``, n = its ``n``."""
+
+    def get(e):
+        sec = section_of(e)
+        if not isinstance(sec, dict) or key not in sec:
+            return None
+        return sec[key], sec.get(f"{key}_ci95"), sec.get("n")
+
+    return get
+
+
+def _lookup(sections: dict, *keys):
+    """Getter ``entry -> sections[entry.id][keys...]`` (None where absent)."""
+    return lambda e: _get(sections.get(e.id), *keys)
+
+
+def _value(section_of, key: str, ci_key: str | None = None, n_key: str | None = None):
+    """Getter ``entry -> (section[key], section[ci_key], section[n_key])`` of the dict ``section_of(entry)``."""
+
+    def get(e):
+        sec = section_of(e)
+        if not isinstance(sec, dict) or key not in sec:
+            return None
+        return sec[key], sec.get(ci_key) if ci_key else None, sec.get(n_key) if n_key else None
+
+    return get
+
+
+def _n_cell(entries, section_of) -> str:
+    ns = [_get(section_of(e), "n") for e in entries]
+    ns = [int(n) for n in ns if _finite(n)]
+    return str(sum(ns)) if ns else _DASH
+
+
+def _paper(v, digits=1) -> str:
+    return _DASH if v is None else f"{v:.{digits}f}"
+
+
+def _fraction_label(f: float) -> str:
+    if math.isclose(f, 1.0):
+        return "1x"
+    inv = 1.0 / f if f > 0 else float("inf")
+    if math.isfinite(inv) and abs(inv - round(inv)) < 1e-6:
+        return f"1/{round(inv)}x"
+    return f"{f:g}x"
+
+
+def _rank(v, preferred) -> int:
+    return preferred.index(v) if v in preferred else len(preferred)
+
+
+def _order(values, preferred):
+    return sorted(values, key=lambda v: (_rank(v, preferred), v))
+
+
+def _sys_name(s: str) -> str:
+    return PAPER_ROW_NAMES.get(s, s)
+
+
+def _pol_name(p: str) -> str:
+    return f"{POLICY_LABELS[p]} ({p.upper()})" if p in POLICY_LABELS else p
+
+
+def _src(entries) -> str:
+    return ", ".join(e.id for e in entries)
+
+
+def _seeds(entries) -> str:
+    return ",".join(str(e.seed) for e in entries)
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return out
+
+
+def _paper_row(table: str, system: str, policy: str, fraction: float) -> dict:
+    if not math.isclose(fraction, 1.0):
+        return {}
+    return PAPER[table]["rows"].get(system, {}).get(policy, {})
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the report
+# ----------------------------------------------------------------------------------------------------------------
+def _group(entries: list[EvalEntry]) -> dict[tuple[str, str, float], list[EvalEntry]]:
+    groups: dict[tuple[str, str, float], list[EvalEntry]] = {}
+    for e in entries:
+        key = (e.system, e.policy, round(e.fraction, 9))
+        groups.setdefault(key, []).append(e)
+    systems = _order({k[0] for k in groups}, _SYSTEM_ORDER)
+    out = {}
+    for s in systems:
+        for p in _order({k[1] for k in groups if k[0] == s}, _POLICY_ORDER):
+            for f in sorted({k[2] for k in groups if k[:2] == (s, p)}, reverse=True):
+                out[(s, p, f)] = sorted(groups[(s, p, f)], key=lambda e: (e.seed, str(e.dir)))
+    return out
+
+
+def _table1(groups) -> list[str]:
+    ol = lambda e: e.metrics.get("open_loop")
+    rows = []
+    for (s, p, f), es in groups.items():
+        pap = _paper_row("table1_open_loop", s, p, f)
+        epochs = _agg(es, lambda e: (_get(e.metrics, "training", "epochs"), None, None))
+        rows.append([_sys_name(s), _pol_name(p), _fraction_label(f), _seeds(es), epochs.cell(2, 1e-3),
+                     _paper(pap.get("epochs_k"), 2), _n_cell(es, ol), _agg(es, _pct(ol, "feasible_pct")).cell(),
+                     _agg(es, _pct(ol, "successor_feasible_pct")).cell(), _paper(pap.get("feasible_pct")),
+                     _agg(es, _pct(ol, "state_fail_pct")).cell(), _agg(es, _pct(ol, "terminal_fail_pct")).cell(),
+                     _src(es)])
+    header = ["System", "Policy", "Data", "Seeds", "Epochs [10^3]", "paper", "n", "Feas. test state [%]",
+              "Feas. successor [%]", "paper Feas. [%]", "State fail [%]", "Term. fail [%]", "src"]
+    return (["## Table 1: open loop", "",
+             ("Feasibility of the naive policy's predicted input sequence (the feasible set U^N(x)) on the test "
+             "data. **The paper's Table 1 protocol is the successor state**: the sequence is predicted at the state "
+             "reached by applying the policy's first input at the feasible test state, so compare the paper "
+             "column with *Feas. successor*. *Feas. test state* predicts at the test state itself. Epochs: "
+             "epochs run until early stopping or the epoch limit (`training.epochs`). State / Term. fail: "
+             "% of test points whose prediction violates the state/input constraints / misses the terminal set."),
+             ""] + _table(header, rows) + [""])
+
+
+def _closed_loop_rows(groups, plant: str, with_paper: bool):
+    rows = []
+    for (s, p, f), es in groups.items():
+        secs = {}
+        for e in es:
+            for (pl, eps), sec in e.closed_loop_sections().items():
+                if pl == plant:
+                    secs.setdefault(eps, []).append((e, sec))
+        for eps in sorted(secs):
+            pairs = secs[eps]
+            ents = [e for e, _ in pairs]
+            by_id = {e.id: sec for e, sec in pairs}
+            cl = _lookup(by_id)
+            pap = _paper_row("table2_closed_loop", s, p, f) if with_paper else {}
+            cost = _agg(ents, _value(_lookup(by_id, "cost_ratio"), "mean", "mean_ci95", "n"))
+            med = _agg(ents, _value(_lookup(by_id, "cost_ratio"), "median"))
+            exp_ = _lookup(by_id, "expert")
+            row = [_sys_name(s), _pol_name(p), _fraction_label(f)]
+            if plant != "nominal":
+                row.append(f"{eps:g}")
+            row += [_seeds(ents), _n_cell(ents, cl), _agg(ents, _pct(cl, "naive_safe_pct")).cell()]
+            if with_paper:
+                row.append(_paper(pap.get("safe_pct")))
+            row += [_agg(ents, _pct(cl, "wrapped_safe_pct")).cell(),
+                    _agg(ents, _pct(cl, "intervention_rollouts_pct")).cell()]
+            if with_paper:
+                row.append(_paper(pap.get("interv_pct")))
+            row += [_agg(ents, _pct(cl, "intervention_steps_pct")).cell(),
+                    _agg(ents, _pct(cl, "target_reached_pct")).cell(),
+                    _agg(ents, _pct(cl, "naive_target_reached_pct")).cell(),
+                    _agg(ents, _pct(exp_, "target_reached_pct")).cell(),
+                    cost.cell(2), med.cell(2), _src(ents)]
+            rows.append(row)
+    header = ["System", "Policy", "Data"] + (["eps"] if plant != "nominal" else []) + ["Seeds", "n",
+                                                                                      "Naive safe [%]"]
+    header += (["paper Safe [%]"] if with_paper else []) + ["Wrapped safe [%]", "Interv. rollouts [%]"]
+    header += (["paper Interv. [%]"] if with_paper else []) + [
+        "Interv. steps [%]", "Target reached, wrapped [%]", "Target reached, naive [%]",
+        "Target reached, expert [%]", "Cost ratio (mean)", "Cost ratio (median)", "src"]
+    return header, rows
+
+
+_CL_TEXT = ("Rollouts of the naive policy alone and of the policy under the safety wrapper from the same start. "
+            "*Naive safe*: % of naive rollouts satisfying all constraints at every step (the paper's *Safe*). "
+            "*Wrapped safe*: the same for the wrapped policy. *Interv. rollouts*: % of wrapped rollouts in which "
+            "the safe candidate was applied at least once (the paper's *Interv.*); *Interv. steps*: % of all "
+            "wrapped steps. *Target reached*: wrapped, naive and expert (the robust NMPC) closed loop. *Cost "
+            "ratio*: closed-loop cost of the wrapped policy / that of the expert from the same start.")
+
+
+def _table2(groups) -> tuple[list[str], list[str]]:
+    header, rows = _closed_loop_rows(groups, "nominal", with_paper=True)
+    t2 = ["## Table 2: closed loop, nominal plant", "", _CL_TEXT, ""]
+    t2 += _table(header, rows) if rows else ["No closed-loop evaluation on the nominal plant."]
+    t2.append("")
+    header, rows = _closed_loop_rows(groups, "disturbed", with_paper=False)
+    t2b = []
+    if rows:
+        t2b = ["## Table 2b: closed loop, disturbed plant", "",
+               ("As Table 2 with an input disturbance ||d||_inf <= eps on the plant (column *eps*). The paper reports "
+               "no disturbed-plant numbers; compare with the paper columns of Table 2."), ""]
+        t2b += _table(header, rows) + [""]
+    return t2, t2b
+
+
+def _table3(groups, notes: list[str]) -> list[str]:
+    pairs = sorted({(s, p) for (s, p, f) in groups if f < 1 - 1e-9},
+                   key=lambda sp: (_rank(sp[0], _SYSTEM_ORDER), sp))
+    if not pairs:
+        return []
+    pap_cfg = PAPER["table3_quad_scaling"]
+    out = ["## Table 3: data scaling", "",
+           ("Training on a fraction of the training set (*Data*; `training.fraction`, nested subsets). Feas.: open "
+           "loop at the successor state (the paper's protocol); Safe / Interv.: naive safe and intervention "
+           "rollouts on the nominal plant. The paper's numbers are for the quadcopter Seq-AMPC only."), ""]
+    header = ["System", "Policy", "Data", "n_train", "Seeds", "Epochs [10^3]", "paper", "Feas. successor [%]",
+              "paper", "Naive safe [%]", "paper", "Interv. rollouts [%]", "paper", "src"]
+    rows = []
+    for s, p in pairs:
+        for (s2, p2, f), es in groups.items():
+            if (s2, p2) != (s, p):
+                continue
+            pap = {}
+            if (s, p) == (pap_cfg["system"], pap_cfg["policy"]):
+                pap = next((v for k, v in pap_cfg["rows"].items() if math.isclose(k, f)), {})
+            ol = lambda e: e.metrics.get("open_loop")
+            cl = lambda e: e.metrics.get("closed_loop")
+            ntr = _agg(es, lambda e: (_get(e.metrics, "training", "n_train"), None, None))
+            rows.append([_sys_name(s), _pol_name(p), _fraction_label(f), ntr.cell(0), _seeds(es),
+                         _agg(es, lambda e: (_get(e.metrics, "training", "epochs"), None, None)).cell(2, 1e-3),
+                         _paper(pap.get("epochs_k"), 2), _agg(es, _pct(ol, "successor_feasible_pct")).cell(),
+                         _paper(pap.get("feasible_pct")), _agg(es, _pct(cl, "naive_safe_pct")).cell(),
+                         _paper(pap.get("safe_pct")), _agg(es, _pct(cl, "intervention_rollouts_pct")).cell(),
+                         _paper(pap.get("interv_pct")), _src(es)])
+    if ("quadcopter", "rnn") not in pairs:
+        notes.append("Table 3: no quadcopter Seq-AMPC run with a training fraction < 1; the paper's scaling rows "
+                     "have no counterpart here.")
+    return out + _table(header, rows) + [""]
+
+
+def _table4(groups) -> list[str]:
+    rows = []
+    for (s, p, f), es in groups.items():
+        plants = sorted({k for e in es for k in e.closed_loop_sections()}, key=lambda k: (k[0] != "nominal", k))
+        for plant, eps in plants:
+            pairs = [(e, e.closed_loop_sections()[(plant, eps)]) for e in es if (plant, eps) in e.closed_loop_sections()]
+            ents = [e for e, _ in pairs]
+            by_id = {e.id: sec for e, sec in pairs}
+            st = _lookup(by_id, "reasons_pct")
+            ro = _lookup(by_id, "reasons_rollouts_pct")
+            pap = _paper_row("table4_reasons", s, p, f) if plant == "nominal" else {}
+            pl_name = plant if plant == "nominal" else f"{plant} (eps {eps:g})"
+            rows.append([_sys_name(s), _pol_name(p), _fraction_label(f), pl_name, _seeds(ents), _n_cell(ents, st)]
+                        + [_agg(ents, _pct(st, k)).cell() for k in ("state", "terminal", "cost")]
+                        + [_n_cell(ents, ro)] + [_agg(ents, _pct(ro, k)).cell() for k in ("state", "terminal", "cost")]
+                        + [_paper(pap.get(k)) for k in ("state", "terminal", "cost")] + [_src(ents)])
+    if not rows:
+        return []
+    header = ["System", "Policy", "Data", "Plant", "Seeds", "n steps", "State [% steps]", "Term. [% steps]",
+              "Cost [% steps]", "n rollouts", "State [% rollouts]", "Term. [% rollouts]", "Cost [% rollouts]",
+              "paper State", "paper Term.", "paper Cost", "src"]
+    return (["## Table 4: reasons for applying the safe candidate", "",
+             ("Which acceptance check the policy's proposal failed when the wrapper applied the safe candidate "
+             "(several may apply): *State* (predicted state/input constraints), *Term.* (X_N outside the terminal "
+             "set), *Cost* (no cost decrease vs. the shifted candidate). *% steps*: over all intervention steps "
+             "(*n steps*; the definition of the paper's text). *% rollouts*: over the rollouts with at least one "
+             "intervention (*n rollouts*), % in which the reason occurred at least once (the definition of the "
+             "paper's caption). The paper does not say which one its numbers use."), ""]
+            + _table(header, rows) + [""])
+
+
+def _pick(entries: list[EvalEntry]) -> EvalEntry:
+    """Seed 0 if present, else the smallest seed."""
+    return next((e for e in entries if e.seed == 0), entries[0])
+
+
+def _figures(groups, out_dir: Path, report_dir: Path, notes: list[str]) -> list[str]:
+    from seqampc.evaluation.figures import learning_curves, trajectory_figure
+
+    out = []
+    fig_dir = out_dir
+    rel = lambda p: Path(os.path.relpath(p, report_dir)).as_posix()
+    systems = _order({s for (s, _p, _f) in groups}, _SYSTEM_ORDER)
+    for s in systems:
+        lines = []
+        # learning curves: per policy the group of the largest data fraction, seed 0 (else the smallest seed)
+        sets, bests, used = [], [], []
+        for p in _order({p for (s2, p, _f) in groups if s2 == s}, _POLICY_ORDER):
+            f = max(f for (s2, p2, f) in groups if (s2, p2) == (s, p))
+            e = _pick(groups[(s, p, f)])
+            cpath = e.dir / "curves.json"
+            if not cpath.is_file():
+                notes.append(f"{_sys_name(s)} {_pol_name(p)}: {rel(cpath)} missing, no learning curve drawn.")
+                continue
+            try:
+                rows = json.loads(cpath.read_text())
+            except (OSError, json.JSONDecodeError) as exc:
+                notes.append(f"{rel(cpath)}: unreadable ({exc}); no learning curve drawn.")
+                continue
+            lab = e.label + ("" if math.isclose(f, 1.0) else f" {_fraction_label(f)}")
+            sets.append((lab, rows))
+            bests.append(_get(e.metrics, "training", "best_epoch"))
+            used.append(e)
+        if sets:
+            try:
+                png = learning_curves(sets, fig_dir / f"{s}_learning_curves.png",
+                                      title=f"{_sys_name(s)}: learning curves", best_epochs=bests)
+                src = ", ".join(f"{e.id} (seed {e.seed})" for e in used)
+                lines += [f"![{_sys_name(s)} learning curves]({rel(png)})", "",
+                          (f"*Learning curves, {_sys_name(s)}: validation (solid) and training (dashed) loss; circle: "
+                          f"best epoch (restored weights). From the curves.json of {src}.*"), ""]
+            except SeqampcError as exc:
+                notes.append(f"{_sys_name(s)} learning curves not drawn: {exc}")
+        # data scaling curves of a (system, policy) with several fractions
+        for p in _order({p for (s2, p, _f) in groups if s2 == s}, _POLICY_ORDER):
+            fr = sorted((f for (s2, p2, f) in groups if (s2, p2) == (s, p)), reverse=True)
+            if len(fr) < 2:
+                continue
+            sets, bests, used = [], [], []
+            for f in fr:
+                e = _pick(groups[(s, p, f)])
+                cpath = e.dir / "curves.json"
+                try:
+                    rows = json.loads(cpath.read_text())
+                except (OSError, json.JSONDecodeError):
+                    continue  # a missing or unreadable curves.json just leaves that fraction out of this figure
+                if rows:
+                    sets.append((_fraction_label(f), rows))
+                    bests.append(_get(e.metrics, "training", "best_epoch"))
+                    used.append(e)
+            if len(sets) >= 2:
+                png = learning_curves(sets, fig_dir / f"{s}_{p}_scaling_curves.png",
+                                      title=f"{_sys_name(s)} {_pol_name(p)}: training-set fraction",
+                                      best_epochs=bests)
+                lines += [f"![{_sys_name(s)} {_pol_name(p)} scaling]({rel(png)})", "",
+                          (f"*Learning curves by training-set fraction, {_sys_name(s)} {_pol_name(p)} "
+                          f"({', '.join(e.id for e in used)}).*"), ""]
+        # trajectory: Seq-AMPC preferred, largest fraction, seed 0
+        pols = _order({p for (s2, p, _f) in groups if s2 == s}, ("rnn", "mlp"))
+        p = pols[0]
+        f = max(f for (s2, p2, f) in groups if (s2, p2) == (s, p))
+        e = _pick(groups[(s, p, f)])
+        npz = e.dir / "rollouts.npz"
+        target = fig_dir / f"{s}_trajectory.png"
+        how = None
+        if npz.is_file():
+            try:
+                trajectory_figure(e.metrics["system_config"], npz, target,
+                                  title=f"{_sys_name(s)}, {e.label}: naive vs safe (example 0)")
+                how = f"Re-rendered from {rel(npz)}"
+            except (SeqampcError, KeyError) as exc:
+                notes.append(f"{rel(npz)}: trajectory figure not re-rendered ({exc}).")
+        if how is None:
+            name = _get(e.metrics, "figures", "trajectory")
+            src_png = e.dir / name if name else None
+            if src_png is not None and src_png.is_file():
+                shutil.copyfile(src_png, target)
+                how = f"Copied from {rel(src_png)}"
+            else:
+                notes.append(f"{_sys_name(s)}: no rollouts.npz or trajectory figure in {rel(e.dir)}; "
+                             f"no trajectory figure.")
+        if how is not None:
+            what = ("left the arena with the obstacles (safety radius), the naive (orange) and safe wrapped (blue) "
+                    "trajectories, red cross at the naive's first constraint violation; right the clearance to "
+                    "the nearest obstacle, the steering and the acceleration"
+                    if s != "quadcopter" else
+                    "left the positions, right the largest constraint value (violated above 0) and the inputs; "
+                    "naive orange, safe wrapped blue, red cross at the naive's first violation")
+            lines += [f"![{_sys_name(s)} trajectory]({rel(target)})", "",
+                      (f"*{_sys_name(s)}, {e.label} ({e.id}, seed {e.seed}): {what}; grey: steps in which the safe "
+                      f"candidate was applied. {how}.*"), ""]
+        if lines:
+            out += [f"### {_sys_name(s)}", ""] + lines
+    return (["## Figures", ""] + out) if out else []
+
+
+def _sources(entries: list[EvalEntry], report_dir: Path) -> list[str]:
+    rows = []
+    details = []
+    for e in entries:
+        m = e.metrics
+        prov = m.get("provenance") or {}
+        cmd = m.get("command") or prov.get("command") or prov.get("argv")
+        if isinstance(cmd, list):
+            cmd = " ".join(str(c) for c in cmd)
+        rows.append([e.id, f"`{Path(os.path.relpath(e.metrics_path, report_dir)).as_posix()}`", e.system, e.policy,
+                     str(e.seed), _fraction_label(e.fraction), f"`{m.get('run', _DASH)}`", f"`{m.get('data', _DASH)}`",
+                     str(prov.get("git_commit", _DASH)), str(prov.get("date", _DASH)),
+                     str(prov.get("machine", _DASH)), f"`{cmd}`" if cmd else "not recorded"])
+        cfg = m.get("eval_config")
+        if cfg:
+            details.append(f"- {e.id} eval_config: `{json.dumps(cfg, sort_keys=True, separators=(',', ':'))}`")
+        vers = prov.get("versions")
+        if vers:
+            details.append(f"- {e.id} versions: " + ", ".join(f"{k} {v}" for k, v in vers.items()))
+    header = ["id", "metrics file", "system", "policy", "seed", "data", "run", "test data", "git commit", "date",
+              "machine", "command"]
+    return (["## Sources", "",
+             ("Every number above comes from these files (column *src* of the tables; paths relative to this "
+             "report). Paper numbers: `seqampc.evaluation.report.PAPER`."), ""]
+            + _table(header, rows) + [""] + details + [""])
+
+
+def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: evaluation report") -> Path:
+    """Write a Markdown report of the EVAL directories ``eval_dirs`` to ``out_md`` (figures in ``figures/`` next
+    to it) and return its path.
+
+    Args:
+        eval_dirs: EVAL directories written by ``seqampc evaluate`` (each with a ``metrics.json``; the metrics
+            file itself is accepted too). Directories of one (system, policy, training fraction) with different
+            seeds are aggregated as seeds (mean ± std over seeds, pooled n).
+        out_md: the Markdown file to write (its folder is created).
+        title: the report's heading.
+
+    Raises:
+        SeqampcError: no directories given, or a directory without a readable ``metrics.json``.
+    """
+    from seqampc.utils.io import atomic_write_text
+    from seqampc.utils.provenance import provenance
+
+    eval_dirs = [eval_dirs] if isinstance(eval_dirs, (str, os.PathLike)) else list(eval_dirs)
+    if not eval_dirs:
+        raise SeqampcError("build_report needs at least one EVAL directory (written by `seqampc evaluate`)")
+    entries = [load_eval(d) for d in eval_dirs]
+    seen, unique = set(), []
+    for e in entries:
+        key = e.metrics_path.resolve()
+        if key not in seen:
+            seen.add(key)
+            unique.append(e)
+    entries = unique
+    out_md = Path(out_md)
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    report_dir = out_md.parent
+    groups = _group(entries)
+    k = 1
+    for es in groups.values():
+        for e in es:
+            e.id = f"M{k}"
+            k += 1
+    entries = [e for es in groups.values() for e in es]
+
+    notes: list[str] = []
+    present = {(s, p) for (s, p, _f) in groups}
+    full = {(s, p) for (s, p, f) in groups if math.isclose(f, 1.0)}
+    for s in _SYSTEM_ORDER:
+        for p in _POLICY_ORDER:
+            if (s, p) not in present:
+                notes.append(f"{_sys_name(s)} / {_pol_name(p)}: no evaluation given; not shown.")
+            elif (s, p) not in full:
+                notes.append(f"{_sys_name(s)} / {_pol_name(p)}: only trained on a fraction of the data; its rows "
+                             f"have no paper numbers beside them.")
+    for (s, p, f), es in groups.items():
+        seeds = [e.seed for e in es]
+        dup = sorted({x for x in seeds if seeds.count(x) > 1})
+        if dup:
+            notes.append(f"{_sys_name(s)} / {_pol_name(p)} / {_fraction_label(f)}: seed(s) {dup} appear in several "
+                         f"EVAL directories ({_src(es)}; different test data?); they are aggregated as if seeds.")
+    for s in {k[0] for k in groups}:
+        cfgs = {json.dumps(e.metrics.get("system_config"), sort_keys=True) for e in entries if e.system == s}
+        if len(cfgs) > 1:
+            notes.append(f"{_sys_name(s)}: the evaluations use {len(cfgs)} different system configs "
+                         f"(`system_config` of the metrics); rows are not strictly comparable.")
+
+    t1 = _table1(groups)
+    t2, t2b = _table2(groups)
+    t3 = _table3(groups, notes)
+    t4 = _table4(groups)
+    figs = _figures(groups, report_dir / "figures", report_dir, notes)
+
+    prov = provenance()
+    lines = [f"# {title}", "",
+             (f"Generated {prov['date']} by seqampc {prov['versions'].get('seqampc')} (git {prov['git_commit']}) from "
+             f"{len(entries)} evaluation(s). AMPC = MLP policy (`mlp`), Seq-AMPC = RNN policy (`rnn`)."), "",
+             ("Cells: one seed -> value [95 % interval] (Wilson for percentages, normal approximation for means); "
+             "several seeds -> mean ± sample std over seeds (column *Seeds*), with *n* the pooled count. "
+             "*paper*: the published number (full training data only). *src*: the metrics files (see Sources)."), ""]
+    if notes:
+        lines += ["**Notes**", ""] + [f"- {n}" for n in notes] + [""]
+    lines += t1 + t2 + t2b + t3 + t4 + figs + _sources(entries, report_dir)
+    atomic_write_text(out_md, "\n".join(lines).rstrip() + "\n")
+    return out_md

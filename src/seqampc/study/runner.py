@@ -1,0 +1,156 @@
+"""Run a :class:`~seqampc.study.presets.StudyConfig` stage by stage (each stage resumable and timed).
+
+Layout of ``OUT``::
+
+    study.json                 the resolved config, seed list, provenance
+    stages.json                every stage: name, wall time [s], status, machine, start date
+    data/<system>/{train,val,test}   Zarr datasets (seqampc generate)
+    runs/<system>/<policy>[_f<fraction>]_s<seed>     training runs (seqampc train)
+    eval/<system>/<policy>[_f<fraction>]_s<seed>     evaluations (seqampc evaluate)
+    REPORT.md, figures/        seqampc report over every eval directory
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from seqampc.study.presets import StudyConfig, SystemStudy
+from seqampc.utils.io import atomic_write_text
+from seqampc.utils.provenance import machine, provenance
+
+__all__ = ["run_name", "run_study"]
+
+_SPLIT_SEEDS = {"train": 1, "val": 2, "test": 3}
+
+
+def run_name(policy: str, fraction: float, seed: int) -> str:
+    """``rnn_s0``, ``rnn_f0.25_s1``, ..."""
+    f = "" if fraction == 1.0 else f"_f{fraction:g}"
+    return f"{policy}{f}_s{seed}"
+
+
+class _Stages:
+    def __init__(self, path: Path, say) -> None:
+        self.path, self.say = path, say
+        self.rows = json.loads(path.read_text()) if path.exists() else []
+
+    def run(self, name: str, fn: Callable[[], object], skip: bool = False):
+        if skip:
+            self.say(f"[skip] {name} (already complete)")
+            return None
+        self.say(f"[stage] {name}")
+        t0 = time.perf_counter()
+        start = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        try:
+            out = fn()
+        except BaseException:
+            self._add(name, time.perf_counter() - t0, "failed", start)
+            raise
+        dt = time.perf_counter() - t0
+        self._add(name, dt, "done", start)
+        self.say(f"[done]  {name} in {dt:.1f} s")
+        return out
+
+    def _add(self, name, dt, status, start) -> None:
+        self.rows = [r for r in self.rows if r["stage"] != name]
+        self.rows.append({"stage": name, "wall_s": round(dt, 2), "status": status, "started": start,
+                          "machine": machine()})
+        atomic_write_text(self.path, json.dumps(self.rows, indent=1))
+
+
+def _system(st: SystemStudy):
+    from seqampc import systems
+
+    return systems.make(st.system, preset=st.preset, **st.overrides)
+
+
+def _dataset_complete(path: Path, n: int) -> bool:
+    from seqampc import data
+
+    if not (path / "zarr.json").exists():
+        return False
+    try:
+        ds = data.open_dataset(path)
+    except Exception:  # noqa: BLE001 -- unreadable or foreign: not complete; generate() then says what is wrong
+        return False
+    return bool(ds.attrs.get("complete")) and len(ds) >= n
+
+
+def _run_done(run: Path) -> bool:
+    rj = run / "run.json"
+    return rj.exists() and json.loads(rj.read_text()).get("status") == "done"
+
+
+def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = True, report: bool = True,
+              say: Callable[[str], None] = print) -> Path:
+    """Run (or continue) the study ``cfg`` in ``out``; returns the path of ``REPORT.md``."""
+    from seqampc import data, design
+    from seqampc.evaluation import EvalConfig, evaluate
+    from seqampc.evaluation.report import build_report
+    from seqampc.training import TrainConfig, train
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    study_json = out / "study.json"
+    if study_json.exists():
+        old = json.loads(study_json.read_text())
+        if old.get("config", {}).get("name") not in (None, cfg.name):
+            from seqampc.errors import SeqampcError
+
+            raise SeqampcError(f"{out} holds study {old['config']['name']!r}, not {cfg.name!r}; use another --out")
+    atomic_write_text(study_json, json.dumps({"config": cfg.to_dict(), "provenance": provenance()}, indent=1,
+                                             default=str))
+    stages = _Stages(out / "stages.json", say)
+    evals: list[Path] = []
+    for st in cfg.systems:
+        system = _system(st)
+        name = st.system
+        ddir = out / "data" / name
+        stages.run(f"{name}: design", lambda system=system: design.get(system))
+        sizes = {"train": st.n_train, "val": st.n_val, "test": st.n_test}
+        for split, n in sizes.items():
+            path = ddir / split
+            stages.run(f"{name}: generate {split} ({n})",
+                       lambda path=path, split=split, n=n, system=system: data.generate(
+                           system, n, path, seed=_SPLIT_SEEDS[split], split=split, workers=cfg.workers,
+                           progress=progress, report=say),
+                       skip=_dataset_complete(path, n))
+        jobs = [(pol, 1.0) for pol in ("mlp", "rnn")] + [("rnn", f) for f in st.fractions if f != 1.0]
+        for seed in cfg.seeds:
+            for pol, frac in jobs:
+                rn = run_name(pol, frac, seed)
+                run = out / "runs" / name / rn
+                tcfg = TrainConfig(policy=pol, epochs=st.epochs, patience=st.patience, batch_size=st.batch_size,
+                                   lr=st.lr, fraction=frac, seed=seed, device=device, progress=progress,
+                                   checkpoint_every=max(1, min(10, st.epochs // 10)))
+                stages.run(f"{name}: train {rn}",
+                           lambda tcfg=tcfg, run=run, ddir=ddir: train(tcfg, ddir / "train", ddir / "val", run),
+                           skip=_run_done(run))
+                edir = out / "eval" / name / rn
+                ecfg = EvalConfig(open_loop_points=min(st.open_loop_points, st.n_test), rollouts=st.rollouts,
+                                  disturbance=st.disturbance,
+                                  expert_rollouts=min(st.expert_rollouts, st.rollouts), seed=seed,
+                                  progress=progress)
+                stages.run(f"{name}: evaluate {rn}",
+                           lambda ecfg=ecfg, run=run, edir=edir, ddir=ddir: evaluate(run, ddir / "test", edir, ecfg,
+                                                                                     say=say),
+                           skip=_eval_done(edir, ecfg))
+                evals.append(edir)
+    rep = out / "REPORT.md"
+    if report:
+        stages.run("report", lambda: build_report(evals, rep, title=f"seqampc study `{cfg.name}`"))
+    return rep
+
+
+def _eval_done(edir: Path, ecfg) -> bool:
+    import dataclasses
+
+    m = edir / "metrics.json"
+    if not m.exists():
+        return False
+    old = json.loads(m.read_text()).get("eval_config", {})
+    want = dataclasses.asdict(ecfg)
+    return all(old.get(k) == v for k, v in want.items() if k != "progress")

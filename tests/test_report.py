@@ -1,0 +1,217 @@
+"""Report and figures from synthetic EVAL directories (fake metrics.json, curves.json, rollouts.npz): every table,
+seed aggregation (mean ± std, pooled n), single-seed CIs, the paper's numbers, PNG figures, bad input."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from seqampc import systems
+from seqampc.errors import SeqampcError
+from seqampc.evaluation.figures import learning_curves, trajectory_figure
+from seqampc.evaluation.report import PAPER, build_report, load_eval
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _ci(v, w=2.0):
+    return [max(0.0, v - w), min(100.0, v + w)]
+
+
+def _section(plant, eps, safe, interv, n=100, state=0.0):
+    sec = {"plant": plant, "disturbance": eps, "n": n, "steps": 60, "duration_s": 3.0}
+    for k, v in {"naive_safe_pct": safe, "wrapped_safe_pct": 100.0, "intervention_rollouts_pct": interv,
+                 "intervention_steps_pct": interv / 2, "target_reached_pct": 80.0,
+                 "naive_target_reached_pct": 60.0}.items():
+        sec[k], sec[k + "_ci95"] = v, _ci(v)
+    reasons = {"n": 500, "state": state, "terminal": 90.0, "cost": 55.0}
+    for k in ("state", "terminal", "cost"):
+        reasons[k + "_ci95"] = _ci(reasons[k])
+    sec["reasons_pct"] = reasons
+    sec["reasons_rollouts_pct"] = dict(reasons, n=40, terminal=95.0)
+    sec["cost_ratio"] = {"n": 80, "mean": 1.07, "mean_ci95": [1.03, 1.11], "median": 1.05}
+    sec["expert"] = {"n": 100, "target_reached_pct": 97.0, "target_reached_pct_ci95": [92.0, 99.0], "safe_pct": 100.0}
+    return sec
+
+
+def _rollouts(system, T=40, k=2):
+    """Two example rollouts of the kinematic vehicle: the naive drives straight into obstacle 2, the safe one turns."""
+    p = system.default_params()
+    x0 = np.array([0.0, 0.2, 0.5, 1.0])
+    naive_U = np.tile([0.0, 0.5], (T, 1))
+    wrapped_U = np.tile([0.6, 0.0], (T, 1))
+    nX = system.rollout(x0, naive_U, p)
+    wX = system.rollout(x0, wrapped_U, p)
+    nd, wd = system.obstacle_distance(nX, p), system.obstacle_distance(wX, p)
+    viol = int(np.argmax(nd < 0)) if (nd < 0).any() else -1
+    acc = np.ones(T, dtype=bool)
+    acc[10:20] = False
+    rep = lambda a: np.stack([a] * k)
+    return {"t": np.arange(T + 1) * system.Ts, "p": rep(p), "naive_X": rep(nX), "naive_U": rep(naive_U),
+            "wrapped_X": rep(wX), "wrapped_U": rep(wrapped_U), "naive_violation_step": np.array([viol] * k),
+            "wrapped_accepted": rep(acc), "naive_clearance": rep(nd), "wrapped_clearance": rep(wd)}
+
+
+def _write_eval(d, system, policy, seed, *, fraction=1.0, epochs=4100, feas=36.4, succ=35.0, safe=92.0,
+                interv=90.0, rollouts=None, disturbed=False):
+    d.mkdir(parents=True)
+    m = {"schema": 1, "system": system.name, "system_config": system.config_dict(), "policy": policy,
+         "policy_label": {"mlp": "AMPC", "rnn": "Seq-AMPC"}[policy], "seed": seed, "run": f"runs/{policy}{seed}",
+         "data": "data/test", "n_parameters": 1000,
+         "training": {"epochs": epochs, "best_epoch": 40 + seed, "n_train": int(1000 * fraction),
+                      "fraction": fraction, "best_val_loss": 0.01, "stopped": "early_stopping", "wall_s": 10.0},
+         "open_loop": {"n": 200, "feasible_pct": feas, "feasible_pct_ci95": _ci(feas), "successor_feasible_pct": succ,
+                       "successor_feasible_pct_ci95": _ci(succ), "state_fail_pct": 1.0, "state_fail_pct_ci95": _ci(1.0),
+                       "terminal_fail_pct": 60.0, "terminal_fail_pct_ci95": _ci(60.0)},
+         "closed_loop": _section("nominal", 0.0, safe, interv),
+         "figures": {"learning_curve": "learning_curve.png", "trajectory": "trajectory.png"},
+         "provenance": {"date": "2025-01-01T00:00:00+00:00", "machine": "test", "git_commit": "abc123",
+                        "versions": {"seqampc": "0.1.0"}},
+         "eval_config": {"n_open_loop": 200}, "timings_s": {}}
+    if disturbed:
+        m["closed_loop_disturbed"] = _section("disturbed", 0.005, safe - 10, interv)
+    (d / "metrics.json").write_text(json.dumps(m))
+    rows = [{"epoch": e, "train_loss": 1.0 / (e + 1) + 0.001 * seed, "val_loss": 1.2 / (e + 1) + 0.01,
+             "lr": 1e-3, "wall_time": 0.1 * e} for e in range(50)]
+    (d / "curves.json").write_text(json.dumps(rows))
+    if rollouts is not None:
+        np.savez(d / "rollouts.npz", **rollouts)
+    return d
+
+
+@pytest.fixture(scope="module")
+def evals(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evals")
+    kin = systems.make("kinematic_vehicle")
+    quad = systems.make("quadcopter")
+    ro = _rollouts(kin)
+    dirs = [
+        _write_eval(root / "kin_mlp_s0", kin, "mlp", 0, epochs=8000, feas=35.0, succ=30.0, safe=90.0, interv=91.0),
+        _write_eval(root / "kin_mlp_s1", kin, "mlp", 1, epochs=7000, feas=37.0, succ=34.0, safe=94.0, interv=89.0),
+        _write_eval(root / "kin_rnn_s0", kin, "rnn", 0, epochs=4000, feas=40.0, succ=38.0, safe=93.0, interv=90.0,
+                    rollouts=ro, disturbed=True),
+        _write_eval(root / "kin_rnn_s1", kin, "rnn", 1, epochs=4200, feas=42.0, succ=39.0, safe=95.0, interv=88.0,
+                    rollouts=ro, disturbed=True),
+        _write_eval(root / "quad_rnn_q", quad, "rnn", 0, fraction=0.25, epochs=4920, feas=83.6, succ=83.4,
+                    safe=87.5, interv=78.4),
+    ]
+    out = build_report(dirs, root / "report" / "report.md")
+    return root, dirs, out, out.read_text()
+
+
+def _row(text, *cells):
+    """The first table row containing all ``cells``."""
+    for line in text.splitlines():
+        if line.startswith("|") and all(c in line for c in cells):
+            return line
+    raise AssertionError(f"no row with {cells}")
+
+
+def test_report_tables_and_numbers(evals):
+    _root, _dirs, _out, text = evals
+    for heading in ("## Table 1: open loop", "## Table 2: closed loop, nominal plant",
+                    "## Table 2b: closed loop, disturbed plant", "## Table 3: data scaling",
+                    "## Table 4: reasons for applying the safe candidate", "## Figures", "## Sources"):
+        assert heading in text, heading
+    assert "successor state" in text
+    # Table 1, AMPC kinematic: two seeds -> mean ± sample std; epochs 8000, 7000 -> 7.50 ± 0.71 [10^3]
+    r = _row(text, "ST-Vehicle Kinematic", "AMPC (MLP)", "1x", "0,1")
+    assert "7.50 ± 0.71" in r
+    assert "36.0 ± 1.4" in r  # feasible 35, 37
+    assert "32.0 ± 2.8" in r  # successor 30, 34
+    assert "| 400 |" in r  # pooled n = 200 + 200
+    assert "| 7.90 |" in r and "| 35.3 |" in r  # paper epochs and Feas.
+    # Table 2 Seq-AMPC kinematic: naive safe 93, 95 -> 94.0 ± 1.4; paper 92.9 / 90.0
+    r = _row(text, "ST-Vehicle Kinematic", "Seq-AMPC (RNN)", "| 200 |", "94.0 ± 1.4")
+    assert "| 92.9 |" in r and "| 90.0 |" in r
+    assert "1.07 ± 0.00" in r and "100.0 ± 0.0" in r
+    # single seed: value [CI]
+    r = _row(text, "Quadcopter", "Seq-AMPC (RNN)", "1/4x", "| 100 |")
+    assert "87.5 [85.5, 89.5]" in r and "1.07 [1.03, 1.11]" in r
+    assert "| 84.8 |" not in r  # no paper numbers beside a fraction-0.25 row in Table 2
+    # Table 2b: disturbed, eps column
+    t2b = text.split("## Table 2b")[1].split("## Table 3")[0]
+    assert "0.005" in t2b and "84.0 ± 1.4" in t2b  # 83, 85
+    # Table 3: quadcopter 1/4x row next to the paper's 1/4x row
+    t3 = text.split("## Table 3")[1].split("## Table 4")[0]
+    r = _row(t3, "Quadcopter", "1/4x")
+    for v in ("4.92", "83.4 [81.4, 85.4]", "83.5", "87.5 [85.5, 89.5]", "78.4 [76.4, 80.4]", "| 250 |"):
+        assert v in r, v
+    # Table 4: steps and rollouts definitions and the paper's numbers
+    t4 = text.split("## Table 4")[1].split("## Figures")[0]
+    r = _row(t4, "ST-Vehicle Kinematic", "AMPC (MLP)", "nominal")
+    assert "| 1000 |" in r and "90.0 ± 0.0" in r and "95.0 ± 0.0" in r and "| 80 |" in r
+    assert "| 0.0 | 90.5 | 57.7 |" in r
+    # missing combinations are noted, the paper numbers are in the module constant
+    assert "ST-Vehicle Dynamic / AMPC (MLP): no evaluation given" in text
+    assert PAPER["table1_open_loop"]["rows"]["quadcopter"]["rnn"]["feasible_pct"] == 83.6
+
+
+def test_report_figures_and_sources(evals):
+    _root, dirs, out, text = evals
+    figs = sorted((out.parent / "figures").glob("*.png"))
+    names = {f.name for f in figs}
+    assert {"kinematic_vehicle_learning_curves.png", "kinematic_vehicle_trajectory.png",
+            "quadcopter_learning_curves.png"} <= names
+    for f in figs:
+        assert f.read_bytes()[:8] == PNG_MAGIC
+    for link in re.findall(r"!\[[^]]*\]\(([^)]+)\)", text):
+        assert (out.parent / link).is_file(), link
+    # every metrics file listed relative to the report, with provenance
+    srcs = text.split("## Sources")[1]
+    for d in dirs:
+        assert f"`../{d.name}/metrics.json`" in srcs
+    assert "abc123" in srcs and srcs.count("| M") == len(dirs)
+
+
+def test_trajectory_figures_direct(tmp_path):
+    kin = systems.make("kinematic_vehicle")
+    ro = _rollouts(kin)
+    assert ro["naive_violation_step"][0] > 0  # the example collides
+    png = trajectory_figure(kin, ro, tmp_path / "kin.png", title="kinematic")
+    assert png.read_bytes()[:8] == PNG_MAGIC
+    dyn = systems.make("dynamic_vehicle")
+    T = 30
+    p = dyn.default_params()
+    X = np.zeros((T + 1, dyn.nx))
+    X[:, 0] = np.linspace(0, 2, T + 1)
+    X[:, 1] = 0.2
+    U = np.zeros((T, dyn.nu))
+    r = {"t": np.arange(T + 1) * dyn.Ts, "p": p[None], "naive_X": X[None], "naive_U": U[None],
+         "wrapped_X": X[None], "wrapped_U": U[None], "naive_violation_step": np.array([-1])}
+    assert trajectory_figure(dyn.config_dict(), r, tmp_path / "dyn.png").is_file()
+    quad = systems.make("quadcopter")
+    Xq = np.zeros((T + 1, quad.nx))
+    Xq[:, 0] = np.linspace(-1, 0, T + 1)
+    Uq = np.zeros((T, quad.nu))
+    Uq[:, 0] = np.linspace(0, 0.5, T)
+    rq = {"t": np.arange(T + 1) * quad.Ts, "p": np.zeros((1, 0)), "naive_X": Xq[None], "naive_U": Uq[None],
+          "wrapped_X": Xq[None] * 0.5, "wrapped_U": Uq[None] * 0.5, "naive_violation_step": np.array([12]),
+          "wrapped_accepted": np.ones((1, T), dtype=bool)}
+    assert trajectory_figure(quad, rq, tmp_path / "quad.png").read_bytes()[:8] == PNG_MAGIC
+    with pytest.raises(SeqampcError, match="out of range"):
+        trajectory_figure(quad, rq, tmp_path / "bad.png", index=3)
+    with pytest.raises(SeqampcError, match="state dimension"):
+        trajectory_figure(kin, rq, tmp_path / "bad.png")
+    rows = [{"epoch": e, "train_loss": 1 / (e + 1), "val_loss": 2 / (e + 1)} for e in range(5)]
+    assert learning_curves([("AMPC", rows), ("Seq-AMPC", rows)], tmp_path / "lc.png").is_file()
+
+
+def test_bad_inputs(tmp_path):
+    empty = tmp_path / "not_an_eval"
+    empty.mkdir()
+    with pytest.raises(SeqampcError, match="not_an_eval: no metrics.json"):
+        build_report([empty], tmp_path / "r.md")
+    with pytest.raises(SeqampcError, match="at least one"):
+        build_report([], tmp_path / "r.md")
+    (empty / "metrics.json").write_text(json.dumps({"schema": 99}))
+    with pytest.raises(SeqampcError, match="schema"):
+        load_eval(empty)
+    (empty / "metrics.json").write_text("{not json")
+    with pytest.raises(SeqampcError, match="unreadable"):
+        load_eval(empty / "metrics.json")
+    with pytest.raises(SeqampcError, match="no such rollouts"):
+        trajectory_figure(systems.make("quadcopter"), tmp_path / "missing.npz", tmp_path / "x.png")

@@ -1,0 +1,115 @@
+"""End to end: the CI preset of the study (every stage on every system, tiny sizes), resumability, metrics
+schema, report; and the evaluation's one-line errors for bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from seqampc.cli import main
+from seqampc.errors import SeqampcError
+
+REQUIRED = {
+    "open_loop": ["n", "feasible_pct", "successor_feasible_pct"],
+    "closed_loop": ["n", "naive_safe_pct", "wrapped_safe_pct", "intervention_rollouts_pct", "intervention_steps_pct",
+                    "target_reached_pct"],
+}
+
+
+@pytest.fixture(scope="module")
+def ci_study(tmp_path_factory, design_cache):
+    from seqampc.study import PRESETS, run_study
+
+    out = tmp_path_factory.mktemp("study_ci")
+    logs: list[str] = []
+    rep = run_study(PRESETS["ci"], out, device="cpu", progress=False, say=logs.append)
+    return out, rep, logs
+
+
+def test_ci_study_runs_end_to_end(ci_study):
+    out, rep, _ = ci_study
+    text = rep.read_text()
+    for heading in ("Table 1", "Table 2", "Table 3", "Table 4"):
+        assert heading in text
+    evals = sorted(out.glob("eval/*/*/metrics.json"))
+    # 3 systems x (mlp, rnn) + the quadcopter's 0.25 fraction
+    assert len(evals) == 7
+    for path in evals:
+        m = json.loads(path.read_text())
+        assert m["system"] in ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
+        assert m["policy"] in ("mlp", "rnn")
+        for sec, keys in REQUIRED.items():
+            for k in keys:
+                assert k in m[sec]
+                if k.endswith("_pct"):
+                    lo, hi = m[sec][k + "_ci95"]
+                    assert 0 <= lo <= m[sec][k] <= hi <= 100
+        for k in ("state", "terminal", "cost"):
+            assert k in m["closed_loop"]["reasons_pct"] and k + "_ci95" in m["closed_loop"]["reasons_pct"]
+        # the wrapper is safe whatever the (barely trained) network does, nominal and disturbed
+        assert m["closed_loop"]["wrapped_safe_pct"] == 100.0
+        assert m["closed_loop_disturbed"]["wrapped_safe_pct"] == 100.0
+        assert m["provenance"]["git_commit"] and m["provenance"]["versions"]["torch"]
+        assert (path.parent / "trajectory.png").stat().st_size > 1000
+    stages = json.loads((out / "stages.json").read_text())
+    assert all(r["status"] == "done" and r["wall_s"] >= 0 for r in stages)
+
+
+def test_ci_study_resumes_without_redoing_work(ci_study):
+    from seqampc.study import PRESETS, run_study
+
+    out, _, _ = ci_study
+    logs: list[str] = []
+    run_study(PRESETS["ci"], out, device="cpu", progress=False, report=False, say=logs.append)
+    redone = [line for line in logs if line.startswith("[stage]") and "design" not in line]
+    assert redone == []
+
+
+def test_evaluate_refuses_bad_input(ci_study, tmp_path, capsys):
+    out, _, _ = ci_study
+    run = out / "runs" / "kinematic_vehicle" / "mlp_s0"
+    quad_test = out / "data" / "quadcopter" / "test"
+    kin_test = out / "data" / "kinematic_vehicle" / "test"
+    cases = [
+        (["--run", str(run), "--data", str(quad_test)], "trained for kinematic_vehicle"),
+        (["--run", str(tmp_path / "missing"), "--data", str(kin_test)], "does not exist"),
+        (["--run", str(run), "--data", str(kin_test), "--rollouts", "100000"], "fewer than the 100000 rollouts"),
+        (["--run", str(run), "--data", str(kin_test), "--rollouts", "x"], "expects an integer"),
+    ]
+    for args, msg in cases:
+        rc = main(["evaluate", *args, "--out", str(tmp_path / "e"), "--quiet"])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and msg in err and len(err.splitlines()) == 1, err
+    rc = main(["report", str(tmp_path / "nothing"), "--out", str(tmp_path / "r.md")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    rc = main(["study", "--preset", "nope", "--out", str(tmp_path / "s")])
+    assert rc == 2 and "unknown study preset" in capsys.readouterr().err
+
+
+def test_open_loop_of_the_expert_data_is_fully_feasible(ci_study):
+    """The stored expert solutions as 'proposals' pass the open-loop check at every test state."""
+    from seqampc import data
+    from seqampc.evaluation import open_loop
+
+    out, _, _ = ci_study
+    ds = data.open_dataset(out / "data" / "kinematic_vehicle" / "test")
+    x0, V, p = np.asarray(ds.x0[:]), np.asarray(ds.V[:]), np.asarray(ds.p[:])
+    lookup = {x.tobytes(): v for x, v in zip(x0, V)}
+
+    def expert_proposals(x, pp):
+        return np.stack([lookup.get(xi.tobytes(), np.full(V.shape[1:], np.nan)) for xi in x])
+
+    res = open_loop(ds.system, ds.design, expert_proposals, x0, p)
+    assert res["feasible_pct"] == 100.0 and res["n"] == len(ds)
+
+
+def test_study_config_validation():
+    from seqampc.study import PRESETS, SystemStudy
+
+    with pytest.raises(SeqampcError, match="rollouts"):
+        SystemStudy("kinematic_vehicle", n_train=10, n_val=5, n_test=5, rollouts=10)
+    with pytest.raises(SeqampcError, match="no system"):
+        PRESETS["ci"].select(["nope"])
