@@ -33,6 +33,16 @@ class SystemStudy:
     open_loop_points: int = 1000
     expert_rollouts: int = 20
     disturbance: bool = True
+    rnn_epochs: int | None = None
+    """Epoch limit of Seq-AMPC (None: ``epochs``); an RNN epoch costs ~10x an MLP epoch on a CPU."""
+    seeds: tuple[int, ...] | None = None
+    """Training seeds of this system (None: the study's)."""
+    disturbance_seeds: tuple[int, ...] | None = None
+    """Seeds whose evaluation also runs the disturbed plant (None: all; only with ``disturbance``)."""
+    expert_max_iter: int | None = None
+    """Generation: the expert's iteration limit (None: ExpertConfig's 300). Accepted solves need few iterations
+    (measured, max over a dataset: quadcopter 31, dynamic vehicle 18); infeasible attempts run to the limit, so
+    a lower one cuts their cost (dynamic vehicle: median 3.8 s per rejected attempt at 300)."""
     preset: str | None = None
     overrides: dict = field(default_factory=dict)
 
@@ -93,26 +103,29 @@ PRESETS: dict[str, StudyConfig] = {
         description="all three systems end to end with tiny sizes (CI's smoke test of the study)",
         systems=(
             SystemStudy("quadcopter", n_train=120, n_val=30, n_test=30, epochs=3, patience=3, fractions=(1.0, 0.25),
-                        rollouts=20, open_loop_points=30, expert_rollouts=2, preset="compact"),
+                        rollouts=20, open_loop_points=30, expert_rollouts=2, preset="compact", expert_max_iter=80),
             SystemStudy("kinematic_vehicle", n_train=120, n_val=30, n_test=30, epochs=3, patience=3, rollouts=20,
                         open_loop_points=30, expert_rollouts=2),
             SystemStudy("dynamic_vehicle", n_train=24, n_val=8, n_test=8, epochs=2, patience=2, rollouts=4,
-                        open_loop_points=8, expert_rollouts=0),
+                        open_loop_points=8, expert_rollouts=0, expert_max_iter=60),
         ),
     ),
-    # the committed results/ (2-core CPU machine; see results/REPORT.md for the wall times)
+    # the committed results/: what fits about an hour on a 2-core CPU machine (results/REPORT.md has the wall
+    # time of every stage); a GPU and a cluster take the same preset to the paper's sizes by changing n_train
     "full": StudyConfig(
         name="full",
-        description="the committed results: the largest sizes that fit a 2-core CPU machine in a few hours",
+        description="the committed results: sized for about one hour on a 2-core CPU machine without a GPU",
         seeds=(0, 1, 2),
         systems=(
-            SystemStudy("quadcopter", n_train=20000, n_val=2000, n_test=2000, epochs=300, patience=40,
-                        batch_size=512, fractions=(1.0, 0.25, 0.1), rollouts=1000, open_loop_points=1000,
-                        expert_rollouts=20, preset="compact"),
-            SystemStudy("kinematic_vehicle", n_train=20000, n_val=2000, n_test=2000, epochs=300, patience=40,
-                        batch_size=512, rollouts=1000, open_loop_points=1000, expert_rollouts=20),
-            SystemStudy("dynamic_vehicle", n_train=2000, n_val=300, n_test=1000, epochs=300, patience=40,
-                        rollouts=1000, open_loop_points=1000, expert_rollouts=4),
+            SystemStudy("quadcopter", n_train=1500, n_val=300, n_test=1000, epochs=200, patience=30,
+                        rnn_epochs=150, fractions=(1.0, 0.25, 0.1), rollouts=1000, open_loop_points=1000,
+                        expert_rollouts=10, preset="compact", seeds=(0,), expert_max_iter=80),
+            SystemStudy("kinematic_vehicle", n_train=3000, n_val=400, n_test=1000, epochs=200, patience=30,
+                        rnn_epochs=50, rollouts=1000, open_loop_points=1000, expert_rollouts=10,
+                        disturbance_seeds=(0,)),
+            SystemStudy("dynamic_vehicle", n_train=800, n_val=200, n_test=1000, epochs=200, patience=30,
+                        rnn_epochs=50, rollouts=1000, open_loop_points=1000, expert_rollouts=2, seeds=(0,),
+                        expert_max_iter=60),
         ),
     ),
 }

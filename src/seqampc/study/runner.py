@@ -88,6 +88,7 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
               say: Callable[[str], None] = print) -> Path:
     """Run (or continue) the study ``cfg`` in ``out``; returns the path of ``REPORT.md``."""
     from seqampc import data, design
+    from seqampc.expert import ExpertConfig
     from seqampc.evaluation import EvalConfig, evaluate
     from seqampc.evaluation.report import build_report
     from seqampc.training import TrainConfig, train
@@ -116,14 +117,16 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
             stages.run(f"{name}: generate {split} ({n})",
                        lambda path=path, split=split, n=n, system=system: data.generate(
                            system, n, path, seed=_SPLIT_SEEDS[split], split=split, workers=cfg.workers,
+                           expert_config=ExpertConfig(max_iter=st.expert_max_iter) if st.expert_max_iter else None,
                            progress=progress, report=say),
                        skip=_dataset_complete(path, n))
         jobs = [(pol, 1.0) for pol in ("mlp", "rnn")] + [("rnn", f) for f in st.fractions if f != 1.0]
-        for seed in cfg.seeds:
+        for seed in (st.seeds or cfg.seeds):
             for pol, frac in jobs:
                 rn = run_name(pol, frac, seed)
                 run = out / "runs" / name / rn
-                tcfg = TrainConfig(policy=pol, epochs=st.epochs, patience=st.patience, batch_size=st.batch_size,
+                epochs = st.rnn_epochs if (pol == "rnn" and st.rnn_epochs) else st.epochs
+                tcfg = TrainConfig(policy=pol, epochs=epochs, patience=st.patience, batch_size=st.batch_size,
                                    lr=st.lr, fraction=frac, seed=seed, device=device, progress=progress,
                                    checkpoint_every=max(1, min(10, st.epochs // 10)))
                 stages.run(f"{name}: train {rn}",
@@ -131,7 +134,8 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
                            skip=_run_done(run))
                 edir = out / "eval" / name / rn
                 ecfg = EvalConfig(open_loop_points=min(st.open_loop_points, st.n_test), rollouts=st.rollouts,
-                                  disturbance=st.disturbance,
+                                  disturbance=st.disturbance and (st.disturbance_seeds is None
+                                                                  or seed in st.disturbance_seeds),
                                   expert_rollouts=min(st.expert_rollouts, st.rollouts), seed=seed,
                                   progress=progress)
                 stages.run(f"{name}: evaluate {rn}",
