@@ -484,6 +484,28 @@ def _table4(groups) -> list[str]:
             + _table(header, rows) + [""])
 
 
+def _table5(groups) -> list[str]:
+    """Which constraints the naive (unwrapped) rollouts violated, nominal plant (% of rollouts, seed mean)."""
+    rows = []
+    for (s, p, f), es in groups.items():
+        secs = [e.metrics.get("closed_loop", {}).get("naive_violations_pct") for e in es]
+        secs = [x for x in secs if x]
+        if not secs:
+            continue
+        keys = list(secs[0])
+        mean = {k: float(np.mean([x.get(k, 0.0) for x in secs])) for k in keys}
+        top = sorted((k for k in keys if mean[k] > 0), key=lambda k: -mean[k])
+        cell = ", ".join(f"{k} {mean[k]:.1f}" for k in top) or "none"
+        rows.append([_sys_name(s), _pol_name(p), _fraction_label(f), _seeds(es), cell, _src(es)])
+    if not rows:
+        return []
+    return (["## Table 5: constraints the naive policy violated (nominal plant)", "",
+             ("% of naive rollouts that violated each constraint at least once (mean over seeds; constraints "
+              "never violated are left out). The naive policy's input is saturated at the actuator limits, so "
+              "input bounds do not appear. Not in the paper."), ""]
+            + _table(["System", "Policy", "Data", "Seeds", "violated constraints [% rollouts]", "src"], rows) + [""])
+
+
 def _pick(entries: list[EvalEntry]) -> EvalEntry:
     """Seed 0 if present, else the smallest seed."""
     return next((e for e in entries if e.seed == 0), entries[0])
@@ -681,6 +703,7 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
     t2, t2b = _table2(groups)
     t3 = _table3(groups, notes)
     t4 = _table4(groups)
+    t5 = _table5(groups)
     figs = _figures(groups, report_dir / "figures", report_dir, notes)
 
     prov = provenance()
@@ -692,6 +715,6 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
              "*paper*: the published number (full training data only). *src*: the metrics files (see Sources)."), ""]
     if notes:
         lines += ["**Notes**", ""] + [f"- {n}" for n in notes] + [""]
-    lines += t1 + t2 + t2b + t3 + t4 + figs + _sources(entries, report_dir)
+    lines += t1 + t2 + t2b + t3 + t4 + t5 + figs + _sources(entries, report_dir)
     atomic_write_text(out_md, "\n".join(lines).rstrip() + "\n")
     return out_md
