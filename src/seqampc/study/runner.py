@@ -157,4 +157,5 @@ def _eval_done(edir: Path, ecfg) -> bool:
         return False
     old = json.loads(m.read_text()).get("eval_config", {})
     want = dataclasses.asdict(ecfg)
-    return all(old.get(k) == v for k, v in want.items() if k != "progress")
+    # fields left at None are resolved by evaluate() (steps, tolerance, disturbance bound) and stored resolved
+    return all(old.get(k) == v for k, v in want.items() if k != "progress" and v is not None)
