@@ -5,7 +5,8 @@
 Copies: ``study.json`` (config + provenance), ``stages.json`` (wall time and machine of every stage), every
 ``eval/<system>/<run>/{metrics.json,curves.json,rollouts.npz,*.png}``, every run's ``run.json``/``curves.csv``, the
 dataset manifests (``data/<system>/<split>/manifest.json``: the Zarr group attributes without the arrays), then
-rebuilds ``REPORT.md`` and ``figures/`` from the copied metrics (so the report's paths point inside results/).
+rebuilds ``REPORT.md`` and ``figures/`` from the copied metrics (so the report's paths point inside results/) and
+appends ``studies/discussion_<preset>.md`` when it exists.
 """
 
 from __future__ import annotations
@@ -50,7 +51,11 @@ def main(src: str, dst: str) -> int:
         attrs.pop("design", None)  # the full design artefact is large; its hash stays in design_hash
         (out / "manifest.json").write_text(json.dumps(attrs, indent=1, default=str))
     study = json.loads((src_p / "study.json").read_text())
-    rep = build_report(evals, dst_p / "REPORT.md", title=f"seqampc study `{study['config']['name']}`")
+    name = study["config"]["name"]
+    rep = build_report(evals, dst_p / "REPORT.md", title=f"seqampc study `{name}`")
+    disc = Path(__file__).resolve().parent / f"discussion_{name}.md"
+    if disc.exists():  # the hand-written reading of these numbers (studies/discussion_<preset>.md)
+        rep.write_text(rep.read_text() + "\n" + disc.read_text())
     print(f"exported {len(evals)} evaluations to {dst_p}; report {rep}")
     return 0
 
