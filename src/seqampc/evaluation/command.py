@@ -7,17 +7,8 @@
 
 from __future__ import annotations
 
+from seqampc.cli import _int_arg as _int
 from seqampc.errors import SeqampcError
-
-
-def _int(name, v, lo=0):
-    try:
-        n = int(v)
-    except (TypeError, ValueError):
-        raise SeqampcError(f"{name} expects an integer, got {v!r}") from None
-    if n < lo:
-        raise SeqampcError(f"{name} must be >= {lo}; got {n}")
-    return n
 
 
 def _float(name, v):

@@ -137,21 +137,24 @@ def _broadcast_p(system: System, p, batch):
     return np.broadcast_to(np.asarray(p, dtype=float), batch + (system.n_p,))
 
 
+def _batch_args(system: System, design: RobustDesign, x0, W, p, name: str):
+    """Validate a sequence ``W [..., N, nu]`` and broadcast ``x0``, ``W`` and ``p`` to one batch shape."""
+    W = np.asarray(W, dtype=float)
+    x0 = np.asarray(x0, dtype=float)
+    N = design.s.shape[0] - 1
+    if W.shape[-2:] != (N, system.nu):
+        raise ValueError(f"{name} must have shape (..., {N}, {system.nu}); got {W.shape}")
+    batch = np.broadcast_shapes(x0.shape[:-1], W.shape[:-2])
+    return (np.broadcast_to(x0, batch + (system.nx,)), np.broadcast_to(W, batch + (N, system.nu)),
+            _broadcast_p(system, p, batch), batch)
+
+
 def check_sequences(system: System, design: RobustDesign, x0, U, p=None, tol: float = CONSTRAINT_TOL) -> SequenceCheck:
     """Check applied input sequences ``U [..., N, nu]`` from ``x0 [..., nx]`` (NaN/inf inputs are inadmissible).
 
     ``p [..., n_p]`` is the scenario (ignored when ``n_p == 0``). Returns a :class:`SequenceCheck`.
     """
-    U = np.asarray(U, dtype=float)
-    x0 = np.asarray(x0, dtype=float)
-    N = design.s.shape[0] - 1
-    if U.shape[-2:] != (N, system.nu):
-        raise ValueError(f"U must have shape (..., {N}, {system.nu}); got {U.shape}")
-    batch = np.broadcast_shapes(x0.shape[:-1], U.shape[:-2])
-    x0 = np.broadcast_to(x0, batch + (system.nx,))
-    U = np.broadcast_to(U, batch + (N, system.nu))
-    p_b = _broadcast_p(system, p, batch)
-
+    x0, U, p_b, batch = _batch_args(system, design, x0, U, p, "U")
     X = _rollout(system, x0, U, p_b)
     return _check_rollout(system, design, X, U, p_b, batch, tol)
 
@@ -199,15 +202,7 @@ def check_decisions(system: System, design: RobustDesign, x0, V, p=None, tol: fl
     ``project``: clip every applied input to the tightened input box of its stage first (:func:`input_bounds`),
     so a proposal that overshoots a saturated input by a little is repaired instead of rejected; the check then
     judges the clipped sequence (``U``; its decisions are ``U - K_delta X``)."""
-    V = np.asarray(V, dtype=float)
-    x0 = np.asarray(x0, dtype=float)
-    N = design.s.shape[0] - 1
-    if V.shape[-2:] != (N, system.nu):
-        raise ValueError(f"V must have shape (..., {N}, {system.nu}); got {V.shape}")
-    batch = np.broadcast_shapes(x0.shape[:-1], V.shape[:-2])
-    x0 = np.broadcast_to(x0, batch + (system.nx,))
-    V = np.broadcast_to(V, batch + (N, system.nu))
-    p_b = _broadcast_p(system, p, batch)
+    x0, V, p_b, batch = _batch_args(system, design, x0, V, p, "V")
     lo, hi = input_bounds(system, design) if project else (None, None)
     X, U = rollout_decisions(system, design.K_delta, x0, V, p_b, lo, hi)
     return _check_rollout(system, design, X, U, p_b, batch, tol)
