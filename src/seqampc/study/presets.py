@@ -41,8 +41,9 @@ class SystemStudy:
     """Seeds whose evaluation also runs the disturbed plant (None: all; only with ``disturbance``)."""
     expert_max_iter: int | None = None
     """Generation: the expert's iteration limit (None: ExpertConfig's 300). Accepted solves need few iterations
-    (measured, max over a dataset: quadcopter 31, dynamic vehicle 18); infeasible attempts run to the limit, so
-    a lower one cuts their cost (dynamic vehicle: median 3.8 s per rejected attempt at 300)."""
+    (measured over datasets: quadcopter median 19, 99.9th percentile 34, max 37 of 1500; dynamic vehicle max 18);
+    infeasible attempts run to the limit, so a lower one cuts their cost (dynamic vehicle: median 3.8 s per
+    rejected attempt at 300; quadcopter: 61 ms at 80, 29 ms at 40)."""
     preset: str | None = None
     overrides: dict = field(default_factory=dict)
 
@@ -117,15 +118,15 @@ PRESETS: dict[str, StudyConfig] = {
         description="the committed results: sized for about one hour on a 2-core CPU machine without a GPU",
         seeds=(0, 1, 2),
         systems=(
-            SystemStudy("quadcopter", n_train=1500, n_val=300, n_test=1000, epochs=200, patience=30,
-                        rnn_epochs=150, fractions=(1.0, 0.25, 0.1), rollouts=1000, open_loop_points=1000,
-                        expert_rollouts=10, preset="compact", seeds=(0,), expert_max_iter=80),
+            SystemStudy("quadcopter", n_train=96000, n_val=2000, n_test=1000, epochs=40, patience=10,
+                        rnn_epochs=30, fractions=(1.0, 0.25, 0.1), rollouts=1000, open_loop_points=1000,
+                        expert_rollouts=10, preset="compact", seeds=(0,), expert_max_iter=36),
             SystemStudy("kinematic_vehicle", n_train=3000, n_val=400, n_test=1000, epochs=200, patience=30,
                         rnn_epochs=50, rollouts=1000, open_loop_points=1000, expert_rollouts=10,
                         disturbance_seeds=(0,)),
             SystemStudy("dynamic_vehicle", n_train=800, n_val=200, n_test=1000, epochs=200, patience=30,
-                        rnn_epochs=50, rollouts=1000, open_loop_points=1000, expert_rollouts=2, seeds=(0,),
-                        expert_max_iter=60),
+                        rnn_epochs=50, rollouts=1000, open_loop_points=1000, expert_rollouts=2,
+                        disturbance_seeds=(0,), expert_max_iter=60),
         ),
     ),
 }
