@@ -237,10 +237,12 @@ def test_quadcopter_dataset_via_cli(design_cache, tmp_path, capsys):
         design.get(s)
     out = tmp_path / "quad"
     rc, stdout, _ = run_cli(capsys, "generate", "--system", "quadcopter", "--set", f"sample_box={box!r}",
-                            "--samples", 4, "--out", out, "--workers", 1, "--chunk-size", 4, "--seed", 3, "--quiet")
+                            "--samples", 4, "--out", out, "--workers", 1, "--chunk-size", 4, "--seed", 3,
+                            "--max-iter", 60, "--quiet")
     assert rc == 0 and "4 verified samples" in stdout
     ds = data.open_dataset(out)
     assert ds.p.shape == (4, 0) and ds.attrs["system_hash"] == s.config_hash() and ds.attrs["seed"] == 3
+    assert ds.attrs["expert"]["max_iter"] == 60 and int(np.max(ds.iterations[:])) <= 60
     rc, stdout, _ = run_cli(capsys, "inspect", out, "--all")
     assert rc == 0 and "re-verified 4 (all) samples: 4 pass" in stdout and "acceptance" in stdout
     with pytest.raises(SeqampcError, match="different"):
@@ -292,6 +294,7 @@ def test_bad_inputs(kin, tmp_path, capsys, monkeypatch):
     (foreign / "notes.txt").write_text("x")
     _one_line_error(capsys, *base, "--out", foreign, match="not a seqampc dataset")
     _one_line_error(capsys, *base, "--out", tmp_path / "b", "--workers", 0, match="--workers")
+    _one_line_error(capsys, *base, "--out", tmp_path / "b", "--max-iter", "lots", match="--max-iter")
     _one_line_error(capsys, *base, "--out", tmp_path / "b", "--split", "dev", match="invalid choice")
     _one_line_error(capsys, *base, "--out", tmp_path / "b", "--ray-address", "127.0.0.1:1", match="--executor ray")
     _one_line_error(capsys, "inspect", tmp_path / "nothing", match="not a seqampc dataset")

@@ -113,3 +113,35 @@ def test_study_config_validation():
         SystemStudy("kinematic_vehicle", n_train=10, n_val=5, n_test=5, rollouts=10)
     with pytest.raises(SeqampcError, match="no system"):
         PRESETS["ci"].select(["nope"])
+
+
+def test_a_grown_dataset_extends_and_a_stale_run_is_not_reused(ci_study, tmp_path):
+    """Changing a preset's n_train extends the dataset (same samples first) and refuses, in one line, to pass off
+    the run trained on the smaller set as current; deleting the run retrains it, and its evaluation is redone."""
+    import dataclasses
+    import shutil
+
+    from seqampc import data
+    from seqampc.study import PRESETS, run_study
+
+    out, _, _ = ci_study
+    study = tmp_path / "study"
+    shutil.copytree(out, study, ignore=shutil.ignore_patterns("quadcopter", "dynamic_vehicle"))
+    base = PRESETS["ci"].select(["kinematic_vehicle"])
+    st = base.systems[0]
+    x0_before = np.asarray(data.open_dataset(study / "data" / "kinematic_vehicle" / "train").x0[:])
+    grown = dataclasses.replace(base, systems=(dataclasses.replace(st, n_train=st.n_train + 20),))
+    logs: list[str] = []
+    with pytest.raises(SeqampcError, match="other settings") as exc:
+        run_study(grown, study, device="cpu", progress=False, report=False, say=logs.append)
+    assert "\n" not in str(exc.value)
+    assert any(line.startswith("[stage]") and "generate train" in line for line in logs)
+    x0_after = np.asarray(data.open_dataset(study / "data" / "kinematic_vehicle" / "train").x0[:])
+    assert len(x0_after) == st.n_train + 20 and np.array_equal(x0_after[: len(x0_before)], x0_before)
+
+    shutil.rmtree(study / "runs" / "kinematic_vehicle" / "mlp_s0")
+    logs.clear()
+    with pytest.raises(SeqampcError, match="other settings"):  # the next stale run, rnn_s0
+        run_study(grown, study, device="cpu", progress=False, report=False, say=logs.append)
+    stages = [line for line in logs if line.startswith("[stage]")]
+    assert any("train mlp_s0" in line for line in stages) and any("evaluate mlp_s0" in line for line in stages)

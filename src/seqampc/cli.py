@@ -154,7 +154,6 @@ def cmd_run(args) -> int:
 
 def cmd_generate(args) -> int:
     from seqampc import data
-    from seqampc.expert import ExpertConfig
 
     samples = _int_arg("--samples", args.samples)
     s = _system(args)
@@ -167,9 +166,20 @@ def cmd_generate(args) -> int:
                             chunk_size=_int_arg("--chunk-size", args.chunk_size),
                             workers=None if args.workers is None else _int_arg("--workers", args.workers),
                             executor=args.executor, ray_address=args.ray_address,
-                            expert_config=ExpertConfig() if args.backend is None else ExpertConfig(backend=args.backend), design=d, progress=not args.quiet)
+                            expert_config=_expert_config(args), design=d, progress=not args.quiet)
     print(summary.line())
     return 0
+
+
+def _expert_config(args):
+    from seqampc.expert import ExpertConfig
+
+    kw = {}
+    if args.backend is not None:
+        kw["backend"] = args.backend
+    if args.max_iter is not None:
+        kw["max_iter"] = _int_arg("--max-iter", args.max_iter)
+    return ExpertConfig(**kw)
 
 
 def _pct(a, q):
@@ -276,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="train", choices=["train", "val", "test"])
     p.add_argument("--chunk-size", default=str(DEFAULT_CHUNK_SIZE), metavar="C", help="attempts per chunk")
     p.add_argument("--backend", default=None, help="expert back-end (default: the ExpertConfig default)")
+    p.add_argument("--max-iter", default=None, metavar="I",
+                   help="solver iteration limit (default 300); infeasible attempts run to it, so a limit just above "
+                        "what accepted solves need (see `seqampc inspect`) cuts their cost")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_generate)
 
@@ -321,8 +334,18 @@ def _positive_int(v: str) -> int:
     return n
 
 
+def _terminate(signum, frame):
+    raise KeyboardInterrupt  # a scheduler's SIGTERM unwinds like Ctrl-C: finished work is saved, workers are stopped
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
     parser = build_parser()
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         args = parser.parse_args(argv)
         return int(args.func(args) or 0)
@@ -330,8 +353,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print("interrupted; finished work is saved, rerun the same command to resume", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -67,8 +67,13 @@ def _system(st: SystemStudy):
     return systems.make(st.system, preset=st.preset, **st.overrides)
 
 
-def _dataset_complete(path: Path, n: int) -> bool:
+def _dataset_current(path: Path, n: int, system, split: str, max_iter: int | None) -> bool:
+    """Complete, at least ``n`` samples, and made for this system config, expert and seed (else generate() runs:
+    it extends a smaller dataset of the same identity, and says in one line what differs otherwise)."""
+    import dataclasses
+
     from seqampc import data
+    from seqampc.expert import ExpertConfig
 
     if not (path / "zarr.json").exists():
         return False
@@ -76,21 +81,32 @@ def _dataset_complete(path: Path, n: int) -> bool:
         ds = data.open_dataset(path)
     except Exception:  # noqa: BLE001 -- unreadable or foreign: not complete; generate() then says what is wrong
         return False
-    return bool(ds.attrs.get("complete")) and len(ds) >= n
+    a = ds.attrs
+    expert = dataclasses.asdict(ExpertConfig(max_iter=max_iter) if max_iter else ExpertConfig())
+    same = (a.get("system_hash") == system.config_hash() and a.get("expert") == expert
+            and a.get("seed") == _SPLIT_SEEDS[split] and a.get("split") == split)
+    return same and bool(a.get("complete")) and len(ds) >= n
 
 
-def _run_done(run: Path) -> bool:
+def _run_current(run: Path, tcfg, ddir: Path) -> bool:
+    """Finished, on the study's current datasets and settings. A finished run on other data is not skipped:
+    train() then refuses it in one line (delete it to retrain), so a changed preset never reuses a stale run."""
+    from seqampc.training import run_identity
+
     rj = run / "run.json"
-    return rj.exists() and json.loads(rj.read_text()).get("status") == "done"
+    if not rj.exists():
+        return False
+    old = json.loads(rj.read_text())
+    return old.get("status") == "done" and old.get("identity") == run_identity(tcfg, ddir / "train", ddir / "val")
 
 
 def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = True, report: bool = True,
               say: Callable[[str], None] = print) -> Path:
     """Run (or continue) the study ``cfg`` in ``out``; returns the path of ``REPORT.md``."""
     from seqampc import data, design
-    from seqampc.expert import ExpertConfig
     from seqampc.evaluation import EvalConfig, evaluate
     from seqampc.evaluation.report import build_report
+    from seqampc.expert import ExpertConfig
     from seqampc.training import TrainConfig, train
 
     out = Path(out)
@@ -115,11 +131,11 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
         for split, n in sizes.items():
             path = ddir / split
             stages.run(f"{name}: generate {split} ({n})",
-                       lambda path=path, split=split, n=n, system=system: data.generate(
+                       lambda path=path, split=split, n=n, system=system, st=st: data.generate(
                            system, n, path, seed=_SPLIT_SEEDS[split], split=split, workers=cfg.workers,
                            expert_config=ExpertConfig(max_iter=st.expert_max_iter) if st.expert_max_iter else None,
                            progress=progress, report=say),
-                       skip=_dataset_complete(path, n))
+                       skip=_dataset_current(path, n, system, split, st.expert_max_iter))
         jobs = [(pol, 1.0) for pol in ("mlp", "rnn")] + [("rnn", f) for f in st.fractions if f != 1.0]
         for seed in (st.seeds or cfg.seeds):
             for pol, frac in jobs:
@@ -131,7 +147,7 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
                                    checkpoint_every=max(1, min(10, st.epochs // 10)))
                 stages.run(f"{name}: train {rn}",
                            lambda tcfg=tcfg, run=run, ddir=ddir: train(tcfg, ddir / "train", ddir / "val", run),
-                           skip=_run_done(run))
+                           skip=_run_current(run, tcfg, ddir))
                 edir = out / "eval" / name / rn
                 ecfg = EvalConfig(open_loop_points=min(st.open_loop_points, st.n_test), rollouts=st.rollouts,
                                   disturbance=st.disturbance and (st.disturbance_seeds is None
@@ -141,7 +157,7 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
                 stages.run(f"{name}: evaluate {rn}",
                            lambda ecfg=ecfg, run=run, edir=edir, ddir=ddir: evaluate(run, ddir / "test", edir, ecfg,
                                                                                      say=say),
-                           skip=_eval_done(edir, ecfg))
+                           skip=_eval_done(edir, ecfg, run))
                 evals.append(edir)
     rep = out / "REPORT.md"
     if report:
@@ -149,13 +165,24 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
     return rep
 
 
-def _eval_done(edir: Path, ecfg) -> bool:
+def _eval_done(edir: Path, ecfg, run: Path) -> bool:
+    """Same evaluation settings, of the run as it is now (a retrained run is evaluated again)."""
     import dataclasses
 
     m = edir / "metrics.json"
     if not m.exists():
         return False
-    old = json.loads(m.read_text()).get("eval_config", {})
+    metrics = json.loads(m.read_text())
+    old = metrics.get("eval_config", {})
     want = dataclasses.asdict(ecfg)
     # fields left at None are resolved by evaluate() (steps, tolerance, disturbance bound) and stored resolved
-    return all(old.get(k) == v for k, v in want.items() if k != "progress" and v is not None)
+    if not all(old.get(k) == v for k, v in want.items() if k != "progress" and v is not None):
+        return False
+    rj = run / "run.json"
+    if not rj.exists():
+        return False
+    info = json.loads(rj.read_text())
+    if "run_identity" in metrics:
+        return metrics["run_identity"] == info.get("identity")
+    tr = metrics.get("training", {})  # metrics written before run_identity was recorded
+    return tr.get("n_train") == info.get("n_train") and tr.get("best_val_loss") == info.get("best_val_loss")

@@ -8,6 +8,14 @@
 The loop: :mod:`seqampc.training.loop`; the ``seqampc train`` command: :mod:`seqampc.training.command`.
 """
 
-from seqampc.training.loop import LR_SCHEDULES, TrainConfig, TrainResult, dataset_manifest, plot_curves, train
+from seqampc.training.loop import (
+                                   LR_SCHEDULES,
+                                   TrainConfig,
+                                   TrainResult,
+                                   dataset_manifest,
+                                   plot_curves,
+                                   run_identity,
+                                   train,
+)
 
-__all__ = ["LR_SCHEDULES", "TrainConfig", "TrainResult", "dataset_manifest", "plot_curves", "train"]
+__all__ = ["LR_SCHEDULES", "TrainConfig", "TrainResult", "dataset_manifest", "plot_curves", "run_identity", "train"]

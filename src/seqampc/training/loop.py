@@ -36,7 +36,8 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["LR_SCHEDULES", "TrainConfig", "TrainResult", "dataset_manifest", "resolve_device", "train"]
+__all__ = ["LR_SCHEDULES", "TrainConfig", "TrainResult", "dataset_manifest", "resolve_device", "run_identity",
+           "train"]
 
 LR_SCHEDULES = ("plateau", "cosine", "constant")
 _STATE = "last.pt"
@@ -311,6 +312,25 @@ def _lr_at(cfg: TrainConfig, epoch: int) -> float:
 # ----------------------------------------------------------------------------------------------------------------
 # the loop
 # ----------------------------------------------------------------------------------------------------------------
+def _identity(cfg: TrainConfig, data_dir, val_dir):
+    from seqampc import data
+
+    tr_ds, va_ds = _open(data_dir, "data"), _open(val_dir, "val")
+    data.check_compatible(tr_ds, va_ds)
+    system, design = tr_ds.system, tr_ds.design
+    if design.system_hash != system.config_hash():
+        raise SeqampcError(f"{data_dir}: its design belongs to another system config; regenerate the dataset")
+    manifests = {"train": dataset_manifest(tr_ds), "val": dataset_manifest(va_ds)}
+    identity = {"config": cfg.identity(), "system_hash": system.config_hash(),
+                "train": manifests["train"]["hash"], "val": manifests["val"]["hash"]}
+    return tr_ds, va_ds, manifests, json.loads(json.dumps(identity))
+
+
+def run_identity(cfg: TrainConfig, data_dir, val_dir) -> dict:
+    """What a run of ``cfg`` on these datasets records as ``run.json["identity"]`` (a resumable run must match)."""
+    return _identity(cfg, data_dir, val_dir)[3]
+
+
 def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[dict], None] | None = None,
           report: Callable[[str], None] | None = None) -> TrainResult:
     """Train (or resume training) a policy on ``data_dir``, early-stopping on ``val_dir``; writes ``out``.
@@ -329,14 +349,8 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
 
     say = report or (lambda m: None)
     device = resolve_device(cfg.device)
-    tr_ds, va_ds = _open(data_dir, "data"), _open(val_dir, "val")
-    data.check_compatible(tr_ds, va_ds)
+    tr_ds, va_ds, manifests, identity = _identity(cfg, data_dir, val_dir)
     system, design = tr_ds.system, tr_ds.design
-    if design.system_hash != system.config_hash():
-        raise SeqampcError(f"{data_dir}: its design belongs to another system config; regenerate the dataset")
-    manifests = {"train": dataset_manifest(tr_ds), "val": dataset_manifest(va_ds)}
-    identity = {"config": cfg.identity(), "system_hash": system.config_hash(),
-                "train": manifests["train"]["hash"], "val": manifests["val"]["hash"]}
 
     # --- the run folder: new, or the same run to resume ------------------------------------------------------
     run = Path(out)
@@ -347,7 +361,7 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
         if old.get("identity", {}).get("system_hash") != identity["system_hash"]:
             raise SeqampcError(f"--out {run} holds a run for another system config ({old.get('system')} "
                                f"{old.get('identity', {}).get('system_hash')}); choose another --out")
-        if old.get("identity") != json.loads(json.dumps(identity)):
+        if old.get("identity") != identity:
             diff = sorted(k for k in identity if old["identity"].get(k) != json.loads(json.dumps(identity[k])))
             if "config" in diff:
                 oc, nc = old["identity"]["config"], json.loads(json.dumps(identity["config"]))
