@@ -81,8 +81,8 @@ def main():
                 results[label] = run(name, args.backends, args.n, args.seed, scale=sc)
         else:
             results[name] = run(name, args.backends, args.n, args.seed)
-    lines = ["| system | backend | n | median [ms] | p90 [ms] | solver success [%] | verified feasible [%] | "
-             "median iters | speed-up vs IPOPT (median, both feasible) | same optimum as IPOPT [%] |",
+    lines = [("| system | backend | n | median [ms] | p90 [ms] | solver success [%] | verified feasible [%] | "
+             "median iters | speed-up vs IPOPT (median, both feasible) | same optimum as IPOPT [%] |"),
              "|---|---|---|---|---|---|---|---|---|---|"]
     for name, res in results.items():
         for b, r in res.items():

@@ -137,16 +137,16 @@ def main():
 
 def render(results: dict, chunks: dict, seed: int, wall: float, preset: str | None = None) -> str:
     """The Markdown tables of a run (also used by ``--render-only`` on the committed JSON)."""
-    lines = ["| system | n | executor | workers | attempts | acceptance [%] | wall [s] | start-up [s] | samples/s (overall) "
-             "| samples/s (steady) | attempts/s (steady) | all verified |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [("| system | n | executor | workers | attempts | acceptance [%] | wall [s] | start-up [s] | samples/s (overall) "
+             "| samples/s (steady) | attempts/s (steady) | all verified |"), "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, e in results.items():
         for r in e["runs"]:
             lines.append(f"| {name} | {r['samples']} | {r['executor']} | {r['workers']} | {r['attempts']} | "
                          f"{100 * r['acceptance']:.1f} | {r['wall_s']:.1f} | {r['startup_s']:.1f} | "
                          f"{r['samples_per_s']:.3f} | {r['steady_samples_per_s']:.3f} | {r['steady_attempts_per_s']:.2f} | "
                          f"{r['all_verified']} |")
-    lines += ["", "| system | speed-up 1 -> 2 workers (steady / overall) | Ray / local, 2 CPUs (steady / overall) | "
-              "paper size | projected wall time, 2 cores | projected wall time, 100 cores |", "|---|---|---|---|---|---|"]
+    lines += ["", ("| system | speed-up 1 -> 2 workers (steady / overall) | Ray / local, 2 CPUs (steady / overall) | "
+              "paper size | projected wall time, 2 cores | projected wall time, 100 cores |"), "|---|---|---|---|---|---|"]
     for name, e in results.items():
         ray = (f"{e['ray_vs_local_steady']:.2f} / {e['ray_vs_local_overall']:.2f}" if "ray_vs_local_steady" in e else "-")
         lines.append(f"| {name} | {e['speedup_1_to_2']:.2f}x / {e['speedup_1_to_2_overall']:.2f}x | {ray} | "

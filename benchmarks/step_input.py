@@ -65,8 +65,8 @@ def main():
                      "best_epoch": r.best_epoch, "train_wall_s": wall, "feasible_pct": float(100 * chk.feasible.mean()),
                      "state_ok_pct": float(100 * chk.state_ok.mean()), "terminal_ok_pct": float(100 * chk.terminal_ok.mean())})
         print(rows[-1], flush=True)
-    lines = ["| policy | step input | best val loss (normalised MSE) | best epoch | train wall [s] | open-loop feasible [%] | "
-             "State ok [%] | Term. ok [%] |", "|---|---|---|---|---|---|---|---|"]
+    lines = [("| policy | step input | best val loss (normalised MSE) | best epoch | train wall [s] | open-loop feasible [%] | "
+             "State ok [%] | Term. ok [%] |"), "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['policy']} | {r['step_input']} | {r['best_val_loss']:.4f} | {r['best_epoch']} | {r['train_wall_s']:.0f} | "
                      f"{r['feasible_pct']:.1f} | {r['state_ok_pct']:.1f} | {r['terminal_ok_pct']:.1f} |")

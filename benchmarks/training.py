@@ -84,8 +84,8 @@ def main():
                   f"samples/s  {r['seconds_per_epoch']:8.2f} s/epoch", flush=True)
         counts[name] = [{"N": N, "mlp": policies.make("mlp", systems.make(name, N=N)).n_parameters(),
                          "rnn": policies.make("rnn", systems.make(name, N=N)).n_parameters()} for N in N_SWEEP[name]]
-    md = [f"Device: {args.device} ({'1 thread' if args.device == 'cpu' else 'GPU'}), batch {args.batch_size}, "
-          f"seconds/epoch for {args.epoch_samples} samples.\n",
+    md = [(f"Device: {args.device} ({'1 thread' if args.device == 'cpu' else 'GPU'}), batch {args.batch_size}, "
+          f"seconds/epoch for {args.epoch_samples} samples.\n"),
           "| system | N | policy | step input | parameters | samples/s | ms/step | s/epoch |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         md.append(f"| {r['system']} | {r['N']} | {r['policy']} | {r['step_input']} | {r['params']:,} | "

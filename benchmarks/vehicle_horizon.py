@@ -66,7 +66,7 @@ def study(name, preset, n_starts, n_rollouts, sim_time, seed):
         feas.append(mpc.solve(X0[i], P[i]).feasible)
     feas = np.array(feas)
     idx = np.flatnonzero(feas)[:n_rollouts]
-    steps = int(round(sim_time / s.Ts))
+    steps = round(sim_time / s.Ts)
     rolls = []
     for i in tqdm(idx, desc=f"{name}/{preset or 'default'} closed loop", unit="rollout"):
         res = closed_loop(mpc, X0[i], P[i], steps)
@@ -107,9 +107,9 @@ def main():
             n_roll = args.dynamic_rollouts[j] if name == "dynamic_vehicle" else args.n_rollouts
             rows.append(study(name, preset, max(5, int(args.n_starts * k)), n_roll, args.sim_time, args.seed))
             print(rows[-1], flush=True)
-    lines = ["| system | setting | Ts [s] | N | horizon [s] | v_max [m/s] | feasible starts [%] (n) | "
+    lines = [("| system | setting | Ts [s] | N | horizon [s] | v_max [m/s] | feasible starts [%] (n) | "
              "reached target [%] (n rollouts) | median time to target [s] | collisions | min clearance [m] | "
-             "rollouts with fallback [%] |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "rollouts with fallback [%] |"), "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         fmt = lambda v, f="{:.1f}": "-" if v is None else f.format(v)
         lines.append(f"| {r['system']} | {r['preset']} | {r['Ts']} | {r['N']} | {r['horizon_s']:.2f} | {r['v_max']} | "

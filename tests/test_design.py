@@ -83,7 +83,7 @@ def test_contraction_on_fresh_samples(case):
 
 
 def test_tube_sizes(case):
-    s, d = case
+    _s, d = case
     assert d.s[0] == 0.0
     np.testing.assert_allclose(d.s[1:], d.rho * d.s[:-1] + d.w_bar, rtol=1e-12, atol=1e-15)
     if d.rho < 1:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -104,7 +106,7 @@ def test_quadcopter_closed_loop_cost_decreases(get_design):
     x0, _ = start_state(s)
     res = mpc.closed_loop(x0, None, steps=8)
     assert all(r.feasible for r in res)
-    for a, b in zip(res[:-1], res[1:]):
+    for a, b in itertools.pairwise(res):
         ell = float(s.stage_cost(a.X[0], a.U[0]))
         assert b.cost <= a.cost - ell + 1e-4 * max(1.0, a.cost)
 

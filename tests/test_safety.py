@@ -136,7 +136,7 @@ def test_decision_rules_and_reasons(name, get_design):
 
 @pytest.mark.parametrize("name", ["quadcopter", "kinematic_vehicle", "dynamic_vehicle"])
 def test_shift_appends_the_terminal_controller(name, get_design):
-    s, d, f, x1, V1, p, r = case(name, get_design)
+    s, d, f, _x1, _V1, p, r = case(name, get_design)
     Vn = f.shift(r.X, r.V, p)
     np.testing.assert_array_equal(Vn[:-1], r.V[1:])
     uN = terminal_input(s, d, r.X[-1], p)
@@ -153,7 +153,7 @@ def test_terminal_set_has_volume_for_the_vehicles(get_design):
     """Changing the expert's last acceleration by 1e-3 m/s^2 towards rest keeps x_N terminal (the old exact-stop
     set v_N = 0 would be missed by Ts * 1e-3 = 5e-5 m/s, 50x its tolerance): the set has volume."""
     for name in ("kinematic_vehicle", "dynamic_vehicle"):
-        s, d, f, x1, V1, p, r = case(name, get_design)
+        s, d, _f, _x1, _V1, p, r = case(name, get_design)
         assert s.terminal_brake_steps >= 1
         V = r.V.copy()
         V[-1, 1] -= 1e-3 * np.sign(r.X[-1, 3])
@@ -191,7 +191,7 @@ def test_projection_repairs_input_overshoot(get_design):
 
 
 def test_batched_step_equals_single_steps(get_design):
-    s, d, f, x1, V1, p, _ = case("kinematic_vehicle", get_design)
+    _s, _d, f, x1, V1, p, _ = case("kinematic_vehicle", get_design)
     rng = np.random.default_rng(0)
     B = 6
     Vp = V1[None] + np.array([0, 1e-7, 1e-3, 1e-1, 1.0, np.nan])[:, None, None] * rng.standard_normal((B,) + V1.shape)
@@ -204,7 +204,7 @@ def test_batched_step_equals_single_steps(get_design):
 
 
 def test_safe_controller_survives_a_crashing_policy(get_design):
-    s, d, f, x1, V1, p, _ = case("kinematic_vehicle", get_design)
+    s, _d, f, x1, V1, p, _ = case("kinematic_vehicle", get_design)
 
     def crashing(x, p):
         raise RuntimeError("network exploded")
@@ -222,7 +222,7 @@ def test_safe_controller_survives_a_crashing_policy(get_design):
 
 
 def test_lockstep_simulation_matches_single_rollouts(get_design):
-    s, d, f, x1, V1, p, _ = case("kinematic_vehicle", get_design)
+    s, _d, f, x1, V1, p, _ = case("kinematic_vehicle", get_design)
     B, T = 3, 6
     X0 = np.repeat(x1[None], B, 0) + np.array([0.0, 1e-3, -1e-3])[:, None]
     # perturbing x1 breaks nothing: the candidate is still checked; use the unperturbed one as candidate

@@ -202,7 +202,7 @@ def test_quadcopter_discretisation_vs_solve_ivp():
     U = rng.uniform(ulo, uhi, size=(100, s.nu))
     err = 0.0
     for x, u in zip(X, U):
-        sol = solve_ivp(lambda t, y: s.rhs(y, u), (0.0, s.Ts), x, method="DOP853", rtol=1e-11, atol=1e-12)
+        sol = solve_ivp(lambda t, y, u=u: s.rhs(y, u), (0.0, s.Ts), x, method="DOP853", rtol=1e-11, atol=1e-12)
         assert sol.success
         err = max(err, float(np.abs(s.step(x, u) - sol.y[:, -1]).max()))
     print(f"quadcopter one-step discretisation error (RK4, {s.substeps} substeps) vs solve_ivp: {err:.3e}")
@@ -248,7 +248,7 @@ def test_bad_config_raises_one_line(name, overrides):
     with pytest.raises(SeqampcError) as ei:
         systems.make(name, **overrides)
     msg = _one_line(ei)
-    assert list(overrides)[0] in msg
+    assert next(iter(overrides)) in msg
 
 
 def test_bad_arrays_raise_one_line(sys_):

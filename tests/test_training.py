@@ -19,7 +19,7 @@ from seqampc.training import TrainConfig, train
 from seqampc.training import command as train_command
 from seqampc.training.loop import subset_indices
 
-FAST = dict(progress=False, batch_size=8, lr_schedule="constant", checkpoint_every=1000)
+FAST = {"progress": False, "batch_size": 8, "lr_schedule": "constant", "checkpoint_every": 1000}
 RNN_SMALL = {"hidden": 32, "encoder_hidden": 32, "layers": 2}  # the loop's behaviour, not the network's size
 
 

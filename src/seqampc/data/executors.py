@@ -214,7 +214,7 @@ class RayExecutor:
         for ref in handles:
             try:
                 self._ray.cancel(ref, force=True)
-            except Exception:  # noqa: BLE001 - already finished or gone
+            except Exception:  # noqa: BLE001, S110 - already finished or gone
                 pass
 
     def close(self) -> None:

@@ -152,8 +152,8 @@ class RobustDesign:
     def summary(self) -> str:
         lines = [
             f"system {self.system} ({self.system_hash}), terminal set: {self.terminal}",
-            f"  rho = {self.rho:.6f}, w_bar = {self.w_bar:.3e}, s_N = {self.s[-1]:.3e}, "
-            f"s_inf = {self.s_inf:.3e}",
+            (f"  rho = {self.rho:.6f}, w_bar = {self.w_bar:.3e}, s_N = {self.s[-1]:.3e}, "
+             f"s_inf = {self.s_inf:.3e}"),
             "  K_delta = " + np.array2string(self.K_delta, precision=3, max_line_width=200).replace("\n", "\n" + " " * 12),
             "  tightening c_j * s_N per constraint:",
         ]
@@ -468,8 +468,8 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
         w_bar = _w_bar(system, P_delta, xv, uv, pv, eps)
         s, s_inf = _tube_sizes(rho_used, w_bar, N)
         s_score = s_inf if np.isfinite(s_inf) else s[-1]
-        return dict(score=float(np.max(c * s_score / scale)), rho=rho_used, rho_lmi=rho_target, P_delta=P_delta,
-                    K=K, rho_v=rho_v, c=c, w_bar=w_bar, s=s, s_inf=s_inf)
+        return {"score": float(np.max(c * s_score / scale)), "rho": rho_used, "rho_lmi": rho_target,
+                "P_delta": P_delta, "K": K, "rho_v": rho_v, "c": c, "w_bar": w_bar, "s": s, "s_inf": s_inf}
 
     candidates = []
     rates = system.contraction_rates()

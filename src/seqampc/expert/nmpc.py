@@ -124,7 +124,7 @@ class RobustNMPC:
         x0 = opti.parameter(nx)
         p = opti.parameter(n_p) if n_p else ca.DM.zeros(0, 1)
         K = ca.DM(d.K_delta)
-        xr, ur = cm.ref(p)
+        xr, _ur = cm.ref(p)
         cost = 0
         for k in range(N):
             uk = K @ X[k] + V[k]
