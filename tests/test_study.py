@@ -145,3 +145,28 @@ def test_a_grown_dataset_extends_and_a_stale_run_is_not_reused(ci_study, tmp_pat
         run_study(grown, study, device="cpu", progress=False, report=False, say=logs.append)
     stages = [line for line in logs if line.startswith("[stage]")]
     assert any("train mlp_s0" in line for line in stages) and any("evaluate mlp_s0" in line for line in stages)
+
+
+def test_stage_log_keeps_interrupted_time_and_drops_unplanned_stages(tmp_path):
+    from seqampc.study.runner import _Stages
+
+    path = tmp_path / "stages.json"
+    st = _Stages(path, lambda m: None)
+    st.run("quad: generate train (100)", lambda: None)
+
+    def killed():
+        import time
+
+        time.sleep(0.05)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        st.run("quad: generate train (200)", killed)
+    st2 = _Stages(path, lambda m: None)  # the rerun after the interruption
+    st2.run("quad: generate train (200)", lambda: None)
+    st2.run("car: train mlp_s0", lambda: None)
+    st2.prune("quad: ")
+    rows = {r["stage"]: r for r in json.loads(path.read_text())}
+    assert set(rows) == {"quad: generate train (200)", "car: train mlp_s0"}
+    assert rows["quad: generate train (200)"]["status"] == "done"
+    assert rows["quad: generate train (200)"]["interrupted_s"] >= 0.05 and "interrupted_s" not in rows["car: train mlp_s0"]

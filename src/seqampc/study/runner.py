@@ -36,8 +36,17 @@ class _Stages:
     def __init__(self, path: Path, say) -> None:
         self.path, self.say = path, say
         self.rows = json.loads(path.read_text()) if path.exists() else []
+        self.seen: set[str] = set()
+
+    def prune(self, prefix: str) -> None:
+        """Drop the rows of ``prefix`` stages this run did not plan (e.g. a dataset size the preset no longer has)."""
+        keep = [r for r in self.rows if not r["stage"].startswith(prefix) or r["stage"] in self.seen]
+        if len(keep) != len(self.rows):
+            self.rows = keep
+            atomic_write_text(self.path, json.dumps(self.rows, indent=1))
 
     def run(self, name: str, fn: Callable[[], object], skip: bool = False):
+        self.seen.add(name)
         if skip:
             self.say(f"[skip] {name} (already complete)")
             return None
@@ -55,9 +64,15 @@ class _Stages:
         return out
 
     def _add(self, name, dt, status, start) -> None:
+        old = [r for r in self.rows if r["stage"] == name]
+        # time spent in interrupted earlier attempts of a resumable stage (their finished work was kept)
+        before = sum(r["wall_s"] + r.get("interrupted_s", 0.0) for r in old if r["status"] == "failed")
+        before += sum(r.get("interrupted_s", 0.0) for r in old if r["status"] != "failed")
         self.rows = [r for r in self.rows if r["stage"] != name]
-        self.rows.append({"stage": name, "wall_s": round(dt, 2), "status": status, "started": start,
-                          "machine": machine()})
+        row = {"stage": name, "wall_s": round(dt, 2), "status": status, "started": start, "machine": machine()}
+        if before:
+            row["interrupted_s"] = round(before, 2)
+        self.rows.append(row)
         atomic_write_text(self.path, json.dumps(self.rows, indent=1))
 
 
@@ -159,6 +174,7 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
                                                                                      say=say),
                            skip=_eval_done(edir, ecfg, run))
                 evals.append(edir)
+        stages.prune(f"{name}: ")
     rep = out / "REPORT.md"
     if report:
         stages.run("report", lambda: build_report(evals, rep, title=f"seqampc study `{cfg.name}`"))
