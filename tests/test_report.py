@@ -215,3 +215,22 @@ def test_bad_inputs(tmp_path):
         load_eval(empty / "metrics.json")
     with pytest.raises(SeqampcError, match="no such rollouts"):
         trajectory_figure(systems.make("quadcopter"), tmp_path / "missing.npz", tmp_path / "x.png")
+
+
+def test_summary_table_matches_the_metrics(tmp_path):
+    """The README's summary: one row per (system, policy, fraction), the paper's number beside the full-data rows."""
+    import json
+    from pathlib import Path
+
+    from seqampc.evaluation.report import summary_table
+
+    root = Path(__file__).resolve().parent.parent / "results"
+    evals = sorted(p.parent for p in root.glob("eval/*/*/metrics.json"))
+    if not evals:
+        pytest.skip("no committed results")
+    table = summary_table(evals).splitlines()
+    ms = [json.loads((e / "metrics.json").read_text()) for e in evals]
+    assert len(table) == 2 + len({(m["system"], m["policy"], m["training"]["fraction"]) for m in ms})
+    quad_mlp = next(r for r in table if r.startswith("| quadcopter | AMPC |"))
+    m = json.loads((root / "eval" / "quadcopter" / "mlp_s0" / "metrics.json").read_text())
+    assert f"{m['open_loop']['successor_feasible_pct']:.1f} (72)" in quad_mlp

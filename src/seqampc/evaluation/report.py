@@ -30,7 +30,7 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["PAPER", "PAPER_ROW_NAMES", "POLICY_LABELS", "EvalEntry", "build_report", "load_eval"]
+__all__ = ["PAPER", "PAPER_ROW_NAMES", "POLICY_LABELS", "EvalEntry", "build_report", "load_eval", "summary_table"]
 
 # ----------------------------------------------------------------------------------------------------------------
 # The paper's published numbers (LaTeX source: Tables tab:open_loop, tab:closed_loop, tab:quad_scaling_closedloop,
@@ -311,6 +311,40 @@ def _paper_row(table: str, system: str, policy: str, fraction: float) -> dict:
     if not math.isclose(fraction, 1.0):
         return {}
     return PAPER[table]["rows"].get(system, {}).get(policy, {})
+
+
+def _summary_cell(vals, paper=None) -> str:
+    vals = [v for v in vals if v is not None]
+    if not vals:
+        return "-"
+    txt = f"{vals[0]:.1f}" if len(vals) == 1 else f"{np.mean(vals):.1f} ± {np.std(vals, ddof=1):.1f}"
+    return txt if paper is None else f"{txt} ({paper:g})"
+
+
+def summary_table(eval_dirs) -> str:
+    """One Markdown table of the headline numbers per (system, policy, fraction): mean ± std over seeds, the
+    paper's number in brackets (the README's results table; ``studies/summary_table.py`` prints it)."""
+    groups = _group([load_eval(d) for d in eval_dirs])
+    rows = []
+    for (system, pol, frac), es in groups.items():
+        ms = [e.metrics for e in es]
+        p1 = _paper_row("table1_open_loop", system, pol, frac).get("feasible_pct")
+        p2 = _paper_row("table2_closed_loop", system, pol, frac)
+        cl = [m["closed_loop"] for m in ms]
+        dist = [m["closed_loop_disturbed"]["wrapped_safe_pct"] for m in ms if m.get("closed_loop_disturbed")]
+        rows.append([
+            system, POLICY_LABELS.get(pol, pol), str(ms[0]["training"]["n_train"]), str(len(ms)),
+            _summary_cell([m["open_loop"]["successor_feasible_pct"] for m in ms], p1),
+            _summary_cell([c["naive_safe_pct"] for c in cl], p2.get("safe_pct")),
+            f"{_summary_cell([c['wrapped_safe_pct'] for c in cl])} / {_summary_cell(dist)}",
+            _summary_cell([c["intervention_rollouts_pct"] for c in cl], p2.get("interv_pct")),
+            _summary_cell([c["intervention_steps_pct"] for c in cl]),
+            (f"{_summary_cell([c['target_reached_pct'] for c in cl])} / "
+             f"{_summary_cell([c['expert']['target_reached_pct'] for c in cl if c.get('expert')])}")])
+    header = ["system", "policy", "data", "seeds", "feas. successor [%] (paper)", "naive safe [%] (paper)",
+              "wrapped safe [%] nominal / disturbed", "interv. rollouts [%] (paper)", "interv. steps [%]",
+              "target reached wrapped / expert [%]"]
+    return "\n".join(_table(header, rows)) + "\n"
 
 
 # ----------------------------------------------------------------------------------------------------------------

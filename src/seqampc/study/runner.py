@@ -64,10 +64,9 @@ class _Stages:
         return out
 
     def _add(self, name, dt, status, start) -> None:
-        old = [r for r in self.rows if r["stage"] == name]
         # time spent in interrupted earlier attempts of a resumable stage (their finished work was kept)
-        before = sum(r["wall_s"] + r.get("interrupted_s", 0.0) for r in old if r["status"] == "failed")
-        before += sum(r.get("interrupted_s", 0.0) for r in old if r["status"] != "failed")
+        before = sum(r.get("interrupted_s", 0.0) + (r["wall_s"] if r["status"] == "failed" else 0.0)
+                     for r in self.rows if r["stage"] == name)
         self.rows = [r for r in self.rows if r["stage"] != name]
         row = {"stage": name, "wall_s": round(dt, 2), "status": status, "started": start, "machine": machine()}
         if before:
@@ -82,13 +81,12 @@ def _system(st: SystemStudy):
     return systems.make(st.system, preset=st.preset, **st.overrides)
 
 
-def _dataset_current(path: Path, n: int, system, split: str, max_iter: int | None) -> bool:
-    """Complete, at least ``n`` samples, and made for this system config, expert and seed (else generate() runs:
-    it extends a smaller dataset of the same identity, and says in one line what differs otherwise)."""
+def _dataset_current(path: Path, n: int, system, split: str, expert) -> bool:
+    """Complete, at least ``n`` samples, and made for this system config, expert config and seed (else generate()
+    runs: it extends a smaller dataset of the same identity, and says in one line what differs otherwise)."""
     import dataclasses
 
     from seqampc import data
-    from seqampc.expert import ExpertConfig
 
     if not (path / "zarr.json").exists():
         return False
@@ -97,8 +95,7 @@ def _dataset_current(path: Path, n: int, system, split: str, max_iter: int | Non
     except Exception:  # noqa: BLE001 -- unreadable or foreign: not complete; generate() then says what is wrong
         return False
     a = ds.attrs
-    expert = dataclasses.asdict(ExpertConfig(max_iter=max_iter) if max_iter else ExpertConfig())
-    same = (a.get("system_hash") == system.config_hash() and a.get("expert") == expert
+    same = (a.get("system_hash") == system.config_hash() and a.get("expert") == dataclasses.asdict(expert)
             and a.get("seed") == _SPLIT_SEEDS[split] and a.get("split") == split)
     return same and bool(a.get("complete")) and len(ds) >= n
 
@@ -143,14 +140,14 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
         ddir = out / "data" / name
         stages.run(f"{name}: design", lambda system=system: design.get(system))
         sizes = {"train": st.n_train, "val": st.n_val, "test": st.n_test}
+        expert = ExpertConfig(max_iter=st.expert_max_iter) if st.expert_max_iter else ExpertConfig()
         for split, n in sizes.items():
             path = ddir / split
             stages.run(f"{name}: generate {split} ({n})",
-                       lambda path=path, split=split, n=n, system=system, st=st: data.generate(
+                       lambda path=path, split=split, n=n, system=system, expert=expert: data.generate(
                            system, n, path, seed=_SPLIT_SEEDS[split], split=split, workers=cfg.workers,
-                           expert_config=ExpertConfig(max_iter=st.expert_max_iter) if st.expert_max_iter else None,
-                           progress=progress, report=say),
-                       skip=_dataset_current(path, n, system, split, st.expert_max_iter))
+                           expert_config=expert, progress=progress, report=say),
+                       skip=_dataset_current(path, n, system, split, expert))
         jobs = [(pol, 1.0) for pol in ("mlp", "rnn")] + [("rnn", f) for f in st.fractions if f != 1.0]
         for seed in (st.seeds or cfg.seeds):
             for pol, frac in jobs:

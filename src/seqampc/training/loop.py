@@ -362,9 +362,9 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
             raise SeqampcError(f"--out {run} holds a run for another system config ({old.get('system')} "
                                f"{old.get('identity', {}).get('system_hash')}); choose another --out")
         if old.get("identity") != identity:
-            diff = sorted(k for k in identity if old["identity"].get(k) != json.loads(json.dumps(identity[k])))
+            diff = sorted(k for k in identity if old["identity"].get(k) != identity[k])
             if "config" in diff:
-                oc, nc = old["identity"]["config"], json.loads(json.dumps(identity["config"]))
+                oc, nc = old["identity"]["config"], identity["config"]
                 diff = [k for k in nc if oc.get(k) != nc[k]] + [d for d in diff if d != "config"]
             raise SeqampcError(f"--out {run} holds a run with other settings (different {', '.join(diff)}); "
                                f"choose another --out or delete it")
