@@ -156,6 +156,7 @@ def cmd_generate(args) -> int:
     from seqampc import data
 
     samples = _int_arg("--samples", args.samples)
+    expert = _expert_config(args)  # bad solver options fail here, before any design is computed
     s = _system(args)
     from seqampc import design
 
@@ -166,7 +167,7 @@ def cmd_generate(args) -> int:
                             chunk_size=_int_arg("--chunk-size", args.chunk_size),
                             workers=None if args.workers is None else _int_arg("--workers", args.workers),
                             executor=args.executor, ray_address=args.ray_address,
-                            expert_config=_expert_config(args), design=d, progress=not args.quiet)
+                            expert_config=expert, design=d, progress=not args.quiet)
     print(summary.line())
     return 0
 
