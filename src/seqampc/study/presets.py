@@ -118,7 +118,7 @@ PRESETS: dict[str, StudyConfig] = {
         description="the committed results: about three hours on a 2-core CPU machine without a GPU",
         seeds=(0, 1, 2),
         systems=(
-            SystemStudy("quadcopter", n_train=48000, n_val=1000, n_test=1000, epochs=30, patience=10,
+            SystemStudy("quadcopter", n_train=96000, n_val=1000, n_test=1000, epochs=30, patience=10,
                         rnn_epochs=20, fractions=(1.0, 0.25, 0.1), rollouts=1000, open_loop_points=1000,
                         expert_rollouts=10, preset="compact", seeds=(0,), expert_max_iter=36),
             SystemStudy("kinematic_vehicle", n_train=3000, n_val=400, n_test=1000, epochs=200, patience=30,
