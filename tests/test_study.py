@@ -170,3 +170,28 @@ def test_stage_log_keeps_interrupted_time_and_drops_unplanned_stages(tmp_path):
     assert set(rows) == {"quad: generate train (200)", "car: train mlp_s0"}
     assert rows["quad: generate train (200)"]["status"] == "done"
     assert rows["quad: generate train (200)"]["interrupted_s"] >= 0.05 and "interrupted_s" not in rows["car: train mlp_s0"]
+
+
+def test_terminal_margin_benchmark_on_the_ci_study(ci_study):
+    """benchmarks/terminal_margin.py: the expert's own solutions pass the terminal check at every test state,
+    each trained run gets a row, and a proposal's terminal error is measured against the expert's x_N."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "terminal_margin.py"
+    spec = importlib.util.spec_from_file_location("terminal_margin", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out, _, _ = ci_study
+    res = mod.measure(out, "quadcopter", points=1000)
+    runs = sorted(d.name for d in (out / "runs" / "quadcopter").iterdir() if (d / "run.json").exists())
+    assert list(res["rows"]) == ["expert", *runs] and runs
+    exp = res["rows"]["expert"]
+    assert exp["inside_pct"] == 100.0 and exp["quantiles"]["0.9"] <= 1 + 1e-6
+    assert res["n_points"] == 30
+    for name in runs:
+        te = res["rows"][name]["terminal_error"]
+        assert 0.0 <= te["0.1"] <= te["0.5"] <= te["0.9"]
+    assert "| expert |" in mod.table(res)
+    with pytest.raises(SystemExit, match="ellipsoid"):
+        mod.measure(out, "kinematic_vehicle", points=10)
