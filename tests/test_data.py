@@ -121,6 +121,30 @@ def test_extension_equals_fresh_run(kin, tmp_path):
     assert_same(kin[0], small)
 
 
+def test_is_current_matches_what_generate_would_do(kin, tmp_path):
+    """data.is_current: True exactly when generate() with the same arguments has nothing to add."""
+    from seqampc import design as design_mod
+    from seqampc.expert import ExpertConfig
+
+    out, _ = kin
+    s = systems.make("kinematic_vehicle")
+    d = design_mod.get(s)
+    ident = data.dataset_identity(s, d, None, seed=0, split="train", chunk_size=4)
+    assert {k: data.open_dataset(out).attrs[k] for k in ident} == ident  # the identity generate() stored
+    assert data.is_current(out, 12, ident) and data.is_current(out, 5, ident)
+    assert not data.is_current(out, 13, ident)  # generate() would extend it
+    for other in (dict(seed=1), dict(split="val"), dict(chunk_size=8)):
+        kw = {"seed": 0, "split": "train", "chunk_size": 4, **other}
+        assert not data.is_current(out, 12, data.dataset_identity(s, d, None, **kw)), other
+    assert not data.is_current(out, 12, data.dataset_identity(s, d, ExpertConfig(max_iter=7), chunk_size=4))
+    assert not data.is_current(tmp_path / "missing", 1, ident)
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "zarr.json").write_text("not json")
+    assert not data.is_current(tmp_path / "junk", 1, ident)
+    with pytest.raises(SeqampcError, match="unknown split"):
+        data.dataset_identity(s, d, None, split="training")
+
+
 def test_splits_and_seeds_differ_and_compatibility(kin, tmp_path):
     gen("kinematic_vehicle", 2, tmp_path / "val", workers=1, split="val")
     ref, val = data.open_dataset(kin[0]), data.open_dataset(tmp_path / "val")

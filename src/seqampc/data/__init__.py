@@ -13,7 +13,7 @@ Format: :mod:`seqampc.data.storage`; determinism: :mod:`seqampc.data.sampling`; 
 """
 
 from seqampc.data.executors import STATUS_NAMES, make_executor, solve_chunk
-from seqampc.data.generate import DEFAULT_CHUNK_SIZE, GenerationSummary, generate
+from seqampc.data.generate import DEFAULT_CHUNK_SIZE, GenerationSummary, dataset_identity, generate, is_current
 from seqampc.data.sampling import SPLITS, chunk_rng, sample_chunk
 from seqampc.data.storage import FORMAT, FORMAT_VERSION, Dataset, check_compatible, design_hash, open_dataset
 from seqampc.data.verify import verify_samples
@@ -28,8 +28,10 @@ __all__ = [
            "GenerationSummary",
            "check_compatible",
            "chunk_rng",
+           "dataset_identity",
            "design_hash",
            "generate",
+           "is_current",
            "make_executor",
            "open_dataset",
            "sample_chunk",

@@ -36,7 +36,7 @@ from seqampc.data.storage import (
 from seqampc.data.verify import verify_samples
 from seqampc.errors import SeqampcError
 
-__all__ = ["DEFAULT_CHUNK_SIZE", "GenerationSummary", "generate"]
+__all__ = ["DEFAULT_CHUNK_SIZE", "GenerationSummary", "dataset_identity", "generate", "is_current"]
 
 DEFAULT_CHUNK_SIZE = 32
 """Attempts per chunk (part of the dataset's identity: changing it changes which samples are drawn)."""
@@ -80,6 +80,31 @@ def _positive_int(name: str, v) -> int:
     return int(v)
 
 
+def dataset_identity(system, design, expert_config=None, *, seed: int = 0, split: str = "train",
+                     chunk_size: int = DEFAULT_CHUNK_SIZE) -> dict:
+    """The fields that define a dataset's content (stored in its attrs; ``storage.IDENTITY_KEYS``): two datasets
+    with the same identity hold the same samples in the same order, so one can extend the other."""
+    from seqampc.expert import ExpertConfig
+
+    check_split(split)
+    return {"format_version": FORMAT_VERSION, "system_config": system.config_dict(),
+            "system_hash": system.config_hash(), "design_hash": design_hash(design.to_dict()),
+            "expert": dataclasses.asdict(expert_config or ExpertConfig()), "seed": check_seed(seed),
+            "split": split, "chunk_size": chunk_size}
+
+
+def is_current(path, samples: int, identity: dict) -> bool:
+    """True iff ``path`` holds a complete dataset of ``identity`` (:func:`dataset_identity`) with at least
+    ``samples`` samples: :func:`generate` with those arguments would have nothing to add. Never raises: a missing,
+    unreadable or foreign folder, or a dataset of another identity, is simply not current (``generate`` then
+    says in one line what is wrong)."""
+    try:
+        attrs = DatasetWriter.existing(path, identity)
+    except Exception:  # noqa: BLE001 -- not current; generate() reports the reason
+        return False
+    return attrs is not None and bool(attrs.get("complete")) and int(attrs.get("n_samples", 0)) >= samples
+
+
 def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", chunk_size: int = DEFAULT_CHUNK_SIZE,
              workers: int | None = None, executor: str = "local", ray_address: str | None = None,
              expert_config=None, design=None, progress: bool = True, report=None) -> GenerationSummary:
@@ -113,9 +138,7 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
     if d.system_hash != system.config_hash():
         raise SeqampcError("the design was computed for another system config; pass the design of this config")
     ddict = d.to_dict()
-    identity = {"format_version": FORMAT_VERSION, "system_config": system.config_dict(),
-                "system_hash": system.config_hash(), "design_hash": design_hash(ddict),
-                "expert": dataclasses.asdict(cfg), "seed": seed, "split": split, "chunk_size": chunk_size}
+    identity = dataset_identity(system, d, cfg, seed=seed, split=split, chunk_size=chunk_size)
     meta = {"system": system.name, "design": ddict, "status_names": list(STATUS_NAMES),
             "sizes": {"nx": system.nx, "nu": system.nu, "n_p": system.n_p, "N": system.N},
             "provenance": provenance(seed)}

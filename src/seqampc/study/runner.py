@@ -81,25 +81,6 @@ def _system(st: SystemStudy):
     return systems.make(st.system, preset=st.preset, **st.overrides)
 
 
-def _dataset_current(path: Path, n: int, system, split: str, expert) -> bool:
-    """Complete, at least ``n`` samples, and made for this system config, expert config and seed (else generate()
-    runs: it extends a smaller dataset of the same identity, and says in one line what differs otherwise)."""
-    import dataclasses
-
-    from seqampc import data
-
-    if not (path / "zarr.json").exists():
-        return False
-    try:
-        ds = data.open_dataset(path)
-    except Exception:  # noqa: BLE001 -- unreadable or foreign: not complete; generate() then says what is wrong
-        return False
-    a = ds.attrs
-    same = (a.get("system_hash") == system.config_hash() and a.get("expert") == dataclasses.asdict(expert)
-            and a.get("seed") == _SPLIT_SEEDS[split] and a.get("split") == split)
-    return same and bool(a.get("complete")) and len(ds) >= n
-
-
 def _run_current(run: Path, tcfg, ddir: Path) -> bool:
     """Finished, on the study's current datasets and settings. A finished run on other data is not skipped:
     train() then refuses it in one line (delete it to retrain), so a changed preset never reuses a stale run."""
@@ -138,16 +119,19 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
         system = _system(st)
         name = st.system
         ddir = out / "data" / name
-        stages.run(f"{name}: design", lambda system=system: design.get(system))
+        dsg = stages.run(f"{name}: design", lambda system=system: design.get(system))
         sizes = {"train": st.n_train, "val": st.n_val, "test": st.n_test}
         expert = ExpertConfig(max_iter=st.expert_max_iter) if st.expert_max_iter else ExpertConfig()
         for split, n in sizes.items():
             path = ddir / split
+            # skipped only if it already holds n samples made exactly as generate() would make them (system
+            # config, design, expert settings, seed); else generate() extends it or says in one line what differs
+            identity = data.dataset_identity(system, dsg, expert, seed=_SPLIT_SEEDS[split], split=split)
             stages.run(f"{name}: generate {split} ({n})",
-                       lambda path=path, split=split, n=n, system=system, expert=expert: data.generate(
+                       lambda path=path, split=split, n=n, system=system, expert=expert, dsg=dsg: data.generate(
                            system, n, path, seed=_SPLIT_SEEDS[split], split=split, workers=cfg.workers,
-                           expert_config=expert, progress=progress, report=say),
-                       skip=_dataset_current(path, n, system, split, expert))
+                           expert_config=expert, design=dsg, progress=progress, report=say),
+                       skip=data.is_current(path, n, identity))
         jobs = [(pol, 1.0) for pol in ("mlp", "rnn")] + [("rnn", f) for f in st.fractions if f != 1.0]
         for seed in (st.seeds or cfg.seeds):
             for pol, frac in jobs:
