@@ -133,7 +133,7 @@ def test_is_current_matches_what_generate_would_do(kin, tmp_path):
     assert {k: data.open_dataset(out).attrs[k] for k in ident} == ident  # the identity generate() stored
     assert data.is_current(out, 12, ident) and data.is_current(out, 5, ident)
     assert not data.is_current(out, 13, ident)  # generate() would extend it
-    for other in (dict(seed=1), dict(split="val"), dict(chunk_size=8)):
+    for other in ({"seed": 1}, {"split": "val"}, {"chunk_size": 8}):
         kw = {"seed": 0, "split": "train", "chunk_size": 4, **other}
         assert not data.is_current(out, 12, data.dataset_identity(s, d, None, **kw)), other
     assert not data.is_current(out, 12, data.dataset_identity(s, d, ExpertConfig(max_iter=7), chunk_size=4))
