@@ -58,9 +58,11 @@ def one_run(probe, s, d, n, chunk, seed, executor, workers):
     with tempfile.TemporaryDirectory() as tmp:
         probe.reset()
         t0 = time.perf_counter()
+        cpu0 = _parent_cpu_s()
         summ = data.generate(s, n, Path(tmp) / "ds", seed=seed, chunk_size=chunk, workers=workers, executor=executor,
                              design=d, progress=False)
         wall = time.perf_counter() - t0
+        parent_cpu = _parent_cpu_s() - cpu0
         ev = probe.events
         first = ev[min(len(ev) - 1, max(1, workers) - 1)]
         if ev[-1][0] > first[0]:
@@ -74,7 +76,18 @@ def one_run(probe, s, d, n, chunk, seed, executor, workers):
         return {"executor": executor, "workers": workers, "samples": summ.samples, "attempts": summ.attempts,
                 "acceptance": summ.acceptance, "wall_s": wall, "samples_per_s": summ.samples / wall,
                 "startup_s": ev[0][0] - t0, "chunk_size": chunk, "steady_samples_per_s": steady, "steady_attempts_per_s": steady_att,
-                "rejected": summ.rejected, "all_verified": verified, "commits": len(ev)}
+                "rejected": summ.rejected, "all_verified": verified, "commits": len(ev),
+                # pool/Ray runs only: the parent's own CPU (re-verification, Zarr writes, bookkeeping; the
+                # workers are other processes); in-process runs (workers=1) solve in the parent too
+                "parent_cpu_s": parent_cpu if (executor == "ray" or workers > 1) else float("nan")}
+
+
+def _parent_cpu_s() -> float:
+    """User + system CPU seconds of this process (all its threads; not its child processes)."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def main():
@@ -138,13 +151,14 @@ def main():
 def render(results: dict, chunks: dict, seed: int, wall: float, preset: str | None = None) -> str:
     """The Markdown tables of a run (also used by ``--render-only`` on the committed JSON)."""
     lines = [("| system | n | executor | workers | attempts | acceptance [%] | wall [s] | start-up [s] | samples/s (overall) "
-             "| samples/s (steady) | attempts/s (steady) | all verified |"), "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| samples/s (steady) | attempts/s (steady) | commits | parent CPU per commit / per sample [ms] | all verified |"),
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, e in results.items():
         for r in e["runs"]:
             lines.append(f"| {name} | {r['samples']} | {r['executor']} | {r['workers']} | {r['attempts']} | "
                          f"{100 * r['acceptance']:.1f} | {r['wall_s']:.1f} | {r['startup_s']:.1f} | "
                          f"{r['samples_per_s']:.3f} | {r['steady_samples_per_s']:.3f} | {r['steady_attempts_per_s']:.2f} | "
-                         f"{r['all_verified']} |")
+                         f"{r['commits']} | {_parent_ms(r)} | {r['all_verified']} |")
     lines += ["", ("| system | speed-up 1 -> 2 workers (steady / overall) | Ray / local, 2 CPUs (steady / overall) | "
               "paper size | projected wall time, 2 cores | projected wall time, 100 cores |"), "|---|---|---|---|---|---|"]
     for name, e in results.items():
@@ -159,9 +173,19 @@ def render(results: dict, chunks: dict, seed: int, wall: float, preset: str | No
         "chunk). "
         "Projections: paper size / steady rate (2 cores: the measured 2-worker rate; 100 cores: the 1-worker rate "
         "x 100 x the measured 1 -> 2 efficiency, capped at 1), assuming the acceptance rate measured here and a parent "
-        "process (re-verification + Zarr append, batched over consecutive chunks) that keeps up, which is not measured "
-        "beyond 2 workers.\n")
+        "process (re-verification + Zarr append) that keeps up. Parent CPU: the generating process's own CPU time "
+        "(re-verification, Zarr writes, pending files, bookkeeping; not the workers') in the 2-worker and Ray runs, per "
+        "commit and per accepted sample. Most of it is per commit (the Zarr writes of every array and the attributes), "
+        "and a commit takes every consecutive finished chunk at once, so with many workers a lagging parent commits "
+        "larger batches and pays less per sample; how far that carries is not measured beyond 2 workers.\n")
     return table
+
+
+def _parent_ms(r: dict) -> str:
+    c = r.get("parent_cpu_s", float("nan"))
+    if not np.isfinite(c) or not r["samples"] or not r["commits"]:
+        return "-"
+    return f"{1000 * c / r['commits']:.0f} / {1000 * c / r['samples']:.1f}"
 
 
 def _fmt_h(h: float) -> str:
