@@ -120,7 +120,7 @@ PRESETS: dict[str, StudyConfig] = {
         systems=(
             SystemStudy("quadcopter", n_train=96000, n_val=1000, n_test=1000, epochs=30, patience=10,
                         rnn_epochs=20, fractions=(1.0, 0.25, 0.1), rollouts=1000, open_loop_points=1000,
-                        expert_rollouts=10, preset="compact", seeds=(0,), expert_max_iter=36),
+                        expert_rollouts=10, preset="compact", seeds=(0, 1), expert_max_iter=36),
             SystemStudy("kinematic_vehicle", n_train=3000, n_val=400, n_test=1000, epochs=200, patience=30,
                         rnn_epochs=50, rollouts=1000, open_loop_points=1000, expert_rollouts=10),
             SystemStudy("dynamic_vehicle", n_train=800, n_val=200, n_test=1000, epochs=200, patience=30,
