@@ -97,7 +97,12 @@ def main() -> int:
     if args.points < 1:
         ap.error("--points must be a positive integer")
     single_thread()
-    res = measure(args.study, args.system, args.points)
+    from seqampc.errors import SeqampcError
+
+    try:
+        res = measure(args.study, args.system, args.points)
+    except SeqampcError as exc:  # e.g. a run trained for another system config, an unreadable dataset
+        raise SystemExit(f"error: {exc}") from None
     t = table(res)
     print(t)
     write_results(f"terminal_margin_{args.system}", t, res)
