@@ -232,5 +232,7 @@ def test_summary_table_matches_the_metrics(tmp_path):
     ms = [json.loads((e / "metrics.json").read_text()) for e in evals]
     assert len(table) == 2 + len({(m["system"], m["policy"], m["training"]["fraction"]) for m in ms})
     quad_mlp = next(r for r in table if r.startswith("| quadcopter | AMPC |"))
-    m = json.loads((root / "eval" / "quadcopter" / "mlp_s0" / "metrics.json").read_text())
-    assert f"{m['open_loop']['successor_feasible_pct']:.1f} (72)" in quad_mlp
+    v = np.array([m["open_loop"]["successor_feasible_pct"] for m in ms
+                  if m["system"] == "quadcopter" and m["policy"] == "mlp" and m["training"]["fraction"] == 1.0])
+    cell = f"{v[0]:.1f}" if v.size == 1 else f"{v.mean():.1f} ± {v.std(ddof=1):.1f}"  # mean ± sample std over seeds
+    assert f"| {v.size} | {cell} (72) |" in quad_mlp
