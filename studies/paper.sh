@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Rerun the committed study from scratch and refresh results/ (datasets, runs and evaluations go to $OUT).
-#   studies/paper.sh            # the `full` preset (about three hours on a 2-core CPU machine)
+#   studies/paper.sh            # the `full` preset (about five hours on a 2-core CPU machine)
 #   PRESET=ci studies/paper.sh  # the CI preset (a few minutes)
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -111,11 +111,11 @@ PRESETS: dict[str, StudyConfig] = {
                         open_loop_points=8, expert_rollouts=0, expert_max_iter=60),
         ),
     ),
-    # the committed results/: about three hours on a 2-core CPU machine (results/REPORT.md has the wall
+    # the committed results/: about five hours on a 2-core CPU machine (results/REPORT.md has the wall
     # time of every stage); a GPU and a cluster take the same preset to the paper's sizes by changing n_train
     "full": StudyConfig(
         name="full",
-        description="the committed results: about three hours on a 2-core CPU machine without a GPU",
+        description="the committed results: about five hours on a 2-core CPU machine without a GPU",
         seeds=(0, 1, 2),
         systems=(
             SystemStudy("quadcopter", n_train=96000, n_val=1000, n_test=1000, epochs=30, patience=10,
