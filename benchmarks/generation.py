@@ -174,8 +174,9 @@ def render(results: dict, chunks: dict, seed: int, wall: float, preset: str | No
         "Projections: paper size / steady rate (2 cores: the measured 2-worker rate; 100 cores: the 1-worker rate "
         "x 100 x the measured 1 -> 2 efficiency, capped at 1), assuming the acceptance rate measured here and a parent "
         "process (re-verification + Zarr append) that keeps up. Parent CPU: the generating process's own CPU time "
-        "(re-verification, Zarr writes, pending files, bookkeeping; not the workers') in the 2-worker and Ray runs, per "
-        "commit and per accepted sample. Most of it is per commit (the Zarr writes of every array and the attributes), "
+        "(re-verification, Zarr writes, pending files, bookkeeping and its share of start-up; not the workers') in the "
+        "2-worker and Ray runs, per commit and per accepted sample; in short runs start-up weighs more (the dynamic "
+        "vehicle's 16 samples). Most of it is per commit (the Zarr writes of every array and the attributes), "
         "and a commit takes every consecutive finished chunk at once, so with many workers a lagging parent commits "
         "larger batches and pays less per sample; how far that carries is not measured beyond 2 workers.\n")
     return table
