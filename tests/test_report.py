@@ -117,13 +117,13 @@ def test_report_tables_and_numbers(evals):
                     "## Table 4: reasons for applying the safe candidate", "## Figures", "## Sources"):
         assert heading in text, heading
     assert "successor state" in text
-    # Table 1, AMPC kinematic: two seeds -> mean ± sample std; epochs 8000, 7000 -> 7.50 ± 0.71 [10^3]
-    r = _row(text, "ST-Vehicle Kinematic", "AMPC (MLP)", "1x", "0,1")
-    assert "7.50 ± 0.71" in r
+    # Table 1, AMPC kinematic: two seeds -> mean ± sample std; epochs 8000, 7000 -> 7500 ± 707
+    r = _row(text, "ST-Vehicle Kinematic", "AMPC (MLP)", "| 1,000 (1x) |", "| 2 (ids 0, 1) |")
+    assert "| 7500 ± 707 |" in r
     assert "36.0 ± 1.4" in r  # feasible 35, 37
     assert "32.0 ± 2.8" in r  # successor 30, 34
     assert "| 400 |" in r  # pooled n = 200 + 200
-    assert "| 7.90 |" in r and "| 35.3 |" in r  # paper epochs and Feas.
+    assert "| 7,900 |" in r and "| 35.3 |" in r  # paper epochs and Feas.
     # Table 2 Seq-AMPC kinematic: naive safe 93, 95 -> 94.0 ± 1.4; paper 92.9 / 90.0
     r = _row(text, "ST-Vehicle Kinematic", "Seq-AMPC (RNN)", "| 200 |", "94.0 ± 1.4")
     assert "| 92.9 |" in r and "| 90.0 |" in r
@@ -138,15 +138,17 @@ def test_report_tables_and_numbers(evals):
     # Table 3: quadcopter 1/4x row next to the paper's 1/4x row
     t3 = text.split("## Table 3")[1].split("## Table 4")[0]
     r = _row(t3, "Quadcopter", "1/4x")
-    for v in ("4.92", "83.4 [81.4, 85.4]", "83.5", "87.5 [85.5, 89.5]", "78.4 [76.4, 80.4]", "| 250 |"):
+    for v in ("4,920", "83.4 [81.4, 85.4]", "83.5", "87.5 [85.5, 89.5]", "78.4 [76.4, 80.4]", "| 250 (1/4x) |",
+              "| 4920 |", "| 1 (id 0) |"):
         assert v in r, v
     # Table 4: steps and rollouts definitions and the paper's numbers
     t4 = text.split("## Table 4")[1].split("## Figures")[0]
     r = _row(t4, "ST-Vehicle Kinematic", "AMPC (MLP)", "nominal")
     assert "| 1000 |" in r and "90.0 ± 0.0" in r and "95.0 ± 0.0" in r and "| 80 |" in r
     assert "| 0.0 | 90.5 | 57.7 |" in r
-    # missing combinations are noted, the paper numbers are in the module constant
-    assert "ST-Vehicle Dynamic / AMPC (MLP): no evaluation given" in text
+    # missing policies of the evaluated systems are noted (not the systems that were not evaluated at all)
+    assert "Quadcopter / AMPC (MLP): no evaluation given" in text
+    assert "ST-Vehicle Dynamic" not in text
     assert PAPER["table1_open_loop"]["rows"]["quadcopter"]["rnn"]["feasible_pct"] == 83.6
 
 

@@ -3,18 +3,24 @@
 :func:`build_report` reads the ``metrics.json`` of every EVAL directory written by ``seqampc evaluate``, groups
 them by ``(system, policy, training.fraction)`` (and the closed-loop plant), and writes one Markdown file with
 
-* Table 1, open loop: epochs [10^3], feasibility at the test state and at the successor state;
-* Table 2, closed loop on the nominal plant (Table 2b: the disturbed plant, when evaluated): naive and wrapped
-  safe rollouts, interventions (rollouts and steps), target reached (wrapped, naive, expert), cost ratio;
-* Table 3, data scaling (training fraction < 1; the paper's is the quadcopter Seq-AMPC);
+* Table 1, open loop: feasibility at the test state and at the successor state;
+* Table 2, closed loop on the nominal plant (Table 2b: the disturbed plant, when evaluated, with a note on which
+  cells repeat Table 2's and whether that is expected at its eps): naive and wrapped safe rollouts,
+  interventions (rollouts and steps), target reached (wrapped, naive, expert), cost ratio;
+* Table 3, data scaling (training fraction < 1; the paper's is the quadcopter Seq-AMPC), or a line saying why
+  it is missing;
 * Table 4, reasons for applying the safe candidate, per intervention step and per intervention rollout;
+* Table 5, the constraints the naive rollouts violated;
 * per system a learning-curve figure (both policies) and the naive-vs-safe trajectory figure (``figures/``);
 * the list of every ``metrics.json`` used (paths relative to the report) with its provenance.
 
-Several EVAL directories of one group with different seeds are seeds of one experiment: a cell shows the mean
-over seeds ``± the sample std over seeds`` and the table's ``n`` is the pooled count. A single-seed cell shows
-the value with its 95 % interval, e.g. ``83.6 [81.2, 85.8]``. The paper's numbers (:data:`PAPER`) stand in the
-``paper`` columns beside ours; they are given for full data only (the scaling table excepted).
+Every table starts with *System, Policy, Train samples* (training-set size and fraction), *Epochs* and *Seeds*
+(count and ids). Several EVAL directories of one group with different seeds are seeds of one experiment: a cell
+shows the mean over seeds ``± the sample std over seeds`` and the table's ``n`` is the pooled count; a cell
+counted over other samples than the row's ``n`` (the expert's rollouts, the cost ratio) says its own
+``(n = k)``. A single-seed cell shows the value with its 95 % interval, e.g. ``83.6 [81.2, 85.8]``. The paper's
+numbers (:data:`PAPER`) stand in the ``paper ...`` columns beside ours, for full data only (the scaling table
+excepted); a report on systems that are not the paper's has no paper columns and names only the systems given.
 """
 
 from __future__ import annotations
@@ -198,7 +204,8 @@ class _Agg:
     n: int | None
     n_entries: int
 
-    def cell(self, digits: int = 1, scale: float = 1.0) -> str:
+    def cell(self, digits: int = 1, scale: float = 1.0, row_n: int | None = None) -> str:
+        """The formatted value; ``row_n``: the row's *n* -- a cell from another count says its own ``(n = k)``."""
         if not self.values:
             return _DASH
         f = f"{{:.{digits}f}}"
@@ -206,12 +213,16 @@ class _Agg:
             v = self.values[0] * scale
             ci = self.cis[0]
             if ci is not None and len(ci) == 2 and all(_finite(c) for c in ci):
-                return f"{f.format(v)} [{f.format(ci[0] * scale)}, {f.format(ci[1] * scale)}]"
-            return f.format(v)
-        a = np.asarray(self.values, dtype=float) * scale
-        s = f"{f.format(a.mean())} ± {f.format(a.std(ddof=1))}"
-        if len(self.values) < self.n_entries:
-            s += f" ({len(self.values)} seeds)"
+                s = f"{f.format(v)} [{f.format(ci[0] * scale)}, {f.format(ci[1] * scale)}]"
+            else:
+                s = f.format(v)
+        else:
+            a = np.asarray(self.values, dtype=float) * scale
+            s = f"{f.format(a.mean())} ± {f.format(a.std(ddof=1))}"
+            if len(self.values) < self.n_entries:
+                s += f" ({len(self.values)} seeds)"
+        if row_n is not None and self.n is not None and self.n != row_n:
+            s += f" (n = {self.n})"
         return s
 
 
@@ -258,10 +269,15 @@ def _value(section_of, key: str, ci_key: str | None = None, n_key: str | None = 
     return get
 
 
-def _n_cell(entries, section_of) -> str:
+def _n_total(entries, section_of) -> int | None:
     ns = [_get(section_of(e), "n") for e in entries]
     ns = [int(n) for n in ns if _finite(n)]
-    return str(sum(ns)) if ns else _DASH
+    return sum(ns) if ns else None
+
+
+def _n_cell(entries, section_of) -> str:
+    n = _n_total(entries, section_of)
+    return _DASH if n is None else str(n)
 
 
 def _paper(v, digits=1) -> str:
@@ -298,7 +314,37 @@ def _src(entries) -> str:
 
 
 def _seeds(entries) -> str:
-    return ",".join(str(e.seed) for e in entries)
+    """Count and ids of the seeds, e.g. ``2 (ids 0, 1)`` (a bare ``0`` reads as "zero seeds")."""
+    ids = ", ".join(str(e.seed) for e in entries)
+    return f"{len(entries)} (id{'s' if len(entries) > 1 else ''} {ids})"
+
+
+def _train_samples(entries, fraction: float) -> str:
+    """Training-set size in samples and the fraction of the full set, e.g. ``96,000 (1x)``."""
+    ns = []
+    for e in entries:
+        n = _get(e.metrics, "training", "n_train")
+        if _finite(n) and int(n) not in ns:
+            ns.append(int(n))
+    size = " / ".join(f"{n:,}" for n in ns) if ns else _DASH
+    return f"{size} ({_fraction_label(fraction)})"
+
+
+def _epochs(entries) -> str:
+    """Epochs trained (``training.epochs``): one seed -> the count, several -> mean ± sample std."""
+    return _agg(entries, lambda e: (_get(e.metrics, "training", "epochs"), None, None)).cell(0)
+
+
+_HEAD = ["System", "Policy", "Train samples", "Epochs", "Seeds"]
+"""The first columns of every table: what was trained on how much data for how long, over which seeds."""
+
+
+def _head(s: str, p: str, f: float, entries) -> list[str]:
+    return [_sys_name(s), _pol_name(p), _train_samples(entries, f), _epochs(entries), _seeds(entries)]
+
+
+def _paper_epochs(v) -> str:
+    return _DASH if v is None else f"{v * 1e3:,.0f}"
 
 
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
@@ -364,31 +410,49 @@ def _group(entries: list[EvalEntry]) -> dict[tuple[str, str, float], list[EvalEn
     return out
 
 
+def _is_paper_system(system: str) -> bool:
+    return system in PAPER_ROW_NAMES
+
+
+def _with_paper(groups) -> bool:
+    """Whether any evaluated system is one of the paper's benchmarks (else the tables have no paper columns)."""
+    return any(_is_paper_system(s) for (s, _p, _f) in groups)
+
+
 def _table1(groups) -> list[str]:
     ol = lambda e: e.metrics.get("open_loop")
+    with_paper = _with_paper(groups)
     rows = []
     for (s, p, f), es in groups.items():
         pap = _paper_row("table1_open_loop", s, p, f)
-        epochs = _agg(es, lambda e: (_get(e.metrics, "training", "epochs"), None, None))
-        rows.append([_sys_name(s), _pol_name(p), _fraction_label(f), _seeds(es), epochs.cell(2, 1e-3),
-                     _paper(pap.get("epochs_k"), 2), _n_cell(es, ol), _agg(es, _pct(ol, "feasible_pct")).cell(),
-                     _agg(es, _pct(ol, "successor_feasible_pct")).cell(), _paper(pap.get("feasible_pct")),
-                     _agg(es, _pct(ol, "state_fail_pct")).cell(), _agg(es, _pct(ol, "terminal_fail_pct")).cell(),
-                     _src(es)])
-    header = ["System", "Policy", "Data", "Seeds", "Epochs [10^3]", "paper", "n", "Feas. test state [%]",
-              "Feas. successor [%]", "paper Feas. [%]", "State fail [%]", "Term. fail [%]", "src"]
+        row = _head(s, p, f, es)
+        if with_paper:
+            row.append(_paper_epochs(pap.get("epochs_k")))
+        row += [_n_cell(es, ol), _agg(es, _pct(ol, "feasible_pct")).cell(),
+                _agg(es, _pct(ol, "successor_feasible_pct")).cell()]
+        if with_paper:
+            row.append(_paper(pap.get("feasible_pct")))
+        row += [_agg(es, _pct(ol, "state_fail_pct")).cell(), _agg(es, _pct(ol, "terminal_fail_pct")).cell(),
+                _src(es)]
+        rows.append(row)
+    header = _HEAD + (["paper Epochs"] if with_paper else []) + ["n test points", "Feas. test state [%]",
+                                                                  "Feas. successor [%]"]
+    header += (["paper Feas. [%]"] if with_paper else []) + ["State fail [%]", "Term. fail [%]", "src"]
     return (["## Table 1: open loop", "",
              ("Feasibility of the naive policy's predicted input sequence (the feasible set U^N(x)) on the test "
              "data. **The paper's Table 1 protocol is the successor state**: the sequence is predicted at the state "
              "reached by applying the policy's first input at the feasible test state, so compare the paper "
-             "column with *Feas. successor*. *Feas. test state* predicts at the test state itself. Epochs: "
-             "epochs run until early stopping or the epoch limit (`training.epochs`). State / Term. fail: "
-             "% of test points whose prediction violates the state/input constraints / misses the terminal set."),
+             "column with *Feas. successor*. *Feas. test state* predicts at the test state itself. *Epochs*: "
+             "epochs run until early stopping or the epoch limit (`training.epochs`; the paper's in the same "
+             "unit). State / Term. fail: % of test points whose prediction violates the state/input constraints / "
+             "misses the terminal set."),
              ""] + _table(header, rows) + [""])
 
 
 def _closed_loop_rows(groups, plant: str, with_paper: bool):
-    rows = []
+    """``(header, rows, keys)`` of the closed-loop table of ``plant``; ``keys[i] = (system, policy, fraction,
+    eps)`` of ``rows[i]``."""
+    rows, keys = [], []
     for (s, p, f), es in groups.items():
         secs = {}
         for e in es:
@@ -400,14 +464,15 @@ def _closed_loop_rows(groups, plant: str, with_paper: bool):
             ents = [e for e, _ in pairs]
             by_id = {e.id: sec for e, sec in pairs}
             cl = _lookup(by_id)
+            n = _n_total(ents, cl)
             pap = _paper_row("table2_closed_loop", s, p, f) if with_paper else {}
             cost = _agg(ents, _value(_lookup(by_id, "cost_ratio"), "mean", "mean_ci95", "n"))
-            med = _agg(ents, _value(_lookup(by_id, "cost_ratio"), "median"))
+            med = _agg(ents, _value(_lookup(by_id, "cost_ratio"), "median", None, "n"))
             exp_ = _lookup(by_id, "expert")
-            row = [_sys_name(s), _pol_name(p), _fraction_label(f)]
+            row = _head(s, p, f, ents)
             if plant != "nominal":
                 row.append(f"{eps:g}")
-            row += [_seeds(ents), _n_cell(ents, cl), _agg(ents, _pct(cl, "naive_safe_pct")).cell()]
+            row += [_DASH if n is None else str(n), _agg(ents, _pct(cl, "naive_safe_pct")).cell()]
             if with_paper:
                 row.append(_paper(pap.get("safe_pct")))
             row += [_agg(ents, _pct(cl, "wrapped_safe_pct")).cell(),
@@ -415,55 +480,139 @@ def _closed_loop_rows(groups, plant: str, with_paper: bool):
             if with_paper:
                 row.append(_paper(pap.get("interv_pct")))
             row += [_agg(ents, _pct(cl, "intervention_steps_pct")).cell(),
-                    _agg(ents, _pct(cl, "target_reached_pct")).cell(),
-                    _agg(ents, _pct(cl, "naive_target_reached_pct")).cell(),
-                    _agg(ents, _pct(exp_, "target_reached_pct")).cell(),
-                    cost.cell(2), med.cell(2), _src(ents)]
+                    _agg(ents, _pct(cl, "target_reached_pct")).cell(row_n=n),
+                    _agg(ents, _pct(cl, "naive_target_reached_pct")).cell(row_n=n),
+                    _agg(ents, _pct(exp_, "target_reached_pct")).cell(row_n=n),
+                    cost.cell(2, row_n=n), med.cell(2, row_n=n), _src(ents)]
             rows.append(row)
-    header = ["System", "Policy", "Data"] + (["eps"] if plant != "nominal" else []) + ["Seeds", "n",
-                                                                                      "Naive safe [%]"]
+            keys.append((s, p, f, eps))
+    header = list(_HEAD) + (["eps"] if plant != "nominal" else []) + ["n rollouts", "Naive safe [%]"]
     header += (["paper Safe [%]"] if with_paper else []) + ["Wrapped safe [%]", "Interv. rollouts [%]"]
     header += (["paper Interv. [%]"] if with_paper else []) + [
         "Interv. steps [%]", "Target reached, wrapped [%]", "Target reached, naive [%]",
         "Target reached, expert [%]", "Cost ratio (mean)", "Cost ratio (median)", "src"]
-    return header, rows
+    return header, rows, keys
 
 
 _CL_TEXT = ("Rollouts of the naive policy alone and of the policy under the safety wrapper from the same start. "
             "*Naive safe*: % of naive rollouts satisfying all constraints at every step (the paper's *Safe*). "
             "*Wrapped safe*: the same for the wrapped policy. *Interv. rollouts*: % of wrapped rollouts in which "
             "the safe candidate was applied at least once (the paper's *Interv.*); *Interv. steps*: % of all "
-            "wrapped steps. *Target reached*: wrapped, naive and expert (the robust NMPC) closed loop. *Cost "
-            "ratio*: closed-loop cost of the wrapped policy / that of the expert from the same start.")
+            "wrapped steps (n rollouts x steps). *Target reached*: wrapped, naive and expert (the robust NMPC) "
+            "closed loop. *Cost ratio*: closed-loop cost of the wrapped policy / that of the expert from the same "
+            "start. A cell marked *(n = k)* comes from k rollouts, not the row's *n rollouts*: the expert runs "
+            "only on the first rollouts (`seqampc evaluate --expert-rollouts`), and the cost ratio counts those in "
+            "which both the wrapped policy and the expert stayed safe.")
+
+_SAME_COLUMNS_SKIP = {"src", "eps", "n rollouts"} | set(_HEAD)
+_SMALL_EPS = 0.05
+"""eps up to this share of the narrowest input range counts as small in the disturbed-vs-nominal note."""
+
+
+def _input_ranges(groups) -> dict[str, float]:
+    """Per evaluated system the narrowest input range ``min_j (u_hi - u_lo)_j`` of its operating box (systems
+    that cannot be rebuilt from their ``system_config`` here are left out)."""
+    from seqampc.systems import from_config
+
+    out = {}
+    for (s, _p, _f), es in groups.items():
+        if s in out:
+            continue
+        try:
+            _xl, _xh, ul, uh = from_config(es[0].metrics["system_config"]).operating_box()
+            width = np.asarray(uh, dtype=float) - np.asarray(ul, dtype=float)
+        except (SeqampcError, KeyError, TypeError, ValueError, NotImplementedError):
+            continue
+        if width.size and np.all(np.isfinite(width)) and width.min() > 0:
+            out[s] = float(width.min())
+    return out
+
+
+def _disturbed_note(groups, nominal, disturbed) -> list[str]:
+    """Which Table 2b columns repeat Table 2's value (same seeds), and whether that is expected at this eps."""
+    (h_n, rows_n, keys_n), (h_d, rows_d, keys_d) = nominal, disturbed
+    nom = {k[:3]: dict(zip(h_n, r)) for k, r in zip(keys_n, rows_n)}
+    cols = [c for c in h_d if c in h_n and c not in _SAME_COLUMNS_SKIP]
+    same = dict.fromkeys(cols, 0)
+    compared, all_same, eps_rel, systems = 0, [], {}, set()
+    ranges = _input_ranges(groups)
+    for k, r in zip(keys_d, rows_d):
+        d = dict(zip(h_d, r))
+        n = nom.get(k[:3])
+        if n is None or n["Seeds"] != d["Seeds"]:
+            continue  # another set of seeds: the cells are not comparable
+        compared += 1
+        systems.add(k[0])
+        eq = [c for c in cols if n[c] == d[c] and n[c] != _DASH]
+        for c in eq:
+            same[c] += 1
+        if len(eq) == len([c for c in cols if n[c] != _DASH]):
+            all_same.append(f"{_sys_name(k[0])} / {_pol_name(k[1])} / {_fraction_label(k[2])}")
+        if k[0] in ranges:
+            eps_rel[k[0]] = max(eps_rel.get(k[0], 0.0), k[3] / ranges[k[0]])
+    listed = [f"{c} ({same[c]} of {compared})" for c in cols if same[c]]
+    if not compared or not listed:
+        return []
+    out = [f"**Cells equal to Table 2** (rows on the same seeds, to the digits shown): {', '.join(listed)}."]
+    if not all_same:
+        out.append("Every row differs from its Table 2 row in some column, so the disturbed rollouts were "
+                   "simulated separately.")
+    else:
+        out.append(f"Identical to the nominal row in every column: {'; '.join(all_same)}. That is not expected of "
+                   f"a separately simulated disturbed plant: check that `closed_loop_disturbed.disturbance` in the "
+                   f"metrics is the eps you asked for.")
+    if len(eps_rel) == len(systems):
+        rel = ", ".join(f"{_sys_name(s)} {100 * v:.2g} %" for s, v in eps_rel.items())
+        if max(eps_rel.values()) <= _SMALL_EPS:
+            out.append(f"Expected at this eps: the disturbance bound is a small share of the narrowest input range "
+                       f"(u_hi - u_lo of the operating box: {rel}), so it flips the outcome only of rollouts that "
+                       f"pass very close to a constraint boundary: rates at 0 or 100 % and rates over the "
+                       f"expert's few rollouts rarely move.")
+        else:
+            out.append(f"Not expected from the size of eps alone ({rel} of the narrowest input range): equal cells "
+                       f"mean the outcomes are insensitive to this disturbance.")
+    else:
+        out.append("Whether this is expected depends on eps relative to the input ranges, which this report could "
+                   "not read for every system (its `system_config` did not rebuild here).")
+    return [" ".join(out), ""]
 
 
 def _table2(groups) -> tuple[list[str], list[str]]:
-    header, rows = _closed_loop_rows(groups, "nominal", with_paper=True)
+    with_paper = _with_paper(groups)
+    nominal = _closed_loop_rows(groups, "nominal", with_paper=with_paper)
     t2 = ["## Table 2: closed loop, nominal plant", "", _CL_TEXT, ""]
-    t2 += _table(header, rows) if rows else ["No closed-loop evaluation on the nominal plant."]
+    t2 += _table(nominal[0], nominal[1]) if nominal[1] else ["No closed-loop evaluation on the nominal plant."]
     t2.append("")
-    header, rows = _closed_loop_rows(groups, "disturbed", with_paper=False)
+    disturbed = _closed_loop_rows(groups, "disturbed", with_paper=False)
     t2b = []
-    if rows:
+    if disturbed[1]:
         t2b = ["## Table 2b: closed loop, disturbed plant", "",
                ("As Table 2 with an input disturbance ||d||_inf <= eps on the plant (column *eps*). The paper reports "
                "no disturbed-plant numbers; compare with the paper columns of Table 2."), ""]
-        t2b += _table(header, rows) + [""]
+        t2b += _table(disturbed[0], disturbed[1]) + [""] + _disturbed_note(groups, nominal, disturbed)
     return t2, t2b
 
 
 def _table3(groups, notes: list[str]) -> list[str]:
+    title = ["## Table 3: data scaling", ""]
     pairs = sorted({(s, p) for (s, p, f) in groups if f < 1 - 1e-9},
                    key=lambda sp: (_rank(sp[0], _SYSTEM_ORDER), sp))
     if not pairs:
-        return []
+        return title + [("Not shown: every evaluation given was trained on the full training set "
+                         "(`training.fraction` = 1). Train on a fraction (`seqampc train --fraction F`, or a study "
+                         "preset's `fractions`), evaluate that run and pass its EVAL directory too."), ""]
     pap_cfg = PAPER["table3_quad_scaling"]
-    out = ["## Table 3: data scaling", "",
-           ("Training on a fraction of the training set (*Data*; `training.fraction`, nested subsets). Feas.: open "
-           "loop at the successor state (the paper's protocol); Safe / Interv.: naive safe and intervention "
-           "rollouts on the nominal plant. The paper's numbers are for the quadcopter Seq-AMPC only."), ""]
-    header = ["System", "Policy", "Data", "n_train", "Seeds", "Epochs [10^3]", "paper", "Feas. successor [%]",
-              "paper", "Naive safe [%]", "paper", "Interv. rollouts [%]", "paper", "src"]
+    with_paper = (pap_cfg["system"], pap_cfg["policy"]) in pairs
+    out = title + [("Training on a fraction of the training set (*Train samples*; `training.fraction`, nested "
+                    "subsets). Feas.: open loop at the successor state (the paper's protocol); Safe / Interv.: naive "
+                    "safe and intervention rollouts on the nominal plant."
+                    + (" The paper's numbers are for the quadcopter Seq-AMPC only." if with_paper else "")), ""]
+    header = list(_HEAD) + (["paper Epochs"] if with_paper else []) + ["Feas. successor [%]"]
+    header += (["paper Feas. [%]"] if with_paper else []) + ["Naive safe [%]"]
+    header += (["paper Safe [%]"] if with_paper else []) + ["Interv. rollouts [%]"]
+    header += (["paper Interv. [%]"] if with_paper else []) + ["src"]
+    ol = lambda e: e.metrics.get("open_loop")
+    cl = lambda e: e.metrics.get("closed_loop")
     rows = []
     for s, p in pairs:
         for (s2, p2, f), es in groups.items():
@@ -472,22 +621,23 @@ def _table3(groups, notes: list[str]) -> list[str]:
             pap = {}
             if (s, p) == (pap_cfg["system"], pap_cfg["policy"]):
                 pap = next((v for k, v in pap_cfg["rows"].items() if math.isclose(k, f)), {})
-            ol = lambda e: e.metrics.get("open_loop")
-            cl = lambda e: e.metrics.get("closed_loop")
-            ntr = _agg(es, lambda e: (_get(e.metrics, "training", "n_train"), None, None))
-            rows.append([_sys_name(s), _pol_name(p), _fraction_label(f), ntr.cell(0), _seeds(es),
-                         _agg(es, lambda e: (_get(e.metrics, "training", "epochs"), None, None)).cell(2, 1e-3),
-                         _paper(pap.get("epochs_k"), 2), _agg(es, _pct(ol, "successor_feasible_pct")).cell(),
-                         _paper(pap.get("feasible_pct")), _agg(es, _pct(cl, "naive_safe_pct")).cell(),
-                         _paper(pap.get("safe_pct")), _agg(es, _pct(cl, "intervention_rollouts_pct")).cell(),
-                         _paper(pap.get("interv_pct")), _src(es)])
-    if ("quadcopter", "rnn") not in pairs:
+            row = _head(s, p, f, es)
+            for cell, key in ((None, "epochs_k"), (_agg(es, _pct(ol, "successor_feasible_pct")), "feasible_pct"),
+                              (_agg(es, _pct(cl, "naive_safe_pct")), "safe_pct"),
+                              (_agg(es, _pct(cl, "intervention_rollouts_pct")), "interv_pct")):
+                if cell is not None:
+                    row.append(cell.cell())
+                if with_paper:
+                    row.append(_paper_epochs(pap.get(key)) if key == "epochs_k" else _paper(pap.get(key)))
+            rows.append(row + [_src(es)])
+    if ("quadcopter", "rnn") not in pairs and any(_is_paper_system(s) for s, _p in pairs):
         notes.append("Table 3: no quadcopter Seq-AMPC run with a training fraction < 1; the paper's scaling rows "
                      "have no counterpart here.")
     return out + _table(header, rows) + [""]
 
 
 def _table4(groups) -> list[str]:
+    with_paper = _with_paper(groups)
     rows = []
     for (s, p, f), es in groups.items():
         plants = sorted({k for e in es for k in e.closed_loop_sections()}, key=lambda k: (k[0] != "nominal", k))
@@ -499,22 +649,24 @@ def _table4(groups) -> list[str]:
             ro = _lookup(by_id, "reasons_rollouts_pct")
             pap = _paper_row("table4_reasons", s, p, f) if plant == "nominal" else {}
             pl_name = plant if plant == "nominal" else f"{plant} (eps {eps:g})"
-            rows.append([_sys_name(s), _pol_name(p), _fraction_label(f), pl_name, _seeds(ents), _n_cell(ents, st)]
-                        + [_agg(ents, _pct(st, k)).cell() for k in ("state", "terminal", "cost")]
-                        + [_n_cell(ents, ro)] + [_agg(ents, _pct(ro, k)).cell() for k in ("state", "terminal", "cost")]
-                        + [_paper(pap.get(k)) for k in ("state", "terminal", "cost")] + [_src(ents)])
+            row = _head(s, p, f, ents) + [pl_name, _n_cell(ents, st)]
+            row += [_agg(ents, _pct(st, k)).cell() for k in ("state", "terminal", "cost")]
+            row += [_n_cell(ents, ro)] + [_agg(ents, _pct(ro, k)).cell() for k in ("state", "terminal", "cost")]
+            if with_paper:
+                row += [_paper(pap.get(k)) for k in ("state", "terminal", "cost")]
+            rows.append(row + [_src(ents)])
     if not rows:
         return []
-    header = ["System", "Policy", "Data", "Plant", "Seeds", "n steps", "State [% steps]", "Term. [% steps]",
-              "Cost [% steps]", "n rollouts", "State [% rollouts]", "Term. [% rollouts]", "Cost [% rollouts]",
-              "paper State", "paper Term.", "paper Cost", "src"]
+    header = list(_HEAD) + ["Plant", "n steps", "State [% steps]", "Term. [% steps]", "Cost [% steps]",
+                            "n rollouts", "State [% rollouts]", "Term. [% rollouts]", "Cost [% rollouts]"]
+    header += (["paper State", "paper Term.", "paper Cost"] if with_paper else []) + ["src"]
     return (["## Table 4: reasons for applying the safe candidate", "",
              ("Which acceptance check the policy's proposal failed when the wrapper applied the safe candidate "
              "(several may apply): *State* (predicted state/input constraints), *Term.* (X_N outside the terminal "
              "set), *Cost* (no cost decrease vs. the shifted candidate). *% steps*: over all intervention steps "
              "(*n steps*; the definition of the paper's text). *% rollouts*: over the rollouts with at least one "
              "intervention (*n rollouts*), % in which the reason occurred at least once (the definition of the "
-             "paper's caption). The paper does not say which one its numbers use."), ""]
+             "paper's caption)." + (" The paper does not say which one its numbers use." if with_paper else "")), ""]
             + _table(header, rows) + [""])
 
 
@@ -522,22 +674,23 @@ def _table5(groups) -> list[str]:
     """Which constraints the naive (unwrapped) rollouts violated, nominal plant (% of rollouts, seed mean)."""
     rows = []
     for (s, p, f), es in groups.items():
-        secs = [e.metrics.get("closed_loop", {}).get("naive_violations_pct") for e in es]
-        secs = [x for x in secs if x]
-        if not secs:
+        pairs = [(e, e.metrics.get("closed_loop", {}).get("naive_violations_pct")) for e in es]
+        pairs = [(e, x) for e, x in pairs if x]
+        if not pairs:
             continue
+        ents, secs = [e for e, _ in pairs], [x for _, x in pairs]
         keys = list(secs[0])
         mean = {k: float(np.mean([x.get(k, 0.0) for x in secs])) for k in keys}
         top = sorted((k for k in keys if mean[k] > 0), key=lambda k: -mean[k])
         cell = ", ".join(f"{k} {mean[k]:.1f}" for k in top) or "none"
-        rows.append([_sys_name(s), _pol_name(p), _fraction_label(f), _seeds(es), cell, _src(es)])
+        rows.append(_head(s, p, f, ents) + [cell, _src(ents)])
     if not rows:
         return []
     return (["## Table 5: constraints the naive policy violated (nominal plant)", "",
              ("% of naive rollouts that violated each constraint at least once (mean over seeds; constraints "
               "never violated are left out). The naive policy's input is saturated at the actuator limits, so "
-              "input bounds do not appear. Not in the paper."), ""]
-            + _table(["System", "Policy", "Data", "Seeds", "violated constraints [% rollouts]", "src"], rows) + [""])
+              "input bounds do not appear." + (" Not in the paper." if _with_paper(groups) else "")), ""]
+            + _table(list(_HEAD) + ["violated constraints [% rollouts]", "src"], rows) + [""])
 
 
 def _pick(entries: list[EvalEntry]) -> EvalEntry:
@@ -714,11 +867,14 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
     notes: list[str] = []
     present = {(s, p) for (s, p, _f) in groups}
     full = {(s, p) for (s, p, f) in groups if math.isclose(f, 1.0)}
-    for s in _SYSTEM_ORDER:
+    evaluated = _order({s for (s, _p, _f) in groups}, _SYSTEM_ORDER)
+    for s in evaluated:  # only the systems evaluated here: a report on one system does not list the others
+        if not _is_paper_system(s):
+            notes.append(f"{_sys_name(s)} is not one of the paper's benchmarks: its rows have no paper numbers.")
         for p in _POLICY_ORDER:
             if (s, p) not in present:
                 notes.append(f"{_sys_name(s)} / {_pol_name(p)}: no evaluation given; not shown.")
-            elif (s, p) not in full:
+            elif (s, p) not in full and _is_paper_system(s):
                 notes.append(f"{_sys_name(s)} / {_pol_name(p)}: only trained on a fraction of the data; its rows "
                              f"have no paper numbers beside them.")
     for (s, p, f), es in groups.items():
@@ -745,8 +901,12 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
              (f"Generated {prov['date']} by seqampc {prov['versions'].get('seqampc')} (git {prov['git_commit']}) from "
              f"{len(entries)} evaluation(s). AMPC = MLP policy (`mlp`), Seq-AMPC = RNN policy (`rnn`)."), "",
              ("Cells: one seed -> value [95 % interval] (Wilson for percentages, normal approximation for means); "
-             "several seeds -> mean ± sample std over seeds (column *Seeds*), with *n* the pooled count. "
-             "*paper*: the published number (full training data only). *src*: the metrics files (see Sources)."), ""]
+             "several seeds -> mean ± sample std over seeds (column *Seeds*: how many, and their ids), with *n* "
+             "the pooled count; a cell with its own *(n = k)* comes from k samples instead of the row's *n*. "
+             "*Train samples*: the training-set size and its fraction of the full set; *Epochs*: epochs trained. "
+             + ("*paper ...*: the published number (full training data only; Table 3: the paper's fractions). "
+                if _with_paper(groups) else "")
+             + "*src*: the metrics files (see Sources)."), ""]
     if notes:
         lines += ["**Notes**", ""] + [f"- {n}" for n in notes] + [""]
     lines += t1 + t2 + t2b + t3 + t4 + t5 + figs + _sources(entries, report_dir)
