@@ -199,23 +199,193 @@ def _finish_time_axes(axes, t):
     for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.set_xlim(t[0], t[-1])
+        ax.tick_params(labelsize=7)
     for ax in axes[:-1]:
         ax.tick_params(labelbottom=False)
     axes[-1].set_xlabel("time $t$ [s]")
 
 
-def _vehicle_figure(system, ex: dict, title: str):
+# --------------------------------------------------------------------------------------------------------------
+# what the system's constraints bound (read from g itself: no per-system knowledge)
+# --------------------------------------------------------------------------------------------------------------
+def _p_rows(system, p, n: int):
+    if system.n_p == 0:
+        return None
+    p = np.asarray(system.default_params() if p is None or np.size(p) == 0 else p, dtype=float)
+    return np.broadcast_to(p, (n, system.n_p))
+
+
+def single_variable_bounds(system, x, u, p=None) -> dict[int, tuple[int, float | None, str]]:
+    """The constraints ``g_i(x, u) <= 0`` that depend on one variable of ``z = [x; u]`` only, found by
+    perturbing each variable around ``(x, u, p)``.
+
+    Args:
+        system: the :class:`~seqampc.systems.System`.
+        x, u: a finite state ``[nx]`` and input ``[nu]`` to probe around; p: its scenario ``[n_p]`` (or None).
+
+    Returns:
+        ``{i: (j, bound, side)}``: constraint ``i`` bounds ``z_j`` (``j < nx``: state ``j``, else input
+        ``j - nx``); ``bound`` is the value of ``z_j`` where ``g_i = 0`` if ``g_i`` is affine in ``z_j`` (else
+        None) and ``side`` is ``"upper"`` or ``"lower"``.
+    """
+    z0 = np.concatenate([np.asarray(x, dtype=float).ravel(), np.asarray(u, dtype=float).ravel()])
+    nz = z0.size
+    if not np.all(np.isfinite(z0)):
+        return {}
+    steps = (0.05, 0.1)
+    Z = np.repeat(z0[None], 1 + 2 * nz, axis=0)
+    for j in range(nz):
+        Z[1 + 2 * j, j] += steps[0]
+        Z[2 + 2 * j, j] += steps[1]
+    with np.errstate(all="ignore"):
+        G = np.asarray(system.constraints(Z[:, :system.nx], Z[:, system.nx:], _p_rows(system, p, len(Z))),
+                       dtype=float)
+    g0 = G[0]
+    out = {}
+    for i in range(G.shape[1]):
+        d1 = G[1::2, i] - g0[i]
+        d2 = G[2::2, i] - g0[i]
+        dep = np.flatnonzero(np.abs(d1) > 1e-9 * max(1.0, abs(g0[i])))
+        if dep.size != 1 or not np.isfinite(g0[i]):
+            continue
+        j = int(dep[0])
+        slope = d1[j] / steps[0]
+        affine = abs(d2[j] - 2 * d1[j]) <= 1e-6 * max(1.0, abs(d2[j]))
+        bound = float(z0[j] - g0[i] / slope) if affine else None
+        out[i] = (j, bound, "upper" if slope > 0 else "lower")
+    return out
+
+
+def _violation(system, ex: dict) -> dict | None:
+    """The naive rollout's first violation: step, constraint index and label, and what it bounds."""
+    k = ex["violation"]
+    if k is None:
+        return None
+    nX, nU = ex["naive_X"], ex["naive_U"]
+    k = min(k, len(nU) - 1)
+    x, u = nX[k], nU[k]
+    out = {"step": k, "index": None, "label": "non-finite state", "var": None}
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+        return out
+    with np.errstate(all="ignore"):
+        g = np.asarray(system.constraints(x[None], u[None], _p_rows(system, ex.get("p"), 1)), dtype=float)[0]
+    i = int(np.nanargmax(np.where(np.isfinite(g), g, np.inf)))
+    labels = tuple(system.constraint_labels)
+    out["index"], out["label"] = i, (labels[i] if i < len(labels) else f"g{i + 1}")
+    b = single_variable_bounds(system, x, u, ex.get("p")).get(i)
+    if b is not None:
+        out["var"] = b[0]
+    return out
+
+
+def _variable_bounds(system, ex: dict) -> dict[int, list[float]]:
+    """``{j: [bound, ...]}`` of every variable ``z_j = [x; u]_j`` with an affine single-variable constraint,
+    probed at the wrapped rollout's first state and input."""
+    out: dict[int, list[float]] = {}
+    wX, wU = ex["wrapped_X"], ex["wrapped_U"]
+    for j, bound, _side in single_variable_bounds(system, wX[0], wU[0], ex.get("p")).values():
+        if bound is not None and np.isfinite(bound):
+            out.setdefault(j, []).append(bound)
+    return out
+
+
+def _unit_groups(labels, units) -> list[list[int]]:
+    """Indices grouped by unit, in order of first appearance (one panel per group)."""
+    groups: dict[str, list[int]] = {}
+    for i in range(len(labels)):
+        groups.setdefault(units[i] if i < len(units) else "", []).append(i)
+    return list(groups.values())
+
+
+_STYLES = ("-", "--", "-.", (0, (1, 1)), (0, (5, 1, 1, 1)))
+
+
+def _mark(ax, t: float, y: float, text: str | None = None) -> None:
+    """The red cross of the naive's first violation, named by its constraint."""
+    if not np.isfinite(y):
+        return
+    ax.plot([t], [y], "x", color=VIOLATION_COLOR, ms=8, mew=2, zorder=6)
+    if text:  # call after the panel's data are drawn: the name goes to the side of the cross facing the middle
+        lo, hi = ax.get_ylim()
+        up = y < 0.5 * (lo + hi)
+        ax.annotate(text, (t, y), xytext=(7, 5 if up else -5), textcoords="offset points", fontsize=7,
+                    color=VIOLATION_COLOR, va="bottom" if up else "top", zorder=7)
+
+
+def _variable_panel(ax, ex: dict, system, idx: list[int], bounds: dict, viol: dict | None) -> None:
+    """Naive and wrapped series of the variables ``idx`` into ``z = [x; u]`` (states over t_0..t_T, inputs
+    piecewise constant), their constraint bounds as grey dashed lines and the violation cross."""
+    from matplotlib.lines import Line2D
+
+    t = ex["t"]
+    nx = system.nx
+    labels = tuple(system.state_labels) + tuple(system.input_labels)
+    units = tuple(system.state_units) + tuple(system.input_units)
+    vstep = ex["violation"]
+    mark = None
+    for n, j in enumerate(idx):
+        ls = _STYLES[n % len(_STYLES)] if len(idx) > 1 else "-"
+        is_input = j >= nx
+        nser = ex["naive_U"][:, j - nx] if is_input else ex["naive_X"][:, j]
+        wser = ex["wrapped_U"][:, j - nx] if is_input else ex["wrapped_X"][:, j]
+        style = {"ls": ls} if len(idx) > 1 else {}  # one variable: the naive turns dotted after its violation
+        _plot_naive(ax, t, nser, vstep, step_plot=is_input, lw=1.2, **style)
+        if is_input:
+            ax.step(t[: len(wser)], wser, where="post", color=SAFE_COLOR, lw=1.2, ls=ls)
+        else:
+            ax.plot(t[: len(wser)], wser, color=SAFE_COLOR, lw=1.2, ls=ls)
+        for b in bounds.get(j, ()):
+            ax.axhline(b, color="0.35", lw=0.8, ls="--", zorder=1)
+        if viol is not None and viol["var"] == j and viol["step"] < len(nser):
+            mark = (t[viol["step"]], float(nser[viol["step"]]), viol["label"])
+    if mark is not None:
+        _mark(ax, *mark)
+    unit = _unit(units, idx[0]) if idx else "-"
+    ax.set_ylabel(f"{', '.join(_label(labels[j]) for j in idx)} [{unit}]", fontsize=8)
+    if len(idx) > 1:  # which line is which: a legend beside the panel, away from the data and the markers
+        ax.legend(handles=[Line2D([], [], color="0.3", ls=_STYLES[n % len(_STYLES)], label=_label(labels[j]))
+                           for n, j in enumerate(idx)], fontsize=6, loc="upper left", bbox_to_anchor=(1.0, 1.0),
+                  frameon=False, handlelength=2.2)
+
+
+def _legend(fig, vstep_label: str | None, shaded: bool, bounds: bool, extra=()) -> None:
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [Line2D([], [], color=NAIVE_COLOR, lw=1.4, label="naive"),
+               Line2D([], [], color=SAFE_COLOR, lw=1.4, label="safe (wrapped)"), *extra]
+    if bounds:
+        handles.append(Line2D([], [], color="0.35", lw=0.8, ls="--", label="constraint bound"))
+    if vstep_label is not None:
+        handles.append(Line2D([], [], marker="x", color=VIOLATION_COLOR, mew=2, ls="none",
+                              label=f"naive: first violation ({vstep_label})"))
+    if shaded:
+        handles.append(Patch(color=_CANDIDATE_SHADE["color"], alpha=_CANDIDATE_SHADE["alpha"],
+                             label="safe candidate applied"))
+    fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), 4), fontsize=7, frameon=False,
+               bbox_to_anchor=(0.5, 0.0))
+
+
+def _arena_figure(system, ex: dict, title: str):
+    """Systems with an ``arena`` and obstacles (positions are the states 0 and 1): the arena on the left; on
+    the right the clearance, every other bounded state and every input over time."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Circle, Patch, Rectangle
 
     t = ex["t"]
     nX, wX = ex["naive_X"], ex["wrapped_X"]
-    nU, wU = ex["naive_U"], ex["wrapped_U"]
     p = np.asarray(ex.get("p", system.default_params()), dtype=float)
     vstep = ex["violation"]
+    viol = _violation(system, ex)
+    bounds = _variable_bounds(system, ex)
+    sl, su = tuple(system.state_labels), tuple(system.state_units)
+    # right column: clearance, then the bounded states other than the position, then the inputs
+    panels = [[j] for j in range(2, system.nx) if j in bounds or (viol is not None and viol["var"] == j)]
+    panels += [[system.nx + j] for j in range(system.nu)]
+    rows = 1 + len(panels)
 
-    fig = _figure((9.0, 4.6))
-    gs = fig.add_gridspec(3, 2, width_ratios=(1.55, 1.0), wspace=0.28, hspace=0.12)
+    fig = _figure((9.4, max(4.6, 1.25 * rows + 0.6)))
+    gs = fig.add_gridspec(rows, 2, width_ratios=(1.55, 1.0), wspace=0.3, hspace=0.14)
     ax = fig.add_subplot(gs[:, 0])
 
     # arena, obstacles (active ones only), start, target
@@ -233,164 +403,115 @@ def _vehicle_figure(system, ex: dict, title: str):
     tx, ty = (float(v) for v in system._target(p))
     ax.plot([tx], [ty], marker="*", ms=12, color="gold", mec="k", mew=0.6, ls="none", zorder=5)
     ax.plot([wX[0, 0]], [wX[0, 1]], "o", ms=5, color="k", zorder=5)
-
-    # naive: solid until its first violation, faint afterwards
     if vstep is None or vstep >= len(nX) - 1:
         ax.plot(nX[:, 0], nX[:, 1], color=NAIVE_COLOR, lw=1.6)
     else:
         ax.plot(nX[: vstep + 1, 0], nX[: vstep + 1, 1], color=NAIVE_COLOR, lw=1.6)
         ax.plot(nX[vstep:, 0], nX[vstep:, 1], color=NAIVE_COLOR, lw=1.0, ls=":", alpha=0.5)
     ax.plot(wX[:, 0], wX[:, 1], color=SAFE_COLOR, lw=1.6)
-    if vstep is not None:
-        ax.plot([nX[vstep, 0]], [nX[vstep, 1]], "x", color=VIOLATION_COLOR, ms=10, mew=2.2, zorder=6)
+    if viol is not None:  # named here when it bounds the position, else on its own panel
+        _mark(ax, float(nX[viol["step"], 0]), float(nX[viol["step"], 1]),
+              viol["label"] if viol["var"] in (None, 0, 1) else None)
     pad = 0.15
     ax.set_xlim(x0 - pad, x1 + pad)
     ax.set_ylim(y0 - pad, y1 + pad)
     ax.set_aspect("equal")
-    ax.set_xlabel("$p_x$ [m]")
-    ax.set_ylabel("$p_y$ [m]")
+    ax.set_xlabel(f"{_label(sl[0])} [{_unit(su, 0)}]")
+    ax.set_ylabel(f"{_label(sl[1])} [{_unit(su, 1)}]")
     ax.grid(True, alpha=0.25)
-    handles = [Line2D([], [], color=NAIVE_COLOR, lw=1.6, label="naive"),
-               Line2D([], [], color=SAFE_COLOR, lw=1.6, label="safe (wrapped)"),
-               Patch(fc="lightsteelblue", ec="steelblue", label=f"obstacle ($r_{{safe}}$ = {system.r_safe:g} m)"),
-               Line2D([], [], marker="*", color="gold", mec="k", ls="none", ms=10, label="target"),
-               Line2D([], [], marker="o", color="k", ls="none", ms=5, label="start")]
-    if vstep is not None:
-        handles.append(Line2D([], [], marker="x", color=VIOLATION_COLOR, mew=2, ls="none", ms=8,
-                              label="naive: first violation"))
-    ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3, frameon=False)
 
-    # right column: clearance, steering, acceleration
-    axes = [fig.add_subplot(gs[i, 1]) for i in range(3)]
-    nd = ex.get("naive_clearance")
-    wd = ex.get("wrapped_clearance")
+    axes = [fig.add_subplot(gs[i, 1]) for i in range(rows)]
+    shaded = False
+    for a in axes:
+        shaded = _candidate_spans(a, t, ex.get("wrapped_accepted")) or shaded
+    nd, wd = ex.get("naive_clearance"), ex.get("wrapped_clearance")
     nd = system.obstacle_distance(nX, p) if nd is None else np.asarray(nd, dtype=float)
     wd = system.obstacle_distance(wX, p) if wd is None else np.asarray(wd, dtype=float)
-    shaded = _candidate_spans(axes[0], t, ex.get("wrapped_accepted"))
-    for a in axes[1:]:
-        _candidate_spans(a, t, ex.get("wrapped_accepted"))
-    axes[0].axhline(0.0, color="k", lw=0.8)
+    axes[0].axhline(0.0, color="0.35", lw=0.8, ls="--")
     _plot_naive(axes[0], t, nd, vstep, lw=1.3)
     axes[0].plot(t[: len(wd)], wd, color=SAFE_COLOR, lw=1.3)
-    if vstep is not None and vstep < len(nd):
-        axes[0].plot([t[vstep]], [nd[vstep]], "x", color=VIOLATION_COLOR, ms=8, mew=2)
-    axes[0].set_ylabel("clearance [m]", fontsize=8)
-
-    sl, il = tuple(system.state_labels), tuple(system.input_labels)
-    su, iu = tuple(getattr(system, "state_units", ())), tuple(getattr(system, "input_units", ()))
-    if "delta" in sl:  # steering angle is a state (dynamic vehicle): sampled at t_0..t_T
-        j = sl.index("delta")
-        _plot_naive(axes[1], t, nX[:, j], vstep, lw=1.3)
-        axes[1].plot(t, wX[:, j], color=SAFE_COLOR, lw=1.3)
-        axes[1].set_ylabel(f"steering {_label('delta')} [{_unit(su, j)}]", fontsize=8)
-    elif "delta" in il:  # steering is an input (kinematic vehicle): piecewise constant
-        j = il.index("delta")
-        _plot_naive(axes[1], t, nU[:, j], vstep, step_plot=True, lw=1.3)
-        axes[1].step(t[: len(wU)], wU[:, j], where="post", color=SAFE_COLOR, lw=1.3)
-        axes[1].set_ylabel(f"steering {_label('delta')} [{_unit(iu, j)}]", fontsize=8)
-    ja = il.index("a") if "a" in il else len(il) - 1
-    _plot_naive(axes[2], t, nU[:, ja], vstep, step_plot=True, lw=1.3)
-    axes[2].step(t[: len(wU)], wU[:, ja], where="post", color=SAFE_COLOR, lw=1.3)
-    axes[2].set_ylabel(f"accel. {_label(il[ja])} [{_unit(iu, ja)}]", fontsize=8)
-    for a in axes:
-        a.tick_params(labelsize=7)
+    if viol is not None and viol["var"] is None and viol["step"] < len(nd):
+        _mark(axes[0], t[viol["step"]], float(nd[viol["step"]]), viol["label"])  # an obstacle (not one variable)
+    axes[0].set_ylabel(f"clearance [{_unit(su, 0)}]", fontsize=8)
+    for a, idx in zip(axes[1:], panels):
+        _variable_panel(a, ex, system, idx, bounds, viol)
     _finish_time_axes(axes, t)
-    if shaded:
-        axes[0].legend(handles=[Patch(**{k: v for k, v in _CANDIDATE_SHADE.items() if k != "lw"},
-                                      label="safe candidate applied")], fontsize=6, loc="upper right",
-                       framealpha=0.85)
+    extra = [Patch(fc="lightsteelblue", ec="steelblue", label=f"obstacle ($r_{{safe}}$ = {system.r_safe:g} {su[0] if su else ''})"),
+             Line2D([], [], marker="*", color="gold", mec="k", ls="none", ms=10, label="target"),
+             Line2D([], [], marker="o", color="k", ls="none", ms=5, label="start")]
+    _legend(fig, None if viol is None else viol["label"], shaded, bool(bounds), extra)
     if title:
         fig.suptitle(title, fontsize=9)
     return fig
 
 
-def _quadcopter_figure(system, ex: dict, title: str):
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-
+def _generic_figure(system, ex: dict, title: str):
+    """Any system: on the left the states over time, one panel per unit; on the right the largest constraint
+    value ``max_i g_i(x_k, u_k)`` and the inputs, one panel per unit; every single-variable constraint bound
+    drawn on its variable's panel."""
     t = ex["t"]
     nX, wX = ex["naive_X"], ex["wrapped_X"]
     nU, wU = ex["naive_U"], ex["wrapped_U"]
     vstep = ex["violation"]
-    sl, su = tuple(system.state_labels), tuple(getattr(system, "state_units", ()))
-    il, iu = tuple(system.input_labels), tuple(getattr(system, "input_units", ()))
-    p = ex.get("p")
-    p = None if p is None or np.size(p) == 0 else np.asarray(p, dtype=float)
+    viol = _violation(system, ex)
+    bounds = _variable_bounds(system, ex)
+    nx = system.nx
+    left = _unit_groups(system.state_labels, system.state_units)
+    right = [[nx + j for j in g] for g in _unit_groups(system.input_labels, system.input_units)]
 
-    fig = _figure((9.0, 4.6))
-    gs = fig.add_gridspec(3, 2, wspace=0.3, hspace=0.12)
-    left = [fig.add_subplot(gs[i, 0]) for i in range(3)]
-    right = [fig.add_subplot(gs[i, 1]) for i in range(3)]
-    acc = ex.get("wrapped_accepted")
+    rows = max(len(left), len(right) + 1)
+    fig = _figure((9.4, max(3.6, 1.25 * rows + 0.6)))
+    outer = fig.add_gridspec(1, 2, wspace=0.42)
+    gl = outer[0, 0].subgridspec(len(left), 1, hspace=0.14)
+    gr = outer[0, 1].subgridspec(len(right) + 1, 1, hspace=0.14)
+    lax = [fig.add_subplot(gl[i, 0]) for i in range(len(left))]
+    rax = [fig.add_subplot(gr[i, 0]) for i in range(len(right) + 1)]
     shaded = False
-    for a in left + right:
-        shaded = _candidate_spans(a, t, acc) or shaded
-
-    npos = min(3, nX.shape[-1])
-    for i in range(npos):
-        a = left[i]
-        _plot_naive(a, t, nX[:, i], vstep, lw=1.3)
-        a.plot(t, wX[:, i], color=SAFE_COLOR, lw=1.3)
-        if vstep is not None:
-            a.plot([t[vstep]], [nX[vstep, i]], "x", color=VIOLATION_COLOR, ms=8, mew=2)
-        a.set_ylabel(f"{_label(sl[i])} [{_unit(su, i)}]", fontsize=8)
+    for a in lax + rax:
+        shaded = _candidate_spans(a, t, ex.get("wrapped_accepted")) or shaded
+    for a, idx in zip(lax, left):
+        _variable_panel(a, ex, system, idx, bounds, viol)
 
     # largest constraint value g_max(x_k, u_k), k = 0..T-1 (g <= 0 satisfied)
     T = min(len(nU), len(wU))
-    gn = np.max(system.constraints(nX[:T], nU[:T], p if p is None else np.broadcast_to(p, (T, p.size))), axis=-1)
-    gw = np.max(system.constraints(wX[:T], wU[:T], p if p is None else np.broadcast_to(p, (T, p.size))), axis=-1)
-    right[0].axhline(0.0, color="k", lw=0.8)
-    _plot_naive(right[0], t, gn, vstep, lw=1.3)
-    right[0].plot(t[:T], gw, color=SAFE_COLOR, lw=1.3)
-    if vstep is not None and vstep < T:
-        right[0].plot([t[vstep]], [gn[vstep]], "x", color=VIOLATION_COLOR, ms=8, mew=2)
-    right[0].set_ylabel(r"$\max_i g_i(x_k, u_k)$", fontsize=8)
-
-    # inputs: the first two (attitude references) together, the last (thrust) alone
-    styles = ("-", "--")
-    for j in range(min(2, len(il) - 1)):
-        _plot_naive(right[1], t, nU[:, j], vstep, step_plot=True, lw=1.1, ls=styles[j])
-        right[1].step(t[: len(wU)], wU[:, j], where="post", color=SAFE_COLOR, lw=1.1, ls=styles[j])
-    right[1].set_ylabel(f"{', '.join(_label(n) for n in il[:2])} [{_unit(iu, 0)}]", fontsize=8)
-    if len(il) > 2:
-        right[1].legend(handles=[Line2D([], [], color="0.3", ls=s, label=_label(il[j])) for j, s in enumerate(styles)],
-                        fontsize=6, loc="upper right", ncol=2, framealpha=0.85)
-    j = len(il) - 1
-    _plot_naive(right[2], t, nU[:, j], vstep, step_plot=True, lw=1.3)
-    right[2].step(t[: len(wU)], wU[:, j], where="post", color=SAFE_COLOR, lw=1.3)
-    right[2].set_ylabel(f"{_label(il[j])} [{_unit(iu, j)}]", fontsize=8)
-    for a in left + right:
-        a.tick_params(labelsize=7)
-    _finish_time_axes(left, t)
-    _finish_time_axes(right, t)
-    handles = [Line2D([], [], color=NAIVE_COLOR, lw=1.4, label="naive"),
-               Line2D([], [], color=SAFE_COLOR, lw=1.4, label="safe (wrapped)")]
-    if vstep is not None:
-        handles.append(Line2D([], [], marker="x", color=VIOLATION_COLOR, mew=2, ls="none", label="naive: first violation"))
-    if shaded:
-        handles.append(Patch(color=_CANDIDATE_SHADE["color"], alpha=_CANDIDATE_SHADE["alpha"],
-                             label="safe candidate applied"))
-    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False,
-               bbox_to_anchor=(0.5, -0.04))
+    with np.errstate(all="ignore"):
+        gn = np.max(system.constraints(nX[:T], nU[:T], _p_rows(system, ex.get("p"), T)), axis=-1)
+        gw = np.max(system.constraints(wX[:T], wU[:T], _p_rows(system, ex.get("p"), T)), axis=-1)
+    g_ax = rax[0]
+    g_ax.axhline(0.0, color="0.35", lw=0.8, ls="--")
+    _plot_naive(g_ax, t, gn, vstep, lw=1.3)
+    g_ax.plot(t[:T], gw, color=SAFE_COLOR, lw=1.3)
+    if viol is not None and viol["step"] < T:
+        _mark(g_ax, t[viol["step"]], float(gn[viol["step"]]), viol["label"])
+    g_ax.set_ylabel(r"$\max_i g_i(x_k, u_k)$", fontsize=8)
+    for a, idx in zip(rax[1:], right):
+        _variable_panel(a, ex, system, idx, bounds, viol)
+    _finish_time_axes(lax, t)
+    _finish_time_axes(rax, t)
+    _legend(fig, None if viol is None else viol["label"], shaded, bool(bounds))
     if title:
         fig.suptitle(title, fontsize=9)
     return fig
 
 
-def trajectory_figure(system, rollouts, out_png, index: int = 0, title: str = "") -> Path:
-    """Naive vs safe (wrapped) closed-loop trajectory of one example rollout.
+def _has_arena(system) -> bool:
+    return all(hasattr(system, a) for a in ("arena", "obstacle_distance", "r_safe", "_obstacles", "_target"))
 
-    Args:
-        system: the :class:`~seqampc.systems.System` the rollouts belong to (or its ``config_dict()``, e.g.
-            ``metrics["system_config"]``).
-        rollouts: path of a ``rollouts.npz`` written by ``seqampc evaluate`` or the loaded mapping of its arrays.
-        out_png: output path (parent folders are created).
-        index: which example rollout (0, the default, is the preferred one: naive collides, wrapped safe).
-        title: figure title.
 
-    Returns:
-        ``out_png`` as a :class:`~pathlib.Path`.
-    """
+def trajectory_caption(system) -> str:
+    """What :func:`trajectory_figure` draws for ``system``, for a figure caption."""
+    if _has_arena(system):
+        return ("left the arena with the obstacles (safety radius), the naive (orange) and safe wrapped (blue) "
+                "trajectories; right over time the clearance to the nearest obstacle, the bounded states and the "
+                "inputs, grey dashed lines at their constraint bounds; red cross at the naive's first constraint "
+                "violation, named by its constraint")
+    return ("left the states over time (one panel per unit), right the largest constraint value (violated above "
+            "0) and the inputs, grey dashed lines at the constraint bounds; naive orange, safe wrapped blue, red "
+            "cross at the naive's first violation, named by its constraint")
+
+
+def build_trajectory_figure(system, rollouts, index: int = 0, title: str = ""):
+    """The :class:`~matplotlib.figure.Figure` of :func:`trajectory_figure` (same arguments, nothing written)."""
     if isinstance(system, dict):
         from seqampc.systems import from_config
 
@@ -399,8 +520,25 @@ def trajectory_figure(system, rollouts, out_png, index: int = 0, title: str = ""
     if ex["naive_X"].ndim != 2 or ex["naive_X"].shape[-1] != system.nx:
         raise SeqampcError(f"rollouts have state dimension {ex['naive_X'].shape[-1:]} but {system.name} has "
                            f"nx = {system.nx}; pass the system of the evaluation that wrote them")
-    if hasattr(system, "obstacle_distance") and hasattr(system, "arena"):
-        fig = _vehicle_figure(system, ex, title)
-    else:
-        fig = _quadcopter_figure(system, ex, title)
-    return _save(fig, out_png)
+    if ex["naive_U"].ndim != 2 or ex["naive_U"].shape[-1] != system.nu:
+        raise SeqampcError(f"rollouts have input dimension {ex['naive_U'].shape[-1:]} but {system.name} has "
+                           f"nu = {system.nu}; pass the system of the evaluation that wrote them")
+    return _arena_figure(system, ex, title) if _has_arena(system) else _generic_figure(system, ex, title)
+
+
+def trajectory_figure(system, rollouts, out_png, index: int = 0, title: str = "") -> Path:
+    """Naive vs safe (wrapped) closed-loop trajectory of one example rollout.
+
+    Args:
+        system: the :class:`~seqampc.systems.System` the rollouts belong to (or its ``config_dict()``, e.g.
+            ``metrics["system_config"]``). Its labels, units and sizes lay out the panels, its constraints give
+            the bounds drawn and the name of the violated one.
+        rollouts: path of a ``rollouts.npz`` written by ``seqampc evaluate`` or the loaded mapping of its arrays.
+        out_png: output path (parent folders are created).
+        index: which example rollout (0, the default, is the preferred one: naive collides, wrapped safe).
+        title: figure title.
+
+    Returns:
+        ``out_png`` as a :class:`~pathlib.Path`.
+    """
+    return _save(build_trajectory_figure(system, rollouts, index, title), out_png)

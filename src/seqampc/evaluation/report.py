@@ -699,7 +699,7 @@ def _pick(entries: list[EvalEntry]) -> EvalEntry:
 
 
 def _figures(groups, out_dir: Path, report_dir: Path, notes: list[str]) -> list[str]:
-    from seqampc.evaluation.figures import learning_curves, trajectory_figure
+    from seqampc.evaluation.figures import learning_curves, trajectory_caption, trajectory_figure
 
     out = []
     fig_dir = out_dir
@@ -784,12 +784,12 @@ def _figures(groups, out_dir: Path, report_dir: Path, notes: list[str]) -> list[
                 notes.append(f"{_sys_name(s)}: no rollouts.npz or trajectory figure in {rel(e.dir)}; "
                              f"no trajectory figure.")
         if how is not None:
-            what = ("left the arena with the obstacles (safety radius), the naive (orange) and safe wrapped (blue) "
-                    "trajectories, red cross at the naive's first constraint violation; right the clearance to "
-                    "the nearest obstacle, the steering and the acceleration"
-                    if s != "quadcopter" else
-                    "left the positions, right the largest constraint value (violated above 0) and the inputs; "
-                    "naive orange, safe wrapped blue, red cross at the naive's first violation")
+            try:
+                from seqampc.systems import from_config
+
+                what = trajectory_caption(from_config(e.metrics["system_config"]))
+            except (SeqampcError, KeyError, TypeError):
+                what = "naive (orange) vs safe wrapped (blue) closed loop, red cross at the naive's first violation"
             lines += [f"![{_sys_name(s)} trajectory]({rel(target)})", "",
                       (f"*{_sys_name(s)}, {e.label} ({e.id}, seed {e.seed}): {what}; grey: steps in which the safe "
                       f"candidate was applied. {how}.*"), ""]
