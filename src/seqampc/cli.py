@@ -260,6 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("design", help="compute, verify and print the robust design of a system")
     add_system(p)
     p.add_argument("--recompute", action="store_true", help="ignore the cached artefact")
+    ap.add_argument("--module", action="append", dest="modules", default=None, metavar="MOD", help=_MODULE_HELP)
     p.add_argument("--json", action="store_true", help="also print the artefact as JSON")
     p.set_defaults(func=cmd_design)
 
@@ -322,7 +323,26 @@ def _int_arg(name: str, v, minimum: int = 1) -> int:
         raise SeqampcError(f"{name} expects an integer, got {v!r}") from None
     if n < minimum:
         raise SeqampcError(f"{name} must be {'positive' if minimum == 1 else f'>= {minimum}'}; got {n}")
+    for p in sub.choices.values():  # also accepted after the subcommand: seqampc generate --module MOD ...
+        p.add_argument("--module", action="append", dest="modules_after", default=argparse.SUPPRESS, metavar="MOD",
+                       help=_MODULE_HELP)
     return n
+
+
+_MODULE_HELP = ("import a user module that registers systems (seqampc.systems.register) before the command runs: "
+                "a dotted module name or a path to a .py file; repeatable; also $SEQAMPC_MODULES (':'-separated)")
+
+
+def load_user_modules(args) -> None:
+    """Import the modules of ``$SEQAMPC_MODULES`` and ``--module`` (in that order); one line on failure."""
+    import os
+
+    env = [m for m in os.environ.get("SEQAMPC_MODULES", "").split(os.pathsep) if m.strip()]
+    specs = env + list(getattr(args, "modules", None) or []) + list(getattr(args, "modules_after", []))
+    if specs:  # seqampc.systems (CasADi) is imported only when there is something to register
+        from seqampc import systems
+
+        systems.load_modules(specs)
 
 
 def _positive_int(v: str) -> int:
@@ -362,4 +382,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
+        load_user_modules(args)
     sys.exit(main())

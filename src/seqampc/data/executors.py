@@ -19,6 +19,8 @@ import concurrent.futures as cf
 import multiprocessing as mp
 import os
 import socket
+import sys
+import threading
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -42,13 +44,9 @@ def _expert(task: dict):
     key = task["key"]
     hit = _EXPERTS.get(key)
     if hit is None:
-        import importlib
-
         from seqampc import systems
 
-        module = task.get("system_module")
-        if module and module != "__main__" and not module.startswith("seqampc."):
-            importlib.import_module(module)  # a user system registers itself when its module is imported
+        systems.load_modules(task.get("system_modules", ()))  # user systems register when imported
         from seqampc.design import RobustDesign
         from seqampc.expert import ExpertConfig, RobustNMPC
 
@@ -65,6 +63,7 @@ def solve_chunk(task: dict) -> dict:
     from seqampc.data.sampling import sample_chunk
 
     t0 = time.perf_counter()
+    limit_threads()  # a worker is one of many on the machine: one intra-op thread (also for Ray tasks)
     system, mpc = _expert(task)
     C = int(task["size"])
     x0, p = sample_chunk(system, task["seed"], task["split"], task["index"], C)
@@ -89,6 +88,88 @@ def solve_chunk(task: dict) -> dict:
             out["X"][i], out["U"][i], out["V"][i], out["cost"][i] = r.X, r.U, r.V, r.cost
     out["wall"] = np.float64(time.perf_counter() - t0)
     return out
+
+
+# --------------------------------------------------------------------------------------------------------------
+# worker processes: one thread each, and gone when their parent is
+# --------------------------------------------------------------------------------------------------------------
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+              "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+"""Thread-count variables set to 1 in worker processes (read by BLAS and OpenMP runtimes when they load)."""
+
+_PR_SET_PDEATHSIG = 1
+
+
+def limit_threads() -> None:
+    """One intra-op thread in this process: the variables of :data:`THREAD_ENV` (for libraries loaded later)
+    and PyTorch if it is loaded. Worker processes run in parallel already; more threads only oversubscribe."""
+    for k in THREAD_ENV:
+        os.environ[k] = "1"
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
+
+
+def _die_with_parent(parent: int, poll_s: float = 1.0) -> None:
+    """Exit this process when process ``parent`` dies (also by ``kill -9``): Linux's parent-death signal, and a
+    watchdog thread polling ``os.getppid()`` (portable; also covers a parent thread that exits first)."""
+    import signal
+    import threading
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # pragma: no cover - no prctl: the watchdog alone
+            pass
+    if os.getppid() != parent:  # the parent died before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent:
+                os._exit(1)  # nothing to save: the parent stores every result
+
+    threading.Thread(target=watch, name="seqampc-parent-watchdog", daemon=True).start()
+
+
+def _init_worker(parent: int, modules: tuple[str, ...]) -> None:
+    """Pool initializer: exit with the parent, one thread, and the user modules imported (their systems
+    registered) before any chunk arrives."""
+    _die_with_parent(parent)
+    limit_threads()
+    if modules:
+        from seqampc import systems
+
+        systems.load_modules(modules)
+
+
+class _OneThreadSpawnProcess(mp.context.SpawnProcess):
+    """A ``spawn`` process started with :data:`THREAD_ENV` = 1, so BLAS/OpenMP pools start with one thread
+    (NumPy's BLAS is loaded before any initializer runs)."""
+
+    _lock = threading.Lock()
+
+    @staticmethod
+    def _Popen(process_obj):
+        with _OneThreadSpawnProcess._lock:
+            saved = {k: os.environ.get(k) for k in THREAD_ENV}
+            os.environ.update({k: "1" for k in THREAD_ENV})
+            try:
+                return mp.context.SpawnProcess._Popen(process_obj)
+            finally:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
+
+
+class _OneThreadSpawnContext(mp.context.SpawnContext):
+    Process = _OneThreadSpawnProcess
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -119,13 +200,21 @@ class InlineExecutor:
 
 
 class LocalExecutor:
-    """A process pool over this machine's cores (``spawn`` context: no inherited solver or thread state)."""
+    """A process pool over this machine's cores (``spawn`` context: no inherited solver or thread state).
+
+    Each worker runs one intra-op thread, imports the user modules ``modules`` (default: those loaded here)
+    before its first chunk, and exits when this process dies, even by ``kill -9``.
+    """
 
     name = "local"
 
-    def __init__(self, workers: int) -> None:
+    def __init__(self, workers: int, modules: tuple[str, ...] | None = None) -> None:
+        from seqampc.systems import user_modules
+
         self.workers = workers
-        self._pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        mods = tuple(user_modules() if modules is None else modules)
+        self._pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=_OneThreadSpawnContext(),
+                                            initializer=_init_worker, initargs=(os.getpid(), mods))
 
     def submit(self, task: dict):
         return self._pool.submit(solve_chunk, task)

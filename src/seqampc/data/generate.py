@@ -139,7 +139,10 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
         raise SeqampcError("the design was computed for another system config; pass the design of this config")
     ddict = d.to_dict()
     identity = dataset_identity(system, d, cfg, seed=seed, split=split, chunk_size=chunk_size)
-    meta = {"system": system.name, "design": ddict, "status_names": list(STATUS_NAMES),
+    from seqampc.systems import modules_for
+
+    modules = modules_for(system)  # workers import these before rebuilding the system; recorded for readers
+    meta = {"system": system.name, "system_modules": modules, "design": ddict, "status_names": list(STATUS_NAMES),
             "sizes": {"nx": system.nx, "nu": system.nu, "n_p": system.n_p, "N": system.N},
             "provenance": provenance(seed)}
     shapes = trailing_shapes(system.nx, system.nu, system.n_p, system.N)
@@ -178,7 +181,8 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
         key = hashlib.sha256(json.dumps(identity["expert"], sort_keys=True).encode()).hexdigest()[:8]
         task_base = {"key": f"{identity['system_hash']}-{identity['design_hash']}-{key}",
                      "system_config": identity["system_config"], "design": ddict, "expert": identity["expert"],
-                     "seed": seed, "split": split, "size": chunk_size, "system_module": type(system).__module__}
+                     "seed": seed, "split": split, "size": chunk_size,
+                     "system_modules": modules}
         if writer.n_samples < samples:
             from tqdm import tqdm
 

@@ -170,7 +170,10 @@ class Dataset:
     def system(self):
         from seqampc import systems
 
-        return systems.from_config(self.attrs["system_config"])
+        try:
+            return systems.from_config(self.attrs["system_config"], self.attrs.get("system_modules") or ())
+        except SeqampcError as exc:
+            raise SeqampcError(f"{self.path}: {exc}") from None
 
     @cached_property
     def design(self):

@@ -29,7 +29,9 @@ Everything is discrete time (the model is the discretised ``System.step``):
 
 Verification on the nonlinear model (``n_verify`` fresh samples, never the grid): contraction factor of the
 Jacobians, disturbance bound of the true one-step map, terminal decrease/invariance. Worst margins are stored
-in the artefact; a negative margin beyond the tolerance raises :class:`~seqampc.errors.VerificationError`.
+in the artefact; a margin below ``-tol`` raises :class:`~seqampc.errors.VerificationError` (``tol``:
+``DesignConfig.verify_tol`` = 1e-6 for the terminal margins, :data:`STOP_SET_TOL` = 1e-9 for the stop set, 0 for
+the contraction margin; :meth:`RobustDesign.margin_tolerances`). The summary prints each margin with its verdict.
 """
 
 from __future__ import annotations
@@ -45,7 +47,10 @@ import numpy as np
 from seqampc.errors import DesignInfeasibleError, SeqampcError, VerificationError
 from seqampc.systems.base import System
 
-__all__ = ["DesignConfig", "RobustDesign", "compute_design"]
+__all__ = ["STOP_SET_TOL", "DesignConfig", "RobustDesign", "compute_design"]
+
+STOP_SET_TOL = 1e-9
+"""Allowed negative stop-set margins (the hold input keeps a stopped state exactly, up to round-off)."""
 
 
 @dataclass(frozen=True)
@@ -152,6 +157,19 @@ class RobustDesign:
     def summary(self) -> str:
         lines = [
             f"system {self.system} ({self.system_hash}), terminal set: {self.terminal}",
+    def margin_tolerances(self) -> dict[str, float]:
+        """``{margin name: tol}``: the design was accepted because each ``verification[name] >= -tol``.
+
+        ``contraction_margin``: 0 (``rho`` is the worst sampled rate, so the margin is >= 0 by construction);
+        the terminal margins: ``DesignConfig.verify_tol`` (numerical round-off); the stop-set margins:
+        :data:`STOP_SET_TOL`.
+        """
+        verify_tol = float(self.config.get("design", {}).get("verify_tol", DesignConfig.verify_tol))
+        tol = {"contraction_margin": 0.0, "terminal_decrease_margin": verify_tol,
+               "terminal_constraint_margin": verify_tol, "stop_set_equality_margin": STOP_SET_TOL,
+               "stop_set_motion_margin": STOP_SET_TOL}
+        return {k: tol[k] for k in self.verification if k in tol}
+
             (f"  rho = {self.rho:.6f}, w_bar = {self.w_bar:.3e}, s_N = {self.s[-1]:.3e}, "
              f"s_inf = {self.s_inf:.3e}"),
             "  K_delta = " + np.array2string(self.K_delta, precision=3, max_line_width=200).replace("\n", "\n" + " " * 12),
@@ -165,9 +183,18 @@ class RobustDesign:
             lines.append("  K_f = " + np.array2string(self.K_f, precision=3, max_line_width=200).replace("\n", "\n" + " " * 8))
         else:
             lines.append("  terminal: safe stop (hold input), P = stop_cost_scale * Q")
-        lines.append("  verification (worst margins, >= 0 passes):")
+        tol = self.margin_tolerances()
+        stated = sorted({f"{t:g}" for t in tol.values() if t > 0})
+        lines.append("  verification on fresh samples of the nonlinear model (worst values; a margin passes if >= "
+                     f"-tol, tol = numerical tolerance {' or '.join(stated) or '0'}, 0 for the contraction margin):")
         for k, v in self.verification.items():
-            lines.append(f"    {k}: {v}")
+            if k not in tol:
+                lines.append(f"    {k}: {v}")
+            elif v >= 0:
+                lines.append(f"    {k}: {v:.6g}  (pass: >= 0)")
+            else:
+                verdict = "pass: within the tolerance" if v >= -tol[k] else "FAIL: below the tolerance"
+                lines.append(f"    {k}: {v:.6g}  ({verdict} -{tol[k]:g})")
         for n in self.notes:
             lines.append(f"  note: {n}")
         return "\n".join(lines)
@@ -554,7 +581,7 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
         hmarg, moved = _verify_stop(system, tight_term, rng, cfg.n_verify)
         verification["stop_set_equality_margin"] = hmarg
         verification["stop_set_motion_margin"] = moved
-        if min(hmarg, moved) < -1e-9:
+        if min(hmarg, moved) < -STOP_SET_TOL:
             raise VerificationError(f"{system.name}: the terminal controller does not bring states to rest and hold them there")
         lo = [lab for lab, t in zip(system.constraint_labels, tight_term) if lab == "v>=min"]
         if lo:

@@ -328,6 +328,8 @@ def _variable_panel(ax, ex: dict, system, idx: list[int], bounds: dict, viol: di
         is_input = j >= nx
         nser = ex["naive_U"][:, j - nx] if is_input else ex["naive_X"][:, j]
         wser = ex["wrapped_U"][:, j - nx] if is_input else ex["wrapped_X"][:, j]
+        if is_input and 0 < len(wser) < len(t):  # u_{T-1} holds over the last period: draw it to t_T
+            nser, wser = np.append(nser, nser[-1]), np.append(wser, wser[-1])
         style = {"ls": ls} if len(idx) > 1 else {}  # one variable: the naive turns dotted after its violation
         _plot_naive(ax, t, nser, vstep, step_plot=is_input, lw=1.2, **style)
         if is_input:

@@ -115,7 +115,7 @@ def load_policy(run_dir, system=None):
 
     meta = read_meta(run_dir)
     if system is None:
-        system = systems.from_config(meta["system_config"])
+        system = systems.from_config(meta["system_config"], meta.get("system_modules") or ())
         if system.config_hash() != meta["system_hash"]:
             raise SeqampcError(f"{run_dir} was trained with another version of the {system.name} model "
                                f"(hash {meta['system_hash']} != {system.config_hash()}); retrain")

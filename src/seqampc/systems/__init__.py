@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+import os
+import sys
+from collections.abc import Callable, Iterable
+from pathlib import Path
 
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import CASADI, NUMPY, TORCH, System
@@ -26,10 +29,15 @@ __all__ = [
     "DynamicVehicle",
     "KinematicVehicle",
     "Quadcopter",
+    "MODULES_ENV",
     "System",
+    "from_config",
+    "load_modules",
     "make",
+    "modules_for",
     "names",
     "register",
+    "user_modules",
 ]
 
 _REGISTRY: dict[str, Callable[..., System]] = {}
@@ -74,7 +82,8 @@ def make(name: str, preset: str | None = None, **overrides) -> System:
         **overrides: config fields of the system's dataclass.
     """
     if name not in _REGISTRY:
-        raise SeqampcError(f"unknown system {name!r}; choose one of {', '.join(names())}")
+        raise SeqampcError(f"unknown system {name!r}; choose one of {', '.join(names())} (a user system is "
+                           f"registered by its module: pass --module MODULE or set {MODULES_ENV})")
     kwargs: dict = {}
     if preset is not None:
         if preset not in PRESETS:
@@ -93,17 +102,128 @@ def make(name: str, preset: str | None = None, **overrides) -> System:
         raise SeqampcError(f"{name}: invalid config: {exc}") from None
 
 
-def from_config(config: dict) -> System:
-    """Rebuild a system from :meth:`System.config_dict` output (e.g. stored in a dataset or design file)."""
+def from_config(config: dict, modules: Iterable[str] = ()) -> System:
+    """Rebuild a system from :meth:`System.config_dict` output (e.g. stored in a dataset or design file).
+
+    ``modules`` are the user modules recorded with the artefact (:func:`modules_for`); they are named in the
+    error when the system is not registered, never imported from here (a file must not run code by itself).
+    """
     cfg = dict(config)
     name = cfg.pop("system", None)
     cfg.pop("model_version", None)
     if name is None:
         raise SeqampcError("config has no 'system' entry; it was not written by seqampc")
+    if name not in _REGISTRY:
+        recorded = [m for m in modules if isinstance(m, str) and m]
+        hint = (f"pass --module {' --module '.join(recorded)} (recorded with it)" if recorded
+                else "pass --module MODULE, the module that calls seqampc.systems.register")
+        raise SeqampcError(f"system {name!r} is not registered; {hint}, or set {MODULES_ENV}")
     fields = {}
     for k, v in cfg.items():
         fields[k] = _tupleize(v)
     return make(name, **fields)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# user modules: imported before a command runs (CLI --module, $SEQAMPC_MODULES) and in every worker process
+# --------------------------------------------------------------------------------------------------------------
+MODULES_ENV = "SEQAMPC_MODULES"
+"""Environment variable naming user modules to import, separated by ``os.pathsep`` (``:`` on Linux)."""
+
+_LOADED: dict[str, str] = {}  # spec (absolute .py path or dotted name) -> the module's name in sys.modules
+
+
+def _is_path(spec: str) -> bool:
+    return spec.endswith(".py") or os.sep in spec or (os.altsep is not None and os.altsep in spec)
+
+
+def _normalise(spec: str) -> str:
+    return str(Path(spec).expanduser().resolve()) if _is_path(spec) else spec
+
+
+def _import_file(path: str) -> str:
+    import importlib.util
+
+    p = Path(path)
+    if not p.is_file():
+        raise SeqampcError(f"--module {path}: no such file (give a path to a .py file or a dotted module name)")
+    import hashlib
+
+    tag = hashlib.sha256(path.encode()).hexdigest()[:8]
+    name = p.stem if p.stem.isidentifier() and p.stem not in sys.modules else f"_seqampc_user_{p.stem}_{tag}"
+    spec = importlib.util.spec_from_file_location(name, p)
+    if spec is None or spec.loader is None:
+        raise SeqampcError(f"--module {path}: not a Python source file")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up while the class body runs
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        sys.modules.pop(name, None)
+        raise
+    return name
+
+
+def _import_name(name: str) -> str:
+    import importlib
+
+    if not all(part.isidentifier() for part in name.split(".")):
+        raise SeqampcError(f"--module {name!r} is neither a dotted module name nor a path to a .py file")
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.append(os.getcwd())  # like `python -m`: modules in the current directory are found
+    importlib.import_module(name)
+    return name
+
+
+def load_modules(specs: Iterable[str]) -> tuple[str, ...]:
+    """Import user modules (each calls :func:`register` for its systems); returns their normalised specs.
+
+    Each spec is a dotted module name (importable from ``sys.path`` or the current directory) or a path to a
+    ``.py`` file. A module already loaded is not imported again. Any failure (missing module or file, an
+    exception while the module runs) is one :class:`SeqampcError` line naming the spec.
+    """
+    done = []
+    for raw in specs:
+        spec = str(raw).strip()
+        if not spec:
+            continue
+        key = _normalise(spec)
+        if key not in _LOADED:
+            try:
+                _LOADED[key] = _import_file(key) if _is_path(spec) else _import_name(key)
+            except SeqampcError:
+                raise
+            except ModuleNotFoundError as exc:
+                raise SeqampcError(f"--module {spec}: no module named {exc.name!r} (searched sys.path and the "
+                                   f"current directory); give a dotted module name or a path to a .py file") from None
+            except BaseException as exc:  # noqa: BLE001 - a user module may raise anything, even SystemExit
+                if isinstance(exc, KeyboardInterrupt):
+                    raise
+                first = (str(exc).strip().splitlines() or [""])[0]
+                raise SeqampcError(f"--module {spec}: importing it raised {type(exc).__name__}"
+                                   + (f": {first}" if first else "")) from None
+        done.append(key)
+    return tuple(done)
+
+
+def env_modules() -> list[str]:
+    """The specs in ``$SEQAMPC_MODULES`` (``os.pathsep``-separated; empty entries ignored)."""
+    return [s for s in os.environ.get(MODULES_ENV, "").split(os.pathsep) if s.strip()]
+
+
+def user_modules() -> tuple[str, ...]:
+    """Specs of the user modules loaded in this process, in load order (absolute paths for files)."""
+    return tuple(_LOADED)
+
+
+def modules_for(system: System) -> list[str]:
+    """What another process must :func:`load_modules` to rebuild ``system``: the loaded user modules, plus the
+    module defining its class when that is an importable user module (not ``__main__``, not seqampc's own)."""
+    out = list(_LOADED)
+    mod = type(system).__module__
+    if mod not in _LOADED.values() and mod not in ("__main__", "__mp_main__") and mod.split(".")[0] != "seqampc":
+        out.append(mod)
+    return out
 
 
 def _tupleize(v):

@@ -493,7 +493,10 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
     net.to("cpu")
     save_policy(run, net, {
         "system": system.name, "system_config": system.config_dict(), "system_hash": system.config_hash(),
-        "design_hash": data.design_hash(design.to_dict()), "K_delta": np.asarray(design.K_delta).tolist(),
+    from seqampc.systems import modules_for
+
+        "system_modules": modules_for(system), "design_hash": data.design_hash(design.to_dict()),
+        "K_delta": np.asarray(design.K_delta).tolist(),
         "datasets": manifests, "dataset_manifest_hash": manifests["train"]["hash"], "seed": cfg.seed,
         "fraction": cfg.fraction, "n_train": train_src.n, "train_config": dataclasses.asdict(cfg),
         "best_epoch": best["epoch"], "best_val_loss": best["val_loss"], "epochs_run": epoch, "stopped": stopped,
