@@ -1,5 +1,6 @@
-"""The ``seqampc`` command.
+"""The ``seqampc`` command (README "Command line" lists every command with its main options).
 
+    seqampc [--module MOD ...] COMMAND ...   import user modules that register systems first (or $SEQAMPC_MODULES)
     seqampc systems                         list systems, their sizes and config fields
     seqampc design --system NAME            compute (or load), verify and print the robust design
     seqampc solve  --system NAME            a few closed-loop steps of the robust NMPC expert
@@ -12,8 +13,10 @@
     seqampc study --preset demo|ci|full --out DIR   the whole study (resumable)
     seqampc demo                            the README's run command: the demo study on the kinematic vehicle
 
-Config overrides: ``--set FIELD=VALUE`` (repeatable; values are Python literals such as ``2.5`` or
-``(0.0, 1.0)``, parsed with ``ast.literal_eval``, never ``eval``). ``--preset paper`` selects the paper's literal
+Config overrides (design, solve, generate): ``--set FIELD=VALUE`` (repeatable). VALUE is parsed by the type of
+the system dataclass's field (:func:`seqampc.utils.config.parse_field`: ``v_max=2`` is the float ``2.0``,
+tuples as literals such as ``(0.0, 1.0)``, ``none`` for optional fields; never ``eval``); unknown fields,
+unparsable values, NaN and inf are refused with the field's name. ``--preset paper`` selects the paper's literal
 sampling times and horizons. User mistakes print one line ``error: ...`` and exit with status 2.
 """
 
@@ -30,23 +33,46 @@ import numpy as np
 from seqampc.errors import SeqampcError
 
 
-def _parse_sets(items: list[str] | None) -> dict:
+def _parse_sets(items: list[str] | None, target=None, what: str = "config") -> dict:
+    """``--set FIELD=VALUE`` items -> ``{field: value}``, each VALUE parsed by the type of ``target``'s field
+    (a dataclass; :func:`seqampc.utils.config.parse_field`): unknown fields, unparsable values, NaN and inf
+    are refused with one line naming the field. Without a dataclass ``target``: Python literals, else the text."""
+    import dataclasses
+
+    from seqampc.utils.config import field_types, parse_field
+
+    typed = target is not None and dataclasses.is_dataclass(target)
+    fields = {f.name: f for f in dataclasses.fields(target)} if typed else {}
+    types = field_types(target) if typed else {}
     out = {}
     for item in items or []:
         if "=" not in item:
             raise SeqampcError(f"--set expects FIELD=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
+        k, v = (a.strip() for a in item.split("=", 1))
+        if typed and k not in fields:
+            raise SeqampcError(f"{what} has no config field {k!r}; valid fields: {', '.join(sorted(fields))}")
+        if k in types:
+            f = fields[k]
+            default = f.default if f.default is not dataclasses.MISSING else None
+            try:
+                out[k] = parse_field(k, v, types[k], default)
+            except SeqampcError as exc:
+                raise SeqampcError(f"{what}: {exc}") from None
+            continue
         try:
-            out[k.strip()] = ast.literal_eval(v.strip())
+            out[k] = ast.literal_eval(v)
         except (ValueError, SyntaxError):
-            out[k.strip()] = v.strip()
+            out[k] = v
     return out
 
 
 def _system(args):
     from seqampc import systems
 
-    return systems.make(args.system, preset=args.preset, **_parse_sets(args.set))
+    factory = systems._REGISTRY.get(args.system)  # None: make() says the name is unknown and lists the valid ones
+    sets = _parse_sets(args.set, factory, args.system) if factory is not None else {}
+    return systems.make(args.system, preset=args.preset, **sets)
+
 
 
 def _design(system, args, quiet=False):

@@ -78,6 +78,9 @@ class DesignConfig:
     # (rates are overridden per system by System.contraction_rates(), e.g. the vehicles have none < 1)
 
     def __post_init__(self) -> None:
+        from seqampc.utils.config import check_fields
+
+        check_fields(self, "design: ")  # types of every field; NaN and inf refused
         if not self.rates or min(self.rates) <= 0:
             raise SeqampcError("design: rates must be a non-empty tuple of positive contraction rates [1/s]")
         if self.n_grid < 4 or self.n_verify < 100 or self.n_grid_disturbance < 1:

@@ -12,15 +12,23 @@ from seqampc.errors import SeqampcError
 
 
 def _float(name, v):
+    import math
+
     try:
-        return float(v)
+        x = float(v)
     except (TypeError, ValueError):
         raise SeqampcError(f"{name} expects a number, got {v!r}") from None
+    if not math.isfinite(x):
+        raise SeqampcError(f"{name} must be a finite number; got {v!r}")
+    return x
+
 
 
 def cmd_evaluate(args) -> int:
     from seqampc.evaluation import EvalConfig, evaluate
+    from seqampc.utils.io import check_writable
 
+    check_writable(args.out, "--out")  # a file or an unwritable place: one line now, not after the work
     cfg = EvalConfig(
         rollouts=_int("--rollouts", args.rollouts, 1), open_loop_points=_int("--open-loop-points", args.open_loop_points, 1),
         duration=None if args.duration is None else _float("--duration", args.duration), disturbance=args.disturbance,
@@ -38,7 +46,9 @@ def cmd_evaluate(args) -> int:
 
 def cmd_report(args) -> int:
     from seqampc.evaluation.report import build_report
+    from seqampc.utils.io import check_writable
 
+    check_writable(args.out, "--out", kind="file")
     path = build_report(args.evals, args.out)
     print(f"wrote {path}")
     return 0

@@ -99,6 +99,9 @@ class EvalConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        from seqampc.utils.config import check_fields
+
+        check_fields(self)  # types of every field; NaN and inf refused
         for f in ("open_loop_points", "rollouts"):
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= 1):
@@ -226,7 +229,10 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None,
 
     from seqampc import expert as sexpert
 
+    from seqampc.utils.io import check_writable
+
     cfg = cfg or EvalConfig()
+    check_writable(out_dir, "out_dir")  # before the policy and the data are loaded
     t0 = time.perf_counter()
     timings: dict = {}
     policy, ds = _load(run_dir, data_dir)

@@ -55,6 +55,9 @@ class ExpertConfig:
     each infeasible state then costs an extra IPOPT run of up to max_iter iterations). None disables it."""
 
     def __post_init__(self) -> None:
+        from seqampc.utils.config import check_fields
+
+        check_fields(self, "expert ")  # types of every field; NaN and inf refused
         if self.backend not in BACKENDS + ("auto",):
             raise SeqampcError(f"unknown expert backend {self.backend!r}; choose one of auto, {', '.join(BACKENDS)}")
         if not (isinstance(self.max_iter, int) and self.max_iter > 0):

@@ -30,9 +30,11 @@ def _run(cfg, out, device, quiet) -> int:
     from pathlib import Path
 
     from seqampc.study import run_study
+    from seqampc.utils.io import check_writable
 
     if device not in ("auto", "cpu", "cuda"):
         raise SeqampcError(f"--device must be auto, cpu or cuda; got {device!r}")
+    check_writable(out, "--out")
     t0 = time.perf_counter()
     rep = run_study(cfg, out, device=device, progress=not quiet)
     dt = time.perf_counter() - t0

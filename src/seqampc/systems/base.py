@@ -36,6 +36,7 @@ import casadi as ca
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.utils.config import check_fields
 
 __all__ = ["CASADI", "NUMPY", "TORCH", "Ops", "System"]
 
@@ -271,6 +272,8 @@ class System:
 
     # --- validation and identity ---------------------------------------------------------------------------
     def __post_init__(self) -> None:
+        # every field against its annotation (float: finite, int -> float; tuples; X | None), one line naming it
+        check_fields(self, f"{self.name}: ")
         if not isinstance(self.N, (int, np.integer)) or isinstance(self.N, bool) or self.N < 1:
             raise SeqampcError(f"{self.name}: N must be a positive integer; got {self.N!r}")
         if not (isinstance(self.Ts, (int, float)) and np.isfinite(self.Ts) and self.Ts > 0):

@@ -14,14 +14,26 @@ import sys
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["add_parser", "cmd_train", "config_from_args"]
+__all__ = ["add_parser", "check_paths", "cmd_train", "config_from_args"]
 
 
-def _number(name: str, v, kind=float):
+def _number(name: str, v, kind=float, low=None, high=None, low_open=False):
+    """``v`` (a command-line string) as ``kind``, finite and within ``[low, high]`` (``(low, high]`` if
+    ``low_open``), or one line naming the option ``name``."""
+    import math
+
     try:
-        return kind(v)
+        x = kind(v)
     except (TypeError, ValueError):
         raise SeqampcError(f"{name} expects {'an integer' if kind is int else 'a number'}, got {v!r}") from None
+    if kind is float and not math.isfinite(x):
+        raise SeqampcError(f"{name} must be a finite number; got {v!r}")
+    if (low is not None and (x <= low if low_open else x < low)) or (high is not None and x > high):
+        lo = "" if low is None else f"{'>' if low_open else '>='} {low}"
+        hi = "" if high is None else f"<= {high}"
+        raise SeqampcError(f"{name} must be {' and '.join(b for b in (lo, hi) if b)}; got {v!r}")
+    return x
+
 
 
 def add_parser(subparsers):
@@ -49,8 +61,21 @@ def add_parser(subparsers):
 
 
 def config_from_args(args):
-    from seqampc.training.loop import TrainConfig
+    """The :class:`TrainConfig` of the command line. Every option is checked here, with its name, before torch is
+    imported or a dataset is opened (the numeric ones first: they need nothing but the strings)."""
+    from seqampc.training.loop import LR_SCHEDULES, TrainConfig
 
+    opts = dict(fraction=_number("--fraction", args.fraction, float, 0, 1, low_open=True),
+                epochs=_number("--epochs", args.epochs, int, 1), patience=_number("--patience", args.patience, int, 1),
+                batch_size=_number("--batch-size", args.batch_size, int, 1),
+                lr=_number("--lr", args.lr, float, 0, low_open=True), seed=_number("--seed", args.seed, int, 0),
+                checkpoint_every=_number("--checkpoint-every", args.checkpoint_every, int, 1))
+    if args.lr_schedule not in LR_SCHEDULES:
+        raise SeqampcError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}; got {args.lr_schedule!r}")
+    if args.device not in ("auto", "cpu", "cuda"):
+        raise SeqampcError(f"--device must be auto, cpu or cuda; got {args.device!r}")
+    if args.policy not in ("mlp", "rnn"):  # = seqampc.policies.KINDS, which TrainConfig checks again (with torch)
+        raise SeqampcError(f"unknown policy {args.policy!r}; choose --policy mlp or rnn")
     pc = {}
     if args.step_input is not None:
         if args.policy != "rnn":
@@ -58,18 +83,28 @@ def config_from_args(args):
         pc["step_input"] = args.step_input
     if args.target is not None:
         pc["target"] = args.target
-    return TrainConfig(policy=args.policy, policy_config=pc, fraction=_number("--fraction", args.fraction),
-                       epochs=_number("--epochs", args.epochs, int), patience=_number("--patience", args.patience, int),
-                       batch_size=_number("--batch-size", args.batch_size, int), lr=_number("--lr", args.lr),
-                       lr_schedule=args.lr_schedule, device=args.device, seed=_number("--seed", args.seed, int),
-                       checkpoint_every=_number("--checkpoint-every", args.checkpoint_every, int),
-                       progress=not args.quiet)
+    return TrainConfig(policy=args.policy, policy_config=pc, lr_schedule=args.lr_schedule, device=args.device,
+                       progress=not args.quiet, **opts)
+
+
+def check_paths(args) -> None:
+    """Cheap checks of ``--out``, ``--data`` and ``--val`` before any dataset is opened."""
+    from pathlib import Path
+
+    from seqampc.utils.io import check_writable
+
+    check_writable(args.out, "--out")
+    for opt, path in (("--data", args.data), ("--val", args.val)):
+        if not Path(path).exists():
+            raise SeqampcError(f"{opt} {path} does not exist; create it with `seqampc generate`")
 
 
 def cmd_train(args) -> int:
-    from seqampc.training.loop import train
+    from seqampc.training.loop import resolve_device, train
 
     cfg = config_from_args(args)
+    resolve_device(cfg.device)  # --device cuda without CUDA: one line, before the data are read
+    check_paths(args)
     result = train(cfg, args.data, args.val, args.out, report=lambda m: print(m, file=sys.stderr, flush=True))
     print(result.line())
     return 0

@@ -94,7 +94,9 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         from seqampc import policies
+        from seqampc.utils.config import check_fields
 
+        check_fields(self)  # types of every field; NaN and inf refused
         if self.policy not in policies.KINDS:
             raise SeqampcError(f"unknown policy {self.policy!r}; choose one of {', '.join(policies.KINDS)}")
         object.__setattr__(self, "policy_config", dict(self.policy_config))

@@ -33,3 +33,27 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically (see :func:`atomic_open`)."""
     with atomic_open(path, "w") as f:
         f.write(text)
+
+
+def check_writable(path: str | os.PathLike, option: str = "--out", kind: str = "dir") -> Path:
+    """Refuse an output location that cannot work, before any work starts; creates nothing.
+
+    ``kind="dir"``: ``path`` must be a folder or not exist yet; ``kind="file"``: it must not be a folder. Either
+    way its nearest existing ancestor must be a writable folder. Raises :class:`~seqampc.errors.SeqampcError`
+    (one line naming ``option``); returns ``Path(path)``.
+    """
+    from seqampc.errors import SeqampcError
+
+    p = Path(path)
+    if kind == "dir" and p.exists() and not p.is_dir():
+        raise SeqampcError(f"{option} {p} is a file; pass a folder (a new one, or the one to continue)")
+    if kind == "file" and p.is_dir():
+        raise SeqampcError(f"{option} {p} is a folder; pass a file name (e.g. {p / 'REPORT.md'})")
+    anc = p if (kind == "dir" and p.is_dir()) else p.parent
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise SeqampcError(f"{option} {p}: {anc} is a file, not a folder; choose another {option}")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise SeqampcError(f"{option} {p}: {anc} is not writable; choose another {option}")
+    return p
