@@ -74,7 +74,6 @@ def _system(args):
     return systems.make(args.system, preset=args.preset, **sets)
 
 
-
 def _design(system, args, quiet=False):
     from seqampc import design
 
@@ -395,6 +394,7 @@ def main(argv: list[str] | None = None) -> int:
         previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         args = parser.parse_args(argv)
+        load_user_modules(args)
         return int(args.func(args) or 0)
     except SeqampcError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -408,5 +408,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-        load_user_modules(args)
     sys.exit(main())

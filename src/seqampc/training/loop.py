@@ -346,6 +346,7 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
     from seqampc import data, policies
     from seqampc.policies.checkpoint import load_torch_state, save_policy, save_torch_state
     from seqampc.policies.normalize import Normalization
+    from seqampc.training.optim import adam
     from seqampc.utils.io import atomic_write_text
     from seqampc.utils.provenance import provenance
 
@@ -392,7 +393,7 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
     net = policies.make(cfg.policy, system, K_delta=design.K_delta, **cfg.policy_config)
     net.set_normalization(Normalization.from_moments(*train_src.moments()))
     net.to(device)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)  # torch.optim.Adam, no dynamo import
     plateau = (torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=cfg.lr_factor, patience=cfg.lr_patience,
                                                           min_lr=cfg.min_lr) if cfg.lr_schedule == "plateau" else None)
 
@@ -491,12 +492,12 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
         bar.close()
 
     # --- restore the best weights, write the policy, plot ---------------------------------------------------
+    from seqampc.systems import modules_for
+
     net.load_state_dict(best_state)
     net.to("cpu")
     save_policy(run, net, {
         "system": system.name, "system_config": system.config_dict(), "system_hash": system.config_hash(),
-    from seqampc.systems import modules_for
-
         "system_modules": modules_for(system), "design_hash": data.design_hash(design.to_dict()),
         "K_delta": np.asarray(design.K_delta).tolist(),
         "datasets": manifests, "dataset_manifest_hash": manifests["train"]["hash"], "seed": cfg.seed,
