@@ -157,9 +157,6 @@ class RobustDesign:
         kw["constraint_labels"] = tuple(kw["constraint_labels"])
         return cls(**kw)
 
-    def summary(self) -> str:
-        lines = [
-            f"system {self.system} ({self.system_hash}), terminal set: {self.terminal}",
     def margin_tolerances(self) -> dict[str, float]:
         """``{margin name: tol}``: the design was accepted because each ``verification[name] >= -tol``.
 
@@ -173,6 +170,9 @@ class RobustDesign:
                "stop_set_motion_margin": STOP_SET_TOL}
         return {k: tol[k] for k in self.verification if k in tol}
 
+    def summary(self) -> str:
+        lines = [
+            f"system {self.system} ({self.system_hash}), terminal set: {self.terminal}",
             (f"  rho = {self.rho:.6f}, w_bar = {self.w_bar:.3e}, s_N = {self.s[-1]:.3e}, "
              f"s_inf = {self.s_inf:.3e}"),
             "  K_delta = " + np.array2string(self.K_delta, precision=3, max_line_width=200).replace("\n", "\n" + " " * 12),
