@@ -238,3 +238,123 @@ def test_summary_table_matches_the_metrics(tmp_path):
                   if m["system"] == "quadcopter" and m["policy"] == "mlp" and m["training"]["fraction"] == 1.0])
     cell = f"{v[0]:.1f}" if v.size == 1 else f"{v.mean():.1f} ± {v.std(ddof=1):.1f}"  # mean ± sample std over seeds
     assert f"| {v.size} | {cell} (72) |" in quad_mlp
+
+
+def _tables(text):
+    """``{heading: (header cells, data rows as cell lists)}`` of every Markdown table in the report."""
+    out = {}
+    for block in text.split("\n## ")[1:]:
+        heading = block.splitlines()[0]
+        lines = [ln for ln in block.splitlines() if ln.startswith("|")]
+        if lines:
+            cells = lambda ln: [c.strip() for c in ln.strip().strip("|").split("|")]
+            out[heading] = (cells(lines[0]), [cells(ln) for ln in lines[2:]])
+    return out
+
+
+def test_every_table_says_training_size_epochs_and_seeds(evals):
+    _root, _dirs, _out, text = evals
+    tables = {h: t for h, t in _tables(text).items() if h.startswith("Table")}
+    assert len(tables) == 5  # 1, 2, 2b, 3, 4 (the fabricated metrics have no naive_violations_pct: no Table 5)
+    for heading, (header, rows) in tables.items():
+        assert header[:5] == ["System", "Policy", "Train samples", "Epochs", "Seeds"], heading
+        assert len(set(header)) == len(header), f"{heading}: duplicate column names {header}"
+        for r in rows:
+            cell = dict(zip(header, r))
+            if cell["System"] == "Quadcopter":  # one seed, 1/4 of 1,000 samples, 4,920 epochs
+                assert (cell["Train samples"], cell["Epochs"], cell["Seeds"]) == ("250 (1/4x)", "4920", "1 (id 0)")
+            else:  # two seeds of the kinematic vehicle on 1,000 samples
+                assert cell["Train samples"] == "1,000 (1x)" and cell["Seeds"] == "2 (ids 0, 1)", heading
+    h1 = tables["Table 1: open loop"][0]
+    assert "paper Epochs" in h1 and "paper Feas. [%]" in h1 and "paper" not in h1
+    r = _row(text, "ST-Vehicle Kinematic", "Seq-AMPC (RNN)", "| 4100 ± 141 |")  # epochs 4000, 4200
+    assert "| 4,100 |" in r  # the paper's 4.1 x 10^3 in the same unit
+
+
+def test_cells_with_their_own_n(tmp_path):
+    """The expert's target rate and the cost ratio come from fewer rollouts than the row's n: they say so."""
+    kin = systems.make("kinematic_vehicle")
+    d = _write_eval(tmp_path / "e", kin, "rnn", 0)
+    m = json.loads((d / "metrics.json").read_text())
+    m["closed_loop"]["expert"]["n"] = 20
+    m["closed_loop"]["cost_ratio"]["n"] = 15
+    (d / "metrics.json").write_text(json.dumps(m))
+    text = build_report([d], tmp_path / "r.md").read_text()
+    header, rows = _tables(text)["Table 2: closed loop, nominal plant"]
+    cell = dict(zip(header, rows[0]))
+    assert cell["n rollouts"] == "100"
+    assert cell["Target reached, expert [%]"] == "97.0 [92.0, 99.0] (n = 20)"
+    assert cell["Cost ratio (mean)"] == "1.07 [1.03, 1.11] (n = 15)"
+    assert cell["Cost ratio (median)"] == "1.05 (n = 15)"
+    assert cell["Target reached, wrapped [%]"] == "80.0 [78.0, 82.0]"  # counted over the row's n: no suffix
+    # and a missing Table 3 says why
+    t3 = text.split("## Table 3: data scaling")[1].split("##")[0]
+    assert "Not shown: every evaluation given was trained on the full training set" in t3
+
+
+def test_disturbed_table_says_which_cells_equal_the_nominal_and_why(evals, tmp_path):
+    _root, _dirs, _out, text = evals
+    t2b = text.split("## Table 2b")[1].split("## Table 3")[0]
+    # kinematic Seq-AMPC: wrapped safe, interventions, target rates and cost equal (only naive safe moved, -10)
+    assert "**Cells equal to Table 2**" in t2b and "Wrapped safe [%] (1 of 1)" in t2b
+    assert "Naive safe [%] (" not in t2b and "Interv. steps [%] (1 of 1)" in t2b
+    # eps 0.005 over the narrowest input range 2 delta_max = 0.873 rad/s
+    kin = systems.make("kinematic_vehicle")
+    assert f"ST-Vehicle Kinematic {100 * 0.005 / (2 * kin.delta_max):.2g} %" in t2b
+    assert "Expected at this eps" in t2b and "simulated separately" in t2b
+    # a disturbed section identical to the nominal one in every column is flagged, not explained away
+    d = _write_eval(tmp_path / "same", kin, "mlp", 0)
+    m = json.loads((d / "metrics.json").read_text())
+    m["closed_loop_disturbed"] = dict(m["closed_loop"], plant="disturbed", disturbance=0.005)
+    (d / "metrics.json").write_text(json.dumps(m))
+    t2b = build_report([d], tmp_path / "r.md").read_text().split("## Table 2b")[1].split("## Table 3")[0]
+    assert "Identical to the nominal row in every column: ST-Vehicle Kinematic / AMPC (MLP) / 1x" in t2b
+    assert "simulated separately" not in t2b
+
+
+def _double_integrator():
+    """The README's user-system example (registers ``double_integrator``)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    name = "_test_report_double_integrator"
+    if name not in sys.modules:
+        path = Path(__file__).resolve().parent.parent / "examples" / "double_integrator.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return systems.make("double_integrator")
+
+
+def test_report_on_a_user_system(tmp_path):
+    """A system that is not one of the paper's: its own tables and figures, no paper rows or columns."""
+    di = _double_integrator()
+    T = 30
+    x0 = np.array([0.0, 0.5])
+    nU, wU = np.full((T, 1), di.a_max), np.full((T, 1), -0.2)
+    nX, wX = di.rollout(x0, nU), di.rollout(x0, wU)
+    k = int(np.argmax(di.constraints(nX[:-1], nU).max(axis=1) > 0))
+    ro = {"t": np.arange(T + 1) * di.Ts, "p": np.zeros((1, 0)), "naive_X": nX[None], "naive_U": nU[None],
+          "wrapped_X": wX[None], "wrapped_U": wU[None], "naive_violation_step": np.array([k]),
+          "wrapped_accepted": np.ones((1, T), dtype=bool)}
+    dirs = [_write_eval(tmp_path / f"di_{p}", di, p, 0, rollouts=ro, disturbed=True) for p in ("mlp", "rnn")]
+    out = build_report(dirs, tmp_path / "report" / "REPORT.md")
+    text = out.read_text()
+    assert "no evaluation given" not in text
+    for paper_name in ("Quadcopter", "ST-Vehicle", "quadcopter", "kinematic"):
+        assert paper_name not in text, paper_name
+    assert "double_integrator is not one of the paper's benchmarks" in text
+    tables = {h: t for h, t in _tables(text).items() if h.startswith("Table")}
+    assert {"Table 1: open loop", "Table 2: closed loop, nominal plant", "Table 2b: closed loop, disturbed plant",
+            "Table 4: reasons for applying the safe candidate"} <= set(tables)
+    for heading, (header, rows) in tables.items():
+        assert not any(c.startswith("paper") for c in header), heading
+        assert [r[0] for r in rows] == ["double_integrator"] * len(rows)
+    assert "Not shown: every evaluation given" in text  # Table 3
+    # eps 0.005 of the input range 2 a_max = 2 m/s^2
+    assert "double_integrator 0.25 %" in text
+    png = out.parent / "figures" / "double_integrator_trajectory.png"
+    assert png.read_bytes()[:8] == PNG_MAGIC
+    assert "left the states over time" in text and "Re-rendered from" in text

@@ -438,7 +438,8 @@ def _arena_figure(system, ex: dict, title: str):
     for a, idx in zip(axes[1:], panels):
         _variable_panel(a, ex, system, idx, bounds, viol)
     _finish_time_axes(axes, t)
-    extra = [Patch(fc="lightsteelblue", ec="steelblue", label=f"obstacle ($r_{{safe}}$ = {system.r_safe:g} {su[0] if su else ''})"),
+    r_unit = su[0] if su else ""
+    extra = [Patch(fc="lightsteelblue", ec="steelblue", label=f"obstacle ($r_{{safe}}$ = {system.r_safe:g} {r_unit})"),
              Line2D([], [], marker="*", color="gold", mec="k", ls="none", ms=10, label="target"),
              Line2D([], [], marker="o", color="k", ls="none", ms=5, label="start")]
     _legend(fig, None if viol is None else viol["label"], shaded, bool(bounds), extra)

@@ -441,8 +441,9 @@ def _table1(groups) -> list[str]:
     return (["## Table 1: open loop", "",
              ("Feasibility of the naive policy's predicted input sequence (the feasible set U^N(x)) on the test "
              "data. **The paper's Table 1 protocol is the successor state**: the sequence is predicted at the state "
-             "reached by applying the policy's first input at the feasible test state, so compare the paper "
-             "column with *Feas. successor*. *Feas. test state* predicts at the test state itself. *Epochs*: "
+             "reached by applying the policy's first input at the feasible test state"
+             + (", so compare the paper column with *Feas. successor*" if with_paper else "") + ". "
+             "*Feas. test state* predicts at the test state itself. *Epochs*: "
              "epochs run until early stopping or the epoch limit (`training.epochs`; the paper's in the same "
              "unit). State / Term. fail: % of test points whose prediction violates the state/input constraints / "
              "misses the terminal set."),
@@ -587,8 +588,9 @@ def _table2(groups) -> tuple[list[str], list[str]]:
     t2b = []
     if disturbed[1]:
         t2b = ["## Table 2b: closed loop, disturbed plant", "",
-               ("As Table 2 with an input disturbance ||d||_inf <= eps on the plant (column *eps*). The paper reports "
-               "no disturbed-plant numbers; compare with the paper columns of Table 2."), ""]
+               ("As Table 2 with an input disturbance ||d||_inf <= eps on the plant (column *eps*)."
+                + (" The paper reports no disturbed-plant numbers; compare with the paper columns of Table 2."
+                   if with_paper else "")), ""]
         t2b += _table(disturbed[0], disturbed[1]) + [""] + _disturbed_note(groups, nominal, disturbed)
     return t2, t2b
 
@@ -642,7 +644,8 @@ def _table4(groups) -> list[str]:
     for (s, p, f), es in groups.items():
         plants = sorted({k for e in es for k in e.closed_loop_sections()}, key=lambda k: (k[0] != "nominal", k))
         for plant, eps in plants:
-            pairs = [(e, e.closed_loop_sections()[(plant, eps)]) for e in es if (plant, eps) in e.closed_loop_sections()]
+            pairs = [(e, e.closed_loop_sections()[(plant, eps)]) for e in es
+                     if (plant, eps) in e.closed_loop_sections()]
             ents = [e for e, _ in pairs]
             by_id = {e.id: sec for e, sec in pairs}
             st = _lookup(by_id, "reasons_pct")
