@@ -40,12 +40,15 @@ import dataclasses
 import itertools
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import cvxpy as cp
 import numpy as np
 
 from seqampc.errors import DesignInfeasibleError, SeqampcError, VerificationError
 from seqampc.systems.base import System
+
+if TYPE_CHECKING:  # cvxpy (~1 s to import) is loaded only where a design is computed, not to load a cached one
+    import cvxpy as cp
 
 __all__ = ["STOP_SET_TOL", "DesignConfig", "RobustDesign", "compute_design"]
 
@@ -249,6 +252,8 @@ def _solve(prob: cp.Problem) -> str:
     """Solve with Clarabel; "optimal_inaccurate" is accepted because every result is verified afterwards."""
     import warnings
 
+    import cvxpy as cp
+
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Solution may be inaccurate")
         try:
@@ -274,6 +279,8 @@ def _slack_scales(system: System) -> np.ndarray:
 
 
 def _tube_lmi(system, rho_lmi, A, B, rows, Bd_grid, eps):
+    import cvxpy as cp
+
     nx, nu = system.nx, system.nu
     X = cp.Variable((nx, nx), symmetric=True)
     Y = cp.Variable((nu, nx))
@@ -362,6 +369,8 @@ def _tube_sizes(rho, w_bar, N):
 # terminal ingredients
 # ------------------------------------------------------------------------------------------------------------
 def _terminal_lmi(system, A, B):
+    import cvxpy as cp
+
     nx, nu = system.nx, system.nu
     Qh = _sqrtm_psd(system.Q)
     Rh = _sqrtm_psd(system.R)

@@ -4,10 +4,36 @@
 * :func:`simulate` -- batched closed loop of any proposal function under the safety filter.
 * :func:`open_loop` -- the paper's open-loop feasibility protocol.
 * ``report.build_report`` (``seqampc report``) -- the paper's tables side by side with its numbers.
+
+The names are loaded on first use, so that importing ``seqampc.evaluation.command`` (the CLI's parser) does
+not import the safety filter, the design or CasADi.
 """
 
-from seqampc.evaluation.closed_loop import ClosedLoopResult, ExpertProposer, simulate
-from seqampc.evaluation.evaluate import EvalConfig, evaluate
-from seqampc.evaluation.open_loop import open_loop
+import sys
+import types
+
+_WHERE = {"ClosedLoopResult": "closed_loop", "ExpertProposer": "closed_loop", "simulate": "closed_loop",
+          "EvalConfig": "evaluate", "evaluate": "evaluate", "open_loop": "open_loop"}
 
 __all__ = ["ClosedLoopResult", "EvalConfig", "ExpertProposer", "evaluate", "open_loop", "simulate"]
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        import importlib
+
+        return getattr(importlib.import_module(f"seqampc.evaluation.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'seqampc.evaluation' has no attribute {name!r}")
+
+
+class _Package(types.ModuleType):
+    """The functions ``evaluate`` and ``open_loop`` stay this package's attributes when their submodules of the
+    same name are imported (the import system binds a loaded submodule on its parent), as with eager imports."""
+
+    def __setattr__(self, name, value):
+        if isinstance(value, types.ModuleType) and _WHERE.get(name) == name:
+            value = getattr(value, name)
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

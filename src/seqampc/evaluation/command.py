@@ -1,7 +1,7 @@
 """CLI of the evaluation stage: ``seqampc evaluate`` and ``seqampc report``.
 
     seqampc evaluate --run RUN --data TEST --out EVAL [--rollouts R] [--open-loop-points M] [--disturbance]
-                     [--duration S] [--expert-rollouts K] [--seed S] [--no-figures] [--quiet]
+                     [--duration S] [--expert-rollouts K] [--seed S] [--no-figures] [--threads N] [--quiet]
     seqampc report EVAL [EVAL ...] --out REPORT.md
 """
 
@@ -23,8 +23,11 @@ def _float(name, v):
     return x
 
 
-
 def cmd_evaluate(args) -> int:
+    from seqampc.utils.threads import limit_threads, resolve_threads
+
+    threads = resolve_threads(args.threads)  # before the heavy imports below
+
     from seqampc.evaluation import EvalConfig, evaluate
     from seqampc.utils.io import check_writable
 
@@ -36,7 +39,8 @@ def cmd_evaluate(args) -> int:
         expert_rollouts=min(_int("--expert-rollouts", args.expert_rollouts, 0), _int("--rollouts", args.rollouts, 1)),
         seed=_int("--seed", args.seed, 0), figures=not args.no_figures, progress=not args.quiet,
         naive_saturation=not args.no_saturation, project_inputs=not args.no_projection)
-    m = evaluate(args.run, args.data, args.out, cfg)
+    with limit_threads(threads):
+        m = evaluate(args.run, args.data, args.out, cfg)
     ol = m["open_loop"]
     print(f"open loop ({ol['n']} points): feasible {ol['feasible_pct']:.1f}% at the test state, "
           f"{ol['successor_feasible_pct']:.1f}% at the successor")
@@ -72,6 +76,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--no-projection", action="store_true",
                    help="check proposals as they are, without clipping them to the tightened input box")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--threads", default=None, metavar="N",
+                   help="PyTorch threads of this process (default $SEQAMPC_THREADS or 1; see README)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_evaluate)
 

@@ -1,7 +1,8 @@
 """CLI of the study: ``seqampc study`` and ``seqampc demo``.
 
     seqampc study --preset demo|ci|full --out DIR [--systems ...] [--seeds 0 1 2] [--device auto|cpu|cuda]
-    seqampc demo [--out DIR]          the ``demo`` preset (the README's run command)
+                  [--threads N]
+    seqampc demo [--out DIR] [--threads N]        the ``demo`` preset (the README's run command)
 """
 
 from __future__ import annotations
@@ -26,17 +27,20 @@ def _seeds(items):
         raise SeqampcError(f"--seeds expects integers, got {items}") from None
 
 
-def _run(cfg, out, device, quiet) -> int:
+def _run(cfg, out, device, quiet, threads=None) -> int:
     from pathlib import Path
 
     from seqampc.study import run_study
     from seqampc.utils.io import check_writable
+    from seqampc.utils.threads import limit_threads, resolve_threads
 
     if device not in ("auto", "cpu", "cuda"):
         raise SeqampcError(f"--device must be auto, cpu or cuda; got {device!r}")
     check_writable(out, "--out")
+    threads = resolve_threads(threads)
     t0 = time.perf_counter()
-    rep = run_study(cfg, out, device=device, progress=not quiet)
+    with limit_threads(threads):
+        rep = run_study(cfg, out, device=device, progress=not quiet)
     dt = time.perf_counter() - t0
     out = Path(out)
     print(f"\nstudy {cfg.name!r} finished in {dt / 60:.1f} min")
@@ -49,11 +53,11 @@ def _run(cfg, out, device, quiet) -> int:
 
 def cmd_study(args) -> int:
     cfg = _preset(args.preset).select(args.systems, _seeds(args.seeds))
-    return _run(cfg, args.out or f"study_{cfg.name}", args.device, args.quiet)
+    return _run(cfg, args.out or f"study_{cfg.name}", args.device, args.quiet, args.threads)
 
 
 def cmd_demo(args) -> int:
-    return _run(_preset("demo"), args.out, args.device, args.quiet)
+    return _run(_preset("demo"), args.out, args.device, args.quiet, args.threads)
 
 
 def add_parsers(sub) -> None:
@@ -63,11 +67,15 @@ def add_parsers(sub) -> None:
     p.add_argument("--systems", nargs="*", default=None, help="subset of the preset's systems")
     p.add_argument("--seeds", nargs="*", default=None, help="training seeds (default: the preset's)")
     p.add_argument("--device", default="auto", help="training device auto | cpu | cuda")
+    p.add_argument("--threads", default=None, metavar="N",
+                   help="PyTorch threads of training and evaluation (default $SEQAMPC_THREADS or 1; see README)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("demo", help="small end-to-end demo on the kinematic vehicle (<= 10 min on 2 cores)")
     p.add_argument("--out", default="demo", metavar="DIR", help="output folder (default ./demo)")
     p.add_argument("--device", default="auto", help="training device auto | cpu | cuda")
+    p.add_argument("--threads", default=None, metavar="N",
+                   help="PyTorch threads of training and evaluation (default $SEQAMPC_THREADS or 1; see README)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_demo)

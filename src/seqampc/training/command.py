@@ -35,7 +35,6 @@ def _number(name: str, v, kind=float, low=None, high=None, low_open=False):
     return x
 
 
-
 def add_parser(subparsers):
     """Register ``train`` on an ``argparse`` subparsers object; returns the new parser."""
     p = subparsers.add_parser("train", help="train an AMPC (mlp) or Seq-AMPC (rnn) policy on a dataset")
@@ -50,6 +49,8 @@ def add_parser(subparsers):
     p.add_argument("--lr", default="1e-3", metavar="LR", help="initial Adam learning rate")
     p.add_argument("--lr-schedule", default="plateau", metavar="plateau|cosine|constant")
     p.add_argument("--device", default="auto", metavar="auto|cpu|cuda")
+    p.add_argument("--threads", default=None, metavar="N",
+                   help="PyTorch threads of this process (default $SEQAMPC_THREADS or 1; see README)")
     p.add_argument("--seed", default="0", metavar="S")
     p.add_argument("--step-input", default=None, metavar="state|prev_input|rollout",
                    help="rnn: what the cell receives at each step (default state)")
@@ -102,9 +103,13 @@ def check_paths(args) -> None:
 def cmd_train(args) -> int:
     from seqampc.training.loop import resolve_device, train
 
+    from seqampc.utils.threads import limit_threads, resolve_threads
+
     cfg = config_from_args(args)
+    threads = resolve_threads(args.threads)
     resolve_device(cfg.device)  # --device cuda without CUDA: one line, before the data are read
     check_paths(args)
-    result = train(cfg, args.data, args.val, args.out, report=lambda m: print(m, file=sys.stderr, flush=True))
+    with limit_threads(threads):
+        result = train(cfg, args.data, args.val, args.out, report=lambda m: print(m, file=sys.stderr, flush=True))
     print(result.line())
     return 0
