@@ -272,6 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap = _Parser(prog="seqampc", description="Safe learning-based nonlinear MPC.")
     ap.add_argument("--version", action="version", version=f"seqampc {__version__}")
+    ap.add_argument("--module", action="append", dest="modules", default=None, metavar="MOD", help=_MODULE_HELP)
     sub = ap.add_subparsers(dest="command", required=True)
 
     def add_system(p, required=True):
@@ -285,7 +286,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("design", help="compute, verify and print the robust design of a system")
     add_system(p)
     p.add_argument("--recompute", action="store_true", help="ignore the cached artefact")
-    ap.add_argument("--module", action="append", dest="modules", default=None, metavar="MOD", help=_MODULE_HELP)
     p.add_argument("--json", action="store_true", help="also print the artefact as JSON")
     p.set_defaults(func=cmd_design)
 
@@ -335,23 +335,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", default="100", help="size of the random subset to re-verify (default 100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random subset")
     p.set_defaults(func=cmd_inspect)
-    return ap
-
-
-DEFAULT_CHUNK_SIZE = 32  # keep equal to seqampc.data.DEFAULT_CHUNK_SIZE (not imported: the CLI starts fast)
-
-
-def _int_arg(name: str, v, minimum: int = 1) -> int:
-    try:
-        n = int(v)
-    except (TypeError, ValueError):
-        raise SeqampcError(f"{name} expects an integer, got {v!r}") from None
-    if n < minimum:
-        raise SeqampcError(f"{name} must be {'positive' if minimum == 1 else f'>= {minimum}'}; got {n}")
     for p in sub.choices.values():  # also accepted after the subcommand: seqampc generate --module MOD ...
         p.add_argument("--module", action="append", dest="modules_after", default=argparse.SUPPRESS, metavar="MOD",
                        help=_MODULE_HELP)
-    return n
+    return ap
 
 
 _MODULE_HELP = ("import a user module that registers systems (seqampc.systems.register) before the command runs: "
@@ -368,6 +355,19 @@ def load_user_modules(args) -> None:
         from seqampc import systems
 
         systems.load_modules(specs)
+
+
+DEFAULT_CHUNK_SIZE = 32  # keep equal to seqampc.data.DEFAULT_CHUNK_SIZE (not imported: the CLI starts fast)
+
+
+def _int_arg(name: str, v, minimum: int = 1) -> int:
+    try:
+        n = int(v)
+    except (TypeError, ValueError):
+        raise SeqampcError(f"{name} expects an integer, got {v!r}") from None
+    if n < minimum:
+        raise SeqampcError(f"{name} must be {'positive' if minimum == 1 else f'>= {minimum}'}; got {n}")
+    return n
 
 
 def _positive_int(v: str) -> int:
