@@ -5,13 +5,18 @@ state, no display needed) and return the path of the written PNG.
 
 * :func:`learning_curves`: train (dashed) and validation (solid) loss of several policies on one log-y axes,
   the best epoch of each marked (the paper's learning-curve figure).
-* :func:`trajectory_figure`: one example rollout of ``rollouts.npz`` (written by ``seqampc evaluate``). Vehicles:
-  left the arena with the active obstacles (safety radius), start, target, the naive trajectory (orange) and the
-  safe, wrapped one (blue) with a red cross at the naive's first constraint violation; right, over time, the
-  clearance to the nearest obstacle boundary (zero line), the steering and the acceleration (the paper's
-  vehicle figure). Quadcopter (no obstacles): positions ``x1..x3`` over time and, on the right, the largest
-  constraint value ``max_i g_i(x_k, u_k)`` (zero line) and the inputs. Time steps in which the wrapper applied
-  the safe candidate instead of the proposal are shaded grey.
+* :func:`trajectory_figure`: one example rollout of ``rollouts.npz`` (written by ``seqampc evaluate``), laid out
+  from the system's own labels, units, sizes and constraints (no per-system code). Any system: on the left the
+  states over time, one panel per unit; on the right the largest constraint value ``max_i g_i(x_k, u_k)``
+  (zero line) and the inputs, one panel per unit. Systems with an ``arena`` and obstacles (the vehicles): the
+  arena on the left (obstacles with their safety radius, start, target, both paths), on the right the
+  clearance to the nearest obstacle, every bounded state other than the position, and every input. The naive
+  rollout is orange (faint after its first violation), the safe, wrapped one blue; each constraint that bounds a
+  single variable (found by :func:`single_variable_bounds` from ``g`` itself) is a grey dashed line on that
+  variable's panel; the red cross at the naive's first violation is named by the violated constraint's label
+  and sits on the panel of the quantity it bounds (a constraint on several variables: the clearance or the
+  ``max g`` panel). Time steps in which the wrapper applied the safe candidate are shaded grey; the legend
+  sits below the panels.
 """
 
 from __future__ import annotations
@@ -23,7 +28,8 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["NAIVE_COLOR", "SAFE_COLOR", "learning_curves", "load_rollouts", "trajectory_figure"]
+__all__ = ["NAIVE_COLOR", "SAFE_COLOR", "build_trajectory_figure", "learning_curves", "load_rollouts",
+           "single_variable_bounds", "trajectory_caption", "trajectory_figure"]
 
 NAIVE_COLOR = "tab:orange"
 SAFE_COLOR = "tab:blue"
