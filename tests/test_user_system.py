@@ -75,6 +75,53 @@ def test_module_errors_are_one_line(tmp_path, capsys):
     assert "broken_user_system" not in sys.modules  # a failed import leaves nothing half-registered
 
 
+def test_register_checks_the_system_contract(di):
+    import dataclasses
+    from typing import ClassVar
+
+    base = type(di)
+
+    @dataclasses.dataclass(frozen=True)
+    class Bare(systems.System):  # what the user wrote: no disturbance, sampler or constraint labels
+        name: ClassVar[str] = "bare"
+        state_labels: ClassVar[tuple[str, ...]] = ("p", "v")
+        input_labels: ClassVar[tuple[str, ...]] = ("a",)
+
+        def _rhs(self, x, u, p, ops):
+            return [x[1], u[0]]
+
+    with pytest.raises(SeqampcError) as err:
+        systems.register("bare", Bare)
+    msg = str(err.value)
+    for member in ("_constraints", "constraint_labels", "_reference", "Q (", "R (", "operating_box",
+                   "sample_initial_states", "disturbance"):
+        assert member in msg, member
+    assert "_rhs" not in msg and "\n" not in msg and "bare" not in systems.names()
+
+    @dataclasses.dataclass(frozen=True)
+    class Stopping(base):
+        terminal: ClassVar[str] = "stop"
+
+    with pytest.raises(SeqampcError, match="_terminal_equalities.*_hold_input.*project_stopped"):
+        systems.register("stopping", Stopping)
+
+    class Undecorated(base):  # its field would silently not be config (not in config_dict, not hashed)
+        gain: float = 2.0
+
+    with pytest.raises(SeqampcError, match="frozen=True"):
+        systems.register("undecorated", Undecorated)
+
+    @dataclasses.dataclass(frozen=True)
+    class OneLabelShort(base):
+        @property
+        def constraint_labels(self):
+            return super().constraint_labels[:-1]
+
+    systems.register("one_label_short", OneLabelShort)  # only an instance can tell
+    with pytest.raises(SeqampcError, match="_constraints returns 6 values but constraint_labels has 5"):
+        systems.make("one_label_short")
+
+
 def test_unknown_system_names_the_module_option(capsys):
     one_line_error(capsys, "design", "--system", "no_such_system", match="--module")
 

@@ -15,6 +15,8 @@ import sys
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+import numpy as np
+
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import CASADI, NUMPY, TORCH, System
 from seqampc.systems.dynamic_vehicle import DynamicVehicle
@@ -31,6 +33,7 @@ __all__ = [
     "Quadcopter",
     "MODULES_ENV",
     "System",
+    "check_contract",
     "from_config",
     "load_modules",
     "make",
@@ -62,10 +65,81 @@ PRESETS: dict[str, dict[str, dict]] = {
 
 
 def register(name: str, factory: Callable[..., System]) -> None:
-    """Register a user system under ``name`` so ``make(name)`` and the CLI can build it."""
-    if not name.isidentifier():
+    """Register a user system under ``name`` so ``make(name)`` and the CLI can build it.
+
+    ``factory`` is normally the system's class (a frozen dataclass subclass of :class:`System`); it is checked
+    against the system contract here (README, "Bring your own system"), so a missing member is one line at
+    import time rather than an ``AttributeError`` deep inside the design or the expert.
+    """
+    if not isinstance(name, str) or not name.isidentifier():
         raise SeqampcError(f"system name {name!r} must be a valid identifier (letters, digits, _)")
+    if isinstance(factory, type) and issubclass(factory, System):
+        check_contract(factory)
+    elif not callable(factory):
+        raise SeqampcError(f"register({name!r}, ...): the factory must be a System subclass or a callable")
     _REGISTRY[name] = factory
+
+
+_REQUIRED = {
+    "_rhs": "the model: dx/dt (integrator 'rk4') or the Euler rate (integrator 'euler') over component lists",
+    "_constraints": "the constraint values g(x, u, p) <= 0",
+    "constraint_labels": "one label per constraint value",
+    "_reference": "the set point (x_ref, u_ref)",
+    "Q": "the state weight [nx, nx]",
+    "R": "the input weight [nu, nu]",
+    "operating_box": "(x_lo, x_hi, u_lo, u_hi), the region the design covers",
+    "sample_initial_states": "the sampler of initial states for datasets and evaluations",
+}
+_REQUIRED_STOP = {
+    "_terminal_equalities": "h(x) = 0 of the stopped state",
+    "_hold_input": "the terminal controller that brakes to rest and holds",
+}
+
+
+def check_contract(cls: type) -> None:
+    """Refuse (one :class:`SeqampcError` line naming what is missing) a System subclass that does not define
+    every member the design, the expert and the datasets use."""
+    n = getattr(cls, "name", cls.__name__)
+    if "__dataclass_fields__" not in cls.__dict__ or not cls.__dataclass_params__.frozen:
+        raise SeqampcError(f"system {n}: decorate the class with @dataclass(frozen=True) (its fields are the config)")
+    missing = [f"{k} ({why})" for k, why in _REQUIRED.items() if getattr(cls, k, None) is getattr(System, k, None)]
+    if getattr(cls, "terminal", None) == "stop":
+        missing += [f"{k} ({why})" for k, why in _REQUIRED_STOP.items() if getattr(cls, k) is getattr(System, k)]
+        if not hasattr(cls, "project_stopped"):
+            missing.append("project_stopped (x with the stop states zeroed, used to verify the stop set)")
+    if "disturbance" not in {f.name for f in dataclasses.fields(cls)} and not hasattr(cls, "disturbance"):
+        missing.append("disturbance (the input disturbance bound epsilon, a float config field)")
+    if missing:
+        raise SeqampcError(f"system {n} does not define {'; '.join(missing)}")
+    if getattr(cls, "terminal", None) not in ("ellipsoid", "stop"):
+        raise SeqampcError(f"system {n}: terminal must be 'ellipsoid' or 'stop'; got {cls.terminal!r}")
+    if getattr(cls, "integrator", None) not in ("rk4", "euler"):
+        raise SeqampcError(f"system {n}: integrator must be 'rk4' or 'euler'; got {cls.integrator!r}")
+    for what in ("state", "input"):
+        labels, units = getattr(cls, f"{what}_labels", ()), getattr(cls, f"{what}_units", ())
+        if not labels or not all(isinstance(a, str) for a in labels):
+            raise SeqampcError(f"system {n}: {what}_labels must be a non-empty tuple of names (their number is "
+                               f"{'nx' if what == 'state' else 'nu'})")
+        if units and len(units) != len(labels):
+            raise SeqampcError(f"system {n}: {what}_units needs one unit per entry of {what}_labels")
+
+
+def _check_instance(s: System) -> None:
+    """Sizes that only an instance can tell: Q, R, the operating box and g against the labels."""
+    nx, nu = s.nx, s.nu
+    if np.shape(s.Q) != (nx, nx) or np.shape(s.R) != (nu, nu):
+        raise SeqampcError(f"system {s.name}: Q must be [{nx}, {nx}] and R [{nu}, {nu}]; got {np.shape(s.Q)} and "
+                           f"{np.shape(s.R)}")
+    box = s.operating_box()
+    if len(box) != 4 or [np.shape(b) for b in box] != [(nx,), (nx,), (nu,), (nu,)]:
+        raise SeqampcError(f"system {s.name}: operating_box() must return (x_lo [{nx}], x_hi [{nx}], u_lo [{nu}], "
+                           f"u_hi [{nu}])")
+    p = s.default_params() if s.n_p else None
+    xr, ur = s.reference(p)
+    g = s.constraints(xr, ur, p)
+    if g.shape != (s.n_g,):
+        raise SeqampcError(f"system {s.name}: _constraints returns {g.shape[-1]} values but constraint_labels "
+                           f"has {s.n_g}; give one label per constraint")
 
 
 def names() -> list[str]:
@@ -97,9 +171,12 @@ def make(name: str, preset: str | None = None, **overrides) -> System:
         if bad:
             raise SeqampcError(f"{name} has no config field(s) {', '.join(bad)}; valid fields: {', '.join(sorted(valid))}")
     try:
-        return factory(**kwargs)
+        system = factory(**kwargs)
     except TypeError as exc:
         raise SeqampcError(f"{name}: invalid config: {exc}") from None
+    if isinstance(system, System):
+        _check_instance(system)
+    return system
 
 
 def from_config(config: dict, modules: Iterable[str] = ()) -> System:
