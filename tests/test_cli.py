@@ -217,6 +217,8 @@ def test_out_locations_that_cannot_work(capsys, tmp_path):
         ("study", "--preset", "demo", "--out", f),
         ("study", "--preset", "demo", "--out", below),
         ("demo", "--out", f),
+        ("generate", "--system", "kinematic_vehicle", "--samples", 3, "--out", f),
+        ("generate", "--system", "kinematic_vehicle", "--samples", 3, "--out", below),
         ("train", "--data", tmp_path / "tr", "--val", tmp_path / "va", "--policy", "mlp", "--out", f),
         ("train", "--data", tmp_path / "tr", "--val", tmp_path / "va", "--policy", "mlp", "--out", below),
     ]

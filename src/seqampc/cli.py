@@ -180,7 +180,10 @@ def cmd_run(args) -> int:
 def cmd_generate(args) -> int:
     from seqampc import data
 
+    from seqampc.utils.io import check_writable
+
     samples = _int_arg("--samples", args.samples)
+    check_writable(args.out, "--out")  # a file, or below one: one line before any design is computed
     expert = _expert_config(args)  # bad solver options fail here, before any design is computed
     s = _system(args)
     from seqampc import design
