@@ -96,7 +96,8 @@ def _what(tp) -> str:
 
 
 def _plural(tp, one=False) -> str:
-    names = {float: ("float", "floats"), int: ("integer", "integers"), bool: ("bool", "bools"), str: ("string", "strings")}
+    names = {float: ("float", "floats"), int: ("integer", "integers"), bool: ("bool", "bools"),
+             str: ("string", "strings")}
     if tp in names:
         return names[tp][0 if one else 1]
     ta = _tuple_args(tp)
@@ -200,8 +201,7 @@ def _scalar(text: str, tp):
     """One scalar from its text, or raise ``ValueError``."""
     t = text.strip()
     if tp is float:
-        v = float(t)  # accepts "2", "2.5", "1e-3", "nan", "inf", "-Infinity"; rejects "abc"
-        return v
+        return float(t)  # "2", "2.5", "1e-3", and also "nan", "inf", "-Infinity" (refused by name later); not "abc"
     if tp is int:
         return int(t)
     if tp is bool:
@@ -218,7 +218,8 @@ def _scalar(text: str, tp):
 
 
 def _from_literal(v, tp):
-    """A parsed literal converted to ``tp`` (int -> float; strings of scalars parsed), or raise ``ValueError``."""
+    """A parsed literal (:func:`_literal`) as a value of ``tp`` (int -> float; a scalar for ``tuple[X, ...]`` is a
+    1-tuple), or raise ``ValueError``; NaN/inf pass here and are refused by :func:`_coerce` with the field's name."""
     inner = _optional(tp)
     if inner is not None:
         return None if v is None else _from_literal(v, inner)
