@@ -177,6 +177,15 @@ def test_design_of_the_example_verifies_and_states_its_tolerance(di, design_cach
         assert "pass" in line and ("within" in line or ">= 0" in line), line
 
 
+def test_solve_runs_the_expert_on_the_user_system(di, design_cache, capsys):
+    rc, out, err = run_cli(capsys, "--module", EXAMPLE, "solve", "--system", "double_integrator", "--steps", 15)
+    assert rc == 0, err  # 0: every closed-loop step was verified feasible
+    row = next(ln for ln in out.splitlines() if ln.startswith("double_integrator "))
+    steps, feasible = (int(a) for a in row.split()[1:3])
+    d0, d1 = float(row.split("->")[0].split()[-1]), float(row.split("->")[1].split()[0])
+    assert steps == feasible == 15 and d1 < 0.5 * d0  # ||x - x_ref|| shrinks towards the set point
+
+
 # ----------------------------------------------------------------------------------------------------------
 # the whole pipeline on the user system, through the command line
 # ----------------------------------------------------------------------------------------------------------

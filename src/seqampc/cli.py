@@ -86,14 +86,19 @@ def _design(system, args, quiet=False):
 
 
 def _sample_start(system):
-    """A start state: the vehicles' start window centre, or a small quadcopter offset from hover."""
+    """A start state: a small quadcopter offset from hover, the vehicles' start window centre, or (any other
+    system) the first draw of its initial-state sampler (seed 0) moved halfway towards the set point."""
+    p = system.default_params() if system.n_p else None
     if system.name == "quadcopter":
         x0 = np.zeros(system.nx)
         x0[:3] = [-0.4, 0.3, -0.3]
         return x0, None
-    x0 = np.zeros(system.nx)
-    x0[:4] = system.start
-    return x0, system.default_params()
+    if hasattr(system, "start"):
+        x0 = np.zeros(system.nx)
+        x0[:4] = system.start
+        return x0, p
+    xr, _ = system.reference(p)
+    return 0.5 * (xr + system.sample_initial_states(np.random.default_rng(0), 1, p)[0]), p
 
 
 def cmd_systems(args) -> int:
@@ -134,11 +139,9 @@ def _closed_loop(s, d, backend, steps, quiet=False):
 def _summary_row(s, x0, p, results):
     times = np.array([r.solve_time for r in results]) * 1e3
     feas = sum(r.feasible for r in results)
-    xr, _ = s.reference(p)
     last = results[-1]
     x_end = last.X[1] if last.feasible else last.x0
-    dist0 = float(np.linalg.norm((x0 - xr)[:3 if s.name == "quadcopter" else 2]))
-    dist1 = float(np.linalg.norm((x_end - xr)[:3 if s.name == "quadcopter" else 2]))
+    dist0, dist1 = (float(s.target_error(x, p)) for x in (x0, x_end))  # position error, or ||x - x_ref||
     return (f"{s.name:<18s} {len(results):>5d} {feas:>8d} {np.median(times):>10.2f} {times.max():>9.2f} "
             f"{results[0].cost:>11.3f} {dist0:>8.3f} -> {dist1:<8.3f} {results[-1].status}")
 
