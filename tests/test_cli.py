@@ -202,6 +202,21 @@ def test_train_config_refuses_nan_inf_and_wrong_types():
     assert TrainConfig(fraction=1).fraction == 1.0 and type(TrainConfig(fraction=1).fraction) is float
 
 
+def test_policy_configs_check_their_field_types():
+    from seqampc.policies import make_config
+
+    assert make_config("mlp", widths=[10, 20]).widths == (10, 20)  # a list (e.g. from JSON) is stored as a tuple
+    with pytest.raises(SeqampcError, match=re.escape("mlp widths[1] must be an integer; got 2.5")):
+        make_config("mlp", widths=(10, 2.5))  # was silently truncated to 2
+    for bad in (math.nan, math.inf):
+        with pytest.raises(SeqampcError, match="rnn state_clip must be a finite number"):
+            make_config("rnn", state_clip=bad)
+    with pytest.raises(SeqampcError, match="rnn hidden must be an integer; got '8'"):
+        make_config("rnn", hidden="8")
+    with pytest.raises(SeqampcError, match="rnn rollout_grad must be true or false"):
+        make_config("rnn", rollout_grad="yes")
+
+
 # ----------------------------------------------------------------------------------------------------------
 # --out: a file where a folder is needed (and the reverse), or a path below a file
 # ----------------------------------------------------------------------------------------------------------

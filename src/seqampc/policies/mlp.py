@@ -32,7 +32,9 @@ class MLPConfig:
     """What the network predicts: "v" (u - K_delta x, default) or "u" (see :mod:`seqampc.policies.base`)."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
+        from seqampc.utils.config import check_fields
+
+        check_fields(self, "mlp ")  # types of every field (widths: integers, stored as a tuple)
         if not self.widths or any(w < 1 for w in self.widths):
             raise SeqampcError(f"mlp widths must be positive integers; got {self.widths}")
         check_choice("mlp activation", self.activation, tuple(_ACTIVATIONS))

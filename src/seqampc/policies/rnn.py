@@ -67,6 +67,9 @@ class RNNConfig:
     """For step_input "rollout": clip normalised predicted states to +-state_clip."""
 
     def __post_init__(self) -> None:
+        from seqampc.utils.config import check_fields
+
+        check_fields(self, "rnn ")  # types of every field; state_clip: finite
         for name in ("hidden", "layers"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
