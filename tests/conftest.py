@@ -57,3 +57,15 @@ def get_design(designs):
         return designs[name]
 
     return _get
+
+
+SLOW_FIXTURES = frozenset({"ci_study"})
+"""Fixtures that take minutes (the CI study in tests/test_study.py is most of the suite's time): every test that
+uses one is marked ``slow`` here, so ``pytest -m "not slow"`` (``make test-fast``) skips them and the fixture."""
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)

@@ -3,7 +3,9 @@ schema, report; and the evaluation's one-line errors for bad input."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import time
 
 import numpy as np
 import pytest
@@ -19,12 +21,30 @@ REQUIRED = {
 
 
 @pytest.fixture(scope="module")
-def ci_study(tmp_path_factory, design_cache):
+def ci_study(tmp_path_factory, design_cache, request):
+    """The CI preset, run once per module (most of the suite's time; its users are marked ``slow`` by
+    conftest.py). Every stage it starts and finishes is printed to the terminal, so a long run shows progress."""
     from seqampc.study import PRESETS, run_study
 
     out = tmp_path_factory.mktemp("study_ci")
     logs: list[str] = []
-    rep = run_study(PRESETS["ci"], out, device="cpu", progress=False, say=logs.append)
+    plugins = request.config.pluginmanager
+    terminal, capture = plugins.getplugin("terminalreporter"), plugins.getplugin("capturemanager")
+    t0 = time.perf_counter()
+    started = []
+
+    def say(msg: str) -> None:
+        logs.append(msg)
+        if terminal is None or not msg.startswith(("[stage]", "[done]")):
+            return
+        with capture.global_and_fixture_disabled() if capture is not None else contextlib.nullcontext():
+            if not started:  # off the line of progress dots
+                terminal.write("\n")
+                started.append(True)
+            terminal.write_line(f"  ci study, {time.perf_counter() - t0:4.0f} s: {msg}")
+            terminal.flush()
+
+    rep = run_study(PRESETS["ci"], out, device="cpu", progress=False, say=say)
     return out, rep, logs
 
 
