@@ -1,12 +1,17 @@
 """Copy a finished study into the committed ``results/`` folder (everything except datasets and weights).
 
     python studies/export_results.py STUDY_DIR results/
+    python studies/export_results.py --report-only results/
 
 Copies: ``study.json`` (config + provenance), ``stages.json`` (wall time and machine of every stage), every
 ``eval/<system>/<run>/{metrics.json,curves.json,rollouts.npz,*.png}``, every run's ``run.json``/``curves.csv``, the
 dataset manifests (``data/<system>/<split>/manifest.json``: the Zarr group attributes without the arrays), then
 rebuilds ``REPORT.md`` and ``figures/`` from the copied metrics (so the report's paths point inside results/) and
 appends ``studies/discussion_<preset>.md`` when it exists.
+
+``--report-only RESULTS`` copies nothing: it re-renders ``RESULTS/REPORT.md`` and ``RESULTS/figures/`` in place
+from the metrics already there, through the same code (``render_report``) as the export, so a change to the report
+code or the discussion regenerates the committed report with one command.
 """
 
 from __future__ import annotations
@@ -17,13 +22,51 @@ import sys
 from pathlib import Path
 
 
+def render_report(dst: Path, evals: list[Path] | None = None) -> tuple[Path, int]:
+    """Rebuild ``dst/REPORT.md`` (and ``dst/figures/``) from the EVAL folders ``evals`` (default: every
+    ``dst/eval/<system>/<run>/`` with a ``metrics.json``) and append ``studies/discussion_<preset>.md`` (preset:
+    ``dst/study.json``'s name) when it exists.
+
+    Returns:
+        The report's path and the number of evaluations it covers.
+    """
+    from seqampc.evaluation.report import build_report
+
+    if evals is None:
+        evals = sorted(m.parent for m in dst.glob("eval/*/*/metrics.json"))
+    name = json.loads((dst / "study.json").read_text())["config"]["name"]
+    rep = build_report(evals, dst / "REPORT.md", title=f"seqampc study `{name}`")
+    disc = Path(__file__).resolve().parent / f"discussion_{name}.md"
+    if disc.exists():  # the hand-written reading of these numbers (studies/discussion_<preset>.md)
+        rep.write_text(rep.read_text() + "\n" + disc.read_text())
+    return rep, len(evals)
+
+
+def report_only(dst: str) -> int:
+    """``--report-only``: re-render the report of an exported results folder in place (nothing is copied)."""
+    dst_p = Path(dst)
+    if not (dst_p / "study.json").exists():
+        print(f"error: {dst_p} is not an exported results folder (no study.json); export a study into it first",
+              file=sys.stderr)
+        return 2
+    if not any(dst_p.glob("eval/*/*/metrics.json")):
+        print(f"error: no eval/<system>/<run>/metrics.json under {dst_p}; nothing to report", file=sys.stderr)
+        return 2
+    rep, n = render_report(dst_p)
+    print(f"re-rendered the report of {n} evaluations in place: {rep}")
+    return 0
+
+
 def main(src: str, dst: str) -> int:
     from seqampc import data
-    from seqampc.evaluation.report import build_report
 
     src_p, dst_p = Path(src), Path(dst)
     if not (src_p / "study.json").exists():
         print(f"error: {src_p} is not a study folder (no study.json); run `seqampc study` first", file=sys.stderr)
+        return 2
+    if dst_p.resolve() == src_p.resolve():
+        print(f"error: {src_p} is both source and destination; to re-render its report in place run "
+              f"`python studies/export_results.py --report-only {dst}`", file=sys.stderr)
         return 2
     dst_p.mkdir(parents=True, exist_ok=True)
     for name in ("study.json", "stages.json"):
@@ -50,18 +93,16 @@ def main(src: str, dst: str) -> int:
         attrs = dict(ds.attrs)
         attrs.pop("design", None)  # the full design artefact is large; its hash stays in design_hash
         (out / "manifest.json").write_text(json.dumps(attrs, indent=1, default=str))
-    study = json.loads((src_p / "study.json").read_text())
-    name = study["config"]["name"]
-    rep = build_report(evals, dst_p / "REPORT.md", title=f"seqampc study `{name}`")
-    disc = Path(__file__).resolve().parent / f"discussion_{name}.md"
-    if disc.exists():  # the hand-written reading of these numbers (studies/discussion_<preset>.md)
-        rep.write_text(rep.read_text() + "\n" + disc.read_text())
+    rep, _n = render_report(dst_p, evals)  # the evaluations just copied
     print(f"exported {len(evals)} evaluations to {dst_p}; report {rep}")
     return 0
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 3:
+    args = sys.argv[1:]
+    if len(args) == 2 and args[0] == "--report-only":
+        sys.exit(report_only(args[1]))
+    if len(args) != 2 or any(a.startswith("-") for a in args):
         print(__doc__)
         sys.exit(2)
-    sys.exit(main(sys.argv[1], sys.argv[2]))
+    sys.exit(main(args[0], args[1]))

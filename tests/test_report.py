@@ -234,10 +234,12 @@ def test_summary_table_matches_the_metrics(tmp_path):
     ms = [json.loads((e / "metrics.json").read_text()) for e in evals]
     assert len(table) == 2 + len({(m["system"], m["policy"], m["training"]["fraction"]) for m in ms})
     quad_mlp = next(r for r in table if r.startswith("| quadcopter | AMPC |"))
-    v = np.array([m["open_loop"]["successor_feasible_pct"] for m in ms
-                  if m["system"] == "quadcopter" and m["policy"] == "mlp" and m["training"]["fraction"] == 1.0])
+    sel = [m for m in ms if m["system"] == "quadcopter" and m["policy"] == "mlp" and m["training"]["fraction"] == 1.0]
+    v = np.array([m["open_loop"]["successor_feasible_pct"] for m in sel])
     cell = f"{v[0]:.1f}" if v.size == 1 else f"{v.mean():.1f} ± {v.std(ddof=1):.1f}"  # mean ± sample std over seeds
-    assert f"| {v.size} | {cell} (72) |" in quad_mlp
+    ids = sorted(int(m["seed"]) for m in sel)
+    seeds = f"{len(ids)} (id{'s' if len(ids) > 1 else ''} {', '.join(map(str, ids))})"  # count and ids, as the report
+    assert f"| {seeds} | {cell} (72) |" in quad_mlp
 
 
 def _tables(text):
@@ -358,3 +360,52 @@ def test_report_on_a_user_system(tmp_path):
     png = out.parent / "figures" / "double_integrator_trajectory.png"
     assert png.read_bytes()[:8] == PNG_MAGIC
     assert "left the states over time" in text and "Re-rendered from" in text
+
+
+def _export_script():
+    """``studies/export_results.py`` as a module (it is a script, not part of the package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "studies" / "export_results.py"
+    spec = importlib.util.spec_from_file_location("export_results", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_export_report_only_rerenders_the_committed_report(tmp_path, capsys):
+    """``export_results.py --report-only`` on a copy of results/ writes the committed REPORT.md (bar the
+    'Generated' line) with the discussion appended; exporting a folder onto itself is one error line."""
+    import shutil
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    if not (root / "results" / "study.json").exists():
+        pytest.skip("no committed results")
+    res = tmp_path / "results"
+    shutil.copytree(root / "results", res, ignore=shutil.ignore_patterns("REPORT.md", "figures"))
+    exp = _export_script()
+    assert exp.main(str(res), str(res)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--report-only" in err and err.startswith("error:")
+    assert not (res / "REPORT.md").exists()  # refused before anything was written
+
+    assert exp.report_only(str(res)) == 0
+    new = (res / "REPORT.md").read_text()
+    name = json.loads((res / "study.json").read_text())["config"]["name"]
+    n = len(list(res.glob("eval/*/*/metrics.json")))
+    assert new.startswith(f"# seqampc study `{name}`") and f"from {n} evaluation(s)" in new
+    disc = root / "studies" / f"discussion_{name}.md"
+    if disc.exists():
+        assert new.endswith("\n" + disc.read_text())
+    drop = lambda t: [ln for ln in t.splitlines() if not ln.startswith("Generated ")]
+    assert drop(new) == drop((root / "results" / "REPORT.md").read_text()), (
+        "results/REPORT.md is stale: run `python studies/export_results.py --report-only results`")
+    figs = sorted(p.name for p in (res / "figures").glob("*.png"))
+    assert figs == sorted(p.name for p in (root / "results" / "figures").glob("*.png")) and figs
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert exp.report_only(str(empty)) == 2
+    assert "no study.json" in capsys.readouterr().err

@@ -369,7 +369,8 @@ def _summary_cell(vals, paper=None) -> str:
 
 def summary_table(eval_dirs) -> str:
     """One Markdown table of the headline numbers per (system, policy, fraction): mean ± std over seeds, the
-    paper's number in brackets (the README's results table; ``studies/summary_table.py`` prints it)."""
+    paper's number in brackets, the seeds as count and ids like the report's tables (``2 (ids 0, 1)``); the
+    README's results table (``studies/summary_table.py`` prints it)."""
     groups = _group([load_eval(d) for d in eval_dirs])
     rows = []
     for (system, pol, frac), es in groups.items():
@@ -379,7 +380,7 @@ def summary_table(eval_dirs) -> str:
         cl = [m["closed_loop"] for m in ms]
         dist = [m["closed_loop_disturbed"]["wrapped_safe_pct"] for m in ms if m.get("closed_loop_disturbed")]
         rows.append([
-            system, POLICY_LABELS.get(pol, pol), str(ms[0]["training"]["n_train"]), str(len(ms)),
+            system, POLICY_LABELS.get(pol, pol), str(ms[0]["training"]["n_train"]), _seeds(es),
             _summary_cell([m["open_loop"]["successor_feasible_pct"] for m in ms], p1),
             _summary_cell([c["naive_safe_pct"] for c in cl], p2.get("safe_pct")),
             f"{_summary_cell([c['wrapped_safe_pct'] for c in cl])} / {_summary_cell(dist)}",
