@@ -134,6 +134,9 @@ def _check_instance(s: System) -> None:
     if len(box) != 4 or [np.shape(b) for b in box] != [(nx,), (nx,), (nu,), (nu,)]:
         raise SeqampcError(f"system {s.name}: operating_box() must return (x_lo [{nx}], x_hi [{nx}], u_lo [{nu}], "
                            f"u_hi [{nu}])")
+    if s.terminal == "ellipsoid" and s.n_p:
+        raise SeqampcError(f"system {s.name}: an ellipsoid terminal set is designed around one set point and needs "
+                           f"n_p = 0; use terminal = 'stop' with scenario parameters")
     p = s.default_params() if s.n_p else None
     xr, ur = s.reference(p)
     g = s.constraints(xr, ur, p)
