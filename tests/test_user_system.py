@@ -239,6 +239,19 @@ def test_user_system_end_to_end(di, tmp_path, design_cache, capsys):
     assert "double_integrator" in report.read_text()
 
 
+@pytest.mark.slow
+def test_ray_tasks_import_the_user_module(di, tmp_path, design_cache):
+    """Ray workers know nothing of this process's registry: the task's system_modules bring the system (~15 s)."""
+    pytest.importorskip("ray")
+    with solver_warnings_ignored():
+        local = data.generate(di, 24, tmp_path / "local", workers=1, chunk_size=8, progress=False)
+        ray = data.generate(di, 24, tmp_path / "ray", executor="ray", workers=1, chunk_size=8, progress=False)
+    assert ray.executor == "ray" and ray.samples == local.samples == 24
+    a, b = data.open_dataset(tmp_path / "local"), data.open_dataset(tmp_path / "ray")
+    np.testing.assert_array_equal(np.asarray(a.U[:]), np.asarray(b.U[:]))
+    assert b.attrs["system_modules"] == [str(EXAMPLE)]
+
+
 # ----------------------------------------------------------------------------------------------------------
 # worker processes
 # ----------------------------------------------------------------------------------------------------------
