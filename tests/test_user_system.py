@@ -122,6 +122,37 @@ def test_register_checks_the_system_contract(di):
         systems.make("one_label_short")
 
 
+def _fake_distribution(root: Path, name: str, entry_points: str) -> None:
+    info = root / f"{name}-0.1.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[{systems.ENTRY_POINT_GROUP}]\n{entry_points}\n")
+
+
+def test_installed_packages_register_through_entry_points(di, tmp_path, monkeypatch):
+    monkeypatch.setattr(systems, "_REGISTRY", dict(systems._REGISTRY))  # the plugins' systems vanish afterwards
+    monkeypatch.setattr(systems, "_DISCOVERED", False)
+    (tmp_path / "ep_plugin_mod.py").write_text(
+        "from dataclasses import dataclass\nfrom typing import ClassVar\nfrom seqampc import systems\n\n"
+        "@dataclass(frozen=True)\nclass Plugged(systems._REGISTRY['double_integrator']):\n"
+        "    name: ClassVar[str] = 'plugged_integrator'\n    v_max: float = 0.5\n")
+    _fake_distribution(tmp_path, "ep_plugin", "plugged_integrator = ep_plugin_mod:Plugged")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert "plugged_integrator" not in systems._REGISTRY  # nothing is loaded before it is needed
+    s = systems.make("plugged_integrator")  # a miss loads the entry points
+    assert s.name == "plugged_integrator" and s.v_max == 0.5 and s.nx == 2
+    assert "plugged_integrator" in systems.names()
+    assert systems.modules_for(s)[-1] == "ep_plugin_mod"  # what a worker process imports to rebuild it
+    # a broken plugin is one line naming the entry point
+    monkeypatch.setattr(systems, "_DISCOVERED", False)
+    broken = tmp_path / "broken"
+    _fake_distribution(broken, "ep_broken", "broken_system = ep_no_such_module:Thing")
+    monkeypatch.syspath_prepend(str(broken))
+    with pytest.raises(SeqampcError, match=r"entry point broken_system = 'ep_no_such_module:Thing' failed to load: "
+                                           r"ModuleNotFoundError"):
+        systems.names()
+
+
 def test_unknown_system_names_the_module_option(capsys):
     one_line_error(capsys, "design", "--system", "no_such_system", match="--module")
 

@@ -25,6 +25,7 @@ from seqampc.systems.quadcopter import Quadcopter
 
 __all__ = [
     "CASADI",
+    "ENTRY_POINT_GROUP",
     "NUMPY",
     "PRESETS",
     "TORCH",
@@ -146,8 +147,38 @@ def _check_instance(s: System) -> None:
 
 
 def names() -> list[str]:
-    """Registered system names."""
+    """Registered system names (including those of installed packages' ``seqampc.systems`` entry points)."""
+    _discover()
     return sorted(_REGISTRY)
+
+
+ENTRY_POINT_GROUP = "seqampc.systems"
+"""Installed packages register systems with an entry point in this group, e.g. in their pyproject.toml
+``[project.entry-points."seqampc.systems"] my_system = "mypkg.systems:MySystem"`` (a System subclass or factory,
+registered under the entry point's name) or ``= "mypkg.systems"`` (a module that registers when imported)."""
+
+_DISCOVERED = False
+
+
+def _discover() -> None:
+    """Load the ``seqampc.systems`` entry points once per process (on first need, so startup does not pay)."""
+    global _DISCOVERED
+    if _DISCOVERED:
+        return
+    _DISCOVERED = True
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name in _REGISTRY:
+            continue
+        try:
+            obj = ep.load()
+        except Exception as exc:  # noqa: BLE001 - a plugin may raise anything
+            first = (str(exc).strip().splitlines() or [""])[0]
+            raise SeqampcError(f"the {ENTRY_POINT_GROUP} entry point {ep.name} = {ep.value!r} failed to load: "
+                               f"{type(exc).__name__}{': ' + first if first else ''}") from None
+        if ep.name not in _REGISTRY and not isinstance(obj, type(sys)):
+            register(ep.name, obj)
 
 
 def make(name: str, preset: str | None = None, **overrides) -> System:
@@ -158,6 +189,8 @@ def make(name: str, preset: str | None = None, **overrides) -> System:
         preset: ``None`` (our defaults) or a key of :data:`PRESETS` (e.g. ``"paper"``).
         **overrides: config fields of the system's dataclass.
     """
+    if name not in _REGISTRY:
+        _discover()
     if name not in _REGISTRY:
         raise SeqampcError(f"unknown system {name!r}; choose one of {', '.join(names())} (a user system is "
                            f"registered by its module: pass --module MODULE or set {MODULES_ENV})")
@@ -193,6 +226,8 @@ def from_config(config: dict, modules: Iterable[str] = ()) -> System:
     cfg.pop("model_version", None)
     if name is None:
         raise SeqampcError("config has no 'system' entry; it was not written by seqampc")
+    if name not in _REGISTRY:
+        _discover()
     if name not in _REGISTRY:
         recorded = [m for m in modules if isinstance(m, str) and m]
         hint = (f"pass --module {' --module '.join(recorded)} (recorded with it)" if recorded
