@@ -371,3 +371,19 @@ def test_pool_workers_run_one_thread_and_load_user_modules(di):
     finally:
         ex.close()
     assert {k: os.environ.get(k) for k in THREAD_ENV} == saved  # the parent's environment is untouched
+
+
+def test_in_process_generation_leaves_the_callers_threads_alone(di, tmp_path, design_cache):
+    import torch
+
+    from seqampc.data.executors import THREAD_ENV
+
+    before = torch.get_num_threads(), {k: os.environ.get(k) for k in THREAD_ENV}
+    torch.set_num_threads(2)
+    try:
+        with solver_warnings_ignored():
+            data.generate(di, 8, tmp_path / "inline", workers=1, chunk_size=8, progress=False)
+        assert torch.get_num_threads() == 2  # only worker processes are limited to one thread
+        assert {k: os.environ.get(k) for k in THREAD_ENV} == before[1]
+    finally:
+        torch.set_num_threads(before[0])

@@ -63,7 +63,6 @@ def solve_chunk(task: dict) -> dict:
     from seqampc.data.sampling import sample_chunk
 
     t0 = time.perf_counter()
-    limit_threads()  # a worker is one of many on the machine: one intra-op thread (also for Ray tasks)
     system, mpc = _expert(task)
     C = int(task["size"])
     x0, p = sample_chunk(system, task["seed"], task["split"], task["index"], C)
@@ -134,6 +133,12 @@ def _die_with_parent(parent: int, poll_s: float = 1.0) -> None:
                 os._exit(1)  # nothing to save: the parent stores every result
 
     threading.Thread(target=watch, name="seqampc-parent-watchdog", daemon=True).start()
+
+
+def _solve_chunk_in_worker(task: dict) -> dict:
+    """:func:`solve_chunk` as a Ray task: one intra-op thread (the task's process is one of many workers)."""
+    limit_threads()
+    return solve_chunk(task)
 
 
 def _init_worker(parent: int, modules: tuple[str, ...]) -> None:
@@ -284,7 +289,7 @@ class RayExecutor:
                 ray.init(num_cpus=workers or os.cpu_count(), log_to_driver=False, include_dashboard=False)
             self._started = True
         self.workers = int(ray.cluster_resources().get("CPU", workers or 1))
-        self._remote = ray.remote(num_cpus=1, max_retries=2)(solve_chunk)
+        self._remote = ray.remote(num_cpus=1, max_retries=2)(_solve_chunk_in_worker)
 
     def submit(self, task: dict):
         return self._remote.remote(task)
