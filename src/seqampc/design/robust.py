@@ -197,7 +197,7 @@ class RobustDesign:
             if k not in tol:
                 lines.append(f"    {k}: {v}")
             elif v >= 0:
-                lines.append(f"    {k}: {v:.6g}  (pass: >= 0)")
+                lines.append(f"    {k}: {v + 0.0:.6g}  (pass: >= 0)")  # + 0.0: no "-0"
             else:
                 verdict = "pass: within the tolerance" if v >= -tol[k] else "FAIL: below the tolerance"
                 lines.append(f"    {k}: {v:.6g}  ({verdict} -{tol[k]:g})")
