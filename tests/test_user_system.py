@@ -178,8 +178,12 @@ def test_cli_module_option_and_environment(tmp_path, design_cache):
                         (("systems",), {"SEQAMPC_MODULES": f"{tmp_path / 'none.py'}{os.pathsep}{EXAMPLE}"})):
         if extra.get("SEQAMPC_MODULES"):
             (tmp_path / "none.py").write_text("")  # an empty module is fine; empty entries are ignored
-        r = subprocess.run(cli_cmd(*argv), capture_output=True, text=True, env={**env, **extra},
-                           cwd=ROOT if "examples.double_integrator" in argv else tmp_path, timeout=120)
+        dotted = "examples.double_integrator" in argv
+        # the dotted name through the installed `seqampc` script, whose sys.path lacks the current directory
+        script = Path(sys.executable).with_name("seqampc")
+        cmd = [str(script), *map(str, argv)] if dotted and script.exists() else cli_cmd(*argv)
+        r = subprocess.run(cmd, capture_output=True, text=True, env={**env, **extra}, cwd=ROOT if dotted else tmp_path,
+                           timeout=120)
         assert r.returncode == 0, r.stderr
         assert "double_integrator" in r.stdout
 
