@@ -282,7 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
 
     def add_system(p, required=True):
-        p.add_argument("--system", required=required, help="quadcopter | kinematic_vehicle | dynamic_vehicle")
+        p.add_argument("--system", required=required,
+                       help="quadcopter | kinematic_vehicle | dynamic_vehicle, or a user system (see --module)")
         p.add_argument("--preset", default=None, help="named preset, e.g. 'paper' (the paper's Ts and N)")
         p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a system config field")
 
