@@ -141,3 +141,51 @@ def test_adam_does_not_import_dynamo():
         "    opt.zero_grad(); net(torch.ones(5, 3)).sum().backward(); opt.step()\n"
         "opt.load_state_dict(opt.state_dict())\nassert type(opt).__name__ == 'EagerAdam'")
     assert "torch" in mods and "torch._dynamo" not in mods
+
+
+def test_run_study_trains_and_evaluates_with_the_thread_setting(monkeypatch, tmp_path):
+    import torch
+
+    from seqampc.study import PRESETS, runner
+
+    seen = []
+    monkeypatch.setattr(runner, "_run_study", lambda *a, **k: seen.append(torch.get_num_threads()) or "report")
+    monkeypatch.delenv(ENV_VAR, raising=False)
+    before = torch.get_num_threads()
+    assert runner.run_study(PRESETS["demo"], tmp_path) == "report"
+    monkeypatch.setenv(ENV_VAR, "2")
+    runner.run_study(PRESETS["demo"], tmp_path)
+    runner.run_study(PRESETS["demo"], tmp_path, threads=3)
+    assert seen == [1, 2, 3] and torch.get_num_threads() == before
+
+
+def test_evaluate_and_train_commands_run_with_the_thread_setting(monkeypatch, tmp_path, capsys):
+    import torch
+
+    import seqampc.evaluation
+    import seqampc.training.loop
+
+    seen = {}
+
+    def fake_evaluate(run, data, out, cfg):
+        seen["evaluate"] = torch.get_num_threads()
+        return {"open_loop": {"n": 1, "feasible_pct": 100.0, "successor_feasible_pct": 100.0}}
+
+    class Result:
+        def line(self):
+            return "trained"
+
+    def fake_train(cfg, data, val, out, report=None):
+        seen["train"] = torch.get_num_threads()
+        return Result()
+
+    monkeypatch.setattr(seqampc.evaluation, "evaluate", fake_evaluate)
+    monkeypatch.setattr(seqampc.training.loop, "train", fake_train)
+    monkeypatch.delenv(ENV_VAR, raising=False)
+    before = torch.get_num_threads()
+    (tmp_path / "d").mkdir()
+    assert main(["evaluate", "--run", "r", "--data", "d", "--out", str(tmp_path / "ev"), "--threads", "3"]) == 0
+    assert main(["train", "--data", str(tmp_path / "d"), "--val", str(tmp_path / "d"), "--policy", "mlp",
+                 "--out", str(tmp_path / "run")]) == 0
+    assert seen == {"evaluate": 3, "train": 1} and torch.get_num_threads() == before
+    assert "trained" in capsys.readouterr().out

@@ -32,15 +32,14 @@ def _run(cfg, out, device, quiet, threads=None) -> int:
 
     from seqampc.study import run_study
     from seqampc.utils.io import check_writable
-    from seqampc.utils.threads import limit_threads, resolve_threads
+    from seqampc.utils.threads import resolve_threads
 
     if device not in ("auto", "cpu", "cuda"):
         raise SeqampcError(f"--device must be auto, cpu or cuda; got {device!r}")
     check_writable(out, "--out")
     threads = resolve_threads(threads)
     t0 = time.perf_counter()
-    with limit_threads(threads):
-        rep = run_study(cfg, out, device=device, progress=not quiet)
+    rep = run_study(cfg, out, device=device, progress=not quiet, threads=threads)
     dt = time.perf_counter() - t0
     out = Path(out)
     print(f"\nstudy {cfg.name!r} finished in {dt / 60:.1f} min")

@@ -94,8 +94,18 @@ def _run_current(run: Path, tcfg, ddir: Path) -> bool:
 
 
 def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = True, report: bool = True,
-              say: Callable[[str], None] = print) -> Path:
-    """Run (or continue) the study ``cfg`` in ``out``; returns the path of ``REPORT.md``."""
+              say: Callable[[str], None] = print, threads: int | None = None) -> Path:
+    """Run (or continue) the study ``cfg`` in ``out``; returns the path of ``REPORT.md``.
+
+    ``threads``: PyTorch threads of this process while it trains and evaluates (``None``: ``$SEQAMPC_THREADS``,
+    else 1; :mod:`seqampc.utils.threads`), restored afterwards. Generation workers set their own."""
+    from seqampc.utils.threads import limit_threads, resolve_threads
+
+    with limit_threads(resolve_threads(threads)):
+        return _run_study(cfg, out, device=device, progress=progress, report=report, say=say)
+
+
+def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bool, say) -> Path:
     from seqampc import data, design
     from seqampc.evaluation import EvalConfig, evaluate
     from seqampc.evaluation.report import build_report

@@ -2,7 +2,8 @@
 
     seqampc train --data DIR --val DIR --policy mlp|rnn --out RUN [--fraction f] [--epochs E] [--patience P]
                   [--batch-size B] [--lr LR] [--device auto|cpu|cuda] [--seed S] [--step-input ...]
-                  [--target v|u] [--lr-schedule plateau|cosine|constant] [--checkpoint-every K] [--quiet]
+                  [--target v|u] [--lr-schedule plateau|cosine|constant] [--checkpoint-every K] [--threads N]
+                  [--quiet]
 
 Rerunning the same command on the same ``RUN`` resumes it from its last checkpoint (a larger ``--epochs``
 trains further). Mistakes raise :class:`SeqampcError` (one line ``error: ...``, exit status 2).
