@@ -348,3 +348,74 @@ def test_paper_preset(name):
     with pytest.raises(SeqampcError) as ei:
         systems.make(name, preset="nope")
     _one_line(ei)
+
+
+def _same(a, b):
+    """Bit-for-bit equal arrays (shape, dtype and bytes; NaN equal to NaN)."""
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+def test_unchecked_numpy_evaluator(sys_):
+    """``s.numpy`` equals the checked evaluators bit for bit on valid input and lets NaN/inf through row by row."""
+    s = sys_
+    rng = np.random.default_rng(11)
+    X, U, P = _sample(s, rng, 6)
+    pn = _np_p(s, P)
+    m = s.numpy
+    assert s.numpy is m  # cached like s.casadi
+    for fn in ("step", "rhs", "constraints", "stage_cost"):
+        assert _same(getattr(m, fn)(X, U, pn), getattr(s, fn)(X, U, pn)), fn
+    for fn in ("terminal_equalities",) + (("hold_input",) if s.terminal == "stop" else ()):
+        assert _same(getattr(m, fn)(X, pn), getattr(s, fn)(X, pn)), fn
+    assert all(_same(a, b) for a, b in zip(m.reference(pn), s.reference(pn)))
+    Us = rng.uniform(*s.operating_box()[2:], size=(6, 4, s.nu))
+    assert _same(m.rollout(X, Us, pn), s.rollout(X, Us, pn))
+    if s.n_p:  # one scenario broadcast over the batch
+        assert _same(m.constraints(X, U, P[0]), s.constraints(X, U, P[0]))
+
+    Xb, Ub = X.copy(), U.copy()
+    Xb[1], Ub[1], Ub[2, 0], Ub[3, -1] = np.nan, np.nan, np.nan, np.inf
+    with pytest.raises(SeqampcError, match="NaN or inf"):
+        s.step(Xb, Ub, pn)
+    with np.errstate(all="ignore"):
+        xn, gn, ln = m.step(Xb, Ub, pn), m.constraints(Xb, Ub, pn), m.stage_cost(Xb, Ub, pn)
+    assert xn.shape == (6, s.nx) and gn.shape == (6, s.n_g) and ln.shape == (6,)
+    assert np.isnan(xn[1]).all() and np.isnan(gn[1]).all() and np.isnan(ln[1])
+    assert np.isnan(xn[2]).any() and np.isnan(ln[2]) and not np.isfinite(xn[3]).all() and not np.isfinite(ln[3])
+    ok = [0, 4, 5]  # the finite rows are untouched by their neighbours
+    assert _same(xn[ok], s.step(X[ok], U[ok], None if pn is None else pn[ok]))
+    assert _same(gn[ok], s.constraints(X[ok], U[ok], None if pn is None else pn[ok]))
+
+
+def test_component_model_is_the_casadi_model(sys_):
+    """``s.components(ops)`` evaluates the definition ``s.casadi`` is built from, with any namespace."""
+    from seqampc.systems.base import CASADI, NUMPY
+
+    s = sys_
+    X, U, P = _sample(s, np.random.default_rng(12), 1)
+    x, u, p = ca.SX.sym("x", s.nx), ca.SX.sym("u", s.nu), ca.SX.sym("p", s.n_p)
+    xs, us, ps = ca.vertsplit(x), ca.vertsplit(u), ca.vertsplit(p) if s.n_p else []
+    c = s.components(CASADI)
+    f = ca.Function("f", [x, u, p], [ca.vertcat(*c.step(xs, us, ps)), ca.vertcat(*c.constraints(xs, us, ps))])
+    xn, g = (np.asarray(v, dtype=float).ravel() for v in f(X[0], U[0], P[0]))
+    np.testing.assert_array_equal(xn, _ca(s.casadi.step, X[0], U[0], P[0]))
+    np.testing.assert_array_equal(g, _ca(s.casadi.g, X[0], U[0], P[0]))
+    split = lambda a: [a[..., i] for i in range(a.shape[-1])]
+    n = s.components(NUMPY).step(split(X), split(U), split(P))
+    assert _same(np.stack(n, axis=-1), s.step(X, U, _np_p(s, P)))
+
+
+@pytest.mark.parametrize("name", ("kinematic_vehicle", "dynamic_vehicle"))
+def test_vehicle_obstacle_centres_and_target(name):
+    """The arena accessors read the scenario layout ``(o1x, o1y, ..., tx, ty)`` and agree with the clearance."""
+    s = systems.make(name)
+    P = s.sample_scenarios(np.random.default_rng(13), 5)
+    c, t = s.obstacle_centres(P), s.target_position(P)
+    assert c.shape == (5, s.n_obs, 2) and t.shape == (5, 2)
+    assert _same(c.reshape(5, -1), P[:, :2 * s.n_obs]) and _same(t, P[:, 2 * s.n_obs:])
+    X = s.sample_initial_states(np.random.default_rng(14), 5, P)
+    d = np.hypot(X[:, None, 0] - c[..., 0], X[:, None, 1] - c[..., 1]).min(axis=1) - s.r_safe
+    np.testing.assert_allclose(d, s.obstacle_distance(X, P), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(s.target_error(X, P), np.hypot(*(X[:, :2] - t).T), rtol=0, atol=1e-12)
+    assert s.obstacle_centres(s.default_params()).tolist() == [list(o) for o in s.default_obstacles[: s.n_obs]]

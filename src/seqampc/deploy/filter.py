@@ -18,7 +18,7 @@ none of them changes a decision:
 
 * C's ``fmax``/``fmin`` *ignore* NaN (``fmax(NaN, 1) = 1``), NumPy's ``maximum``/``minimum`` propagate it. The
   model is therefore evaluated with a NaN-propagating CasADi namespace (:data:`NAN_FAITHFUL`) on the system's own
-  model definition (the component functions ``System._step``, ``_constraints``, ... that ``system.casadi`` is
+  model definition (``system.components(NAN_FAITHFUL)``: the component functions that ``system.casadi`` is
   built from), so a NaN reaches the checks exactly where it reaches NumPy's.
 * SX drops products with a structural zero (``0 * x -> 0``), NumPy's ``0 * inf`` is NaN: products with ``K_delta``
   poison the entries NumPy would make NaN, and the cost is finite only if every predicted state and input is
@@ -55,7 +55,7 @@ from seqampc.design.robust import RobustDesign
 from seqampc.errors import SeqampcError
 from seqampc.expert.feasibility import CONSTRAINT_TOL, input_bounds
 from seqampc.safety.wrapper import FilterStep
-from seqampc.systems.base import System, _CasadiOps
+from seqampc.systems.base import CasadiOps, System
 
 __all__ = [
     "NAN_FAITHFUL",
@@ -100,7 +100,7 @@ def _nan_if_not(cond, a):
     return ca.if_else(cond, a, ca.SX(np.nan))
 
 
-class _NanFaithfulCasadiOps(_CasadiOps):
+class _NanFaithfulCasadiOps(CasadiOps):
     """CasADi math namespace whose ``fmin``/``fmax``/``clip`` propagate NaN like NumPy's ``minimum``/``maximum``."""
 
     @staticmethod
@@ -159,21 +159,21 @@ class _Model:
     """The system's component functions evaluated with :data:`NAN_FAITHFUL` on SX component lists."""
 
     def __init__(self, system: System, ps: list) -> None:
-        self.s, self.ps = system, ps
-        xr, ur = system._reference(ps, NAN_FAITHFUL)
+        self.m, self.ps = system.components(NAN_FAITHFUL), ps
+        xr, ur = self.m.reference(ps)
         self.xr, self.ur = [_sx(c) for c in xr], [_sx(c) for c in ur]
 
     def step(self, x, u):
-        return [_sx(c) for c in self.s._step(x, u, self.ps, NAN_FAITHFUL)]
+        return [_sx(c) for c in self.m.step(x, u, self.ps)]
 
     def g(self, x, u):
-        return [_sx(c) for c in self.s._constraints(x, u, self.ps, NAN_FAITHFUL)]
+        return [_sx(c) for c in self.m.constraints(x, u, self.ps)]
 
     def hold(self, x):
-        return [_sx(c) for c in self.s._hold_input(x, self.ps, NAN_FAITHFUL)]
+        return [_sx(c) for c in self.m.hold_input(x, self.ps)]
 
     def h(self, x):
-        return [_sx(c) for c in self.s._terminal_equalities(x, self.ps, NAN_FAITHFUL)]
+        return [_sx(c) for c in self.m.terminal_equalities(x, self.ps)]
 
 
 def _syms(system: System):

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from seqampc.safety import SafetyFilter
-from seqampc.systems.base import NUMPY, System
+from seqampc.systems.base import System
 
 __all__ = ["ClosedLoopResult", "constraint_max", "disturbance_sequence", "plant_step", "simulate"]
 
@@ -35,16 +35,14 @@ def plant_step(system: System, x: np.ndarray, u: np.ndarray, p) -> np.ndarray:
     """One period of the plant, no validation (NaN/inf propagate): ``x [B, nx]``, ``u [B, nu]`` -> ``[B, nx]``."""
     pp = np.zeros(x.shape[:-1] + (0,)) if p is None else p
     with np.errstate(all="ignore"):
-        return system._np_stack(system._step(system._split(x), system._split(u), system._split(pp), NUMPY),
-                                x.shape[:-1])
+        return system.numpy.step(x, u, pp)
 
 
 def constraint_max(system: System, x: np.ndarray, u: np.ndarray, p) -> np.ndarray:
     """Largest original constraint value ``max_j g_j(x, u, p)`` ``[B]`` (``inf`` where not finite)."""
     pp = np.zeros(x.shape[:-1] + (0,)) if p is None else p
     with np.errstate(all="ignore"):
-        g = system._np_stack(system._constraints(system._split(x), system._split(u), system._split(pp), NUMPY),
-                             x.shape[:-1])
+        g = system.numpy.constraints(x, u, pp)
     g = np.where(np.isnan(g), np.inf, g).max(axis=-1)
     finite = np.all(np.isfinite(x), axis=-1) & np.all(np.isfinite(u), axis=-1)
     return np.where(finite, g, np.inf)

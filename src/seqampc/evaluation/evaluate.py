@@ -191,12 +191,10 @@ def _closed_loop_block(s, res: dict, expert: dict | None, p, cfg_tol: float, ste
 
 def _violations_by_constraint(s, r, p) -> dict:
     """% of rollouts violating each constraint at least once (``non_finite``: the state blew up)."""
-    from seqampc.systems.base import NUMPY
-
     B, T = r.U.shape[:2]
     pp = np.zeros((B, T, 0)) if p is None else np.broadcast_to(p[:, None], (B, T, s.n_p))
     with np.errstate(all="ignore"):
-        g = s._np_stack(s._constraints(s._split(r.X[:, :-1]), s._split(r.U), s._split(pp), NUMPY), (B, T))
+        g = s.numpy.constraints(r.X[:, :-1], r.U, pp)  # [B, T, n_g], NaN where the rollout blew up
     out = {lab: 100.0 * float(np.mean(np.any(g[..., j] > r.tol, axis=1))) for j, lab in enumerate(s.constraint_labels)}
     out["non_finite"] = 100.0 * float(np.mean(~np.all(np.isfinite(r.X), axis=(1, 2))))
     return out

@@ -400,7 +400,7 @@ def _arena_figure(system, ex: dict, title: str):
     x0, x1, y0, y1 = system.arena
     ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="0.4", lw=0.8, ls="--"))
     ix, iy = system.inactive_obstacle
-    for ox, oy in system._obstacles(p):
+    for ox, oy in system.obstacle_centres(p):
         ox, oy = float(ox), float(oy)
         if np.isclose(ox, ix) and np.isclose(oy, iy):
             continue
@@ -408,7 +408,7 @@ def _arena_figure(system, ex: dict, title: str):
             continue
         ax.add_patch(Circle((ox, oy), system.r_safe, fc="lightsteelblue", ec="steelblue", lw=0.8, alpha=0.8))
         ax.plot([ox], [oy], "+", color="steelblue", ms=4, mew=0.8)
-    tx, ty = (float(v) for v in system._target(p))
+    tx, ty = (float(v) for v in system.target_position(p))
     ax.plot([tx], [ty], marker="*", ms=12, color="gold", mec="k", mew=0.6, ls="none", zorder=5)
     ax.plot([wX[0, 0]], [wX[0, 1]], "o", ms=5, color="k", zorder=5)
     if vstep is None or vstep >= len(nX) - 1:
@@ -504,7 +504,8 @@ def _generic_figure(system, ex: dict, title: str):
 
 
 def _has_arena(system) -> bool:
-    return all(hasattr(system, a) for a in ("arena", "obstacle_distance", "r_safe", "_obstacles", "_target"))
+    return all(hasattr(system, a)
+               for a in ("arena", "obstacle_distance", "r_safe", "obstacle_centres", "target_position"))
 
 
 def trajectory_caption(system) -> str:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from seqampc.design.robust import RobustDesign
-from seqampc.systems.base import NUMPY, System
+from seqampc.systems.base import System
 
 __all__ = [
     "CONSTRAINT_TOL",
@@ -71,12 +71,8 @@ class SequenceCheck:
 
 def _rollout(system: System, x0: np.ndarray, U: np.ndarray, p) -> np.ndarray:
     """Like ``System.rollout`` but without input validation: NaN/inf proposals must propagate, not raise."""
-    xs = [x0]
     with np.errstate(all="ignore"):
-        for k in range(U.shape[-2]):
-            xs.append(system._np_stack(system._step(system._split(xs[-1]), system._split(U[..., k, :]),
-                                                    system._split(p), NUMPY), xs[-1].shape[:-1]))
-    return np.stack(xs, axis=-2)
+        return system.numpy.rollout(x0, U, p)
 
 
 def rollout_decisions(system: System, K_delta: np.ndarray, x0: np.ndarray, V: np.ndarray, p,
@@ -93,8 +89,7 @@ def rollout_decisions(system: System, K_delta: np.ndarray, x0: np.ndarray, V: np
             if u_lo is not None:
                 u = np.minimum(np.maximum(u, u_lo[k]), u_hi[k])
             us.append(u)
-            xs.append(system._np_stack(system._step(system._split(xs[-1]), system._split(u), system._split(p),
-                                                    NUMPY), xs[-1].shape[:-1]))
+            xs.append(system.numpy.step(xs[-1], u, p))
     return np.stack(xs, axis=-2), np.stack(us, axis=-2)
 
 
@@ -109,8 +104,7 @@ def terminal_input(system: System, design: RobustDesign, xN, p) -> np.ndarray:
 
 def _g(system: System, x, u, p):
     with np.errstate(all="ignore"):
-        comps = system._constraints(system._split(x), system._split(u), system._split(p), NUMPY)
-        return system._np_stack(comps, x.shape[:-1])
+        return system.numpy.constraints(x, u, p)
 
 
 def _terminal_value(system: System, design: RobustDesign, xN, p):
@@ -228,15 +222,14 @@ def _check_rollout(system, design, X, U, p_b, batch, tol) -> SequenceCheck:
         gmax = np.full(batch, -np.inf)
         with np.errstate(all="ignore"):
             for _ in range(system.terminal_brake_steps + 1):
-                uz = system._np_stack(system._hold_input(system._split(z), system._split(p_b), NUMPY), batch)
+                uz = system.numpy.hold_input(z, p_b)
                 gz = _g(system, z, uz, p_b) + design.terminal_tightening
                 gmax = np.maximum(gmax, np.where(np.isnan(gz), np.inf, gz).max(axis=-1))
                 z_last = z
-                z = system._np_stack(system._step(system._split(z), system._split(uz), system._split(p_b), NUMPY),
-                                     batch)
+                z = system.numpy.step(z, uz, p_b)
         with np.errstate(all="ignore"):
-            hc = system._terminal_equalities(system._split(z_last), system._split(p_b), NUMPY)
-            hmax = (np.abs(system._np_stack(hc, batch)).max(axis=-1) if hc else np.full(batch, -np.inf))
+            hc = system.numpy.terminal_equalities(z_last, p_b)  # [..., n_h], n_h = 0 for no equalities
+            hmax = np.abs(hc).max(axis=-1) if hc.shape[-1] else np.full(batch, -np.inf)
         term_viol = np.maximum(np.where(np.isnan(hmax), np.inf, hmax), gmax)
         term_viol = np.where(finite_N, term_viol, np.inf)
         terminal_ok = term_viol <= tol

@@ -10,6 +10,12 @@ A system is written **once**, as functions over *lists of scalar components* and
 
 Because all three evaluate the same Python expression tree, they agree to floating-point round-off.
 
+Public evaluators of a system ``s``: ``s.step``/``s.constraints``/... (NumPy, inputs validated: shapes, finite
+values), ``s.numpy.step``/... (:class:`NumpyModel`: the same NumPy evaluation without validation, NaN in -> NaN
+out, for the checks that must let non-finite proposals through), ``s.casadi`` (:class:`CasadiModel`),
+``s.step_torch``/... (PyTorch) and ``s.components(ops)`` (:class:`ComponentModel`: the component functions on
+lists of scalars with any math namespace). Nothing outside ``systems/`` calls the ``_``-prefixed members.
+
 Conventions (acados-like names):
 
 * ``nx``, ``nu``, ``n_p``: state, input and scenario-parameter sizes; ``N`` horizon, ``Ts`` sampling time [s].
@@ -38,7 +44,7 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.utils.config import check_fields
 
-__all__ = ["CASADI", "NUMPY", "TORCH", "Ops", "System"]
+__all__ = ["CASADI", "NUMPY", "TORCH", "CasadiOps", "ComponentModel", "NumpyModel", "Ops", "System"]
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -159,6 +165,9 @@ class _TorchOps(Ops):
     def clip(self, a, lo, hi):
         return self.fmin(self.fmax(a, lo), hi)
 
+
+CasadiOps = _CasadiOps
+"""The CasADi math namespace's class (public so a caller can derive a variant, e.g. a NaN-propagating one)."""
 
 NUMPY = _NumpyOps()
 CASADI = _CasadiOps()
@@ -363,23 +372,22 @@ class System:
     def step(self, x, u, p=None) -> np.ndarray:
         """One sampling period of the nominal model. ``x [..., nx]``, ``u [..., nu]``, ``p [..., n_p]`` -> ``[..., nx]``."""
         xa, ua, pa, batch = self._np_args(x, u, p)
-        return self._np_stack(self._step(self._split(xa), self._split(ua), self._split(pa), NUMPY), batch)
+        return self.numpy._stacked(self._step, batch, xa, ua, pa)
 
     def rhs(self, x, u, p=None) -> np.ndarray:
         """Continuous-time right-hand side ``dx/dt`` (NumPy, batched)."""
         xa, ua, pa, batch = self._np_args(x, u, p)
-        return self._np_stack(self._rhs(self._split(xa), self._split(ua), self._split(pa), NUMPY), batch)
+        return self.numpy._stacked(self._rhs, batch, xa, ua, pa)
 
     def constraints(self, x, u, p=None) -> np.ndarray:
         """Untightened constraint values ``g(x, u, p) [..., n_g]``; ``g <= 0`` means satisfied."""
         xa, ua, pa, batch = self._np_args(x, u, p)
-        return self._np_stack(self._constraints(self._split(xa), self._split(ua), self._split(pa), NUMPY), batch)
+        return self.numpy._stacked(self._constraints, batch, xa, ua, pa)
 
     def stage_cost(self, x, u, p=None) -> np.ndarray:
         """Stage cost ``l(x, u, p) [...]``."""
         xa, ua, pa, batch = self._np_args(x, u, p)
-        c = self._stage_cost(self._split(xa), self._split(ua), self._split(pa), NUMPY)
-        return np.broadcast_to(np.asarray(c, dtype=float), batch).copy()
+        return self.numpy._scalar(self._stage_cost, batch, xa, ua, pa)
 
     def reference(self, p=None) -> tuple[np.ndarray, np.ndarray]:
         """Set point ``(x_ref [..., nx], u_ref [..., nu])`` for scenario ``p``."""
@@ -387,22 +395,17 @@ class System:
             pa = _as_float_array("p", p, self.n_p)
         else:
             pa = np.zeros((0,))
-        batch = pa.shape[:-1]
-        xr, ur = self._reference(self._split(pa), NUMPY)
-        return self._np_stack(xr, batch), self._np_stack(ur, batch)
+        return self.numpy.reference(pa)
 
     def terminal_equalities(self, x, p=None) -> np.ndarray:
         """``h(x) [..., n_h]`` of the safe-stop terminal set (empty for ellipsoidal terminal sets)."""
         xa, _, pa, batch = self._np_args(x, None, p)
-        comps = self._terminal_equalities(self._split(xa), self._split(pa), NUMPY)
-        if not comps:
-            return np.zeros(batch + (0,))
-        return self._np_stack(comps, batch)
+        return self.numpy._stacked(self._terminal_equalities, batch, xa, pa)
 
     def hold_input(self, x, p=None) -> np.ndarray:
         """Terminal controller ``K_f(x)`` of a safe-stop system ``[..., nu]`` (brakes to rest, then holds)."""
         xa, _, pa, batch = self._np_args(x, None, p)
-        return self._np_stack(self._hold_input(self._split(xa), self._split(pa), NUMPY), batch)
+        return self.numpy._stacked(self._hold_input, batch, xa, pa)
 
     def target_error(self, x, p=None) -> np.ndarray:
         """Distance to the set point ``[...]`` used for "target reached" in evaluations: ``||x - x_ref||_2``
@@ -488,14 +491,145 @@ class System:
             xs.append(self.step_torch(xs[-1], U[..., k, :], p))
         return torch.stack(xs, dim=-2)
 
-    # --- CasADi evaluators ----------------------------------------------------------------------------------
+    # --- unchecked NumPy, component and CasADi evaluators ---------------------------------------------------
+    @cached_property
+    def numpy(self) -> NumpyModel:
+        """The NumPy evaluators without input validation (NaN/inf propagate), the twin of :attr:`casadi`."""
+        return NumpyModel(self)
+
+    def components(self, ops: Ops) -> ComponentModel:
+        """The model's component functions evaluated with the math namespace ``ops`` on component lists."""
+        return ComponentModel(self, ops)
+
     @cached_property
     def casadi(self) -> CasadiModel:
         """Symbolic ``casadi.Function`` objects built from the same definition (cached per instance)."""
         return CasadiModel(self)
 
 
-_CACHED_PROPS = ("casadi",)
+_CACHED_PROPS = ("casadi", "numpy")
+
+
+class ComponentModel:
+    """The component functions of a :class:`System` with one math namespace ``ops``: lists of scalar components
+    in (``x`` ``nx`` entries, ``u`` ``nu``, ``p`` ``n_p``; CasADi symbols, arrays or tensors), lists out. This is
+    the form every evaluator (:attr:`System.casadi`, :attr:`System.numpy`, the PyTorch functions) is built from;
+    a caller with its own namespace (e.g. a NaN-propagating CasADi one) evaluates the same model through it."""
+
+    def __init__(self, system: System, ops: Ops) -> None:
+        self.system, self.ops = system, ops
+
+    def step(self, x: Sequence, u: Sequence, p: Sequence) -> list:
+        """One sampling period, input held: ``nx`` components."""
+        return self.system._step(x, u, p, self.ops)
+
+    def rhs(self, x: Sequence, u: Sequence, p: Sequence) -> list:
+        """``dx/dt``: ``nx`` components."""
+        return self.system._rhs(x, u, p, self.ops)
+
+    def constraints(self, x: Sequence, u: Sequence, p: Sequence) -> list:
+        """Untightened ``g(x, u, p)``: ``n_g`` components (``<= 0`` satisfied)."""
+        return self.system._constraints(x, u, p, self.ops)
+
+    def stage_cost(self, x: Sequence, u: Sequence, p: Sequence) -> Any:
+        """Stage cost ``l(x, u, p)``: one scalar."""
+        return self.system._stage_cost(x, u, p, self.ops)
+
+    def reference(self, p: Sequence) -> tuple[list, list]:
+        """Set point ``(x_ref, u_ref)``: ``nx`` and ``nu`` components."""
+        return self.system._reference(p, self.ops)
+
+    def terminal_equalities(self, x: Sequence, p: Sequence) -> list:
+        """``h(x)`` of the safe-stop terminal set (empty list for an ellipsoid)."""
+        return self.system._terminal_equalities(x, p, self.ops)
+
+    def hold_input(self, x: Sequence, p: Sequence) -> list:
+        """Terminal controller of a safe-stop system: ``nu`` components."""
+        return self.system._hold_input(x, p, self.ops)
+
+
+class NumpyModel:
+    """NumPy evaluators of a :class:`System` **without input validation** (``system.numpy``).
+
+    Same functions and shapes as the checked ``system.step``, ``constraints``, ... (batched over the broadcast
+    leading dims: ``x [..., nx]``, ``u [..., nu]``, ``p [..., n_p]``, ``p=None`` for ``n_p == 0``), and the same
+    values bit for bit on valid input, but nothing is checked or converted: NaN and inf propagate (NaN in -> NaN
+    out) instead of raising, and a wrong shape fails wherever NumPy notices it. For the admissibility checks,
+    plant simulation and evaluation of proposals that may be non-finite. Floating-point warnings are the caller's
+    (the checks wrap calls in ``np.errstate(all="ignore")``).
+    """
+
+    def __init__(self, system: System) -> None:
+        self.system = system
+
+    # shared by the checked evaluators (which validate first) and the unchecked methods below
+    @staticmethod
+    def _split(a: np.ndarray) -> list:
+        return [a[..., i] for i in range(a.shape[-1])]
+
+    @staticmethod
+    def _stack(comps: list, batch: tuple) -> np.ndarray:
+        if not comps:
+            return np.zeros(batch + (0,))
+        return np.stack([np.broadcast_to(np.asarray(c, dtype=float), batch) for c in comps], axis=-1)
+
+    def _stacked(self, fn, batch: tuple, *arrays) -> np.ndarray:
+        return self._stack(fn(*[self._split(a) for a in arrays], NUMPY), batch)
+
+    def _scalar(self, fn, batch: tuple, *arrays) -> np.ndarray:
+        c = fn(*[self._split(a) for a in arrays], NUMPY)
+        return np.broadcast_to(np.asarray(c, dtype=float), batch).copy()
+
+    def _args(self, x, u, p) -> tuple:
+        """Arrays as given (no dtype conversion), ``p`` empty when None, and the broadcast batch shape."""
+        arrays = [np.asarray(x)] + ([] if u is None else [np.asarray(u)])
+        pa = np.zeros(arrays[0].shape[:-1] + (0,)) if p is None else np.asarray(p)
+        return arrays + [pa], np.broadcast_shapes(*(a.shape[:-1] for a in arrays + [pa]))
+
+    def step(self, x, u, p=None) -> np.ndarray:
+        """One sampling period of the nominal model ``[..., nx]``."""
+        arrays, batch = self._args(x, u, p)
+        return self._stacked(self.system._step, batch, *arrays)
+
+    def rhs(self, x, u, p=None) -> np.ndarray:
+        """Continuous-time right-hand side ``dx/dt`` ``[..., nx]``."""
+        arrays, batch = self._args(x, u, p)
+        return self._stacked(self.system._rhs, batch, *arrays)
+
+    def constraints(self, x, u, p=None) -> np.ndarray:
+        """Untightened constraint values ``g(x, u, p) [..., n_g]`` (NaN where an input is NaN)."""
+        arrays, batch = self._args(x, u, p)
+        return self._stacked(self.system._constraints, batch, *arrays)
+
+    def stage_cost(self, x, u, p=None) -> np.ndarray:
+        """Stage cost ``l(x, u, p) [...]``."""
+        arrays, batch = self._args(x, u, p)
+        return self._scalar(self.system._stage_cost, batch, *arrays)
+
+    def reference(self, p=None) -> tuple[np.ndarray, np.ndarray]:
+        """Set point ``(x_ref [..., nx], u_ref [..., nu])`` for scenario ``p [..., n_p]``."""
+        pa = np.zeros((0,)) if p is None else np.asarray(p)
+        xr, ur = self.system._reference(self._split(pa), NUMPY)
+        return self._stack(xr, pa.shape[:-1]), self._stack(ur, pa.shape[:-1])
+
+    def terminal_equalities(self, x, p=None) -> np.ndarray:
+        """``h(x) [..., n_h]`` of the safe-stop terminal set (``[..., 0]`` for an ellipsoid)."""
+        arrays, batch = self._args(x, None, p)
+        return self._stacked(self.system._terminal_equalities, batch, *arrays)
+
+    def hold_input(self, x, p=None) -> np.ndarray:
+        """Terminal controller ``K_f(x)`` of a safe-stop system ``[..., nu]``."""
+        arrays, batch = self._args(x, None, p)
+        return self._stacked(self.system._hold_input, batch, *arrays)
+
+    def rollout(self, x0, U, p=None) -> np.ndarray:
+        """Open-loop simulation ``x0 [..., nx]``, ``U [..., T, nu]`` -> ``X [..., T+1, nx]`` (``p`` broadcast to
+        the batch of ``x0``)."""
+        U = np.asarray(U)
+        xs = [np.asarray(x0)]
+        for k in range(U.shape[-2]):
+            xs.append(self.step(xs[-1], U[..., k, :], p))
+        return np.stack(xs, axis=-2)
 
 
 class CasadiModel:

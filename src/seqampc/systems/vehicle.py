@@ -235,6 +235,17 @@ class VehicleScenarioMixin:
     def _target(self, p):
         return p[2 * self.n_obs], p[2 * self.n_obs + 1]
 
+    def obstacle_centres(self, p) -> np.ndarray:
+        """Obstacle centres ``[..., n_obs, 2]`` [m] of scenarios ``p [..., n_p]`` (an inactive obstacle is parked
+        at ``inactive_obstacle``); no validation, NaN propagates."""
+        p = np.asarray(p, dtype=float)
+        return np.stack([p[..., 0:2 * self.n_obs:2], p[..., 1:2 * self.n_obs:2]], axis=-1)
+
+    def target_position(self, p) -> np.ndarray:
+        """Target position ``(p_x, p_y)`` ``[..., 2]`` [m] of scenarios ``p [..., n_p]``; no validation."""
+        p = np.asarray(p, dtype=float)
+        return p[..., 2 * self.n_obs:2 * self.n_obs + 2]
+
     # --- shared constraint pieces (values g <= 0) -----------------------------------------------------
     def _position_constraints(self, px, py, p, ops) -> list:
         x0, x1, y0, y1 = self.arena
