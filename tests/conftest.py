@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import warnings
 
 import pytest
+
+# The expert's NLP functions are compiled on first use per problem (tens of seconds, cached under the session's
+# $SEQAMPC_CACHE); tests run on CasADi's SX VM (same results) except those that opt in with codegen=True.
+os.environ.setdefault("SEQAMPC_EXPERT_CODEGEN", "0")
 
 SYSTEM_NAMES = ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
 

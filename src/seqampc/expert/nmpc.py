@@ -24,14 +24,29 @@ import numpy as np
 
 from seqampc.design.robust import RobustDesign
 from seqampc.errors import SeqampcError
+from seqampc.expert.codegen import building, codegen_enabled, jit_options
 from seqampc.expert.feasibility import check_sequences
 from seqampc.systems.base import System
 
-__all__ = ["BACKENDS", "STATUSES", "ExpertConfig", "ExpertResult", "RobustNMPC"]
+__all__ = ["BACKENDS", "HESSIANS", "STATUSES", "ExpertConfig", "ExpertResult", "RobustNMPC"]
 
 BACKENDS = ("fatrop", "ipopt")
+HESSIANS = ("exact", "gauss_newton")
+CODEGEN_MAX_INSTRUCTIONS = 50_000
+"""Largest NLP (SX instructions of objective and constraints) whose derivatives are compiled. Measured with gcc
+-O1: the quadcopter (12.6k) compiles in ~17 s, the kinematic vehicle (4.2k) in ~7 s; the dynamic vehicle
+(139k: 40 stages of the 8-substep RK4) did not finish in 9 minutes (7 GB), and at -O0 it took 6 minutes and ran
+slower than the SX VM; it stays on the VM."""
 STATUSES = ("success", "acceptable", "max_iter", "infeasible", "failed", "invalid_input")
-"""Normalised solver statuses (the raw solver string is kept in ``ExpertResult.raw_status``)."""
+"""Normalised statuses (the raw solver string is kept in ``ExpertResult.raw_status``). The contract is one rule:
+a call that cannot describe a problem (``x0``/``p`` of the wrong shape, ``p`` missing) raises
+:class:`~seqampc.errors.SeqampcError`; every well-formed call returns a result whose ``status`` says why the
+solver stopped and whose ``feasible`` says whether the result may be used. ``success``/``acceptable``: converged;
+``max_iter``: the iteration limit (the cheap rejection) was reached; ``infeasible``: the solver itself declared
+the problem locally infeasible (IPOPT does; fatrop has no such status, so its infeasible states come back
+``max_iter`` or ``failed``); ``failed``: any other stop, a solver crash included; ``invalid_input``: a
+non-finite ``x0`` or ``p`` (not solved). No status other than success/acceptable/max_iter can be feasible, and
+those only after the independent NumPy check passed; no status proves that no admissible sequence exists."""
 
 
 @dataclass(frozen=True)
@@ -41,14 +56,22 @@ class ExpertConfig:
     backend: str = "auto"
     """"fatrop" (structure-exploiting interior point), "ipopt" (reference), or "auto": the system's
     ``preferred_backend``, chosen per system by speed x verified success in ``benchmarks/expert_speed.py``."""
-    max_iter: int = 300
-    """Iteration limit of the NLP solver."""
+    max_iter: int = 60
+    """Iteration limit of the NLP solver; it is also the cheap rejection of infeasible states. Measured
+    (``benchmarks/expert_speed.py``): every state the expert accepted with a limit of 300 needed at most 34
+    iterations (quadcopter) and 31 (vehicles), while infeasible quadcopter states ran for a median of ~90-110
+    iterations before fatrop gave up; a max_iter result is still a candidate (``accept_max_iter``)."""
     tol: float = 1e-8
     """Solver optimality tolerance."""
     backoff: float = 1e-5
     """Extra constraint back-off inside the solver, so its solutions pass the NumPy check (tolerance 1e-6)."""
     accept_max_iter: bool = True
     """Treat "max iterations" as a candidate (it is still accepted only if the NumPy check passes)."""
+    hessian: str = "auto"
+    """"exact" (the Lagrangian's exact Hessian), "gauss_newton" (IPOPT only: the Hessian of the cost and of the
+    path/terminal constraints without the dynamics' second derivatives; same optima, cheaper iterations), or
+    "auto": the system's ``preferred_hessian`` ("gauss_newton" for the dynamic vehicle, whose 8-substep RK4 makes
+    the exact Hessian the bulk of a solve; "exact" elsewhere)."""
     fallback: str | None = None
     """Back-end retried when the first one returns no verified solution (e.g. "ipopt" behind fatrop: on the
     kinematic vehicle it lifts the verified rate from 97.5% to 99%, but on mostly-infeasible quadcopter samples
@@ -66,6 +89,8 @@ class ExpertConfig:
             raise SeqampcError(f"expert tol must be in (0, 1); got {self.tol!r}")
         if self.fallback is not None and self.fallback not in BACKENDS:
             raise SeqampcError(f"unknown fallback backend {self.fallback!r}; choose one of {', '.join(BACKENDS)} or None")
+        if self.hessian not in HESSIANS + ("auto",):
+            raise SeqampcError(f"unknown expert hessian {self.hessian!r}; choose one of auto, {', '.join(HESSIANS)}")
         if not (0 <= self.backoff < 1e-2):
             raise SeqampcError(f"expert backoff must be in [0, 1e-2); got {self.backoff!r}")
 
@@ -98,7 +123,16 @@ class ExpertResult:
 class RobustNMPC:
     """The robust NMPC expert of one system and design; build once, call :meth:`solve` many times."""
 
-    def __init__(self, system: System, design: RobustDesign, config: ExpertConfig | None = None) -> None:
+    def __init__(self, system: System, design: RobustDesign, config: ExpertConfig | None = None,
+                 codegen: bool | None = None) -> None:
+        """Build the solver.
+
+        Args:
+            codegen: JIT-compile the NLP functions with the system C compiler, cached on disk
+                (:mod:`seqampc.expert.codegen`; the first build of a problem compiles, later builds and other
+                processes load the cached objects). None: on unless ``SEQAMPC_EXPERT_CODEGEN=0``; without a
+                compiler the SX virtual machine is used. Results do not depend on it (same optima to ~1e-9).
+        """
         if design.system_hash != system.config_hash():
             raise SeqampcError(f"the design was computed for another {design.system} config; recompute it with "
                                f"`seqampc design --system {system.name}` for this config")
@@ -107,8 +141,19 @@ class RobustNMPC:
         cfg = config or ExpertConfig()
         if cfg.backend == "auto":
             cfg = dataclasses.replace(cfg, backend=getattr(system, "preferred_backend", "fatrop"))
+        if cfg.hessian == "auto":
+            h = getattr(system, "preferred_hessian", "exact")
+            cfg = dataclasses.replace(cfg, hessian=h if cfg.backend == "ipopt" else "exact")
+        if cfg.hessian == "gauss_newton" and cfg.backend != "ipopt":
+            raise SeqampcError(f"expert hessian 'gauss_newton' needs backend 'ipopt' (fatrop derives its own "
+                               f"Hessian); got backend {cfg.backend!r}")
         self.config = cfg
         self._fallback_solver: RobustNMPC | None = None
+        self._codegen_arg = codegen
+        self.compiler = codegen_enabled(codegen)
+        """The real C compiler of the JIT-compiled NLP functions, or None (SX virtual machine)."""
+        self.codegen_skipped: str | None = None
+        """Why a found compiler was not used (the problem is too large to compile quickly), else None."""
         self._build()
 
     # ----------------------------------------------------------------------------------------------------
@@ -129,8 +174,10 @@ class RobustNMPC:
         K = ca.DM(d.K_delta)
         xr, _ur = cm.ref(p)
         cost = 0
+        dyn_rows: list[int] = []  # constraint rows of the dynamics (their curvature is left out by "gauss_newton")
         for k in range(N):
             uk = K @ X[k] + V[k]
+            dyn_rows.extend(range(opti.ng, opti.ng + nx))
             opti.subject_to(X[k + 1] == cm.step(X[k], uk, p))
             if k == 0:
                 opti.subject_to(X[0] == x0)
@@ -158,20 +205,47 @@ class RobustNMPC:
                 opti.subject_to(cm.h(X[N], p) == 0)
             opti.subject_to(cm.g(z, cm.hold(z, p), p) <= tight_f)
         opti.minimize(cost)
-        if cfg.backend == "fatrop":
-            opts = {"expand": True, "structure_detection": "auto", "print_time": False, "debug": False,
-                    "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "mu_init": 1e-1}}
-            opti.solver("fatrop", opts)
-        else:
-            opti.solver("ipopt", {"expand": True, "print_time": False},
-                        {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "sb": "yes",
-                         "constr_viol_tol": 1e-9, "mu_strategy": "adaptive"})
-        self._opti, self._X, self._V, self._x0, self._p = opti, X, V, x0, p
         # One Function (x0, p, z_init) -> z over all stage-ordered variables z = [x_0, v_0, ..., x_N]: calling it
         # skips Opti's per-solve bookkeeping (measured ~20 ms on the kinematic vehicle vs 0.4 ms here).
         z = ca.vertcat(*[ca.vertcat(X[k], V[k]) for k in range(N)], X[N])
         p_in = p if n_p else opti.parameter(0)
-        self._fn = opti.to_function("robust_nmpc", [x0, p_in, z], [z], ["x0", "p", "z_init"], ["z"])
+        self._opti, self._X, self._V, self._x0, self._p = opti, X, V, x0, p
+        # the NLP functions are generated and compiled (or loaded from the cache) here
+        if self.compiler:
+            size = ca.Function("nlp", [opti.x, opti.p], [opti.f, opti.g]).expand().n_instructions()
+            if size > CODEGEN_MAX_INSTRUCTIONS:
+                self.compiler = None  # gcc would take many minutes and gigabytes on one flat function
+                self.codegen_skipped = f"{size} SX instructions > {CODEGEN_MAX_INSTRUCTIONS}"
+        jit = jit_options(s, d, cfg, self.compiler) if self.compiler else {}
+        hess = self._gauss_newton_hessian(opti, dyn_rows) if cfg.hessian == "gauss_newton" else None
+        with building(jit):
+            self._build_solver(opti, cfg, jit, hess)
+            self._fn = opti.to_function("robust_nmpc", [x0, p_in, z], [z], ["x0", "p", "z_init"], ["z"])
+
+    @staticmethod
+    def _gauss_newton_hessian(opti: ca.Opti, dyn_rows: list[int]) -> ca.Function:
+        """IPOPT's ``hess_lag`` without the dynamics' second derivatives: ``triu(d^2/dz^2 (lam_f f + sum_{i not in
+        dynamics} lam_g,i g_i))``. The KKT conditions do not involve the Hessian, so the optima are the same; only
+        the steps differ (the multiple-shooting dynamics are near-linear over one period)."""
+        z, par, g = opti.x, opti.p, opti.g
+        keep = sorted(set(range(opti.ng)) - set(dyn_rows))
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", opti.ng)
+        lag = lam_f * opti.f + (ca.dot(lam_g[keep], g[keep]) if keep else 0)
+        H = ca.triu(ca.hessian(lag, z)[0])
+        return ca.Function("nlp_hess_l", [z, par, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
+                           ["hess_gamma_x_x"]).expand()
+
+    @staticmethod
+    def _build_solver(opti, cfg, jit: dict, hess: ca.Function | None = None) -> None:
+        if cfg.backend == "fatrop":
+            opts = {"expand": True, "structure_detection": "auto", "print_time": False, "debug": False,
+                    "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "mu_init": 1e-1}, **jit}
+            opti.solver("fatrop", opts)
+        else:
+            extra = {"hess_lag": hess} if hess is not None else {}
+            opti.solver("ipopt", {"expand": True, "print_time": False, **jit, **extra},
+                        {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "sb": "yes",
+                         "constr_viol_tol": 1e-9, "mu_strategy": "adaptive"})
 
     # ----------------------------------------------------------------------------------------------------
     def initial_guess(self, x0: np.ndarray, p: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -216,15 +290,19 @@ class RobustNMPC:
             warm_start: ``None`` (cold start), an :class:`ExpertResult`, or ``(X [N+1, nx], V [N, nu])``.
                 A previous closed-loop solution should be shifted first (:meth:`shift`).
         Returns:
-            An :class:`ExpertResult`; ``feasible`` is True only if the NumPy check passed. NaN/inf inputs give
-            status ``invalid_input`` instead of an exception.
+            An :class:`ExpertResult`; ``feasible`` is True only if the NumPy check passed. Statuses follow the
+            rule of :data:`STATUSES`: NaN/inf values give ``invalid_input``, an unsolvable state a status.
+        Raises:
+            SeqampcError: ``x0`` or ``p`` of the wrong shape, or ``p`` missing for a system with parameters.
         """
         r = self._solve_once(x0, p, warm_start)
         fb = self.config.fallback
         if not r.feasible and r.status != "invalid_input" and fb is not None and fb != self.config.backend:
             if self._fallback_solver is None:
                 self._fallback_solver = RobustNMPC(self.system, self.design,
-                                                   dataclasses.replace(self.config, backend=fb, fallback=None))
+                                                   dataclasses.replace(self.config, backend=fb, fallback=None,
+                                                                       hessian="auto"),
+                                                   codegen=self._codegen_arg)
             r2 = self._fallback_solver._solve_once(x0, p, warm_start)
             r2.solve_time += r.solve_time
             r2.info["fallback_from"] = {"backend": self.config.backend, "status": r.status}
@@ -254,6 +332,8 @@ class RobustNMPC:
         unified = str(stats.get("unified_return_status", ""))
         iters = int(stats.get("iter_count", -1))
         status = self._normalise(raw, unified, bool(stats.get("success", False)))
+        if status == "failed" and iters >= self.config.max_iter:
+            status = "max_iter"  # fatrop reports the iteration limit with the same code as other failures
         nz = s.nx + s.nu
         stages = z[: s.N * nz].reshape(s.N, nz)
         X = np.vstack([stages[:, : s.nx], z[s.N * nz :][None]])

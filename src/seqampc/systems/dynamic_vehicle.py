@@ -59,6 +59,8 @@ class DynamicVehicle(VehicleScenarioMixin, System):
     # benchmarks/results/expert_speed.md: same verified rate (99%), IPOPT median 414 ms / p90 575 ms vs fatrop
     # 425 / 673 ms (the exact Hessian of the 8-substep RK4 dominates both; IPOPT needs fewer iterations)
     preferred_backend: ClassVar[str] = "ipopt"
+    # ExpertConfig(hessian="auto"): without the RK4's second derivatives (same optima; benchmarks/expert_speed.md)
+    preferred_hessian: ClassVar[str] = "gauss_newton"
 
     N: int = 40
     """Prediction horizon [steps] (paper: 40)."""

@@ -1,0 +1,141 @@
+"""The expert's compiled NLP functions (cache keyed by source, per problem; SX VM without a compiler), the
+Gauss-Newton Hessian and the status contract."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from seqampc import systems
+from seqampc.errors import SeqampcError
+from seqampc.expert import ExpertConfig, RobustNMPC
+from seqampc.expert.codegen import building, codegen_enabled, jit_options_in
+from seqampc.deploy.filter import find_compiler
+
+needs_cc = pytest.mark.skipif(find_compiler() is None, reason="no C compiler")
+
+
+def _objects(directory):
+    return sorted(p.name for p in (directory / "objects").glob("*.o"))
+
+
+def _jitted(c: float, directory):
+    x = ca.SX.sym("x", 2)
+    opts = jit_options_in(directory, find_compiler())
+    with building(opts):
+        return ca.Function("f", [x], [ca.sin(x) * c + x[0] * x[1]], opts)
+
+
+@needs_cc
+def test_compiled_objects_are_reused_for_the_same_source_and_rebuilt_when_it_changes(tmp_path):
+    cwd = Path.cwd()
+    f1 = _jitted(2.0, tmp_path)
+    objs = _objects(tmp_path)
+    assert len(objs) == 1
+    mtime = (tmp_path / "objects" / objs[0]).stat().st_mtime_ns
+    f2 = _jitted(2.0, tmp_path)  # same source: loaded from the cache, not compiled again
+    assert _objects(tmp_path) == objs
+    assert (tmp_path / "objects" / objs[0]).stat().st_mtime_ns == mtime
+    f3 = _jitted(3.0, tmp_path)  # another constant is another source: a new object
+    assert len(_objects(tmp_path)) == 2
+    x = np.array([0.3, -1.2])
+    want = np.sin(x) * 2.0 + x[0] * x[1]
+    np.testing.assert_allclose(np.asarray(f1(x)).ravel(), want, rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(f2(x)).ravel(), want, rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(f3(x)).ravel(), np.sin(x) * 3.0 + x[0] * x[1], rtol=1e-15)
+    assert not list(tmp_path.glob("tmp/*"))  # the temporary build directories are removed
+    assert Path.cwd() == cwd and not list(cwd.glob("seqampc_expert*"))
+
+
+def test_expert_runs_on_the_sx_vm_without_a_compiler(get_design, monkeypatch, tmp_path):
+    s = systems.make("kinematic_vehicle")
+    d = get_design("kinematic_vehicle")
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path))  # hides gcc and cc
+    monkeypatch.setenv("SEQAMPC_CACHE", str(tmp_path / "cache"))
+    assert codegen_enabled(True) is None
+    mpc = RobustNMPC(s, d, codegen=True)
+    assert mpc.compiler is None
+    x0 = np.zeros(s.nx)
+    x0[:4] = s.start
+    r = mpc.solve(x0, s.default_params())
+    assert r.feasible and r.status in ("success", "acceptable")
+    assert not (tmp_path / "cache" / "expert").exists()
+
+
+@needs_cc
+@pytest.mark.slow
+def test_compiled_expert_same_optimum_and_objects_never_shared_across_configs(get_design, monkeypatch, tmp_path):
+    s = systems.make("kinematic_vehicle")
+    d = get_design("kinematic_vehicle")
+    monkeypatch.setenv("SEQAMPC_CACHE", str(tmp_path))
+    vm = RobustNMPC(s, d, codegen=False)
+    cc = RobustNMPC(s, d, codegen=True)
+    assert cc.compiler is not None
+    (problem,) = (tmp_path / "expert").iterdir()
+    objs = _objects(problem)
+    assert len(objs) >= 1
+    p = s.default_params()
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        x0 = np.zeros(s.nx)
+        x0[:4] = s.start + 0.5 * rng.uniform(-1, 1, 4) * np.array(s.start_window)
+        x0[3] = max(x0[3], 0.0)
+        a, b = vm.solve(x0, p), cc.solve(x0, p)
+        assert a.feasible == b.feasible
+        if a.feasible:
+            assert b.cost == pytest.approx(a.cost, rel=1e-9)
+            np.testing.assert_allclose(b.U, a.U, atol=1e-7)
+    RobustNMPC(s, d, codegen=True)  # same problem: the cached objects, nothing new
+    assert _objects(problem) == objs
+    # another config: its own directory, compiled there (never loaded from another config's directory)
+    RobustNMPC(s, d, ExpertConfig(backoff=2e-5), codegen=True)
+    dirs = sorted((tmp_path / "expert").iterdir())
+    assert len(dirs) == 2
+    other = next(x for x in dirs if x != problem)
+    assert _objects(other)
+    assert not list(tmp_path.glob("expert/*/tmp/*"))  # temporary build directories are removed
+
+
+def test_gauss_newton_hessian_reaches_the_exact_hessian_optimum(get_design):
+    s = systems.make("kinematic_vehicle")
+    d = get_design("kinematic_vehicle")
+    exact = RobustNMPC(s, d, ExpertConfig(backend="ipopt", hessian="exact"))
+    gn = RobustNMPC(s, d, ExpertConfig(backend="ipopt", hessian="gauss_newton"))
+    assert gn.config.hessian == "gauss_newton" and exact.config.hessian == "exact"
+    x0 = np.zeros(s.nx)
+    x0[:4] = s.start
+    a, b = exact.solve(x0, s.default_params()), gn.solve(x0, s.default_params())
+    assert a.feasible and b.feasible
+    assert b.cost == pytest.approx(a.cost, rel=1e-7)
+    np.testing.assert_allclose(b.U, a.U, atol=1e-5)
+    with pytest.raises(SeqampcError, match="needs backend 'ipopt'"):
+        RobustNMPC(s, d, ExpertConfig(backend="fatrop", hessian="gauss_newton"))
+    with pytest.raises(SeqampcError, match="unknown expert hessian"):
+        ExpertConfig(hessian="bfgs")
+
+
+def test_status_contract(get_design):
+    """Malformed calls raise; every well-formed call is a status; fatrop never says "infeasible"."""
+    s = systems.make("quadcopter")
+    d = get_design("quadcopter")
+    fat = RobustNMPC(s, d, ExpertConfig(backend="fatrop"))
+    ipo = RobustNMPC(s, d, ExpertConfig(backend="ipopt"))
+    bad = np.zeros(s.nx)
+    bad[6] = 0.5  # tilt beyond its 20 deg bound: no admissible sequence
+    rf, ri = fat.solve(bad), ipo.solve(bad)
+    assert not rf.feasible and rf.status in ("max_iter", "failed")
+    assert not ri.feasible and ri.status == "infeasible"
+    assert rf.iterations <= fat.config.max_iter and ri.iterations <= ipo.config.max_iter
+    x0 = np.zeros(s.nx)
+    x0[:3] = [-0.4, 0.3, -0.3]
+    capped = RobustNMPC(s, d, ExpertConfig(backend="fatrop", max_iter=4, accept_max_iter=False)).solve(x0)
+    assert capped.status == "max_iter" and capped.iterations in (4, 5) and not capped.feasible  # fatrop counts 0..4
+    nan = x0.copy()
+    nan[2] = np.nan
+    assert fat.solve(nan).status == "invalid_input"
+    with pytest.raises(SeqampcError, match="x0 must have 10 entries"):
+        fat.solve(np.zeros(9))
