@@ -222,6 +222,7 @@ def cmd_inspect(args) -> int:
     from seqampc import data
 
     ds = data.open_dataset(args.dir)
+    ds.check_integrity()  # every chunk of every array decodes (a missing or truncated file is one line, exit 2)
     a = ds.attrs
     c = a["counts"]
     n = len(ds)

@@ -29,6 +29,7 @@ from seqampc.data.storage import (
     FORMAT_VERSION,
     REJECTED_ARRAYS,
     SAMPLE_ARRAYS,
+    Dataset,
     DatasetWriter,
     design_hash,
     trailing_shapes,
@@ -152,6 +153,8 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
     if have > samples:
         raise SeqampcError(f"{out} already holds {have} samples, more than --samples {samples}; pass "
                            f"--samples {have} or more, or choose another --out")
+    if old is not None and have < samples and (have or old.get("n_rejected")):
+        Dataset(out).check_integrity()  # continuing rewrites the last chunk: refuse damaged committed data first
     ex = make_executor(executor, workers, ray_address) if have < samples else None
     bar = None
     try:

@@ -121,13 +121,37 @@ class Rows:
         return f"Rows(shape={self.shape}, dtype={self.dtype})"
 
 
+def _one_line(exc: BaseException, limit: int = 200) -> str:
+    """``Type: message`` of an exception on one line (whitespace collapsed, cut at ``limit`` characters)."""
+    msg = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return msg if len(msg) <= limit else msg[: limit - 3] + "..."
+
+
 def _open_group(path: Path, mode: str):
     import zarr
 
     try:
         return zarr.open_group(str(path), mode=mode)
-    except (FileNotFoundError, ValueError, KeyError, json.JSONDecodeError) as exc:
-        raise SeqampcError(f"{path} is not a readable seqampc dataset ({type(exc).__name__}: {exc})") from None
+    except Exception as exc:  # noqa: BLE001 -- any failure to parse the group metadata is a bad file
+        raise SeqampcError(f"{path}/zarr.json is not a readable seqampc dataset ({_one_line(exc)}); delete {path} "
+                           f"and rerun the `seqampc generate` command that created it") from None
+
+
+_REQUIRED_ATTRS: dict[str, type | tuple[type, ...]] = {
+    "format_version": int, "system": str, "system_config": dict, "system_hash": str, "design": dict,
+    "design_hash": str, "expert": dict, "seed": int, "split": str, "chunk_size": int, "sizes": dict,
+    "status_names": list, "n_samples": int, "n_rejected": int, "committed_chunks": int, "counts": dict}
+"""Group attributes every reader relies on, with their JSON types (``bool`` does not count as ``int``)."""
+
+_MAY_LACK_CHUNKS = frozenset({"status", "iterations", "rejected/iterations", "rejected/solve_time"})
+"""Arrays whose chunks may legitimately be absent below ``n_samples``: Zarr does not store a chunk that holds only
+the fill value 0, and 0 is real content there (status ``success``, 0 iterations, 0 s for a refusal without a
+solve). Every other array holds continuous data that is never all zero over a whole chunk: a missing chunk is lost
+data."""
+
+
+def _type_ok(v, t) -> bool:
+    return isinstance(v, t) and not (isinstance(v, bool) and t is not bool)
 
 
 class Dataset:
@@ -135,6 +159,12 @@ class Dataset:
 
     Attributes: ``x0, p, U, V, X, cost, status, iterations, solve_time`` and ``rejected`` (an object with
     ``x0, p, status, iterations, solve_time``); ``attrs`` (dict), ``system``, ``design``, ``status_names``.
+
+    Opening validates the metadata (cheap, no chunk is read): the group attributes the readers use (present, of
+    the right JSON type, ``sizes`` consistent with the design's ``K_delta``) and every array the dataset claims
+    (present, readable ``zarr.json``, dtype and trailing shape from ``sizes``, at least ``n_samples`` /
+    ``n_rejected`` rows). Any problem raises :class:`SeqampcError` naming the file and what to do.
+    :meth:`check_integrity` also decodes every chunk of data.
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
@@ -145,23 +175,142 @@ class Dataset:
         self.attrs = dict(self._group.attrs)
         if self.attrs.get("format") != FORMAT:
             raise SeqampcError(f"{self.path} is a Zarr group but not a seqampc dataset (format "
-                               f"{self.attrs.get('format')!r})")
-        if int(self.attrs.get("format_version", -1)) > FORMAT_VERSION:
-            raise SeqampcError(f"{self.path} has dataset format version {self.attrs.get('format_version')}; this "
-                               f"seqampc reads up to {FORMAT_VERSION}: upgrade seqampc")
-        self.n_samples = int(self.attrs.get("n_samples", 0))
-        self.n_rejected = int(self.attrs.get("n_rejected", 0))
+                               f"{self.attrs.get('format')!r}); pass the folder written by `seqampc generate`")
+        fv = self.attrs.get("format_version")
+        if _type_ok(fv, int) and fv > FORMAT_VERSION:
+            raise SeqampcError(f"{self.path} has dataset format version {fv}; this seqampc reads up to "
+                               f"{FORMAT_VERSION}: upgrade seqampc")
+        self._validate_attrs()
+        self.n_samples = int(self.attrs["n_samples"])
+        self.n_rejected = int(self.attrs["n_rejected"])
         self.status_names = tuple(self.attrs["status_names"])
+        self._arrays: dict[str, object] = {}
+        shapes = trailing_shapes(**{k: self.attrs["sizes"][k] for k in ("nx", "nu", "n_p", "N")})
+        for prefix, names, n in (("", SAMPLE_ARRAYS, self.n_samples), ("rejected/", REJECTED_ARRAYS, self.n_rejected)):
+            for name in names:
+                self._arrays[prefix + name] = self._open_array(prefix + name, shapes[name], n)
+        for name in SAMPLE_ARRAYS:
+            setattr(self, name, Rows(self._arrays[name], self.n_samples))
+        self.rejected = type("Rejected", (), {})()
+        for name in REJECTED_ARRAYS:
+            setattr(self.rejected, name, Rows(self._arrays["rejected/" + name], self.n_rejected))
+
+    # --- validation -----------------------------------------------------------------------------------------
+    def _bad(self, what: str, rerun_repairs: bool = False) -> SeqampcError:
+        """The error for a damaged dataset. Committed data cannot be rewritten by a rerun of ``generate`` (it
+        continues after the last committed row), so the remedy is to delete and regenerate, unless nothing was
+        committed yet and the writer recreates what is missing (``rerun_repairs``)."""
+        if rerun_repairs and self.n_samples == 0 and self.n_rejected == 0:
+            return SeqampcError(f"{what}; rerun the `seqampc generate` command that created it (nothing was "
+                                f"committed yet)")
+        return SeqampcError(f"{what}; committed data cannot be repaired in place: delete {self.path} and rerun the "
+                            f"`seqampc generate` command that created it")
+
+    def _validate_attrs(self) -> None:
+        a, meta = self.attrs, self.path / "zarr.json"
+        missing = [k for k in _REQUIRED_ATTRS if k not in a]
+        if missing:
+            raise self._bad(f"{meta} lacks the dataset attribute{'s' if len(missing) > 1 else ''} "
+                            f"{', '.join(missing)} (not written by a complete `seqampc generate`)")
+        wrong = [k for k, t in _REQUIRED_ATTRS.items() if not _type_ok(a[k], t)]
+        sizes = a["sizes"]
+        if "sizes" not in wrong and not all(_type_ok(sizes.get(k), int) and sizes[k] >= (0 if k == "n_p" else 1)
+                                            for k in ("nx", "nu", "n_p", "N")):
+            wrong.append("sizes")
+        for k in ("n_samples", "n_rejected", "committed_chunks"):
+            if k not in wrong and a[k] < 0:
+                wrong.append(k)
+        counts = a["counts"]
+        if "counts" not in wrong and not (all(_type_ok(counts.get(k), int) for k in ("attempts", "accepted", "surplus"))
+                                          and isinstance(counts.get("rejected"), dict)):
+            wrong.append("counts")
+        if "expert" not in wrong and not isinstance(a["expert"].get("backend"), str):
+            wrong.append("expert")
+        if "status_names" not in wrong and not all(isinstance(s, str) for s in a["status_names"]):
+            wrong.append("status_names")
+        if not wrong:
+            from seqampc.design import RobustDesign
+
+            try:
+                d = RobustDesign.from_dict(a["design"])
+                bad_design = d.K_delta.shape != (sizes["nu"], sizes["nx"]) or not all(
+                    isinstance(getattr(d, k), (int, float)) for k in ("rho", "w_bar", "alpha"))
+            except Exception:  # noqa: BLE001 -- any malformed design dict
+                bad_design = True
+            if bad_design:
+                wrong.append("design")
+            else:
+                self.__dict__["design"] = d  # the cached property
+        if wrong:
+            raise self._bad(f"{meta} has malformed dataset attribute{'s' if len(wrong) > 1 else ''} "
+                            f"{', '.join(wrong)}")
+
+    def _open_array(self, name: str, trailing: tuple[int, ...], n: int):
+        import zarr
+
+        meta = self.path / name / "zarr.json"
         try:
-            for name in SAMPLE_ARRAYS:
-                setattr(self, name, Rows(self._group[name], self.n_samples))
-            rej = self._group["rejected"]
-            self.rejected = type("Rejected", (), {})()
-            for name in REJECTED_ARRAYS:
-                setattr(self.rejected, name, Rows(rej[name], self.n_rejected))
-        except KeyError as exc:
-            raise SeqampcError(f"{self.path} is an incomplete dataset (array {exc} missing); rerun the "
-                               f"`seqampc generate` command that created it") from None
+            arr = self._group[name]
+        except KeyError:
+            raise self._bad(f"{self.path}: array {name} is missing (no {meta})", rerun_repairs=True) from None
+        except Exception as exc:  # noqa: BLE001 -- unparsable or invalid array metadata
+            raise self._bad(f"{meta} is corrupt ({_one_line(exc)})") from None
+        if not isinstance(arr, zarr.Array):
+            raise self._bad(f"{self.path}: {name} is a group, not an array (see {meta})")
+        want = np.dtype(_DTYPES.get(name.rsplit("/", 1)[-1], "float64"))
+        if tuple(arr.shape[1:]) != tuple(trailing) or arr.dtype != want or arr.shape[0] < n:
+            raise self._bad(f"{meta} describes a {arr.dtype} array of shape {tuple(arr.shape)}; the dataset attributes "
+                            f"need {want} with shape (>= {n},) + {tuple(trailing)}")
+        return arr
+
+    def check_integrity(self, block_bytes: int = 32 * 2**20) -> None:
+        """Decode every stored chunk that holds rows ``< n_samples`` (``< n_rejected`` in ``rejected/``), in blocks
+        of about ``block_bytes`` (the dataset is never held in memory at once); rows beyond are not data and are
+        not read. Returns None; a missing, truncated or undecodable chunk raises :class:`SeqampcError` naming the
+        array, the chunk file, its rows and what to do.
+
+        Not detected: bit flips that still decode (Zarr's zstd codec stores no checksum); :meth:`verify`
+        re-checks the content of the samples.
+        """
+        for prefix, names, n in (("", SAMPLE_ARRAYS, self.n_samples), ("rejected/", REJECTED_ARRAYS, self.n_rejected)):
+            for name in names:
+                self._check_array(prefix + name, self._arrays[prefix + name], n, block_bytes)
+
+    def _check_array(self, name: str, arr, n: int, block_bytes: int) -> None:
+        import itertools
+        import math
+
+        if n == 0 or 0 in arr.shape[1:]:
+            return  # nothing stored (e.g. p of a system without scenario parameters)
+        grid = tuple(arr.shards or arr.chunks)  # the grid of stored objects (shards hold several chunks)
+        rows = grid[0]
+        n_obj = math.ceil(n / rows)
+
+        def where(j: int, t: tuple[int, ...] = ()) -> str:
+            key = arr.metadata.encode_chunk_key((j,) + (t or (0,) * (len(grid) - 1)))
+            last = min(n, (j + 1) * rows) - 1
+            return f"{self.path}: array {name}, chunk file {self.path / name / key} (rows {j * rows}-{last})"
+
+        if name not in _MAY_LACK_CHUNKS:
+            tails = list(itertools.product(*(range(math.ceil(s / g)) for s, g in zip(arr.shape[1:], grid[1:]))))
+            for j in range(n_obj):
+                for t in tails:
+                    if not (self.path / name / arr.metadata.encode_chunk_key((j,) + t)).is_file():
+                        raise self._bad(f"{where(j, t)} is missing")
+        row_bytes = arr.dtype.itemsize * math.prod(arr.shape[1:])
+        step = max(1, block_bytes // max(1, rows * row_bytes)) * rows
+        for s in range(0, n, step):
+            try:
+                arr[s: min(n, s + step)]
+                continue
+            except Exception:  # noqa: BLE001 -- find the chunk that fails and report it
+                pass
+            for j in range(s // rows, math.ceil(min(n, s + step) / rows)):
+                try:
+                    arr[j * rows: min(n, (j + 1) * rows)]
+                except Exception as exc:  # noqa: BLE001 -- a truncated or corrupt chunk
+                    raise self._bad(f"{where(j)} is truncated or corrupt ({_one_line(exc, 120)})") from None
+            raise self._bad(f"{self.path}: array {name}, rows {s}-{min(n, s + step) - 1} cannot be read")
 
     def __len__(self) -> int:
         return self.n_samples

@@ -139,6 +139,7 @@ def _load(run_dir, data_dir):
                            f"data ({policy.meta.get('design_hash')}); use test data generated with the same design")
     if len(ds) == 0:
         raise SeqampcError(f"{data_dir} has no samples; generate test data first")
+    ds.check_integrity()  # the whole test set decodes (a damaged chunk is one line naming the file)
     return policy, ds
 
 

@@ -187,6 +187,7 @@ def _open(path, what: str):
     ds = data.open_dataset(path)
     if len(ds) == 0:
         raise SeqampcError(f"{what} dataset {path} is empty; (re)run `seqampc generate` for it")
+    ds.check_integrity()  # every chunk of the rows it claims decodes: a damaged file fails here, not mid-training
     return ds
 
 
