@@ -139,3 +139,22 @@ def test_status_contract(get_design):
     assert fat.solve(nan).status == "invalid_input"
     with pytest.raises(SeqampcError, match="x0 must have 10 entries"):
         fat.solve(np.zeros(9))
+
+
+@needs_cc
+def test_dynamic_vehicle_compiled_step_reaches_the_landed_optimum(get_design, monkeypatch, tmp_path):
+    """Too large to compile whole: the default expert calls the compiled RK4 step (Gauss-Newton Hessian)."""
+    s = systems.make("dynamic_vehicle")
+    d = get_design("dynamic_vehicle")
+    monkeypatch.setenv("SEQAMPC_CACHE", str(tmp_path))
+    new = RobustNMPC(s, d, codegen=True)
+    assert new.config.hessian == "gauss_newton" and new.config.backend == "ipopt"
+    assert new.compiler is None and "compiled step" in new.codegen_skipped
+    assert len(list(tmp_path.glob("expert/dynamic_vehicle-*-step/step-*.so"))) == 1
+    landed = RobustNMPC(s, d, ExpertConfig(max_iter=300, hessian="exact"), codegen=False)
+    x0 = np.zeros(s.nx)
+    x0[:4] = s.start
+    a, b = landed.solve(x0, s.default_params()), new.solve(x0, s.default_params())
+    assert a.feasible and b.feasible
+    assert b.cost == pytest.approx(a.cost, rel=1e-7)
+    np.testing.assert_allclose(b.U, a.U, atol=1e-5)

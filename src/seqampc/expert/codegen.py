@@ -23,13 +23,16 @@ import json
 import os
 import shutil
 import stat
+import subprocess
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
-__all__ = ["CFLAGS", "codegen_enabled", "compiler_wrapper", "expert_cache_dir", "jit_options", "jit_options_in",
+from seqampc.errors import SeqampcError
+
+__all__ = ["CFLAGS", "codegen_enabled", "compiled_step", "compiler_wrapper", "expert_cache_dir", "jit_options", "jit_options_in",
            "building", "problem_key", "remove_sources"]
 
 CFLAGS = ("-O1",)
@@ -159,3 +162,39 @@ def remove_sources(options: dict) -> None:
     """Remove the temporary directory of a finished build: generated sources, objects and the linked libraries
     (already loaded; a loaded library stays mapped after its file is removed)."""
     shutil.rmtree(options["jit_options"]["directory"], ignore_errors=True)
+
+
+def compiled_step(system, compiler: str, directory: Path | None = None):
+    """The system's one-period model step ``step(x, u, p) -> x_next`` and its Jacobian ``jac_step``, compiled
+    into one shared library (cached by the SHA-256 of the generated source, flags and compiler under
+    ``$SEQAMPC_CACHE/expert/<system>-<system hash>-step/``) and loaded as ``casadi.external``: the expert of a
+    problem too large to compile as a whole (:data:`seqampc.expert.nmpc.CODEGEN_MAX_INSTRUCTIONS`) calls it once
+    per stage instead of flattening the RK4 of every stage into one expression."""
+    import casadi as ca
+
+    fn = system.casadi.step
+    directory = directory or expert_cache_dir() / f"{system.name}-{system.config_hash()}-step"
+    directory.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        gen = ca.CodeGenerator("seqampc_step.c", {"with_header": False})
+        gen.add(fn)
+        gen.add(fn.jacobian())
+        gen.generate(str(tmp) + os.sep)
+        src = Path(tmp) / "seqampc_step.c"
+        flags = [*CFLAGS, "-fPIC", "-shared"]
+        key = hashlib.sha256(src.read_bytes() + " ".join(flags + [compiler]).encode()).hexdigest()[:20]
+        so = directory / f"step-{key}.so"
+        with open(str(so) + ".lock", "a") as lock:
+            with contextlib.suppress(ImportError):
+                import fcntl
+
+                fcntl.flock(lock, fcntl.LOCK_EX)
+            if not so.exists():
+                out = Path(tmp) / so.name
+                proc = subprocess.run([compiler, *flags, str(src), "-o", str(out), "-lm"], check=False,
+                                      capture_output=True, text=True)
+                if proc.returncode != 0:
+                    raise SeqampcError(f"compiling the {system.name} model step with {compiler} failed (set "
+                                       f"SEQAMPC_EXPERT_CODEGEN=0 to use the SX VM):\n{proc.stderr[-2000:]}")
+                os.replace(out, so)
+    return ca.external("step", str(so))

@@ -24,7 +24,7 @@ import numpy as np
 
 from seqampc.design.robust import RobustDesign
 from seqampc.errors import SeqampcError
-from seqampc.expert.codegen import building, codegen_enabled, jit_options
+from seqampc.expert.codegen import building, codegen_enabled, compiled_step, jit_options
 from seqampc.expert.feasibility import check_sequences
 from seqampc.systems.base import System
 
@@ -174,11 +174,23 @@ class RobustNMPC:
         K = ca.DM(d.K_delta)
         xr, _ur = cm.ref(p)
         cost = 0
-        dyn_rows: list[int] = []  # constraint rows of the dynamics (their curvature is left out by "gauss_newton")
+        step, self._split = cm.step, False
+        if self.compiler:
+            M = s.terminal_brake_steps if s.terminal == "stop" else 0
+            size = ((N + M) * cm.step.n_instructions() + (N + M + 1) * cm.g.n_instructions()
+                    + N * cm.cost.n_instructions())
+            if size > CODEGEN_MAX_INSTRUCTIONS:
+                if cfg.backend == "ipopt" and cfg.hessian == "gauss_newton":
+                    step, self._split = compiled_step(s, self.compiler), True  # IPOPT needs only its Jacobian
+                    self.codegen_skipped = f"~{size} SX instructions > {CODEGEN_MAX_INSTRUCTIONS}: compiled step only"
+                else:
+                    self.codegen_skipped = f"~{size} SX instructions > {CODEGEN_MAX_INSTRUCTIONS}"
+                self.compiler = None  # gcc would take many minutes and gigabytes on one flat function
+        step_rows: list[int] = []  # rows that contain the model step (their curvature is left out by "gauss_newton")
         for k in range(N):
             uk = K @ X[k] + V[k]
-            dyn_rows.extend(range(opti.ng, opti.ng + nx))
-            opti.subject_to(X[k + 1] == cm.step(X[k], uk, p))
+            step_rows.extend(range(opti.ng, opti.ng + nx))
+            opti.subject_to(X[k + 1] == step(X[k], uk, p))
             if k == 0:
                 opti.subject_to(X[0] == x0)
             tight = ca.DM(d.tightening(k) + cfg.backoff)
@@ -197,12 +209,16 @@ class RobustNMPC:
             # and ends at rest (for M > 0 the rest state is reached by construction of K_f; M = 0: h(x_N) = 0)
             tight_f = -ca.DM(d.terminal_tightening + cfg.backoff)
             z = X[N]
-            for _ in range(s.terminal_brake_steps):
+            for j in range(s.terminal_brake_steps):
                 uz = cm.hold(z, p)
+                if j:
+                    step_rows.extend(range(opti.ng, opti.ng + cm.g.size1_out(0)))
                 opti.subject_to(cm.g(z, uz, p) <= tight_f)
-                z = cm.step(z, uz, p)
+                z = step(z, uz, p)
             if s.terminal_brake_steps == 0:
                 opti.subject_to(cm.h(X[N], p) == 0)
+            else:
+                step_rows.extend(range(opti.ng, opti.ng + cm.g.size1_out(0)))
             opti.subject_to(cm.g(z, cm.hold(z, p), p) <= tight_f)
         opti.minimize(cost)
         # One Function (x0, p, z_init) -> z over all stage-ordered variables z = [x_0, v_0, ..., x_N]: calling it
@@ -211,39 +227,41 @@ class RobustNMPC:
         p_in = p if n_p else opti.parameter(0)
         self._opti, self._X, self._V, self._x0, self._p = opti, X, V, x0, p
         # the NLP functions are generated and compiled (or loaded from the cache) here
-        if self.compiler:
-            size = ca.Function("nlp", [opti.x, opti.p], [opti.f, opti.g]).expand().n_instructions()
-            if size > CODEGEN_MAX_INSTRUCTIONS:
-                self.compiler = None  # gcc would take many minutes and gigabytes on one flat function
-                self.codegen_skipped = f"{size} SX instructions > {CODEGEN_MAX_INSTRUCTIONS}"
         jit = jit_options(s, d, cfg, self.compiler) if self.compiler else {}
-        hess = self._gauss_newton_hessian(opti, dyn_rows) if cfg.hessian == "gauss_newton" else None
+        hess = self._gauss_newton_hessian(opti, step_rows) if cfg.hessian == "gauss_newton" else None
         with building(jit):
-            self._build_solver(opti, cfg, jit, hess)
+            self._build_solver(opti, cfg, jit, hess, expand=not self._split)
             self._fn = opti.to_function("robust_nmpc", [x0, p_in, z], [z], ["x0", "p", "z_init"], ["z"])
 
     @staticmethod
-    def _gauss_newton_hessian(opti: ca.Opti, dyn_rows: list[int]) -> ca.Function:
-        """IPOPT's ``hess_lag`` without the dynamics' second derivatives: ``triu(d^2/dz^2 (lam_f f + sum_{i not in
-        dynamics} lam_g,i g_i))``. The KKT conditions do not involve the Hessian, so the optima are the same; only
-        the steps differ (the multiple-shooting dynamics are near-linear over one period)."""
+    def _gauss_newton_hessian(opti: ca.Opti, step_rows: list[int]) -> ca.Function:
+        """IPOPT's ``hess_lag`` without the model step's second derivatives: ``triu(d^2/dz^2 (lam_f f + sum_{i not
+        in step_rows} lam_g,i g_i))`` (``step_rows``: the dynamics and the terminal braking rollout after its first
+        step). The KKT conditions do not involve the Hessian, so the optima are the same; only the steps differ
+        (the multiple-shooting dynamics are near-linear over one period)."""
         z, par, g = opti.x, opti.p, opti.g
-        keep = sorted(set(range(opti.ng)) - set(dyn_rows))
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", opti.ng)
-        lag = lam_f * opti.f + (ca.dot(lam_g[keep], g[keep]) if keep else 0)
+        lag, row, skip = lam_f * opti.f, 0, set(step_rows)
+        # the constraint expressions one by one (indexing opti.g would differentiate through all of it, the
+        # compiled step included, which has no second derivatives)
+        for expr in [g.dep(i) for i in range(g.n_dep())] if g.is_op(ca.OP_VERTCAT) else [g]:
+            rows = list(range(row, row + expr.numel()))
+            row += expr.numel()
+            if not skip.intersection(rows):
+                lag = lag + ca.dot(lam_g[rows], ca.vec(expr))
         H = ca.triu(ca.hessian(lag, z)[0])
         return ca.Function("nlp_hess_l", [z, par, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
                            ["hess_gamma_x_x"]).expand()
 
     @staticmethod
-    def _build_solver(opti, cfg, jit: dict, hess: ca.Function | None = None) -> None:
+    def _build_solver(opti, cfg, jit: dict, hess: ca.Function | None = None, expand: bool = True) -> None:
         if cfg.backend == "fatrop":
             opts = {"expand": True, "structure_detection": "auto", "print_time": False, "debug": False,
                     "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "mu_init": 1e-1}, **jit}
             opti.solver("fatrop", opts)
         else:
             extra = {"hess_lag": hess} if hess is not None else {}
-            opti.solver("ipopt", {"expand": True, "print_time": False, **jit, **extra},
+            opti.solver("ipopt", {"expand": expand, "print_time": False, **jit, **extra},
                         {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "sb": "yes",
                          "constr_viol_tol": 1e-9, "mu_strategy": "adaptive"})
 
