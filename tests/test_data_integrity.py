@@ -225,3 +225,29 @@ def test_absent_chunk_of_all_zero_status_is_content(sets, tmp_path):
     bad2 = _damaged(sets["train"], tmp_path, lambda d: (d / "cost" / "c" / "0").unlink(), name="bad2")
     with pytest.raises(SeqampcError, match="cost.*is missing"):
         data.open_dataset(bad2).check_integrity()
+
+
+def test_nothing_committed_yet_is_repaired_by_a_rerun(sets, tmp_path, capsys):
+    """A crash after the group was created but before the arrays were: the message says to rerun, and the rerun
+    yields the same dataset as the uninterrupted one."""
+    import zarr
+
+    ref = data.open_dataset(sets["train"])
+
+    def damage(d):
+        g = zarr.open_group(str(d), mode="r+")
+        g.attrs.update({"n_samples": 0, "n_rejected": 0, "committed_chunks": 0, "last_chunk": None, "complete": False,
+                        "counts": {"attempts": 0, "accepted": 0, "surplus": 0,
+                                   "rejected": {n: 0 for n in ref.status_names}}})
+        shutil.rmtree(d / "X")
+        shutil.rmtree(d / "pending", ignore_errors=True)
+
+    bad = _damaged(sets["train"], tmp_path, damage, name="train")
+    line = _cli_error(capsys, "inspect", bad, names=bad / "X" / "zarr.json")
+    assert "nothing was committed yet" in line and "delete" not in line
+    _gen(tmp_path, "train", 12)
+    new = data.open_dataset(bad)
+    new.check_integrity()
+    assert len(new) == 12 and new.n_rejected == ref.n_rejected
+    for k in ("x0", "X", "U", "V", "cost"):
+        np.testing.assert_array_equal(getattr(new, k)[:], getattr(ref, k)[:], err_msg=k)

@@ -18,6 +18,10 @@ Layout of ``DIR`` (``M`` = committed samples, ``R`` = rejected attempts kept)::
 Visibility rule: only rows ``< attrs["n_samples"]`` (``< attrs["n_rejected"]`` in ``rejected/``) exist; the writer
 appends whole chunks in chunk order and updates the attrs after the arrays (Zarr's local store writes every
 file atomically), so a crash at any point leaves a consistent prefix of the dataset.
+
+Integrity: :class:`Dataset` validates the attributes and every array's metadata when it opens a dataset;
+:meth:`Dataset.check_integrity` decodes every chunk of the visible rows. Both raise :class:`SeqampcError` with
+one line naming the damaged file.
 """
 
 from __future__ import annotations
