@@ -1,18 +1,25 @@
-"""Expert solve time, solver success and verified-feasible rate per system and back-end (single thread).
+"""Expert speed: the landed path against the current default, side by side on the same states (single thread).
 
-    python benchmarks/expert_speed.py [--n 200] [--systems ...] [--backends fatrop ipopt] [--seed 0]
+    python benchmarks/expert_speed.py [--n quadcopter=100 kinematic_vehicle=100 dynamic_vehicle=20] [--seed 0]
 
-Initial states: the quadcopter's sampling box of Hose et al. (uniform; most states are infeasible by nature,
-and the box scaled by 0.3 where most are feasible),
-the vehicles' start window with randomly sampled obstacle scenarios. Every solve is a cold start. "success" is
-the solver's own status (success/acceptable); "verified" additionally requires the independent NumPy check.
-Writes benchmarks/results/expert_speed.{md,json}.
+"landed": ``ExpertConfig(max_iter=300, hessian="exact")`` on CasADi's SX virtual machine (the expert before
+issue #14). "new": ``ExpertConfig()`` (iteration cap 60 as the cheap rejection, the dynamic vehicle's
+Gauss-Newton Hessian) with NLP functions compiled through :mod:`seqampc.expert.codegen`. Both solve every state
+in turn (interleaved, so machine load hits both alike); every solve is a cold start. Initial states: the
+quadcopter's ``compact`` box (the study's sampling box) and Hose et al.'s box, the vehicles' arena with
+random obstacle scenarios, each system with today's terminal set. Reported per system: verified-feasible
+shares, states only one path accepts (``lost``: landed verified, new not -- the cost of the cheap rejection),
+the largest relative optimum difference on states both accept, median time of accepted and rejected attempts,
+mean time per attempt, and the build time of the new path (first build compiles into an empty cache; the
+second loads the cached objects). Writes benchmarks/results/expert_speed.{md,json}.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,71 +34,114 @@ from tqdm import tqdm
 from seqampc import design, systems
 from seqampc.expert import ExpertConfig, RobustNMPC
 
+LANDED = ExpertConfig(max_iter=300, hessian="exact")
+CASES = {  # label -> (system, preset, default n)
+    "quadcopter (compact box)": ("quadcopter", "compact", 100),
+    "quadcopter (Hose et al.'s box)": ("quadcopter", None, 40),
+    "kinematic_vehicle": ("kinematic_vehicle", None, 100),
+    "dynamic_vehicle": ("dynamic_vehicle", None, 20),
+}
 
-def run(name, backends, n, seed, scale=1.0):
-    s = systems.make(name)
+
+def build_new(s, d, cache_root: Path):
+    """Build the new path twice: into an empty compile cache (compile time), then from it (load time)."""
+    old = os.environ.get("SEQAMPC_CACHE")
+    os.environ["SEQAMPC_CACHE"] = str(cache_root)
+    try:
+        t0 = time.perf_counter()
+        RobustNMPC(s, d, ExpertConfig(), codegen=True)
+        t_compile = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        mpc = RobustNMPC(s, d, ExpertConfig(), codegen=True)
+        t_load = time.perf_counter() - t0
+    finally:
+        if old is None:
+            os.environ.pop("SEQAMPC_CACHE", None)
+        else:
+            os.environ["SEQAMPC_CACHE"] = old
+    return mpc, t_compile, t_load
+
+
+def summarise(rows):
+    t = np.array([r[0] for r in rows])
+    f = np.array([r[1] for r in rows])
+    it = np.array([r[3] for r in rows])
+    return {
+        "verified_pct": float(100 * f.mean()),
+        "accepted_median_ms": float(np.median(t[f]) * 1e3) if f.any() else None,
+        "rejected_median_ms": float(np.median(t[~f]) * 1e3) if (~f).any() else None,
+        "mean_ms": float(t.mean() * 1e3),
+        "accepted_max_iter": int(it[f].max()) if f.any() else None,
+        "accepted_p90_iter": float(np.percentile(it[f], 90)) if f.any() else None,
+        "rejected_median_iter": float(np.median(it[~f])) if (~f).any() else None,
+        "times": t.tolist(), "feasible": f.tolist(), "cost": [r[2] for r in rows], "iterations": it.tolist(),
+    }
+
+
+def run(label, n, seed, cache_root):
+    name, preset, _ = CASES[label]
+    s = systems.make(name, preset=preset)
     d = design.get(s, progress=lambda m: print(f"  design: {m}", flush=True))
     rng = np.random.default_rng(seed)
-    P = s.sample_scenarios(rng, n)
-    X0 = np.stack([s.sample_initial_states(rng, 1, P[i])[0] for i in range(n)]) * scale
-    out = {}
-    for b in backends:
-        mpc = RobustNMPC(s, d, ExpertConfig(backend=b))
-        rows = []
-        for i in tqdm(range(n), desc=f"{name}/{b}", unit="solve"):
-            r = mpc.solve(X0[i], P[i] if s.n_p else None)
-            rows.append((r.solve_time, r.status in ("success", "acceptable"), r.feasible, r.cost, r.iterations))
-        t = np.array([a[0] for a in rows])
-        out[b] = {
-            "n": n,
-            "median_ms": float(np.median(t) * 1e3),
-            "p90_ms": float(np.percentile(t, 90) * 1e3),
-            "success_pct": float(100 * np.mean([a[1] for a in rows])),
-            "verified_pct": float(100 * np.mean([a[2] for a in rows])),
-            "median_iterations": float(np.median([a[4] for a in rows])),
-            "times": t.tolist(),
-            "feasible": [bool(a[2]) for a in rows],
-            "cost": [float(a[3]) for a in rows],
-        }
-    if "ipopt" in out:
-        ref = out["ipopt"]
-        for b, res in out.items():
-            both = np.array(res["feasible"]) & np.array(ref["feasible"])
-            res["speedup_vs_ipopt_median"] = float(np.median(np.array(ref["times"])[both] / np.array(res["times"])[both])) if both.any() else None
-            rel = np.abs(np.array(res["cost"])[both] - np.array(ref["cost"])[both]) / np.maximum(1.0, np.abs(np.array(ref["cost"])[both]))
-            res["same_optimum_pct"] = float(100 * np.mean(rel < 1e-4)) if both.any() else None
+    P = s.sample_scenarios(rng, n) if s.n_p else [None] * n
+    X0 = np.stack([s.sample_initial_states(rng, 1, P[i])[0] for i in range(n)])
+    landed = RobustNMPC(s, d, LANDED, codegen=False)
+    new, t_compile, t_load = build_new(s, d, cache_root / label.split()[0])
+    rows = {"landed": [], "new": []}
+    for i in tqdm(range(n), desc=label, unit="state"):
+        for key, mpc in (("landed", landed), ("new", new)):
+            r = mpc.solve(X0[i], P[i])
+            rows[key].append((r.solve_time, bool(r.feasible), float(r.cost), int(r.iterations)))
+    out = {k: summarise(v) for k, v in rows.items()}
+    fl, fn = np.array(out["landed"]["feasible"]), np.array(out["new"]["feasible"])
+    both = fl & fn
+    cl, cn = np.array(out["landed"]["cost"]), np.array(out["new"]["cost"])
+    rel = np.abs(cn[both] - cl[both]) / np.maximum(1.0, np.abs(cl[both]))
+    out.update(n=n, config=repr(new.config), compiled=new.compiler is not None, compile_s=t_compile, load_s=t_load,
+               lost=int(np.sum(fl & ~fn)), gained=int(np.sum(fn & ~fl)),
+               lost_pct_of_accepted=float(100 * np.sum(fl & ~fn) / max(1, fl.sum())),
+               max_rel_cost_diff=float(rel.max()) if both.any() else None,
+               speedup_mean=out["landed"]["mean_ms"] / out["new"]["mean_ms"])
     return out
+
+
+def fmt(v, spec=".1f"):
+    return "-" if v is None else format(v, spec)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=200)
-    ap.add_argument("--systems", nargs="*", default=["quadcopter", "kinematic_vehicle", "dynamic_vehicle"])
-    ap.add_argument("--backends", nargs="*", default=["fatrop", "ipopt"])
+    ap.add_argument("--n", nargs="*", default=[], metavar="SYSTEM=N",
+                    help="states per case, by system name (quadcopter applies to both boxes)")
+    ap.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--quad-scales", nargs="*", type=float, default=[1.0, 0.3],
-                    help="quadcopter: also sample from the box scaled by these factors (1.0 = Hose et al.'s box)")
     args = ap.parse_args()
+    counts = dict(kv.split("=") for kv in args.n)
     t0 = time.time()
     results = {}
-    for name in args.systems:
-        if name == "quadcopter":
-            for sc in args.quad_scales:
-                label = "quadcopter" if sc == 1.0 else f"quadcopter (box x {sc:g})"
-                results[label] = run(name, args.backends, args.n, args.seed, scale=sc)
-        else:
-            results[name] = run(name, args.backends, args.n, args.seed)
-    lines = [("| system | backend | n | median [ms] | p90 [ms] | solver success [%] | verified feasible [%] | "
-             "median iters | speed-up vs IPOPT (median, both feasible) | same optimum as IPOPT [%] |"),
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, res in results.items():
-        for b, r in res.items():
-            sp = r.get("speedup_vs_ipopt_median")
-            so = r.get("same_optimum_pct")
-            lines.append(f"| {name} | {b} | {r['n']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['success_pct']:.1f} | "
-                         f"{r['verified_pct']:.1f} | {r['median_iterations']:.0f} | "
-                         f"{'-' if sp is None else f'{sp:.2f}x'} | {'-' if so is None else f'{so:.1f}'} |")
-    table = "\n".join(lines) + f"\n\nwall time {time.time() - t0:.0f} s, seed {args.seed}, cold starts, one thread.\n"
+    with tempfile.TemporaryDirectory(prefix="expert-speed-cache-") as cache:
+        for label in args.cases:
+            name, _, n_default = CASES[label]
+            results[label] = run(label, int(counts.get(name, n_default)), args.seed, Path(cache))
+    lines = ["| system | n | verified landed / new [%] | lost / gained | max rel. optimum diff | "
+             "accepted median landed / new [ms] | rejected median landed / new [ms] | "
+             "mean per attempt landed / new [ms] | speed-up (mean) | iterations of accepted: max landed (p90) | "
+             "rejected median iterations landed / new | compile / cached build [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for label, r in results.items():
+        a, b = r["landed"], r["new"]
+        lines.append(
+            f"| {label} | {r['n']} | {a['verified_pct']:.1f} / {b['verified_pct']:.1f} | {r['lost']} / {r['gained']} | "
+            f"{fmt(r['max_rel_cost_diff'], '.1e')} | {fmt(a['accepted_median_ms'])} / {fmt(b['accepted_median_ms'])} | "
+            f"{fmt(a['rejected_median_ms'])} / {fmt(b['rejected_median_ms'])} | {a['mean_ms']:.1f} / {b['mean_ms']:.1f} | "
+            f"{r['speedup_mean']:.2f}x | {fmt(a['accepted_max_iter'], 'd')} ({fmt(a['accepted_p90_iter'], '.0f')}) | "
+            f"{fmt(a['rejected_median_iter'], '.0f')} / {fmt(b['rejected_median_iter'], '.0f')} | "
+            f"{r['compile_s']:.1f} / {r['load_s']:.2f} |")
+    table = "\n".join(lines) + (
+        f"\n\nlanded = `{LANDED!r}` on the SX VM; new = `ExpertConfig()` resolved per system (see the JSON's "
+        f"`config`), compiled (`-O1`, cached). Interleaved per state, cold starts, one thread, seed {args.seed}; "
+        f"wall time {time.time() - t0:.0f} s. The machine was shared with other jobs: compare the two columns of "
+        f"one row, not rows across runs.\n")
     print(table)
     md, js = write_results("expert_speed", table, {"results": results, "seed": args.seed})
     print(f"wrote {md} and {js}")

@@ -232,6 +232,7 @@ class RobustNMPC:
         with building(jit):
             self._build_solver(opti, cfg, jit, hess, expand=not self._split)
             self._fn = opti.to_function("robust_nmpc", [x0, p_in, z], [z], ["x0", "p", "z_init"], ["z"])
+        self._guess = self._guess_function()
 
     @staticmethod
     def _gauss_newton_hessian(opti: ca.Opti, step_rows: list[int]) -> ca.Function:
@@ -266,6 +267,22 @@ class RobustNMPC:
                          "constr_viol_tol": 1e-9, "mu_strategy": "adaptive"})
 
     # ----------------------------------------------------------------------------------------------------
+    def _guess_function(self) -> ca.Function:
+        """:meth:`initial_guess` as one SX function ``(x0, p) -> z_init`` in the solver's stage order (one call
+        instead of a NumPy loop over the horizon, and no concatenation)."""
+        s, cm = self.system, self.system.casadi
+        x0, p = ca.SX.sym("x0", s.nx), ca.SX.sym("p", s.n_p)
+        K = ca.DM(self.design.K_delta)
+        _, ur = cm.ref(p)
+        x, parts = x0, []
+        for _ in range(s.N):
+            u = cm.hold(x, p) if s.terminal == "stop" else ur
+            parts += [x, u - K @ x]
+            xn = cm.step(x, u, p)
+            finite = xn - xn == 0  # false for NaN and inf
+            x = ca.if_else(ca.logic_all(finite), xn, x)  # keep the last finite state, as the NumPy version does
+        return ca.Function("initial_guess", [x0, p], [ca.vertcat(*parts, x)], ["x0", "p"], ["z_init"])
+
     def initial_guess(self, x0: np.ndarray, p: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """A cold-start guess: hold the reference input with ``v = u_ref - K_delta x`` along a rollout."""
         s, K = self.system, self.design.K_delta
@@ -333,12 +350,10 @@ class RobustNMPC:
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(p))):
             return self._failed(x0, p, "invalid_input", "non-finite x0 or p", 0, 0.0)
         if warm_start is None:
-            Xg, Vg = self.initial_guess(x0, p)
-        elif isinstance(warm_start, ExpertResult):
-            Xg, Vg = warm_start.X, warm_start.V
+            z_init = self._guess(x0, p)
         else:
-            Xg, Vg = warm_start
-        z_init = np.concatenate([np.concatenate([Xg[k], Vg[k]]) for k in range(s.N)] + [Xg[s.N]])
+            Xg, Vg = (warm_start.X, warm_start.V) if isinstance(warm_start, ExpertResult) else warm_start
+            z_init = np.concatenate([np.hstack([Xg[:-1], Vg]).ravel(), Xg[-1]])
         t0 = time.perf_counter()
         try:
             z = np.asarray(self._fn(x0, p, z_init)).reshape(-1)
