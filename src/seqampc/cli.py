@@ -86,19 +86,9 @@ def _design(system, args, quiet=False):
 
 
 def _sample_start(system):
-    """A start state: a small quadcopter offset from hover, the vehicles' start window centre, or (any other
-    system) the first draw of its initial-state sampler (seed 0) moved halfway towards the set point."""
+    """The start state ``System.default_initial_state(p)`` in the system's default scenario ``p``."""
     p = system.default_params() if system.n_p else None
-    if system.name == "quadcopter":
-        x0 = np.zeros(system.nx)
-        x0[:3] = [-0.4, 0.3, -0.3]
-        return x0, None
-    if hasattr(system, "start"):
-        x0 = np.zeros(system.nx)
-        x0[:4] = system.start
-        return x0, p
-    xr, _ = system.reference(p)
-    return 0.5 * (xr + system.sample_initial_states(np.random.default_rng(0), 1, p)[0]), p
+    return np.asarray(system.default_initial_state(p), dtype=float), p
 
 
 def cmd_systems(args) -> int:

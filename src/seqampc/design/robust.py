@@ -267,14 +267,12 @@ def _solve(prob: cp.Problem) -> str:
 # the tube LMI
 # ------------------------------------------------------------------------------------------------------------
 def _slack_scales(system: System) -> np.ndarray:
-    """Per-constraint normaliser: the slack ``-g_j`` at the set point (>= 1e-3), or ``r_safe`` for obstacles."""
-    p0 = system.default_params()
-    xr, ur = system.reference(p0 if system.n_p else None)
-    g0 = system.constraints(xr, ur, p0 if system.n_p else None)
-    scale = np.maximum(-g0, 1e-3)
-    for j, lab in enumerate(system.constraint_labels):
-        if lab.startswith("obstacle"):
-            scale[j] = getattr(system, "r_safe", 1.0)
+    """Per-constraint normaliser ``[n_g]``: :meth:`System.constraint_scales` (by default the slack ``-g_j`` at
+    the set point, >= 1e-3), checked to be positive and finite."""
+    scale = np.asarray(system.constraint_scales(), dtype=float)
+    if scale.shape != (system.n_g,) or not np.all(np.isfinite(scale) & (scale > 0)):
+        raise SeqampcError(f"{system.name}: constraint_scales() must return {system.n_g} positive finite values "
+                           f"(one per constraint); got {scale.tolist() if scale.size <= 20 else scale.shape}")
     return scale
 
 
@@ -442,16 +440,18 @@ def _verify_terminal(system, P, K_f, alpha, tight, rng, n):
 
 
 def _verify_stop(system, design_tight, rng, n):
-    """Stopped states stay stopped and in place under the hold input."""
+    """Stopped states stay stopped and in place (``System.position_indices``; every state if it is empty) under
+    the hold input, and the hold input brings any state of the operating box to rest."""
     xlo, xhi, _, _ = system.operating_box()
     x = rng.uniform(xlo, xhi, size=(n, system.nx))
-    # project onto the stop set: zero the terminal-equality states by the system's own rule
+    # project onto the stop set by the system's own rule (default: zero System.stop_states)
     x = system.project_stopped(x)
     p = np.repeat(system.default_params()[None], n, axis=0)
     u = system.hold_input(x, p)
     xn = system.step(x, u, p)
     h = system.terminal_equalities(xn, p)
-    moved = np.abs(xn[:, :2] - x[:, :2]).max()
+    held = list(system.position_indices) or list(range(system.nx))
+    moved = np.abs(xn[:, held] - x[:, held]).max()
     # the braking controller brings any state of the operating box to rest in terminal_brake_steps steps
     z = rng.uniform(xlo, xhi, size=(n, system.nx))
     for _ in range(system.terminal_brake_steps):
@@ -595,13 +595,7 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
         verification["stop_set_motion_margin"] = moved
         if min(hmarg, moved) < -STOP_SET_TOL:
             raise VerificationError(f"{system.name}: the terminal controller does not bring states to rest and hold them there")
-        lo = [lab for lab, t in zip(system.constraint_labels, tight_term) if lab == "v>=min"]
-        if lo:
-            j = system.constraint_labels.index("v>=min")
-            if system.v_min + tight_term[j] > 0:
-                raise DesignInfeasibleError(
-                    f"{system.name}: tightened lower speed bound {system.v_min + tight_term[j]:.3e} m/s > 0 makes "
-                    f"the stopped terminal state inadmissible; lower v_min or the disturbance bound")
+        _check_stopped_set_point(system, tight_term, p0)
     t_term = time.perf_counter() - t1
 
     return RobustDesign(
@@ -625,6 +619,20 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
         config={"system": system.config_dict(), "design": dataclasses.asdict(cfg)},
         timings={"tube_s": t_tube, "terminal_s": t_term, "total_s": time.perf_counter() - t0},
     )
+
+
+def _check_stopped_set_point(system: System, tight: np.ndarray, p0) -> None:
+    """Refuse a stop-set design whose stopped set point (``project_stopped(x_ref)`` under the hold input) violates
+    the terminally tightened constraints ``g + tight <= 0``: no terminal state near the target is then admissible
+    (e.g. a lower speed bound tightened above 0)."""
+    xr, _ = system.reference(p0)
+    xs = system.project_stopped(xr)
+    g = system.constraints(xs, system.hold_input(xs, p0), p0) + tight
+    bad = [f"{lab} ({v:.3e} > 0)" for lab, v in zip(system.constraint_labels, g) if v > 0]
+    if bad:
+        raise DesignInfeasibleError(
+            f"{system.name}: the stopped set point violates the tightened constraints {', '.join(bad)}, so the "
+            f"stopped terminal state is inadmissible; loosen these bounds or lower the disturbance bound")
 
 
 def _with_corners(system, x, u, max_dims: int = 6):

@@ -46,20 +46,17 @@ __all__ = ["POLICY_LABELS", "EvalConfig", "default_duration", "default_target_to
 
 POLICY_LABELS = {"mlp": "AMPC", "rnn": "Seq-AMPC"}
 
-_DURATION = {"quadcopter": 6.0, "kinematic_vehicle": 8.0, "dynamic_vehicle": 8.0}
-_TARGET_TOL = {"quadcopter": 0.1, "kinematic_vehicle": 0.2, "dynamic_vehicle": 0.2}
-
 
 def default_duration(system) -> float:
-    """Closed-loop length [s]: 6 s for the quadcopter (the expert settles within ~4 s from the sampling box), 8 s
-    for the vehicles (the expert reaches the target in ~3.5-5.5 s when it gets there), 5 s otherwise."""
-    return _DURATION.get(system.name, 5.0)
+    """Closed-loop length [s]: the system's ``eval_duration`` (6 s for the quadcopter, 8 s for the vehicles,
+    5 s by default)."""
+    return float(system.eval_duration)
 
 
 def default_target_tolerance(system) -> float:
-    """``system.target_error`` below which the target counts as reached at the end of a rollout: 0.1 m for
-    the quadcopter's position, 0.2 m for a vehicle's (a fifth of the obstacle radius), 0.1 otherwise."""
-    return _TARGET_TOL.get(system.name, 0.1)
+    """``system.target_error`` below which the target counts as reached at the end of a rollout: the system's
+    ``target_tolerance`` (0.1 m for the quadcopter's position, 0.2 m for a vehicle's, 0.1 by default)."""
+    return float(system.target_tolerance)
 
 
 @dataclass(frozen=True)

@@ -106,8 +106,9 @@ def check_contract(cls: type) -> None:
     missing = [f"{k} ({why})" for k, why in _REQUIRED.items() if getattr(cls, k, None) is getattr(System, k, None)]
     if getattr(cls, "terminal", None) == "stop":
         missing += [f"{k} ({why})" for k, why in _REQUIRED_STOP.items() if getattr(cls, k) is getattr(System, k)]
-        if not hasattr(cls, "project_stopped"):
-            missing.append("project_stopped (x with the stop states zeroed, used to verify the stop set)")
+        if not getattr(cls, "stop_states", ()) and cls.project_stopped is System.project_stopped:
+            missing.append("stop_states or project_stopped (the states that are zero in a stopped state, or the "
+                           "projection onto the stopped set; the design verifies the stop set with it)")
     if "disturbance" not in {f.name for f in dataclasses.fields(cls)} and not hasattr(cls, "disturbance"):
         missing.append("disturbance (the input disturbance bound epsilon, a float config field)")
     if missing:
@@ -123,6 +124,17 @@ def check_contract(cls: type) -> None:
                                f"{'nx' if what == 'state' else 'nu'})")
         if units and len(units) != len(labels):
             raise SeqampcError(f"system {n}: {what}_units needs one unit per entry of {what}_labels")
+    nx = len(cls.state_labels)
+    for what in ("position_indices", "stop_states"):
+        idx = getattr(cls, what, ())
+        if not isinstance(idx, tuple) or not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < nx
+                                                 for i in idx):
+            raise SeqampcError(f"system {n}: {what} must be a tuple of state indices in [0, {nx}); got {idx!r}")
+    for what, unit in (("eval_duration", " [s]"), ("target_tolerance", "")):
+        v = getattr(cls, what, None)
+        if not isinstance(v, property) and not (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                and math.isfinite(v) and v > 0):
+            raise SeqampcError(f"system {n}: {what} must be a positive finite number{unit}; got {v!r}")
 
 
 def _check_instance(s: System) -> None:

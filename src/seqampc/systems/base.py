@@ -210,6 +210,22 @@ class System:
     integrator: ClassVar[str] = "rk4"  # "rk4" (continuous-time _rhs) | "euler" (paper's forward Euler)
     preferred_backend: ClassVar[str] = "fatrop"  # expert back-end for ExpertConfig(backend="auto")
 
+    # --- what the other stages need to know about the system (defaults suit any system) -------------------
+    # The design, the expert, the evaluation and the CLI read these declarations and never a system's name or
+    # a constraint's label; a benchmark or user system overrides what differs.
+    position_indices: ClassVar[tuple[int, ...]] = ()
+    """State indices of the position (e.g. ``(0, 1)``: a planar vehicle's ``p_x, p_y``). The safe-stop
+    verification requires that a stopped state held by the terminal controller keeps them exactly; empty
+    (default): every state must stay where it is."""
+    stop_states: ClassVar[tuple[int, ...]] = ()
+    """``terminal == "stop"``: state indices that are zero in a stopped state (e.g. the speed);
+    :meth:`project_stopped` zeroes them. A stop set of another form overrides :meth:`project_stopped`."""
+    eval_duration: ClassVar[float] = 5.0
+    """Closed-loop evaluation length [s] when ``seqampc evaluate`` gets no ``--duration``."""
+    target_tolerance: ClassVar[float] = 0.1
+    """Evaluations count the target as reached when :meth:`target_error` at the end of a rollout is at most
+    this (units of :meth:`target_error`, e.g. [m] for a position error)."""
+
     # --- sizes ----------------------------------------------------------------------------------------------
     @property
     def nx(self) -> int:
@@ -413,6 +429,31 @@ class System:
         x = np.asarray(x, dtype=float)
         xr, _ = self.reference(p if self.n_p else None)
         return np.linalg.norm(x - xr, axis=-1)
+
+    def project_stopped(self, x) -> np.ndarray:
+        """``terminal == "stop"``: states ``x [..., nx]`` moved onto the stopped set, here by zeroing
+        :attr:`stop_states` (a copy). The design verifies the terminal controller on states projected this way,
+        and checks that the stopped set point satisfies the terminally tightened constraints."""
+        x = np.array(x, dtype=float, copy=True)
+        x[..., list(self.stop_states)] = 0.0
+        return x
+
+    def constraint_scales(self) -> np.ndarray:
+        """Size of each constraint ``[n_g]`` (units of ``g_j``, > 0): the design scores a tube by its worst
+        relative tightening ``c_j s / scale_j`` and normalises the LMI's constraint rows by it. Default: the
+        slack ``-g_j`` at the set point (at least 1e-3). A constraint whose set-point slack says nothing about
+        its size overrides it (the vehicles' obstacles, whose distance from the target depends on the scenario:
+        ``r_safe``)."""
+        p0 = self.default_params() if self.n_p else None
+        xr, ur = self.reference(p0)
+        return np.maximum(-self.constraints(xr, ur, p0), 1e-3)
+
+    def default_initial_state(self, p=None) -> np.ndarray:
+        """A representative start state ``[nx]`` for ``seqampc solve``/``run`` in scenario ``p [n_p]`` (None for
+        ``n_p == 0``). Default: the first draw of :meth:`sample_initial_states` (seed 0) moved halfway towards
+        the set point."""
+        xr, _ = self.reference(p if self.n_p else None)
+        return 0.5 * (xr + self.sample_initial_states(np.random.default_rng(0), 1, p)[0])
 
     def rollout(self, x0, U, p=None) -> np.ndarray:
         """Open-loop simulation: ``x0 [..., nx]``, ``U [..., T, nu]`` -> ``X [..., T+1, nx]``."""

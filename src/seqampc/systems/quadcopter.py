@@ -37,6 +37,11 @@ class Quadcopter(System):
     input_units: ClassVar[tuple[str, ...]] = ("rad", "rad", "m/s^2")
     terminal: ClassVar[str] = "ellipsoid"
     integrator: ClassVar[str] = "rk4"
+    position_indices: ClassVar[tuple[int, ...]] = (0, 1, 2)  # x1, x2, x3 [m]
+    eval_duration: ClassVar[float] = 6.0
+    """Closed-loop evaluation length [s]: the expert settles within ~4 s from the sampling box."""
+    target_tolerance: ClassVar[float] = 0.1
+    """Target reached: position within 0.1 m of the set point (the origin)."""
 
     N: int = 10
     """Prediction horizon [steps] (paper: 10)."""
@@ -161,6 +166,12 @@ class Quadcopter(System):
 
     def _reference(self, p, ops):
         return [0.0] * 10, [0.0, 0.0, self.u_hover]
+
+    def default_initial_state(self, p=None) -> np.ndarray:
+        """``[-0.4, 0.3, -0.3, 0, ...]``: the position offset [m] from the set point, velocities and angles 0."""
+        x0 = np.zeros(self.nx)
+        x0[:3] = [-0.4, 0.3, -0.3]
+        return x0
 
     def target_error(self, x, p=None) -> np.ndarray:
         """Distance [m] of the position ``(x1, x2, x3)`` from the set point (the origin) ``[...]``."""

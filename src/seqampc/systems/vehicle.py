@@ -142,14 +142,26 @@ class VehicleScenarioMixin:
                     pts.append(z)
         return np.array(pts)
 
-    stop_states: ClassVar[tuple[int, ...]] = ()
-    """State indices that are zero in the stopped (terminal) state."""
+    # what the design and the evaluation need (System declarations; the subclasses set stop_states)
+    position_indices: ClassVar[tuple[int, ...]] = (0, 1)
+    """``(p_x, p_y)``: a stopped car held by the terminal controller must not move (its heading may turn)."""
+    eval_duration: ClassVar[float] = 8.0
+    """Closed-loop evaluation length [s]: the expert reaches the target in ~3.5-5.5 s when it gets there."""
+    target_tolerance: ClassVar[float] = 0.2
+    """Target reached: position within 0.2 m of the target (a fifth of the obstacle radius)."""
 
-    def project_stopped(self, x: np.ndarray) -> np.ndarray:
-        """``x`` with the stop states zeroed: a state in the safe-stop terminal set (``[..., nx]``)."""
-        x = np.array(x, dtype=float, copy=True)
-        x[..., list(self.stop_states)] = 0.0
-        return x
+    def constraint_scales(self) -> np.ndarray:
+        """The set-point slacks of ``System.constraint_scales``, except for the obstacles (the last
+        ``n_obs`` constraints): ``r_safe`` [m], since their distance from the target depends on the scenario."""
+        scale = super().constraint_scales()  # type: ignore[misc]
+        scale[self.n_g - self.n_obs:] = self.r_safe
+        return scale
+
+    def default_initial_state(self, p=None) -> np.ndarray:
+        """The start window's centre ``start`` (``p_x, p_y, psi, v``), every other state 0."""
+        x0 = np.zeros(self.nx)  # type: ignore[attr-defined]
+        x0[:4] = self.start
+        return x0
 
     def _position_box(self):
         x0, x1, y0, y1 = self.arena
