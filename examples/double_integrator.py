@@ -131,7 +131,9 @@ class DoubleIntegrator(systems.System):
 
     # Optional members left at the System defaults: param_labels / sample_scenarios / default_params (no
     # scenario parameters, n_p = 0), target_error (||x - x_ref||), jacobian_dependence (None: the model is
-    # linear, random grid points suffice), structured_grid (None), contraction_rates (None: DesignConfig.rates).
+    # linear, random grid points suffice), structured_grid (None), contraction_rates (None: DesignConfig.rates),
+    # constraint_scales (the slacks at the set point), eval_duration (5 s), target_tolerance (0.1),
+    # default_initial_state (halfway from a sampled state to the set point), position_indices (()).
 
 
 systems.register(DoubleIntegrator.name, DoubleIntegrator)
