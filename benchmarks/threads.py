@@ -11,8 +11,9 @@ Setup (once, kept in ``--work``): kinematic-vehicle datasets (train 1000 / val 1
 * ``seqampc train`` (MLP 20 epochs, RNN 5 epochs, batch 256) with ``--threads 1`` and 2: the training wall time
   that ``run.json`` records (imports excluded);
 * ``seqampc --help`` wall time and the ``-X importtime`` total of ``import seqampc.cli`` plus ``build_parser()``,
-  before and after; the wall time of a whole one-epoch ``seqampc train`` process, before and after; and the first ``torch.optim.Adam`` vs ``seqampc.training.optim.adam`` construction and
-  step in a fresh process (``torch`` already imported; the difference is the ``torch._dynamo`` import).
+  before and after; the wall time of a whole one-epoch ``seqampc train`` process, before and after; and the
+  first ``torch.optim.Adam`` vs ``seqampc.training.optim.adam`` construction and step in a fresh process
+  (``torch`` already imported; the difference is the ``torch._dynamo`` import).
 
 Writes ``benchmarks/results/threads.{md,json}``.
 """

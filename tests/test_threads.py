@@ -77,7 +77,8 @@ def test_help_and_argument_errors_import_no_heavy_package():
                           "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
                           "    main(['--help'])\n"
                           "with contextlib.redirect_stderr(io.StringIO()):\n"
-                          "    assert main(['evaluate', '--run', 'r', '--data', 'd', '--out', 'o', '--threads', '0']) == 2")
+                          "    argv = ['evaluate', '--run', 'r', '--data', 'd', '--out', 'o', '--threads', '0']\n"
+                          "    assert main(argv) == 2")
     assert not [m for m in HEAVY if m in mods]
     # and the packages still load on first use
     mods = _modules_after("import seqampc\nassert seqampc.systems.make('quadcopter').nx == 10")
