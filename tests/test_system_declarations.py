@@ -231,3 +231,31 @@ def test_stop_type_user_system_end_to_end(pm, tmp_path, design_cache, capsys):
     assert all(v == 0.0 for v in cl["wrapped_violations_pct"].values())
     assert cl["expert"]["n"] == 2 and cl["expert"]["safe_pct"] == 100.0
     assert m["open_loop"]["n"] == 16
+
+
+def test_the_growth_fallback_note_quotes_the_system_s_reason(pm, tmp_path):
+    import dataclasses
+    from typing import ClassVar
+
+    @dataclasses.dataclass(frozen=True)
+    class NoContraction(type(pm)):  # declares that no contraction rate < 1 exists: the design grows the tube
+        no_contraction_reason: ClassVar[str] = "a reason only this system knows"
+
+        def contraction_rates(self):
+            return ()
+
+    cfg = design.DesignConfig(n_verify=500, n_grid=8)
+    with solver_warnings_ignored():
+        d = design.compute_design(NoContraction(), cfg)
+    assert d.rho >= 1 and np.isinf(d.s_inf)
+    assert any("exists over the operating region (a reason only this system knows); the smallest" in n
+               for n in d.notes), d.notes
+    @dataclasses.dataclass(frozen=True)
+    class Silent(NoContraction):  # no reason given: the note says nothing about why
+        no_contraction_reason: ClassVar[str] = ""
+
+    with solver_warnings_ignored():
+        bare = design.compute_design(Silent(), cfg)
+    assert any("exists over the operating region; the smallest" in n for n in bare.notes), bare.notes
+    kin = systems.make("kinematic_vehicle")  # the benchmark's note is the one its designs always carried
+    assert kin.no_contraction_reason == "at standstill the lateral position cannot be influenced"

@@ -525,6 +525,7 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
         # No contraction: find the slowest *growth* rate lambda >= 0 (rho = exp(lambda Ts) >= 1) for which an
         # incremental metric exists. The tube then grows geometrically, and the tightening is valid over the
         # horizon (k <= N) rather than for all time.
+        why = f" ({system.no_contraction_reason})" if system.no_contraction_reason else ""
         for lam in cfg.growth_rates:
             rho = float(np.exp(lam * system.Ts))
             say(f"tube LMI: no contraction; trying growth rate {lam:g} 1/s (rho = {rho:.5f})")
@@ -533,8 +534,8 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
                 continue
             candidates.append(cand)
             notes.append(
-                f"no contraction rate < 1 exists over the operating region (at standstill the lateral position "
-                f"cannot be influenced); the smallest feasible growth rate is {lam:g} 1/s (rho = {cand['rho']:.5f} "
+                f"no contraction rate < 1 exists over the operating region{why}; the smallest feasible growth "
+                f"rate is {lam:g} 1/s (rho = {cand['rho']:.5f} "
                 f"after verification), so the tube grows over the horizon and robust constraint satisfaction "
                 f"is guaranteed for the predicted horizon (tightening c_j s_k, k <= N), not for all time")
             break

@@ -220,6 +220,8 @@ class System:
     stop_states: ClassVar[tuple[int, ...]] = ()
     """``terminal == "stop"``: state indices that are zero in a stopped state (e.g. the speed);
     :meth:`project_stopped` zeroes them. A stop set of another form overrides :meth:`project_stopped`."""
+    no_contraction_reason: ClassVar[str] = ""
+    """Why no contraction rate < 1 exists (quoted in the design's note when it falls back to a growing tube)."""
     eval_duration: ClassVar[float] = 5.0
     """Closed-loop evaluation length [s] when ``seqampc evaluate`` gets no ``--duration``."""
     target_tolerance: ClassVar[float] = 0.1

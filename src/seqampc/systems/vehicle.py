@@ -145,6 +145,7 @@ class VehicleScenarioMixin:
     # what the design and the evaluation need (System declarations; the subclasses set stop_states)
     position_indices: ClassVar[tuple[int, ...]] = (0, 1)
     """``(p_x, p_y)``: a stopped car held by the terminal controller must not move (its heading may turn)."""
+    no_contraction_reason: ClassVar[str] = "at standstill the lateral position cannot be influenced"
     eval_duration: ClassVar[float] = 8.0
     """Closed-loop evaluation length [s]: the expert reaches the target in ~3.5-5.5 s when it gets there."""
     target_tolerance: ClassVar[float] = 0.2
