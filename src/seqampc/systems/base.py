@@ -197,6 +197,12 @@ class System:
 
     Subclasses set the class attributes below and implement the ``_``-prefixed component functions. Everything
     public (NumPy, CasADi and PyTorch evaluators, rollouts, hashing) is derived here.
+
+    What the design, the expert, the evaluation and the CLI need to know of a system beyond its model is declared
+    here with defaults, never inferred from its name or its constraint labels: :attr:`position_indices`,
+    :attr:`stop_states` and :meth:`project_stopped` (safe-stop sets), :attr:`no_contraction_reason`,
+    :attr:`eval_duration`, :attr:`target_tolerance`, :meth:`target_error`, :meth:`constraint_scales`,
+    :meth:`default_initial_state`, :meth:`default_params`, :meth:`contraction_rates`.
     """
 
     # --- class-level description (set by subclasses) -------------------------------------------------------
