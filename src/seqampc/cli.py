@@ -312,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-size", default=str(DEFAULT_CHUNK_SIZE), metavar="C", help="attempts per chunk")
     p.add_argument("--backend", default=None, help="expert back-end (default: the ExpertConfig default)")
     p.add_argument("--max-iter", default=None, metavar="I",
-                   help="solver iteration limit (default 300); infeasible attempts run to it, so a limit just above "
+                   help="solver iteration limit (default 60); infeasible attempts run to it, so a limit just above "
                         "what accepted solves need (see `seqampc inspect`) cuts their cost")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_generate)

@@ -26,6 +26,7 @@ one line naming the damaged file.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -374,6 +375,22 @@ def _empty_counts(names) -> dict:
     return {"attempts": 0, "accepted": 0, "surplus": 0, "rejected": {n: 0 for n in names}}
 
 
+def _array(grp, name):
+    """``grp[name]``, opened once per group object (opening reads its metadata: ~0.5 ms per array)."""
+    cache = grp.__dict__.setdefault("_seqampc_arrays", {})
+    if name not in cache:
+        cache[name] = grp[name]
+    return cache[name]
+
+
+@functools.cache
+def _writer_pool():
+    """Threads that write a commit's arrays concurrently (Zarr I/O and compression release the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    return ThreadPoolExecutor(max_workers=4, thread_name_prefix="seqampc-zarr")
+
+
 class DatasetWriter:
     """Creates or continues a dataset in ``path``; appends committed chunks (strictly in chunk order)."""
 
@@ -444,13 +461,23 @@ class DatasetWriter:
     # --- appending ---------------------------------------------------------------------------------------
     @staticmethod
     def _append(grp, names, n0: int, data: dict) -> None:
+        """Write rows ``n0 .. n0 + k`` of every array in ``names``, concurrently. Arrays grow geometrically (to at
+        least twice their length, in whole Zarr chunks), so most commits write data without a metadata update;
+        rows at and beyond the published count (``n_samples`` / ``n_rejected``) are not data, and readers use only
+        the rows below it (:class:`Rows`)."""
         k = len(data[names[0]])
         if k == 0:
             return
-        for name in names:
-            arr = grp[name]
-            arr.resize((n0 + k,) + tuple(arr.shape[1:]))
+
+        def write(name):
+            arr = _array(grp, name)
+            if arr.shape[0] < n0 + k:
+                step = arr.chunks[0]
+                rows = -(-max(n0 + k, 2 * arr.shape[0]) // step) * step
+                arr.resize((rows,) + tuple(arr.shape[1:]))
             arr[n0: n0 + k] = np.asarray(data[name], dtype=arr.dtype)
+
+        list(_writer_pool().map(write, names))  # list(): re-raise the first error
 
     def commit(self, accepted: dict, rejected: dict, chunk_records: list[dict], extra_attrs: dict) -> None:
         """Append the accepted rows and rejected rows of consecutive chunks, then publish them via the attrs.
@@ -459,7 +486,7 @@ class DatasetWriter:
         """
         n, r = self.n_samples, int(self.attrs["n_rejected"])
         self._append(self.group, SAMPLE_ARRAYS, n, accepted)
-        self._append(self.group["rejected"], REJECTED_ARRAYS, r, rejected)
+        self._append(_array(self.group, "rejected"), REJECTED_ARRAYS, r, rejected)
         counts = json.loads(json.dumps(self.counts))
         for rec in chunk_records:
             counts["attempts"] += rec["accepted"] + rec["rejected"] + rec["surplus"]
