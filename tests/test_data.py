@@ -310,8 +310,8 @@ def test_bad_inputs(kin, tmp_path, capsys, monkeypatch):
     base = ["generate", "--system", "kinematic_vehicle", "--samples", 3]
     _one_line_error(capsys, "generate", "--system", "nope", "--samples", 3, "--out", tmp_path / "a",
                     match="unknown system")
-    line = _one_line_error(capsys, *base, "--out", kin[0], "--seed", 1, "--chunk-size", 4, match="another configuration")
-    assert "seed" in line and "choose another --out or delete" in line
+    line = _one_line_error(capsys, *base, "--out", kin[0], "--seed", 1, "--chunk-size", 4, match="other settings")
+    assert "(different seed)" in line and "choose another --out or delete" in line
     _one_line_error(capsys, *base, "--out", kin[0], "--chunk-size", 4, match="already holds 12 samples")
     foreign = tmp_path / "foreign"
     foreign.mkdir()

@@ -15,8 +15,6 @@ chunks in any order; the parent
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import sys
 import time
 from dataclasses import dataclass
@@ -36,6 +34,7 @@ from seqampc.data.storage import (
 )
 from seqampc.data.verify import verify_samples
 from seqampc.errors import SeqampcError
+from seqampc.utils.identity import require_same, stable_hash
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "GenerationSummary", "dataset_identity", "generate", "is_current"]
 
@@ -136,8 +135,8 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
     say = report or (lambda m: print(m, file=sys.stderr, flush=True))
     cfg = expert_config or ExpertConfig()
     d = design if design is not None else design_mod.get(system)
-    if d.system_hash != system.config_hash():
-        raise SeqampcError("the design was computed for another system config; pass the design of this config")
+    require_same("robust design", {"system": system.name, "system_hash": system.config_hash()}, d.identity(),
+                 "the design", "pass the design of this system config")
     ddict = d.to_dict()
     identity = dataset_identity(system, d, cfg, seed=seed, split=split, chunk_size=chunk_size)
     from seqampc.systems import modules_for
@@ -181,7 +180,7 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
                 corrupt += 1
                 del pending[i]
 
-        key = hashlib.sha256(json.dumps(identity["expert"], sort_keys=True).encode()).hexdigest()[:8]
+        key = stable_hash(identity["expert"], 8)
         task_base = {"key": f"{identity['system_hash']}-{identity['design_hash']}-{key}",
                      "system_config": identity["system_config"], "design": ddict, "expert": identity["expert"],
                      "seed": seed, "split": split, "size": chunk_size,

@@ -27,7 +27,6 @@ one line naming the damaged file.
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import os
 import shutil
@@ -38,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.utils.identity import dataset_manifest_hash, design_content_hash, require_same, stable_hash
 from seqampc.utils.io import atomic_open
 
 __all__ = [
@@ -60,12 +60,13 @@ _DTYPES = {"status": "int8", "iterations": "int32"}
 IDENTITY_KEYS = ("format_version", "system_config", "system_hash", "design_hash", "expert", "seed", "split",
                  "chunk_size")
 """Attributes that define a dataset's content: a rerun must match all of them to continue it."""
+MANIFEST_KEYS = ("system", "system_hash", "design_hash", "expert", "seed", "split", "chunk_size", "format_version")
+"""Attributes a dataset's manifest (:meth:`Dataset.manifest`) copies, with ``n_samples``, into its hash."""
 
 
-def design_hash(design: dict) -> str:
-    """Hash of a design dict (``RobustDesign.to_dict()``) without its timings (16 hex digits)."""
-    d = {k: v for k, v in design.items() if k != "timings"}
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+design_hash = design_content_hash
+"""Hash of a design dict (``RobustDesign.to_dict()``) without its timings (16 hex digits): the ``design_hash``
+of a dataset (:func:`seqampc.utils.identity.design_content_hash`)."""
 
 
 def trailing_shapes(nx: int, nu: int, n_p: int, N: int) -> dict[str, tuple[int, ...]]:
@@ -320,6 +321,23 @@ class Dataset:
     def __len__(self) -> int:
         return self.n_samples
 
+    @property
+    def identity(self) -> dict:
+        """The fields that define the content (``IDENTITY_KEYS``; what ``seqampc.data.dataset_identity`` returns for
+        the arguments that generated it): two datasets of one identity hold the same samples in the same order."""
+        return {k: self.attrs.get(k) for k in IDENTITY_KEYS}
+
+    def manifest(self) -> dict:
+        """What a training run and an evaluation record about this dataset: system, hashes, expert, seed, split,
+        chunk size, format version, ``n_samples``, their ``hash`` (``identity.dataset_manifest_hash``; it enters
+        the run identity) and the resolved ``path`` (not hashed)."""
+        a = self.attrs
+        m = {k: a.get(k) for k in MANIFEST_KEYS}
+        m["n_samples"] = len(self)
+        m["hash"] = dataset_manifest_hash(m)
+        m["path"] = str(self.path.resolve())
+        return m
+
     @cached_property
     def system(self):
         from seqampc import systems
@@ -408,10 +426,8 @@ class DatasetWriter:
         if attrs.get("format") != FORMAT:
             raise SeqampcError(f"--out {path} holds a Zarr group that is not a seqampc dataset; choose another "
                                f"--out or delete it")
-        diff = [k for k in IDENTITY_KEYS if _canon(attrs.get(k)) != _canon(identity[k])]
-        if diff:
-            raise SeqampcError(f"--out {path} holds a dataset of another configuration (different "
-                               f"{', '.join(diff)}); choose another --out or delete {path}")
+        require_same("dataset", {k: identity[k] for k in IDENTITY_KEYS}, attrs, f"--out {path}",
+                     f"choose another --out or delete {path}")
         return attrs
 
     def __init__(self, path: str | os.PathLike, identity: dict, meta: dict, shapes: dict) -> None:
@@ -530,7 +546,7 @@ class DatasetWriter:
 
     @cached_property
     def fingerprint(self) -> str:
-        return hashlib.sha256(json.dumps(_jsonable(self.identity), sort_keys=True).encode()).hexdigest()[:16]
+        return stable_hash(_jsonable(self.identity), 16)
 
     def load_pending(self, chunk_size: int, report=print) -> dict[int, dict]:
         """Valid pending chunks ``index -> result`` at or after the commit point; corrupt ones are reported and
@@ -583,10 +599,6 @@ class DatasetWriter:
         """Remove the pending folder once the dataset is complete (keeps the Zarr hierarchy clean)."""
         if self.pending_dir.is_dir():
             shutil.rmtree(self.pending_dir, ignore_errors=True)
-
-
-def _canon(v):
-    return json.dumps(_jsonable(v), sort_keys=True)
 
 
 def _jsonable(v):

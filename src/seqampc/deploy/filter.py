@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
-import json
 import os
 import shutil
 import subprocess
@@ -56,6 +55,7 @@ from seqampc.errors import SeqampcError
 from seqampc.expert.feasibility import CONSTRAINT_TOL, input_bounds
 from seqampc.safety.wrapper import FilterStep
 from seqampc.systems.base import CasadiOps, System
+from seqampc.utils.identity import cache_root, design_artefact_hash, require_same
 
 __all__ = [
     "NAN_FAITHFUL",
@@ -327,18 +327,17 @@ def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAIN
 
 
 def _check_match(system: System, design: RobustDesign) -> None:
-    if design.system != system.name or design.system_hash != system.config_hash():
-        raise SeqampcError(f"the design is for {design.system} ({design.system_hash}), not for {system.name} "
-                           f"({system.config_hash()}); compute the design of this system config")
+    require_same("robust design", {"system": system.name, "system_hash": system.config_hash()},
+                 {"system": design.system, "system_hash": design.system_hash}, "the design",
+                 "compute the design of this system config")
 
 
 # --------------------------------------------------------------------------------------------------------------
 # code generation and the compiled filter
 # --------------------------------------------------------------------------------------------------------------
 def deploy_cache_dir() -> Path:
-    """``$SEQAMPC_CACHE/deploy`` or ``~/.cache/seqampc/deploy``."""
-    root = os.environ.get("SEQAMPC_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "seqampc")
-    return Path(root) / "deploy"
+    """``cache_root("deploy")``: ``$SEQAMPC_CACHE/deploy`` or ``~/.cache/seqampc/deploy``."""
+    return cache_root("deploy")
 
 
 def find_compiler() -> str | None:
@@ -349,9 +348,7 @@ def find_compiler() -> str | None:
     return None
 
 
-def _design_hash(design: RobustDesign) -> str:
-    blob = json.dumps(design.to_dict(), sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:10]
+_design_hash = design_artefact_hash  # the whole design (timings included) names its compiled libraries
 
 
 def _compile(fn: ca.Function, directory: Path, compiler: str) -> Path:
@@ -504,6 +501,6 @@ def compile_filter(system: System, design: RobustDesign, codegen: bool = True, t
     compiler = find_compiler() if codegen else None
     if compiler is not None:
         root = Path(directory) if directory is not None else deploy_cache_dir()
-        sub = root / f"{system.name}-{system.config_hash()}-{_design_hash(design)}-v{_FORMAT}"
+        sub = root / f"{system.name}-{system.config_hash()}-{design_artefact_hash(design)}-v{_FORMAT}"
         library = _compile(fn, sub, compiler)
     return CompiledFilter(system, design, fn, library, tol, project)

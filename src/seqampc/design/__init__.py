@@ -5,15 +5,14 @@
 >>> d.K_delta.shape, d.rho < 1
 ((3, 10), True)
 
-The artefact is a JSON file named ``<system>-<system hash>-<design hash>.json`` in the cache directory
-(``$SEQAMPC_CACHE`` or ``~/.cache/seqampc``), holding every matrix, the verification margins, the full system
-and design config, timings and package versions.
+The artefact is a JSON file named ``<system>-<system hash>-<design config hash>.json`` in ``cache_root("designs")``
+(``$SEQAMPC_CACHE/designs``, default ``~/.cache/seqampc/designs``; :mod:`seqampc.utils.identity`), holding every
+matrix, the verification margins, the full system and design config, timings and package versions. Its identity
+(:func:`identity`, :meth:`RobustDesign.identity`) is the system name, system hash and design config hash.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -21,27 +20,30 @@ from pathlib import Path
 from seqampc.design.robust import DesignConfig, RobustDesign, compute_design
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
+from seqampc.utils.identity import cache_root, design_config_hash, require_same
 from seqampc.utils.io import atomic_write_text
 from seqampc.utils.provenance import provenance
 
-__all__ = ["DesignConfig", "RobustDesign", "artefact_path", "cache_dir", "compute_design", "get", "load"]
+__all__ = ["DesignConfig", "RobustDesign", "artefact_path", "cache_dir", "compute_design", "get", "identity", "load"]
 
 
 def cache_dir() -> Path:
-    """Directory of cached design artefacts: ``$SEQAMPC_CACHE/designs`` or ``~/.cache/seqampc/designs``."""
-    root = os.environ.get("SEQAMPC_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "seqampc")
-    return Path(root) / "designs"
+    """Directory of cached design artefacts: ``cache_root("designs")`` (``$SEQAMPC_CACHE/designs``)."""
+    return cache_root("designs")
 
 
-def _design_hash(config: DesignConfig) -> str:
-    blob = json.dumps(dataclasses.asdict(config), sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:10]
+def identity(system: System, config: DesignConfig | None = None) -> dict:
+    """The identity of the design of ``system`` under ``config``: ``{"system", "system_hash", "config_hash"}``
+    (what :meth:`RobustDesign.identity` of that design returns, less its ``content_hash``)."""
+    return {"system": system.name, "system_hash": system.config_hash(),
+            "config_hash": design_config_hash(config or DesignConfig())}
 
 
 def artefact_path(system: System, config: DesignConfig | None = None, directory: Path | None = None) -> Path:
-    cfg = config or DesignConfig()
+    """``<directory>/<system>-<system hash>-<design config hash>.json`` (default directory :func:`cache_dir`)."""
+    ident = identity(system, config)
     d = Path(directory) if directory is not None else cache_dir()
-    return d / f"{system.name}-{system.config_hash()}-{_design_hash(cfg)}.json"
+    return d / f"{system.name}-{ident['system_hash']}-{ident['config_hash']}.json"
 
 
 def load(path: str | os.PathLike, system: System | None = None) -> RobustDesign:
@@ -55,9 +57,9 @@ def load(path: str | os.PathLike, system: System | None = None) -> RobustDesign:
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise SeqampcError(f"design file {p} is corrupt or not a seqampc design ({exc}); delete it and rerun "
                            f"`seqampc design`") from None
-    if system is not None and design.system_hash != system.config_hash():
-        raise SeqampcError(f"design file {p} was computed for another {design.system} config "
-                           f"({design.system_hash} != {system.config_hash()}); recompute it for this config")
+    if system is not None:
+        require_same("design", {"system": system.name, "system_hash": system.config_hash()}, design.identity(),
+                     f"design file {p}", "recompute it for this config (`seqampc design`)")
     return design
 
 

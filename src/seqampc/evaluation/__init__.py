@@ -13,9 +13,11 @@ import sys
 import types
 
 _WHERE = {"ClosedLoopResult": "closed_loop", "ExpertProposer": "closed_loop", "simulate": "closed_loop",
-          "EvalConfig": "evaluate", "evaluate": "evaluate", "open_loop": "open_loop"}
+          "EvalConfig": "evaluate", "evaluate": "evaluate", "evaluation_identity": "evaluate",
+          "open_loop": "open_loop"}
 
-__all__ = ["ClosedLoopResult", "EvalConfig", "ExpertProposer", "evaluate", "open_loop", "simulate"]
+__all__ = ["ClosedLoopResult", "EvalConfig", "ExpertProposer", "evaluate", "evaluation_identity", "open_loop",
+           "simulate"]
 
 
 def __getattr__(name: str):

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.utils.identity import cache_root, require_same
 from seqampc.evaluation.closed_loop import ExpertProposer, disturbance_sequence, simulate
 from seqampc.evaluation.open_loop import open_loop
 from seqampc.evaluation.stats import mean_ci, pct, put_pct
@@ -42,7 +43,8 @@ from seqampc.safety import SafetyFilter, initial_candidate
 from seqampc.utils.io import atomic_write_text
 from seqampc.utils.provenance import provenance
 
-__all__ = ["POLICY_LABELS", "EvalConfig", "default_duration", "default_target_tolerance", "evaluate"]
+__all__ = ["POLICY_LABELS", "EvalConfig", "default_duration", "default_target_tolerance", "evaluate",
+           "evaluation_identity"]
 
 POLICY_LABELS = {"mlp": "AMPC", "rnn": "Seq-AMPC"}
 
@@ -126,18 +128,33 @@ def _load(run_dir, data_dir):
     policy = policies.load(run_dir)
     ds = sdata.open_dataset(data_dir)
     s = policy.system
-    if ds.system.config_hash() != s.config_hash():
-        raise SeqampcError(f"{data_dir} holds {ds.system.name} data ({ds.system.config_hash()}) but {run_dir} was "
-                           f"trained for {s.name} ({s.config_hash()}); evaluate on test data of the same system "
-                           f"config")
-    dh = sdata.design_hash(ds.attrs["design"])
-    if policy.meta.get("design_hash") not in (None, dh):
-        raise SeqampcError(f"{data_dir} was generated with another robust design ({dh}) than {run_dir}'s training "
-                           f"data ({policy.meta.get('design_hash')}); use test data generated with the same design")
+    want = {"system": s.name, "system_hash": s.config_hash()}  # the policy's; design_hash where it records one
+    found = {"system": ds.system.name, "system_hash": ds.system.config_hash(),
+             "design_hash": sdata.design_hash(ds.attrs["design"])}
+    require_same("test dataset", want, found, str(data_dir), f"{run_dir} was trained for {s.name}: evaluate on "
+                 f"test data of the same system config")
+    if policy.meta.get("design_hash") is not None:
+        require_same("test dataset", {"design_hash": policy.meta["design_hash"]}, found, str(data_dir),
+                     f"use test data generated with the robust design of {run_dir}'s training data")
     if len(ds) == 0:
         raise SeqampcError(f"{data_dir} has no samples; generate test data first")
     ds.check_integrity()  # the whole test set decodes (a damaged chunk is one line naming the file)
     return policy, ds
+
+
+def evaluation_identity(cfg: EvalConfig, run_dir) -> dict:
+    """What an evaluation of ``run_dir`` under ``cfg`` must match to be current
+    (``seqampc.utils.identity.is_current("evaluation", ...)``): ``eval_config``, the settings ``cfg`` fixes (fields
+    left at None are resolved by :func:`evaluate` and stored resolved in ``metrics.json["eval_config"]``; progress
+    is not a setting), and ``run``, the run's ``run.json`` as it is now (None before it is trained): its
+    ``identity`` must equal ``metrics.json["run_identity"]``, so a retrained run is evaluated again."""
+    rj = Path(run_dir) / "run.json"
+    try:
+        run = json.loads(rj.read_text())
+    except (OSError, ValueError):
+        run = None
+    want = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "progress" and v is not None}
+    return {"eval_config": want, "run": run}
 
 
 def _closed_loop_block(s, res: dict, expert: dict | None, p, cfg_tol: float, steps: int, eps: float,
@@ -334,7 +351,6 @@ def _cached_expert(mpc, filt, x1, V1, p, steps, D, progress, label) -> dict:
 
     from tqdm.auto import tqdm
 
-    from seqampc.design import cache_dir
     from seqampc.evaluation.closed_loop import ClosedLoopResult
 
     s = mpc.system
@@ -343,7 +359,7 @@ def _cached_expert(mpc, filt, x1, V1, p, steps, D, progress, label) -> dict:
                         sort_keys=True, default=str).encode())
     for a in (x1, V1, p if p is not None else np.zeros(0), D):
         h.update(np.ascontiguousarray(a, dtype=float).tobytes())
-    path = cache_dir().parent / "expert_closed_loop" / f"{s.name}-{h.hexdigest()[:20]}.npz"
+    path = cache_root("expert_closed_loop") / f"{s.name}-{h.hexdigest()[:20]}.npz"
     if path.exists():
         with np.load(path, allow_pickle=False) as z:
             flags = {k[5:]: z[k] for k in z.files if k.startswith("flag_")}
@@ -362,9 +378,7 @@ def _cached_expert(mpc, filt, x1, V1, p, steps, D, progress, label) -> dict:
 
 
 def _manifest(ds) -> dict:
-    from seqampc.training.loop import dataset_manifest
-
-    return dataset_manifest(ds)
+    return ds.manifest()
 
 
 def _figures(s, out: Path, rows, metrics, examples, say) -> dict:

@@ -78,9 +78,11 @@ class SafetyFilter:
     """
 
     def __init__(self, system: System, design: RobustDesign, tol: float = CONSTRAINT_TOL, project: bool = True) -> None:
-        if design.system != system.name or design.system_hash != system.config_hash():
-            raise SeqampcError(f"the design is for {design.system} ({design.system_hash}), not for {system.name} "
-                               f"({system.config_hash()}); compute the design of this system config")
+        from seqampc.utils.identity import require_same
+
+        require_same("robust design", {"system": system.name, "system_hash": system.config_hash()},
+                     {"system": design.system, "system_hash": design.system_hash}, "the design",
+                     "compute the design of this system config")
         self.system, self.design, self.tol, self.project = system, design, tol, project
         self.N = system.N
 

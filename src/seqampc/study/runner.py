@@ -81,18 +81,6 @@ def _system(st: SystemStudy):
     return systems.make(st.system, preset=st.preset, **st.overrides)
 
 
-def _run_current(run: Path, tcfg, ddir: Path) -> bool:
-    """Finished, on the study's current datasets and settings. A finished run on other data is not skipped:
-    train() then refuses it in one line (delete it to retrain), so a changed preset never reuses a stale run."""
-    from seqampc.training import run_identity
-
-    rj = run / "run.json"
-    if not rj.exists():
-        return False
-    old = json.loads(rj.read_text())
-    return old.get("status") == "done" and old.get("identity") == run_identity(tcfg, ddir / "train", ddir / "val")
-
-
 def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = True, report: bool = True,
               say: Callable[[str], None] = print, threads: int | None = None) -> Path:
     """Run (or continue) the study ``cfg`` in ``out``; returns the path of ``REPORT.md``.
@@ -107,10 +95,11 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
 
 def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bool, say) -> Path:
     from seqampc import data, design
-    from seqampc.evaluation import EvalConfig, evaluate
+    from seqampc.evaluation import EvalConfig, evaluate, evaluation_identity
     from seqampc.evaluation.report import build_report
     from seqampc.expert import ExpertConfig
-    from seqampc.training import TrainConfig, train
+    from seqampc.training import TrainConfig, run_identity, train
+    from seqampc.utils.identity import is_current
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -129,19 +118,21 @@ def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bo
         system = _system(st)
         name = st.system
         ddir = out / "data" / name
-        dsg = stages.run(f"{name}: design", lambda system=system: design.get(system))
+        # every stage is skipped exactly when its artefact is finished with the identity this run would give it
+        # (seqampc.utils.identity.is_current); else the stage runs, and continues its artefact or says in one
+        # line what differs (a finished run on other data is refused, so a changed preset never reuses it)
+        done = is_current("design", design.artefact_path(system), design.identity(system))
+        dsg = stages.run(f"{name}: design", lambda system=system: design.get(system), skip=done) or design.get(system)
         sizes = {"train": st.n_train, "val": st.n_val, "test": st.n_test}
         expert = ExpertConfig(max_iter=st.expert_max_iter) if st.expert_max_iter else ExpertConfig()
         for split, n in sizes.items():
             path = ddir / split
-            # skipped only if it already holds n samples made exactly as generate() would make them (system
-            # config, design, expert settings, seed); else generate() extends it or says in one line what differs
             identity = data.dataset_identity(system, dsg, expert, seed=_SPLIT_SEEDS[split], split=split)
             stages.run(f"{name}: generate {split} ({n})",
                        lambda path=path, split=split, n=n, system=system, expert=expert, dsg=dsg: data.generate(
                            system, n, path, seed=_SPLIT_SEEDS[split], split=split, workers=cfg.workers,
                            expert_config=expert, design=dsg, progress=progress, report=say),
-                       skip=data.is_current(path, n, identity))
+                       skip=is_current("dataset", path, identity, samples=n))
         jobs = [(pol, 1.0) for pol in ("mlp", "rnn")] + [("rnn", f) for f in st.fractions if f != 1.0]
         for seed in (st.seeds or cfg.seeds):
             for pol, frac in jobs:
@@ -153,7 +144,8 @@ def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bo
                                    checkpoint_every=max(1, min(10, st.epochs // 10)))
                 stages.run(f"{name}: train {rn}",
                            lambda tcfg=tcfg, run=run, ddir=ddir: train(tcfg, ddir / "train", ddir / "val", run),
-                           skip=_run_current(run, tcfg, ddir))
+                           skip=(run / "run.json").exists()  # (the identity opens and checks both datasets)
+                           and is_current("run", run, run_identity(tcfg, ddir / "train", ddir / "val")))
                 edir = out / "eval" / name / rn
                 ecfg = EvalConfig(open_loop_points=min(st.open_loop_points, st.n_test), rollouts=st.rollouts,
                                   disturbance=st.disturbance and (st.disturbance_seeds is None
@@ -163,7 +155,7 @@ def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bo
                 stages.run(f"{name}: evaluate {rn}",
                            lambda ecfg=ecfg, run=run, edir=edir, ddir=ddir: evaluate(run, ddir / "test", edir, ecfg,
                                                                                      say=say),
-                           skip=_eval_done(edir, ecfg, run))
+                           skip=is_current("evaluation", edir, evaluation_identity(ecfg, run)))
                 evals.append(edir)
         stages.prune(f"{name}: ")
     rep = out / "REPORT.md"
@@ -171,25 +163,3 @@ def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bo
         stages.run("report", lambda: build_report(evals, rep, title=f"seqampc study `{cfg.name}`"))
     return rep
 
-
-def _eval_done(edir: Path, ecfg, run: Path) -> bool:
-    """Same evaluation settings, of the run as it is now (a retrained run is evaluated again)."""
-    import dataclasses
-
-    m = edir / "metrics.json"
-    if not m.exists():
-        return False
-    metrics = json.loads(m.read_text())
-    old = metrics.get("eval_config", {})
-    want = dataclasses.asdict(ecfg)
-    # fields left at None are resolved by evaluate() (steps, tolerance, disturbance bound) and stored resolved
-    if not all(old.get(k) == v for k, v in want.items() if k != "progress" and v is not None):
-        return False
-    rj = run / "run.json"
-    if not rj.exists():
-        return False
-    info = json.loads(rj.read_text())
-    if "run_identity" in metrics:
-        return metrics["run_identity"] == info.get("identity")
-    tr = metrics.get("training", {})  # metrics written before run_identity was recorded
-    return tr.get("n_train") == info.get("n_train") and tr.get("best_val_loss") == info.get("best_val_loss")

@@ -31,8 +31,6 @@ Conventions (acados-like names):
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -326,8 +324,9 @@ class System:
 
     def config_hash(self) -> str:
         """A stable 16-hex-digit hash of :meth:`config_dict` (names cached designs, datasets, checkpoints)."""
-        blob = json.dumps(self.config_dict(), sort_keys=True, default=_json_default)
-        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+        from seqampc.utils.identity import stable_hash
+
+        return stable_hash(self.config_dict(), 16)
 
     def replace(self, **overrides) -> System:
         """A copy with some fields changed (validated again)."""
@@ -732,11 +731,3 @@ def _plain(v):
     if isinstance(v, np.generic):
         return v.item()
     return v
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import io
 import json
 import math
@@ -35,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.utils.identity import require_same
 
 __all__ = ["LR_SCHEDULES", "TrainConfig", "TrainResult", "dataset_manifest", "resolve_device", "run_identity",
            "train"]
@@ -167,14 +167,8 @@ def resolve_device(device: str):
 
 
 def dataset_manifest(ds) -> dict:
-    """What identifies a dataset's content (and its hash): system, design, expert, seed, split, size."""
-    a = ds.attrs
-    m = {k: a.get(k) for k in ("system", "system_hash", "design_hash", "expert", "seed", "split", "chunk_size",
-                                "format_version")}
-    m["n_samples"] = len(ds)
-    m["hash"] = hashlib.sha256(json.dumps(m, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    m["path"] = str(Path(ds.path).resolve())
-    return m
+    """``ds.manifest()`` (:meth:`seqampc.data.Dataset.manifest`): what identifies a dataset's content, its hash."""
+    return ds.manifest()
 
 
 def _open(path, what: str):
@@ -321,9 +315,9 @@ def _identity(cfg: TrainConfig, data_dir, val_dir):
     tr_ds, va_ds = _open(data_dir, "data"), _open(val_dir, "val")
     data.check_compatible(tr_ds, va_ds)
     system, design = tr_ds.system, tr_ds.design
-    if design.system_hash != system.config_hash():
-        raise SeqampcError(f"{data_dir}: its design belongs to another system config; regenerate the dataset")
-    manifests = {"train": dataset_manifest(tr_ds), "val": dataset_manifest(va_ds)}
+    require_same("robust design", {"system": system.name, "system_hash": system.config_hash()}, design.identity(),
+                 f"the design of {data_dir}", "regenerate the dataset")
+    manifests = {"train": tr_ds.manifest(), "val": va_ds.manifest()}
     identity = {"config": cfg.identity(), "system_hash": system.config_hash(),
                 "train": manifests["train"]["hash"], "val": manifests["val"]["hash"]}
     return tr_ds, va_ds, manifests, json.loads(json.dumps(identity))
@@ -362,16 +356,9 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
     state = None
     if run_json.exists():
         old = json.loads(run_json.read_text())
-        if old.get("identity", {}).get("system_hash") != identity["system_hash"]:
-            raise SeqampcError(f"--out {run} holds a run for another system config ({old.get('system')} "
-                               f"{old.get('identity', {}).get('system_hash')}); choose another --out")
-        if old.get("identity") != identity:
-            diff = sorted(k for k in identity if old["identity"].get(k) != identity[k])
-            if "config" in diff:
-                oc, nc = old["identity"]["config"], identity["config"]
-                diff = [k for k in nc if oc.get(k) != nc[k]] + [d for d in diff if d != "config"]
-            raise SeqampcError(f"--out {run} holds a run with other settings (different {', '.join(diff)}); "
-                               f"choose another --out or delete it")
+        found = {k: old[k] for k in ("system",) if k in old} | (old.get("identity") or {})
+        require_same("training run", {"system": system.name, **identity}, found, f"--out {run}",
+                     f"choose another --out or delete {run}", optional=("system",))
         if (run / _STATE).exists():
             state = load_torch_state(run / _STATE)
     elif run.exists() and (not run.is_dir() or any(run.iterdir())):
