@@ -169,3 +169,20 @@ def test_committed_results_identities_still_recognised():
         p, r = json.loads(f.read_text()), json.loads((f.parent / "run.json").read_text())
         assert r["identity"]["train"] == p["datasets"]["train"]["hash"] == p["dataset_manifest_hash"]
         assert r["identity"]["val"] == p["datasets"]["val"]["hash"] and r["identity"]["system_hash"] == p["system_hash"]
+
+
+def test_stage_clis_do_not_import_the_cli_module():
+    """No import circle: the stage parsers (which seqampc.cli imports) do not import seqampc.cli; their option
+    helpers live in seqampc.utils.options."""
+    code = ("import sys; import seqampc.evaluation.command, seqampc.training.command, seqampc.study.command; "
+            "print('seqampc.cli' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "False"
+    from seqampc import cli
+    from seqampc.utils.options import float_option, int_option
+
+    assert cli._int_arg is int_option and int_option("--n", "3") == 3 and float_option("--x", "2.5") == 2.5
+    for bad, fn, match in (("0", int_option, "--n must be positive"), ("x", int_option, "expects an integer"),
+                           ("nan", float_option, "finite"), ("x", float_option, "expects a number")):
+        with pytest.raises(SeqampcError, match=match):
+            fn("--n" if fn is int_option else "--x", bad)

@@ -31,6 +31,7 @@ import time
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.utils.options import int_option
 
 
 def _parse_sets(items: list[str] | None, target=None, what: str = "config") -> dict:
@@ -358,14 +359,7 @@ def load_user_modules(args) -> None:
 DEFAULT_CHUNK_SIZE = 32  # keep equal to seqampc.data.DEFAULT_CHUNK_SIZE (not imported: the CLI starts fast)
 
 
-def _int_arg(name: str, v, minimum: int = 1) -> int:
-    try:
-        n = int(v)
-    except (TypeError, ValueError):
-        raise SeqampcError(f"{name} expects an integer, got {v!r}") from None
-    if n < minimum:
-        raise SeqampcError(f"{name} must be {'positive' if minimum == 1 else f'>= {minimum}'}; got {n}")
-    return n
+_int_arg = int_option  # seqampc.utils.options: shared with the stage CLIs without importing this module
 
 
 def _positive_int(v: str) -> int:

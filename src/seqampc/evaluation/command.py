@@ -7,20 +7,8 @@
 
 from __future__ import annotations
 
-from seqampc.cli import _int_arg as _int
-from seqampc.errors import SeqampcError
-
-
-def _float(name, v):
-    import math
-
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        raise SeqampcError(f"{name} expects a number, got {v!r}") from None
-    if not math.isfinite(x):
-        raise SeqampcError(f"{name} must be a finite number; got {v!r}")
-    return x
+from seqampc.utils.options import float_option as _float
+from seqampc.utils.options import int_option as _int
 
 
 def cmd_evaluate(args) -> int:
