@@ -2,7 +2,7 @@
 
     python benchmarks/generation.py [--samples quadcopter=5 kinematic_vehicle=400 dynamic_vehicle=16]
                                     [--chunk-sizes quadcopter=4 kinematic_vehicle=8 dynamic_vehicle=1]
-                                    [--ray-cpus 2] [--seed 0]
+                                    [--ray-cpus 2] [--seed 0] [--before-after]
 
 Every run generates a fresh dataset with ``seqampc.data.generate`` (designs come from the cache), so the wall
 time includes starting the workers (spawned processes or a local Ray instance), the parent's re-verification and
@@ -100,7 +100,13 @@ def main():
     ap.add_argument("--preset", default=None, help="system preset, e.g. 'compact' (a quadcopter box that is ~27%% "
                     "feasible instead of Hose et al.'s ~1-2.5%%)")
     ap.add_argument("--render-only", action="store_true", help="rewrite the .md from the committed .json")
+    ap.add_argument("--before-after", action="store_true",
+                    help="one local worker per system with the landed expert (max_iter 300, exact Hessian, SX VM) "
+                         "and with the default one; writes results/generation_before_after.{md,json}")
+    ap.add_argument("--repeats", type=int, default=2, help="--before-after: alternating runs per path")
     args = ap.parse_args()
+    if args.before_after:
+        return before_after(args)
     if args.render_only:
         import json
 
@@ -146,6 +152,87 @@ def main():
     md, js = write_results("generation", table, {"results": results, "seed": args.seed, "chunk_sizes": chunks,
                                                          "wall_s": time.time() - t_all, "preset": args.preset})
     print(f"wrote {md} and {js}")
+
+
+def before_after(args) -> None:
+    """Verified samples/s of one worker with the landed and the current expert, per system, and projections."""
+    import os
+
+    from seqampc.expert import ExpertConfig
+
+    todo = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.samples}
+    chunks = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.chunk_sizes}
+    paths = {"landed": (ExpertConfig(max_iter=300, hessian="exact"), "0"), "new": (ExpertConfig(), "1")}
+    probe = _Probe()
+    t_all = time.time()
+    results = {}
+    for name, n in todo.items():
+        s = systems.make(name, preset=args.preset)
+        d = design.get(s, progress=lambda m: print(f"  design: {m}", flush=True))
+        entry = {label: None for label in paths}
+        from seqampc.expert import RobustNMPC
+
+        os.environ["SEQAMPC_EXPERT_CODEGEN"] = "1"
+        RobustNMPC(s, d, paths["new"][0])  # compile (or load) once before timing, as any later run finds it cached
+        for rep in range(args.repeats):  # alternate the two paths; keep each one's fastest run (least disturbed)
+            for label, (cfg, codegen) in paths.items():
+                os.environ["SEQAMPC_EXPERT_CODEGEN"] = codegen
+                print(f"{name}: {n} samples, {label} expert, run {rep + 1} ...", flush=True)
+                r = _one_run_config(probe, s, d, n, chunks.get(name, 8), args.seed, cfg)
+                print(f"  {r['steady_samples_per_s']:.3f} samples/s steady, acceptance "
+                      f"{100 * r['acceptance']:.1f}%", flush=True)
+                best = entry[label]
+                r["runs_samples_per_s"] = (best["runs_samples_per_s"] if best else []) + [r["steady_samples_per_s"]]
+                if best is None or r["steady_samples_per_s"] > best["steady_samples_per_s"]:
+                    entry[label] = r
+                else:
+                    best["runs_samples_per_s"] = r["runs_samples_per_s"]
+        M = PAPER_SIZES[name]
+        entry["paper_size"] = M
+        entry["speedup"] = entry["new"]["steady_samples_per_s"] / entry["landed"]["steady_samples_per_s"]
+        for label in paths:
+            rate = entry[label]["steady_samples_per_s"]
+            entry[label]["projection_2_cores_h"] = M / (2 * rate) / 3600
+            entry[label]["projection_100_cores_h"] = M / (100 * rate) / 3600
+        results[name] = entry
+    lines = ["| system | n | acceptance landed / new [%] | verified samples/s per worker landed / new | speed-up | "
+             "paper size | projected 2 cores landed / new | projected 100 cores landed / new | all verified |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, e in results.items():
+        a, b = e["landed"], e["new"]
+        lines.append(f"| {name} | {b['samples']} | {100 * a['acceptance']:.1f} / {100 * b['acceptance']:.1f} | "
+                     f"{a['steady_samples_per_s']:.3f} / {b['steady_samples_per_s']:.3f} | {e['speedup']:.2f}x | "
+                     f"{e['paper_size']:,} | {_fmt_h(a['projection_2_cores_h'])} / {_fmt_h(b['projection_2_cores_h'])} | "
+                     f"{_fmt_h(a['projection_100_cores_h'])} / {_fmt_h(b['projection_100_cores_h'])} | "
+                     f"{a['all_verified'] and b['all_verified']} |")
+    table = "\n".join(lines) + (
+        f"\n\nOne local worker (in-process), the faster of {args.repeats} alternating runs per path, chunk sizes "
+        f"{chunks}, seed {args.seed}, system preset "
+        f"{args.preset or 'none'}, cold starts, one BLAS thread; landed = ExpertConfig(max_iter=300, "
+        f"hessian='exact') on the SX VM, new = ExpertConfig() with compiled functions (compiled before the run). "
+        f"Steady rates exclude the start-up (see generation.md). Projections: paper size / (cores x the 1-worker "
+        f"rate), i.e. perfect scaling -- an optimistic bound (generation.md measures 1.3-1.7x from 1 to 2 "
+        f"workers on this 2-core machine). The machine was shared with other jobs. Wall time "
+        f"{time.time() - t_all:.0f} s.\n")
+    print(table)
+    md, js = write_results("generation_before_after", table, {"results": results, "seed": args.seed,
+                                                              "chunk_sizes": chunks, "preset": args.preset})
+    print(f"wrote {md} and {js}")
+
+
+def _one_run_config(probe, s, d, n, chunk, seed, expert_config):
+    with tempfile.TemporaryDirectory() as tmp:
+        probe.reset()
+        t0 = time.perf_counter()
+        summ = data.generate(s, n, Path(tmp) / "ds", seed=seed, chunk_size=chunk, workers=1, executor="local",
+                             design=d, progress=False, expert_config=expert_config)
+        wall = time.perf_counter() - t0
+        ev = probe.events
+        steady_att = (ev[-1][2] - ev[0][2]) / (ev[-1][0] - ev[0][0]) if len(ev) > 1 else float("nan")
+        verified = bool(data.open_dataset(Path(tmp) / "ds").verify().all())
+        return {"samples": summ.samples, "attempts": summ.attempts, "acceptance": summ.acceptance, "wall_s": wall,
+                "steady_samples_per_s": steady_att * summ.acceptance, "steady_attempts_per_s": steady_att,
+                "commits": len(ev), "all_verified": verified}
 
 
 def render(results: dict, chunks: dict, seed: int, wall: float, preset: str | None = None) -> str:
