@@ -269,9 +269,9 @@ def test_quadcopter_dataset_via_cli(design_cache, tmp_path, capsys):
     assert ds.attrs["expert"]["max_iter"] == 60 and int(np.max(ds.iterations[:])) <= 60
     rc, stdout, _ = run_cli(capsys, "inspect", out, "--all")
     assert rc == 0 and "re-verified 4 (all) samples: 4 pass" in stdout and "acceptance" in stdout
-    with pytest.raises(SeqampcError, match="different"):
+    with pytest.raises(SeqampcError, match="is a dataset for another system config"):
         data.check_compatible(ds, _fake(ds, system_hash="0" * 16))
-    with pytest.raises(SeqampcError, match="designs"):
+    with pytest.raises(SeqampcError, match=r"other settings \(different design_hash\)"):
         data.check_compatible(ds, _fake(ds, design_hash="0" * 16))
 
 

@@ -111,7 +111,7 @@ def test_load_refuses_other_system_config(tmp_path):
     net, K = _trained_like("mlp", s)
     _save(tmp_path, net, s, K)
     assert policies.load(tmp_path, system=systems.make("quadcopter")).predict(np.zeros(s.nx)).shape == (s.N, s.nu)
-    with pytest.raises(SeqampcError, match="another quadcopter config"):
+    with pytest.raises(SeqampcError, match=r"is a policy for another system config \(quadcopter "):
         policies.load(tmp_path, system=systems.make("quadcopter", wall=0.145))
     with pytest.raises(SeqampcError, match="no trained policy"):
         policies.load(tmp_path / "nothing")

@@ -377,13 +377,9 @@ def open_dataset(path: str | os.PathLike) -> Dataset:
 
 def check_compatible(a: Dataset, b: Dataset) -> None:
     """Raise :class:`SeqampcError` unless ``a`` and ``b`` come from the same system config and design."""
-    if a.attrs["system_hash"] != b.attrs["system_hash"]:
-        raise SeqampcError(f"datasets {a.path} and {b.path} come from different {a.attrs['system']}/"
-                           f"{b.attrs['system']} system configs ({a.attrs['system_hash']} != {b.attrs['system_hash']}); "
-                           f"regenerate one with the other's config")
-    if a.attrs["design_hash"] != b.attrs["design_hash"]:
-        raise SeqampcError(f"datasets {a.path} and {b.path} come from different robust designs "
-                           f"({a.attrs['design_hash']} != {b.attrs['design_hash']}); regenerate one with the other's design")
+    want = {k: a.attrs.get(k) for k in ("system", "system_hash", "design_hash")}
+    require_same("dataset", want, b.attrs, f"dataset {b.path}", f"regenerate it or {a.path} with the other's system "
+                 f"config and robust design")
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -149,9 +149,12 @@ class _Runner:
         self.kind, self.target = meta["kind"], meta["target"]
         self.nx, self.nu, self.n_p, self.N = meta["nx"], meta["nu"], meta["n_p"], meta["N"]
         self.K_delta = np.asarray(meta["K_delta"], dtype=float)
-        if system is not None and system.config_hash() != meta["system_hash"]:
-            raise SeqampcError(f"the exported policy is for another {meta['system']} config "
-                               f"({meta['system_hash']} != {system.config_hash()})")
+        if system is not None:
+            from seqampc.utils.identity import require_same
+
+            require_same("policy export", {"system": system.name, "system_hash": system.config_hash()},
+                         {"system": meta["system"], "system_hash": meta["system_hash"]}, "the exported policy",
+                         "load it with the system config it was exported for")
         self.system = system
         if self.target == "u" and system is None:
             from seqampc import systems

@@ -98,11 +98,16 @@ def read_meta(run_dir) -> dict:
     return meta
 
 
+def _trained_for(meta: dict) -> dict:
+    return {"system": meta["system_config"].get("system"), "system_hash": meta["system_hash"]}
+
+
 def check_system(meta: dict, system, where) -> None:
-    if system.config_hash() != meta["system_hash"]:
-        raise SeqampcError(f"{where} was trained for another {meta['system_config'].get('system')} config "
-                           f"({meta['system_hash']} != {system.name} {system.config_hash()}); use the system "
-                           f"config it was trained for or retrain")
+    """Refuse (one line) a policy whose recorded system hash is not ``system``'s."""
+    from seqampc.utils.identity import require_same
+
+    require_same("policy", {"system": system.name, "system_hash": system.config_hash()}, _trained_for(meta),
+                 str(where), "use the system config it was trained for or retrain")
 
 
 def load_policy(run_dir, system=None):
@@ -116,9 +121,10 @@ def load_policy(run_dir, system=None):
     meta = read_meta(run_dir)
     if system is None:
         system = systems.from_config(meta["system_config"], meta.get("system_modules") or ())
-        if system.config_hash() != meta["system_hash"]:
-            raise SeqampcError(f"{run_dir} was trained with another version of the {system.name} model "
-                               f"(hash {meta['system_hash']} != {system.config_hash()}); retrain")
+        from seqampc.utils.identity import require_same
+
+        require_same("policy", {"system": system.name, "system_hash": system.config_hash()}, _trained_for(meta),
+                     str(run_dir), f"it was trained with another version of the {system.name} model: retrain")
     else:
         check_system(meta, system, run_dir)
     net = make(meta["kind"], system, **meta["policy_config"])
