@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import os
 import shutil
 import stat
@@ -78,19 +77,18 @@ def codegen_enabled(codegen: bool | None) -> str | None:
 
 
 def expert_cache_dir() -> Path:
-    """``$SEQAMPC_CACHE/expert`` (next to ``deploy``; default ``~/.cache/seqampc/expert``)."""
-    from seqampc.deploy.filter import deploy_cache_dir
+    """``cache_root("expert")``: ``$SEQAMPC_CACHE/expert`` (next to ``deploy``; default ``~/.cache/seqampc/expert``)."""
+    from seqampc.utils.identity import cache_root
 
-    return deploy_cache_dir().parent / "expert"
+    return cache_root("expert")
 
 
 def problem_key(system, design, config) -> str:
-    """``<system>-<system hash>-<design hash>-<expert config hash>``: one directory per problem."""
-    from seqampc.deploy.filter import _design_hash
+    """``<system>-<system hash>-<design artefact hash>-<expert config hash>``: one directory per problem."""
+    from seqampc.utils.identity import design_artefact_hash, stable_hash
 
-    blob = json.dumps({k: getattr(config, k) for k in config.__dataclass_fields__}, sort_keys=True, default=str)
-    return (f"{system.name}-{system.config_hash()}-{_design_hash(design)}-"
-            f"{hashlib.sha256(blob.encode()).hexdigest()[:10]}")
+    fields = {k: getattr(config, k) for k in config.__dataclass_fields__}
+    return f"{system.name}-{system.config_hash()}-{design_artefact_hash(design)}-{stable_hash(fields, 10, default=str)}"
 
 
 def compiler_wrapper(directory: Path, compiler: str) -> Path:
