@@ -32,7 +32,8 @@ vehicle's flat graph would be ~260k instructions; gcc compiles this one in ~10 s
 
 :func:`compile_filter` generates C code for the function, compiles it with ``gcc``/``cc`` (``-O2``, no fast-math:
 IEEE NaN/inf semantics are needed) into a shared library cached under ``$SEQAMPC_CACHE/deploy`` (or
-``~/.cache/seqampc/deploy``; keyed by system hash, design hash and the hash of the generated source), and loads it
+``~/.cache/seqampc/deploy``; keyed by system hash, design artefact hash and the hash of the generated source;
+:mod:`seqampc.utils.identity`), and loads it
 with ``casadi.external``. :class:`CompiledFilter` calls the library through ``ctypes`` with preallocated
 buffers (a few microseconds of overhead) and falls back to the SX virtual machine without a compiler.
 """
@@ -348,9 +349,6 @@ def find_compiler() -> str | None:
     return None
 
 
-_design_hash = design_artefact_hash  # the whole design (timings included) names its compiled libraries
-
-
 def _compile(fn: ca.Function, directory: Path, compiler: str) -> Path:
     """Generate C for ``fn`` and compile it into ``directory`` (skipped when the cached library exists)."""
     directory.mkdir(parents=True, exist_ok=True)
@@ -494,7 +492,7 @@ def compile_filter(system: System, design: RobustDesign, codegen: bool = True, t
             virtual machine evaluates the same function).
         tol, project: as in :class:`seqampc.safety.SafetyFilter` (same defaults).
         directory: where compiled libraries are cached (default :func:`deploy_cache_dir`); a sub-directory
-            ``<system>-<system hash>-<design hash>`` holds one library per generated source.
+            ``<system>-<system hash>-<design artefact hash>-v<format>`` holds one library per generated source.
     """
     fn = build_safe_step(system, design, tol, project)
     library = None
