@@ -162,7 +162,7 @@ def test_non_finite_and_malformed_inputs(get_design):
 
 def test_design_of_another_config_is_refused(get_design):
     other = systems.make("kinematic_vehicle", v_max=2.5)
-    with pytest.raises(SeqampcError, match="another kinematic_vehicle config"):
+    with pytest.raises(SeqampcError, match=r"for another system config \(kinematic_vehicle "):
         RobustNMPC(other, get_design("kinematic_vehicle"))
 
 

@@ -133,9 +133,11 @@ class RobustNMPC:
                 processes load the cached objects). None: on unless ``SEQAMPC_EXPERT_CODEGEN=0``; without a
                 compiler the SX virtual machine is used. Results do not depend on it (same optima to ~1e-9).
         """
-        if design.system_hash != system.config_hash():
-            raise SeqampcError(f"the design was computed for another {design.system} config; recompute it with "
-                               f"`seqampc design --system {system.name}` for this config")
+        from seqampc.utils.identity import require_same
+
+        require_same("robust design", {"system": system.name, "system_hash": system.config_hash()},
+                     {"system": design.system, "system_hash": design.system_hash}, "the design",
+                     f"recompute it with `seqampc design --system {system.name}` for this config")
         self.system = system
         self.design = design
         cfg = config or ExpertConfig()
