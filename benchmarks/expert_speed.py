@@ -133,7 +133,8 @@ def main():
         lines.append(
             f"| {label} | {r['n']} | {a['verified_pct']:.1f} / {b['verified_pct']:.1f} | {r['lost']} / {r['gained']} | "
             f"{fmt(r['max_rel_cost_diff'], '.1e')} | {fmt(a['accepted_median_ms'])} / {fmt(b['accepted_median_ms'])} | "
-            f"{fmt(a['rejected_median_ms'])} / {fmt(b['rejected_median_ms'])} | {a['mean_ms']:.1f} / {b['mean_ms']:.1f} | "
+            f"{fmt(a['rejected_median_ms'])} / {fmt(b['rejected_median_ms'])} | "
+            f"{a['mean_ms']:.1f} / {b['mean_ms']:.1f} | "
             f"{r['speedup_mean']:.2f}x | {fmt(a['accepted_max_iter'], 'd')} ({fmt(a['accepted_p90_iter'], '.0f')}) | "
             f"{fmt(a['rejected_median_iter'], '.0f')} / {fmt(b['rejected_median_iter'], '.0f')} | "
             f"{r['compile_s']:.1f} / {r['load_s']:.2f} |")

@@ -202,7 +202,8 @@ def before_after(args) -> None:
         a, b = e["landed"], e["new"]
         lines.append(f"| {name} | {b['samples']} | {100 * a['acceptance']:.1f} / {100 * b['acceptance']:.1f} | "
                      f"{a['steady_samples_per_s']:.3f} / {b['steady_samples_per_s']:.3f} | {e['speedup']:.2f}x | "
-                     f"{e['paper_size']:,} | {_fmt_h(a['projection_2_cores_h'])} / {_fmt_h(b['projection_2_cores_h'])} | "
+                     f"{e['paper_size']:,} | {_fmt_h(a['projection_2_cores_h'])} / "
+                     f"{_fmt_h(b['projection_2_cores_h'])} | "
                      f"{_fmt_h(a['projection_100_cores_h'])} / {_fmt_h(b['projection_100_cores_h'])} | "
                      f"{a['all_verified'] and b['all_verified']} |")
     table = "\n".join(lines) + (

@@ -34,8 +34,9 @@ __all__ = ["STATUS_NAMES", "InlineExecutor", "LocalExecutor", "RayExecutor", "ma
 STATUS_NAMES: tuple[str, ...] = ("success", "acceptable", "max_iter", "infeasible", "failed", "invalid_input",
                                  "unverified", "failed_check")
 """Stored status codes: ``status == i`` means ``STATUS_NAMES[i]``. The first six are the expert's
-:data:`seqampc.expert.STATUSES` (the solver's normalised status); ``unverified``: the solver returned a candidate
-but the expert's NumPy check refused it; ``failed_check``: the dataset writer's re-verification refused it."""
+:data:`seqampc.expert.STATUSES` (the solver's normalised status); ``unverified``: the solver converged
+(success/acceptable) but the expert's NumPy check refused it; ``failed_check``: the dataset writer's
+re-verification refused it."""
 
 _EXPERTS: dict[str, Any] = {}
 
@@ -78,8 +79,8 @@ def solve_chunk(task: dict) -> dict:
         r = mpc.solve(x0[i], p[i] if system.n_p else None)
         out["feasible"][i] = r.feasible
         code = STATUS_NAMES.index(r.status) if r.status in STATUS_NAMES[:6] else STATUS_NAMES.index("failed")
-        if not r.feasible and r.status in ("success", "acceptable", "max_iter"):
-            code = unverified
+        if not r.feasible and r.status in ("success", "acceptable"):
+            code = unverified  # converged, refused by the check (a max_iter iterate stays max_iter: the cap)
         out["status"][i] = code
         out["iterations"][i] = r.iterations
         out["solve_time"][i] = r.solve_time

@@ -31,12 +31,13 @@ from pathlib import Path
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["CFLAGS", "codegen_enabled", "compiled_step", "compiler_wrapper", "expert_cache_dir", "jit_options", "jit_options_in",
-           "building", "problem_key", "remove_sources"]
+__all__ = ["CFLAGS", "building", "codegen_enabled", "compiled_step", "compiler_wrapper", "expert_cache_dir",
+           "jit_options", "jit_options_in", "problem_key", "remove_sources"]
 
 CFLAGS = ("-O1",)
 """Optimisation flags of the compiled NLP functions. Measured on the quadcopter (compact box): ``-O1`` compiles
-in ~17 s and solves ~2.2x faster than the SX VM; higher levels compile several times longer for little more."""
+in ~17-36 s (machine load) and solves ~2.2x faster than the SX VM; other levels were not measured, except -O0 on
+the dynamic vehicle (slower than the VM)."""
 
 _WRAPPER = '''#!{python}
 """seqampc expert compiler wrapper (generated): a cache of compiled objects keyed by source, flags, compiler."""
