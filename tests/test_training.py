@@ -5,6 +5,7 @@ input. Datasets: the real generator and loader, kinematic vehicle (16 train / 8 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import shutil
@@ -64,6 +65,14 @@ def test_overfits_tiny_dataset(kin, tmp_path, kind):
     meta = json.loads((tmp_path / "run" / "policy.json").read_text())
     assert meta["system_hash"] == ds.system.config_hash() and meta["design_hash"] == ds.attrs["design_hash"]
     assert meta["dataset_manifest_hash"] and meta["provenance"]["git_commit"] and meta["normalization"]
+    from seqampc.training import run_identity
+    from seqampc.utils.identity import is_current
+
+    ident = run_identity(cfg, tr, tr)  # the run's identity: in policy.json and run.json, and the run is current
+    assert meta["run_identity"] == json.loads((tmp_path / "run" / "run.json").read_text())["identity"] == ident
+    assert ident["train"] == ident["val"] == meta["dataset_manifest_hash"] == ds.manifest()["hash"]
+    assert is_current("run", tmp_path / "run", ident)
+    assert not is_current("run", tmp_path / "run", run_identity(dataclasses.replace(cfg, lr=cfg.lr * 2), tr, tr))
     lines = (tmp_path / "run" / "curves.csv").read_text().splitlines()
     assert lines[0] == "epoch,train_loss,val_loss,lr,wall_time" and len(lines) == r.epochs_run + 2
 
@@ -170,7 +179,7 @@ def test_bad_input(kin, tmp_path):
     zarr.open_group(str(empty), mode="r+").attrs.update({"n_samples": 0})
     zarr.open_group(str(foreign), mode="r+").attrs.update({"system_hash": "0" * 16})
     assert "empty" in run(val=empty)
-    assert "different" in run(val=foreign) and "system" in run(val=foreign)
+    assert "is a dataset for another system config" in run(val=foreign)
     # a run folder of another system config is refused
     r = tmp_path / "bad"
     r.mkdir(exist_ok=True)

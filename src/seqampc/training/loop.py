@@ -488,7 +488,8 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
         "system": system.name, "system_config": system.config_dict(), "system_hash": system.config_hash(),
         "system_modules": modules_for(system), "design_hash": data.design_hash(design.to_dict()),
         "K_delta": np.asarray(design.K_delta).tolist(),
-        "datasets": manifests, "dataset_manifest_hash": manifests["train"]["hash"], "seed": cfg.seed,
+        "datasets": manifests, "dataset_manifest_hash": manifests["train"]["hash"], "run_identity": identity,
+        "seed": cfg.seed,
         "fraction": cfg.fraction, "n_train": train_src.n, "train_config": dataclasses.asdict(cfg),
         "best_epoch": best["epoch"], "best_val_loss": best["val_loss"], "epochs_run": epoch, "stopped": stopped,
         "provenance": provenance(cfg.seed)})
