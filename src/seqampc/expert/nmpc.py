@@ -7,7 +7,9 @@ Decision variables ``x_0..x_N`` (multiple shooting) and ``v_0..v_{N-1}``; applie
 
 The problem is written stage by stage (per stage: dynamics first, then the path constraints) so fatrop's
 structure detection finds the OCP structure. The *description* (:class:`ExpertConfig`) is separate from the
-built solver (:class:`RobustNMPC`), which is built once and reused for every solve.
+built solver (:class:`RobustNMPC`), which is built once and reused for every solve. The solver's NLP functions
+are JIT-compiled and cached on disk (:mod:`seqampc.expert.codegen`); a problem too large to compile whole (the
+dynamic vehicle) calls the compiled model step per stage and uses IPOPT with a Gauss-Newton Hessian.
 
 A solution counts as feasible only after the independent NumPy check of
 :func:`seqampc.expert.feasibility.check_sequences` passes; a solver failure is a status, never an exception.
@@ -58,9 +60,11 @@ class ExpertConfig:
     ``preferred_backend``, chosen per system by speed x verified success in ``benchmarks/expert_speed.py``."""
     max_iter: int = 60
     """Iteration limit of the NLP solver; it is also the cheap rejection of infeasible states. Measured
-    (``benchmarks/expert_speed.py``): every state the expert accepted with a limit of 300 needed at most 34
-    iterations (quadcopter) and 31 (vehicles), while infeasible quadcopter states ran for a median of ~90-110
-    iterations before fatrop gave up; a max_iter result is still a candidate (``accept_max_iter``)."""
+    (``benchmarks/results/expert_speed.md``): every state the expert accepted with a limit of 300 needed at most
+    26 iterations (quadcopter), 23 (kinematic vehicle) and 22 (dynamic vehicle), while rejected states ran for a
+    median of 94-157; at 60 the benchmark lost no accepted state (dataset generation: 1 of ~400 kinematic
+    states, ``benchmarks/results/generation_before_after.md``). A max_iter result is still a candidate
+    (``accept_max_iter``)."""
     tol: float = 1e-8
     """Solver optimality tolerance."""
     backoff: float = 1e-5
