@@ -186,3 +186,32 @@ def test_stage_clis_do_not_import_the_cli_module():
                            ("nan", float_option, "finite"), ("x", float_option, "expects a number")):
         with pytest.raises(SeqampcError, match=match):
             fn("--n" if fn is int_option else "--x", bad)
+
+
+def test_study_skips_exactly_the_current_stages(get_design, tmp_path):
+    """run_study asks is_current for every stage: a rerun skips all of them; a changed evaluation setting reruns
+    only the evaluations; a deleted run is retrained, and its evaluation stays current because the retrained run
+    has the same identity (same settings and datasets; training is deterministic on CPU) (tiny sizes, ~10 s)."""
+    import shutil
+
+    from seqampc.study import run_study
+    from seqampc.study.presets import StudyConfig, SystemStudy
+
+    get_design("kinematic_vehicle")  # the session's cached design: the design stage is current from the start
+    st = SystemStudy("kinematic_vehicle", n_train=8, n_val=4, n_test=4, epochs=1, patience=1, rollouts=2,
+                     open_loop_points=4, expert_rollouts=0, disturbance=False)
+    cfg = StudyConfig(name="tiny", systems=(st,), workers=1)
+
+    def stages(c):
+        logs: list[str] = []
+        run_study(c, tmp_path, device="cpu", progress=False, report=False, say=logs.append)
+        return [line.split("kinematic_vehicle: ")[1].split(" (")[0].split(" in ")[0]
+                for line in logs if line.startswith("[stage]")]
+
+    assert stages(cfg) == ["generate train", "generate val", "generate test", "train mlp_s0", "evaluate mlp_s0",
+                           "train rnn_s0", "evaluate rnn_s0"]
+    assert stages(cfg) == []
+    assert stages(dataclasses.replace(cfg, systems=(dataclasses.replace(st, rollouts=3),))) == \
+        ["evaluate mlp_s0", "evaluate rnn_s0"]
+    shutil.rmtree(tmp_path / "runs" / "kinematic_vehicle" / "rnn_s0")
+    assert stages(dataclasses.replace(cfg, systems=(dataclasses.replace(st, rollouts=3),))) == ["train rnn_s0"]
