@@ -178,7 +178,7 @@ def _rewrite(d, name, fn, chunks=None):
     import zarr
 
     g = zarr.open_group(str(d), mode="r+")
-    a = np.asarray(g[name][:])
+    a = np.asarray(g[name][: int(g.attrs["n_samples"])])  # the data rows (the writer allocates ahead)
     new = fn(a)
     g.create_array(name, shape=new.shape, dtype=new.dtype, chunks=(chunks or g[name].chunks[0],) + new.shape[1:],
                    fill_value=0, overwrite=True)
