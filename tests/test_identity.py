@@ -78,6 +78,9 @@ def test_require_same_names_every_differing_field_in_one_line():
     ident.require_same("training run", want, {**want, "extra": 1}, "--out r")  # extra recorded fields are fine
     ident.require_same("training run", want, json.loads(json.dumps(want)) | {"config": {"seed": 0, "lr": 0.001}},
                        "--out r")
+    # compared as JSON text, like the hashes: an integer is not the float of the same value, nor a bool
+    got = ident.differing_fields({"a": 1, "b": True, "c": (1.0, 2.0)}, {"a": 1.0, "b": 1, "c": [1.0, 2.0]})
+    assert got == ["a", "b"]
     with pytest.raises(SeqampcError) as exc:
         ident.require_same("training run", want, {**want, "config": {"lr": 1e-2, "seed": 0, "new": 1}, "train": "t2"},
                            "--out r")
@@ -112,6 +115,8 @@ def test_is_current_design(get_design, tmp_path):
         ident.is_current("deploy", path, want)
     with pytest.raises(ValueError, match="samples"):
         ident.is_current("dataset", tmp_path, {})
+    with pytest.raises(ValueError, match="samples"):
+        ident.is_current("design", path, want, samples=3)
 
 
 def test_is_current_run_and_evaluation(tmp_path):
@@ -129,7 +134,8 @@ def test_is_current_run_and_evaluation(tmp_path):
     stored = json.loads(json.dumps(dataclasses.asdict(cfg))) | {"steps": 50, "duration": 2.5}
     (ev / "metrics.json").write_text(json.dumps({"eval_config": stored, "run_identity": rid}))
     assert ident.is_current("evaluation", ev, evaluation_identity(cfg, run))
-    assert not ident.is_current("evaluation", ev, evaluation_identity(EvalConfig(rollouts=5, expert_rollouts=2, progress=False), run))
+    other = EvalConfig(rollouts=5, expert_rollouts=2, progress=False)
+    assert not ident.is_current("evaluation", ev, evaluation_identity(other, run))
     (run / "run.json").write_text(json.dumps({"status": "done", "identity": {**rid, "train": "t2"}}))
     assert not ident.is_current("evaluation", ev, evaluation_identity(cfg, run))  # the run was retrained
     # metrics written before run_identity was recorded: the run's n_train and best_val_loss decide

@@ -69,8 +69,13 @@ def stable_hash(obj, length: int = 16, *, default=_default) -> str:
 
 
 def canonical(obj):
-    """``obj`` as plain JSON values (tuples -> lists, NumPy -> Python), the form identities are compared in."""
+    """``obj`` as plain JSON values (tuples -> lists, NumPy -> Python), the form identities are stored in."""
     return json.loads(json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+
+
+def _same(a, b) -> bool:
+    """Equal as canonical JSON text: ``1`` and ``1.0``, ``True`` and ``1`` differ (as their hashes do)."""
+    return json.dumps(canonical(a), sort_keys=True) == json.dumps(canonical(b), sort_keys=True)
 
 
 # --- the hashes, one name per meaning ----------------------------------------------------------------------------
@@ -111,7 +116,7 @@ def cache_root(kind: str | None = None) -> Path:
 
 # --- "same config?" ----------------------------------------------------------------------------------------------
 def differing_fields(expected: dict, found: dict, optional: tuple[str, ...] = ()) -> list[str]:
-    """Keys of ``expected`` whose value differs in ``found`` (compared as :func:`canonical` JSON), in order; a key
+    """Keys of ``expected`` whose value differs in ``found`` (compared as canonical JSON text), in order; a key
     in ``optional`` that ``found`` lacks (an artefact written before it was recorded) counts as equal. Keys only
     ``found`` has are not compared (an artefact records more than its identity). Nested dicts are compared on
     the keys of both and reported as ``outer.inner``."""
@@ -123,7 +128,7 @@ def differing_fields(expected: dict, found: dict, optional: tuple[str, ...] = ()
         if isinstance(v, dict) and isinstance(w, dict):
             extra = {f: None for f in w if f not in v}  # a field only the artefact has differs too
             diff += [f"{k}.{f}" for f in differing_fields({**v, **extra}, w)]
-        elif canonical(v) != canonical(w):
+        elif not _same(v, w):
             diff.append(k)
     return diff
 
@@ -142,7 +147,8 @@ def require_same(kind: str, expected: dict, found: dict, where: str, fix: str | 
     fix = fix or f"choose another --out or delete {where}"
     if "system_hash" in diff:
         def name(d):
-            return f"{d['system']} {d.get('system_hash')}" if d.get("system") else str(d.get("system_hash"))
+            sys_name = d.get("system") or (d.get("system_config") or {}).get("system")
+            return f"{sys_name} {d.get('system_hash')}" if sys_name else str(d.get("system_hash"))
 
         raise SeqampcError(f"{where} is a {kind} for another system config ({name(found)} != {name(expected)}); "
                            f"{fix}")
@@ -164,6 +170,8 @@ def is_current(stage: str, path, identity: dict, *, samples: int | None = None) 
     """
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; one of {', '.join(STAGES)}")
+    if (stage == "dataset") != (samples is not None):
+        raise ValueError("is_current: samples= is given for the 'dataset' stage, and only there")
     path = Path(path)
     try:
         if stage == "design":
@@ -174,20 +182,14 @@ def is_current(stage: str, path, identity: dict, *, samples: int | None = None) 
         if stage == "dataset":
             from seqampc.data.generate import is_current as dataset_current
 
-            if samples is None:
-                raise ValueError("is_current('dataset', ...) needs samples=")
             return dataset_current(path, samples, identity)
         if stage == "run":
             info = json.loads((path / "run.json").read_text())
             return info.get("status") == "done" and not differing_fields(identity, info.get("identity") or {})
         metrics = json.loads((path / "metrics.json").read_text())
         return _evaluation_current(metrics, identity)
-    except ValueError as exc:
-        if "needs samples" in str(exc):
-            raise
-        return False
-    except (OSError, KeyError, TypeError, SeqampcError):
-        return False
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, SeqampcError):
+        return False  # missing, unreadable or not of this kind: not current
 
 
 def _evaluation_current(metrics: dict, identity: dict) -> bool:
@@ -201,6 +203,6 @@ def _evaluation_current(metrics: dict, identity: dict) -> bool:
     if run is None:
         return False
     if "run_identity" in metrics:
-        return canonical(metrics["run_identity"]) == canonical(run.get("identity"))
+        return _same(metrics["run_identity"], run.get("identity"))
     tr = metrics.get("training", {})
     return tr.get("n_train") == run.get("n_train") and tr.get("best_val_loss") == run.get("best_val_loss")
