@@ -472,18 +472,41 @@ def _verify_stop(system, design_tight, rng, n):
 
 
 # ------------------------------------------------------------------------------------------------------------
-# main entry point
+# main entry point and its steps
 # ------------------------------------------------------------------------------------------------------------
-def compute_design(system: System, config: DesignConfig | None = None, progress=None) -> RobustDesign:
-    """Compute and verify the robust design of ``system``. Raises on infeasibility or failed verification."""
-    cfg = config or DesignConfig()
-    say = progress or (lambda msg: None)
-    rng = np.random.default_rng(cfg.seed)
-    t0 = time.perf_counter()
-    eps = float(system.disturbance)
-    N = system.N
-    p0 = system.default_params() if system.n_p else None
+@dataclass(frozen=True)
+class _Linearisation:
+    """Jacobians of the design grid (for the LMIs) and of the verification samples (to check them on)."""
 
+    A: np.ndarray
+    """Grid state Jacobians, shape (n_grid', nx, nx)."""
+    B: np.ndarray
+    """Grid input Jacobians, shape (n_grid', nx, nu)."""
+    rows: np.ndarray
+    """Scaled constraint-gradient rows the tube LMI bounds (:func:`_rows_for_lmi`)."""
+    Bd: np.ndarray
+    """Grid input Jacobians the disturbance LMI uses, shape (<= n_grid_disturbance, nx, nu)."""
+    scale: np.ndarray
+    """Slack scale per constraint, shape (n_g,) (:func:`_slack_scales`)."""
+    xv: np.ndarray
+    """Verification states, shape (n_verify', nx)."""
+    uv: np.ndarray
+    """Verification inputs, shape (n_verify', nu)."""
+    pv: np.ndarray
+    """Verification parameters (the defaults), shape (n_verify', n_p)."""
+    Av: np.ndarray
+    """Verification state Jacobians, shape (n_verify', nx, nx)."""
+    Bv: np.ndarray
+    """Verification input Jacobians, shape (n_verify', nx, nu)."""
+    gx: np.ndarray
+    """Constraint state gradients on grid and verification samples, shape (n', n_g, nx)."""
+    gu: np.ndarray
+    """Constraint input gradients on grid and verification samples, shape (n', n_g, nu)."""
+
+
+def _linearise(system: System, cfg: DesignConfig, rng: np.random.Generator) -> _Linearisation:
+    """Sample the design grid (random, corners, the system's structured grid) and the verification set (random
+    and corners) of the operating region, and linearise the dynamics and constraints on both."""
     xg, ug, pg = _sample_region(system, rng, cfg.n_grid)
     xg, ug = _with_corners(system, xg, ug, max_dims=4)
     extra = system.structured_grid()
@@ -502,62 +525,123 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
     pv = np.repeat(system.default_params()[None], xv.shape[0], axis=0)
     Av, Bv = _jacobians(system, xv, uv, pv)
     gxv, guv = _constraint_gradients(system, xv, uv, pv)
+    return _Linearisation(A=A, B=B, rows=rows, Bd=Bd, scale=scale, xv=xv, uv=uv, pv=pv, Av=Av, Bv=Bv,
+                          gx=np.concatenate([gx, gxv]), gu=np.concatenate([gu, guv]))
 
-    notes: list[str] = []
-    g_all = (np.concatenate([gx, gxv]), np.concatenate([gu, guv]))
 
-    def candidate(rho_target: float, rho_lmi: float):
-        """Solve the tube LMI at ``rho_lmi`` and evaluate it on the verification samples (None if infeasible)."""
-        sol = _tube_lmi(system, rho_lmi, A, B, rows, Bd, eps)
-        if sol is None:
-            return None
-        P_delta, K, _ = sol
-        rho_v = float(_contraction_factor(P_delta, K, Av, Bv).max())
-        rho_used = max(rho_target, rho_v)
-        c = _tightening_constants(P_delta, K, *g_all)
-        w_bar = _w_bar(system, P_delta, xv, uv, pv, eps)
-        s, s_inf = _tube_sizes(rho_used, w_bar, N)
-        s_score = s_inf if np.isfinite(s_inf) else s[-1]
-        return {"score": float(np.max(c * s_score / scale)), "rho": rho_used, "rho_lmi": rho_target,
-                "P_delta": P_delta, "K": K, "rho_v": rho_v, "c": c, "w_bar": w_bar, "s": s, "s_inf": s_inf}
+def _tube_candidate(system: System, lin: _Linearisation, rho_target: float, rho_lmi: float) -> dict | None:
+    """Solve the tube LMI at ``rho_lmi`` and evaluate it on the verification samples (None if infeasible).
 
+    The tube rate is ``max(rho_target, worst sampled rate)``; ``score`` is the largest scaled tightening
+    ``c_j s / scale_j`` (``s = s_inf``, or ``s_N`` for a growing tube), smaller is better."""
+    eps = float(system.disturbance)
+    sol = _tube_lmi(system, rho_lmi, lin.A, lin.B, lin.rows, lin.Bd, eps)
+    if sol is None:
+        return None
+    P_delta, K, _ = sol
+    rho_v = float(_contraction_factor(P_delta, K, lin.Av, lin.Bv).max())
+    rho_used = max(rho_target, rho_v)
+    c = _tightening_constants(P_delta, K, lin.gx, lin.gu)
+    w_bar = _w_bar(system, P_delta, lin.xv, lin.uv, lin.pv, eps)
+    s, s_inf = _tube_sizes(rho_used, w_bar, system.N)
+    s_score = s_inf if np.isfinite(s_inf) else s[-1]
+    return {"score": float(np.max(c * s_score / lin.scale)), "rho": rho_used, "rho_lmi": rho_target,
+            "P_delta": P_delta, "K": K, "rho_v": rho_v, "c": c, "w_bar": w_bar, "s": s, "s_inf": s_inf}
+
+
+def _select_tube(system: System, cfg: DesignConfig, lin: _Linearisation, say, notes: list[str]) -> dict:
+    """The best-scoring verified tube over the contraction rates (``System.contraction_rates()`` or
+    ``cfg.rates``); without one, the tube of the slowest feasible growth rate of ``cfg.growth_rates`` (a note
+    says so). Raises :class:`DesignInfeasibleError` if there is neither."""
     candidates = []
     rates = system.contraction_rates()
     for lam in sorted(cfg.rates if rates is None else rates):
         rho = float(np.exp(-lam * system.Ts))
         say(f"tube LMI: rho = {rho:.5f} (lambda = {lam:g} 1/s)")
-        cand = candidate(rho, rho - cfg.rho_margin * (1 - rho))
+        cand = _tube_candidate(system, lin, rho, rho - cfg.rho_margin * (1 - rho))
         if cand is not None and cand["rho_v"] >= 1:
             say(f"  rejected: contraction verified only to {cand['rho_v']:.5f} on the nonlinear samples")
             cand = None
         if cand is not None:
             candidates.append(cand)
-    if not candidates:
-        # No contraction: find the slowest *growth* rate lambda >= 0 (rho = exp(lambda Ts) >= 1) for which an
-        # incremental metric exists. The tube then grows geometrically, and the tightening is valid over the
-        # horizon (k <= N) rather than for all time.
-        why = f" ({system.no_contraction_reason})" if system.no_contraction_reason else ""
-        for lam in cfg.growth_rates:
-            rho = float(np.exp(lam * system.Ts))
-            say(f"tube LMI: no contraction; trying growth rate {lam:g} 1/s (rho = {rho:.5f})")
-            cand = candidate(rho, rho)
-            if cand is None:
-                continue
-            candidates.append(cand)
-            notes.append(
-                f"no contraction rate < 1 exists over the operating region{why}; the smallest feasible growth "
-                f"rate is {lam:g} 1/s (rho = {cand['rho']:.5f} "
-                f"after verification), so the tube grows over the horizon and robust constraint satisfaction "
-                f"is guaranteed for the predicted horizon (tightening c_j s_k, k <= N), not for all time")
+    if candidates:
+        return min(candidates, key=lambda t: t["score"])
+    # No contraction: find the slowest *growth* rate lambda >= 0 (rho = exp(lambda Ts) >= 1) for which an
+    # incremental metric exists. The tube then grows geometrically, and the tightening is valid over the
+    # horizon (k <= N) rather than for all time.
+    why = f" ({system.no_contraction_reason})" if system.no_contraction_reason else ""
+    for lam in cfg.growth_rates:
+        rho = float(np.exp(lam * system.Ts))
+        say(f"tube LMI: no contraction; trying growth rate {lam:g} 1/s (rho = {rho:.5f})")
+        cand = _tube_candidate(system, lin, rho, rho)
+        if cand is None:
+            continue
+        notes.append(
+            f"no contraction rate < 1 exists over the operating region{why}; the smallest feasible growth "
+            f"rate is {lam:g} 1/s (rho = {cand['rho']:.5f} "
+            f"after verification), so the tube grows over the horizon and robust constraint satisfaction "
+            f"is guaranteed for the predicted horizon (tightening c_j s_k, k <= N), not for all time")
+        return cand
+    raise DesignInfeasibleError(
+        f"{system.name}: no incremental metric found for any rate in DesignConfig.rates or growth_rates; "
+        f"shrink the operating region or the constraint set, or reduce the disturbance bound "
+        f"(currently {float(system.disturbance)})")
+
+
+def _terminal_ingredients(system: System, cfg: DesignConfig, rng: np.random.Generator, tube: dict,
+                          tight_term: np.ndarray, p0, verification: dict):
+    """``(P, K_f, alpha, alpha_s)`` of the terminal set, verified on the nonlinear model (margins added to
+    ``verification``): an ellipsoid ``{e' P e <= alpha}`` under ``u = u_r + K_f e`` (``alpha`` shrunk until the
+    sampled decrease and constraint margins hold), or the stop set (``P = stop_cost_scale Q``, no ``K_f``)."""
+    if system.terminal != "ellipsoid":
+        P = cfg.stop_cost_scale * system.Q
+        K_f = np.zeros((system.nu, system.nx))
+        hmarg, moved = _verify_stop(system, tight_term, rng, cfg.n_verify)
+        verification["stop_set_equality_margin"] = hmarg
+        verification["stop_set_motion_margin"] = moved
+        if min(hmarg, moved) < -STOP_SET_TOL:
+            raise VerificationError(f"{system.name}: the terminal controller does not bring states to rest and "
+                                    f"hold them there")
+        _check_stopped_set_point(system, tight_term, p0)
+        return P, K_f, 0.0, 0.0
+    # Jacobians at the set point region: use the grid restricted to a neighbourhood is conservative; the
+    # whole operating grid is used (valid for any alpha inside the region).
+    xt, ut = _terminal_grid(system)
+    At, Bt = _jacobians(system, xt, ut, np.zeros((xt.shape[0], 0)))
+    P, K_f = _terminal_lmi(system, At, Bt)
+    alpha = _alpha_from_constraints(system, P, K_f, tight_term, p0)
+    for _ in range(40):
+        dec, gmarg = _verify_terminal(system, P, K_f, alpha, tight_term, rng, cfg.n_verify)
+        if dec >= -cfg.verify_tol and gmarg >= -cfg.verify_tol:
             break
-        if not candidates:
-            raise DesignInfeasibleError(
-                f"{system.name}: no incremental metric found for any rate in DesignConfig.rates or growth_rates; "
-                f"shrink the operating region or the constraint set, or reduce the disturbance bound "
-                f"(currently {eps})")
-    best = min(candidates, key=lambda t: t["score"])
-    rho, rho_lmi_target, P_delta, K, rho_v = best["rho"], best["rho_lmi"], best["P_delta"], best["K"], best["rho_v"]
-    c, w_bar, s, s_inf = best["c"], best["w_bar"], best["s"], best["s_inf"]
+        alpha *= 0.7
+    else:
+        raise VerificationError(f"{system.name}: terminal decrease fails on the nonlinear model for every "
+                                f"alpha tried; check the model or increase DesignConfig.n_grid")
+    verification["terminal_decrease_margin"] = dec
+    verification["terminal_constraint_margin"] = gmarg
+    alpha_s = float(np.linalg.norm(_sqrtm_psd(P) @ np.linalg.inv(_sqrtm_psd(tube["P_delta"])), ord=2))
+    if np.sqrt(alpha) <= alpha_s * tube["s"][-1]:
+        raise DesignInfeasibleError(
+            f"{system.name}: the terminal set (sqrt(alpha) = {np.sqrt(alpha):.3e}) is smaller than the tube "
+            f"(alpha_s s_N = {alpha_s * tube['s'][-1]:.3e}); reduce the disturbance bound")
+    return P, K_f, alpha, alpha_s
+
+
+def compute_design(system: System, config: DesignConfig | None = None, progress=None) -> RobustDesign:
+    """Compute and verify the robust design of ``system``. Raises on infeasibility or failed verification.
+
+    ``progress(message)`` receives one-line progress messages (the tube LMI rates tried)."""
+    cfg = config or DesignConfig()
+    say = progress or (lambda msg: None)
+    rng = np.random.default_rng(cfg.seed)
+    t0 = time.perf_counter()
+    p0 = system.default_params() if system.n_p else None
+
+    lin = _linearise(system, cfg, rng)
+    notes: list[str] = []
+    best = _select_tube(system, cfg, lin, say, notes)
+    rho, rho_lmi_target, rho_v, s, s_inf = best["rho"], best["rho_lmi"], best["rho_v"], best["s"], best["s_inf"]
     t_tube = time.perf_counter() - t0
 
     # The tube uses rho = max(LMI rate, worst rate measured on the nonlinear samples), so the margin below is
@@ -566,59 +650,28 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
         "contraction_rho_lmi": rho_lmi_target,
         "contraction_rho_sampled_max": rho_v,
         "contraction_margin": rho - rho_v,
-        "contraction_samples": int(xv.shape[0]),
+        "contraction_samples": int(lin.xv.shape[0]),
     }
     if rho_v > rho_lmi_target + cfg.verify_tol:
         notes.append(f"the grid LMI rate {rho_lmi_target:.5f} was exceeded between grid points (worst sampled "
                      f"{rho_v:.5f}); the tube uses the sampled rate")
     # the disturbance bound is computed on the verification samples of the true map (not the grid)
-    verification["disturbance_w_bar"] = w_bar
+    verification["disturbance_w_bar"] = best["w_bar"]
 
-    tight_term = c * (s_inf if np.isfinite(s_inf) else s[-1])
+    tight_term = best["c"] * (s_inf if np.isfinite(s_inf) else s[-1])
     t1 = time.perf_counter()
-    if system.terminal == "ellipsoid":
-        # Jacobians at the set point region: use the grid restricted to a neighbourhood is conservative; the
-        # whole operating grid is used (valid for any alpha inside the region).
-        xt, ut = _terminal_grid(system)
-        At, Bt = _jacobians(system, xt, ut, np.zeros((xt.shape[0], 0)))
-        P, K_f = _terminal_lmi(system, At, Bt)
-        alpha = _alpha_from_constraints(system, P, K_f, tight_term, p0)
-        for _ in range(40):
-            dec, gmarg = _verify_terminal(system, P, K_f, alpha, tight_term, rng, cfg.n_verify)
-            if dec >= -cfg.verify_tol and gmarg >= -cfg.verify_tol:
-                break
-            alpha *= 0.7
-        else:
-            raise VerificationError(f"{system.name}: terminal decrease fails on the nonlinear model for every "
-                                    f"alpha tried; check the model or increase DesignConfig.n_grid")
-        verification["terminal_decrease_margin"] = dec
-        verification["terminal_constraint_margin"] = gmarg
-        alpha_s = float(np.linalg.norm(_sqrtm_psd(P) @ np.linalg.inv(_sqrtm_psd(P_delta)), ord=2))
-        if np.sqrt(alpha) <= alpha_s * s[-1]:
-            raise DesignInfeasibleError(
-                f"{system.name}: the terminal set (sqrt(alpha) = {np.sqrt(alpha):.3e}) is smaller than the tube "
-                f"(alpha_s s_N = {alpha_s * s[-1]:.3e}); reduce the disturbance bound")
-    else:
-        P = cfg.stop_cost_scale * system.Q
-        K_f = np.zeros((system.nu, system.nx))
-        alpha, alpha_s = 0.0, 0.0
-        hmarg, moved = _verify_stop(system, tight_term, rng, cfg.n_verify)
-        verification["stop_set_equality_margin"] = hmarg
-        verification["stop_set_motion_margin"] = moved
-        if min(hmarg, moved) < -STOP_SET_TOL:
-            raise VerificationError(f"{system.name}: the terminal controller does not bring states to rest and hold them there")
-        _check_stopped_set_point(system, tight_term, p0)
+    P, K_f, alpha, alpha_s = _terminal_ingredients(system, cfg, rng, best, tight_term, p0, verification)
     t_term = time.perf_counter() - t1
 
     return RobustDesign(
         system=system.name,
         system_hash=system.config_hash(),
         terminal=system.terminal,
-        K_delta=K,
-        P_delta=P_delta,
+        K_delta=best["K"],
+        P_delta=best["P_delta"],
         rho=rho,
-        w_bar=w_bar,
-        c=c,
+        w_bar=best["w_bar"],
+        c=best["c"],
         s=s,
         s_inf=s_inf,
         P=P,
@@ -631,7 +684,6 @@ def compute_design(system: System, config: DesignConfig | None = None, progress=
         config={"system": system.config_dict(), "design": dataclasses.asdict(cfg)},
         timings={"tube_s": t_tube, "terminal_s": t_term, "total_s": time.perf_counter() - t0},
     )
-
 
 def _check_stopped_set_point(system: System, tight: np.ndarray, p0) -> None:
     """Refuse a stop-set design whose stopped set point (``project_stopped(x_ref)`` under the hold input) violates

@@ -1,4 +1,5 @@
-"""The training loop, in one readable function (CleanRL style): :func:`train`.
+"""The training loop: :func:`train`, a short driver over one helper per step (run folder, data, model, resume
+state, epoch, record, checkpoint, best policy).
 
 Per epoch: shuffle (a generator seeded by ``(seed, epoch)``, so a resumed run draws the same batches), Adam steps
 on the MSE in normalised target units, a validation pass, the learning-rate schedule, one curve row
@@ -328,34 +329,33 @@ def run_identity(cfg: TrainConfig, data_dir, val_dir) -> dict:
     return _identity(cfg, data_dir, val_dir)[3]
 
 
-def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[dict], None] | None = None,
-          report: Callable[[str], None] | None = None) -> TrainResult:
-    """Train (or resume training) a policy on ``data_dir``, early-stopping on ``val_dir``; writes ``out``.
+@dataclass
+class _Progress:
+    """What a resume checkpoint saves besides the weights: counters, the curve and the best weights so far."""
 
-    ``on_epoch_end(row)`` is called after each epoch's row is recorded (an exception there aborts the run as a
-    crash would; the run resumes from its last checkpoint).
-    """
-    import torch
-    from tqdm import tqdm
+    rows: list[dict]
+    """Curve rows ``{"epoch", "train_loss", "val_loss", "lr", "wall_time"}``, row 0 the untrained network."""
+    epoch: int
+    """Epochs finished."""
+    best: dict
+    """``{"epoch", "val_loss", "bad_epochs"}`` of the best validation loss so far."""
+    best_state: dict
+    """CPU copy of the weights at ``best["epoch"]``."""
+    wall: float
+    """Training wall time so far [s] (carried across resumes)."""
+    stopped: str | None = None
+    """None while running, then "early_stopping" or "max_epochs"."""
 
-    from seqampc import data, policies
-    from seqampc.policies.checkpoint import load_torch_state, save_policy, save_torch_state
-    from seqampc.policies.normalize import Normalization
-    from seqampc.training.optim import adam
-    from seqampc.utils.io import atomic_write_text
-    from seqampc.utils.provenance import provenance
 
-    say = report or (lambda m: None)
-    device = resolve_device(cfg.device)
-    tr_ds, va_ds, manifests, identity = _identity(cfg, data_dir, val_dir)
-    system, design = tr_ds.system, tr_ds.design
+def _open_run(out, system, identity: dict):
+    """The run folder ``out`` and its resume state (None for a new run); refuses a folder of another run or of
+    something else."""
+    from seqampc.policies.checkpoint import load_torch_state
 
-    # --- the run folder: new, or the same run to resume ------------------------------------------------------
     run = Path(out)
-    run_json = run / _RUN
     state = None
-    if run_json.exists():
-        old = json.loads(run_json.read_text())
+    if (run / _RUN).exists():
+        old = json.loads((run / _RUN).read_text())
         found = {k: old[k] for k in ("system",) if k in old} | (old.get("identity") or {})
         require_same("training run", {"system": system.name, **identity}, found, f"--out {run}",
                      f"choose another --out or delete {run}", optional=("system",))
@@ -364,8 +364,15 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
     elif run.exists() and (not run.is_dir() or any(run.iterdir())):
         raise SeqampcError(f"--out {run} exists and is not a training run; choose another --out or delete it")
     run.mkdir(parents=True, exist_ok=True)
+    return run, state
 
-    # --- data ------------------------------------------------------------------------------------------------
+
+def _sources(cfg: TrainConfig, tr_ds, va_ds, device):
+    """``(train_src, val_src, in_memory)``: the ``fraction`` subset of ``tr_ds`` and all of ``va_ds``, in memory if
+    both fit in ``memory_limit_gb`` (float32 rows), streamed from Zarr otherwise."""
+    from seqampc import policies
+
+    system = tr_ds.system
     key = policies.make_config(cfg.policy, **cfg.policy_config).target.upper()  # "V" or "U"
     idx_tr = subset_indices(len(tr_ds), cfg.fraction, cfg.seed)
     idx_va = np.arange(len(va_ds))
@@ -373,10 +380,18 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
     in_memory = (idx_tr.size + idx_va.size) * row_bytes <= cfg.memory_limit_gb * 2**30
     train_src = _Source(tr_ds, idx_tr, key, device, in_memory, cfg.stream_block)
     val_src = _Source(va_ds, idx_va, key, device, in_memory, cfg.stream_block)
-    say(f"{system.name}: {train_src.n} train / {val_src.n} val samples "
-        f"({'in memory' if in_memory else 'streamed from Zarr'}, {device})")
+    return train_src, val_src, in_memory
 
-    # --- network, optimiser, schedule --------------------------------------------------------------------------
+
+def _model(cfg: TrainConfig, system, design, train_src: _Source, device):
+    """``(net, opt, plateau)``: the policy (seeded by ``cfg.seed``, normalised by the training split's moments) on
+    ``device``, its Adam optimiser and the ReduceLROnPlateau scheduler (None for the other schedules)."""
+    import torch
+
+    from seqampc import policies
+    from seqampc.policies.normalize import Normalization
+    from seqampc.training.optim import adam
+
     torch.manual_seed(cfg.seed)
     net = policies.make(cfg.policy, system, K_delta=design.K_delta, **cfg.policy_config)
     net.set_normalization(Normalization.from_moments(*train_src.moments()))
@@ -384,105 +399,104 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
     opt = adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)  # torch.optim.Adam, no dynamo import
     plateau = (torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=cfg.lr_factor, patience=cfg.lr_patience,
                                                           min_lr=cfg.min_lr) if cfg.lr_schedule == "plateau" else None)
+    return net, opt, plateau
 
-    if state is not None:  # resume: weights, optimiser, schedule, counters and curve of the last checkpoint
+
+def _weights(net) -> dict:
+    return {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
+
+
+def _start(cfg: TrainConfig, state, net, opt, plateau, train_src: _Source, val_src: _Source, run: Path,
+           say) -> _Progress:
+    """Resume from ``state`` (weights, optimiser, schedule, counters and curve of the last checkpoint), or start a
+    new run with curve row 0 (the untrained network); ``stopped`` says whether any epoch is left to run."""
+    if state is not None:
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         if plateau is not None:
             plateau.load_state_dict(state["plateau"])
-        rows, epoch, best = state["rows"], int(state["epoch"]), dict(state["best"])
-        best_state = state["best_model"]
-        wall0 = float(state["wall_time"])
-        if state.get("stopped") == "early_stopping" or epoch >= cfg.epochs:
-            say(f"{run}: already finished at epoch {epoch}; nothing to do")
+        prog = _Progress(rows=state["rows"], epoch=int(state["epoch"]), best=dict(state["best"]),
+                         best_state=state["best_model"], wall=float(state["wall_time"]), stopped=state.get("stopped"))
+        if prog.stopped == "early_stopping" or prog.epoch >= cfg.epochs:
+            say(f"{run}: already finished at epoch {prog.epoch}; nothing to do")
         else:
-            say(f"{run}: resuming after epoch {epoch}")
+            say(f"{run}: resuming after epoch {prog.epoch}")
     else:
-        rows, epoch, wall0 = [], 0, 0.0
         t_init = time.perf_counter()
         l_tr, l_va = _mean_loss(net, train_src, cfg.batch_size), _mean_loss(net, val_src, cfg.batch_size)
-        rows.append({"epoch": 0, "train_loss": l_tr, "val_loss": l_va, "lr": cfg.lr, "wall_time": 0.0})
-        best = {"epoch": 0, "val_loss": l_va, "bad_epochs": 0}
-        best_state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
-        wall0 = time.perf_counter() - t_init
+        prog = _Progress(rows=[{"epoch": 0, "train_loss": l_tr, "val_loss": l_va, "lr": cfg.lr, "wall_time": 0.0}],
+                         epoch=0, best={"epoch": 0, "val_loss": l_va, "bad_epochs": 0}, best_state=_weights(net),
+                         wall=time.perf_counter() - t_init)
+    if prog.stopped != "early_stopping" and prog.epoch >= cfg.epochs:
+        prog.stopped = "max_epochs"
+    elif prog.stopped == "max_epochs":
+        prog.stopped = None  # more epochs were asked for: continue
+    return prog
 
-    meta_run = {"format": "seqampc-run", "system": system.name, "identity": identity, "train_config":
-                dataclasses.asdict(cfg), "datasets": manifests, "n_train": train_src.n, "n_val": val_src.n,
-                "in_memory": in_memory, "device": str(device), "provenance": provenance(cfg.seed)}
 
-    def write_run(status: str, **kw) -> None:
-        atomic_write_text(run_json, json.dumps({**meta_run, "status": status, **kw}, indent=1, default=str))
+def _train_epoch(cfg: TrainConfig, net, opt, plateau, train_src: _Source, epoch: int) -> tuple[float, float]:
+    """Set epoch ``epoch``'s learning rate (cosine/constant schedules), run one pass of Adam steps over the
+    training subset shuffled by a generator seeded by ``(seed, epoch)``; returns ``(mean train loss, lr)``."""
+    import torch
 
-    def checkpoint(stopped: str | None) -> None:
-        save_torch_state(run / _STATE, {
-            "epoch": epoch, "model": {k: v.detach().cpu() for k, v in net.state_dict().items()},
-            "optimizer": opt.state_dict(), "plateau": plateau.state_dict() if plateau is not None else {},
-            "best": best, "best_model": best_state, "rows": rows, "wall_time": wall, "stopped": stopped})
+    if plateau is None:
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(cfg, epoch)
+    lr = opt.param_groups[0]["lr"]
+    net.train()
+    gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+    tot, n = 0.0, 0
+    for x, p, y in train_src.batches(cfg.batch_size, gen):
+        loss = (net(x, p) - net.normalize_target(y)).square().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+        opt.step()
+        tot += float(loss.detach()) * x.shape[0]
+        n += x.shape[0]
+    return tot / max(n, 1), lr
 
-    write_run("running")
-    _write_curves(run, rows)
-    stopped = state.get("stopped") if state is not None else None
-    if stopped != "early_stopping" and epoch >= cfg.epochs:
-        stopped = "max_epochs"
-    elif stopped == "max_epochs":
-        stopped = None  # more epochs were asked for: continue
-    wall = wall0
-    t_start = time.perf_counter() - wall0
-    bar = tqdm(total=cfg.epochs, initial=epoch, desc=f"{cfg.policy}/{system.name}", unit="epoch",
-               disable=not cfg.progress or stopped is not None, dynamic_ncols=True, leave=False)
-    try:
-        while stopped is None:
-            epoch += 1
-            # ---- learning rate of this epoch
-            if plateau is None:
-                for g in opt.param_groups:
-                    g["lr"] = _lr_at(cfg, epoch)
-            lr = opt.param_groups[0]["lr"]
-            # ---- one pass over the (shuffled) training subset
-            net.train()
-            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
-            tot, n = 0.0, 0
-            for x, p, y in train_src.batches(cfg.batch_size, gen):
-                loss = (net(x, p) - net.normalize_target(y)).square().mean()
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-                opt.step()
-                tot += float(loss.detach()) * x.shape[0]
-                n += x.shape[0]
-            train_loss = tot / max(n, 1)
-            # ---- validation, schedule, early stopping
-            val_loss = _mean_loss(net, val_src, cfg.batch_size)
-            if not math.isfinite(val_loss):
-                val_loss = float("inf")
-            if plateau is not None:
-                plateau.step(val_loss)
-            if val_loss < best["val_loss"] * (1 - cfg.min_delta):
-                best = {"epoch": epoch, "val_loss": val_loss, "bad_epochs": 0}
-                best_state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
-            else:
-                best["bad_epochs"] += 1
-            wall = time.perf_counter() - t_start
-            rows.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr, "wall_time": wall})
-            _write_curves(run, rows)
-            if best["bad_epochs"] >= cfg.patience:
-                stopped = "early_stopping"
-            elif epoch >= cfg.epochs:
-                stopped = "max_epochs"
-            if stopped is not None or epoch % cfg.checkpoint_every == 0:
-                checkpoint(stopped)
-            bar.update(1)
-            bar.set_postfix(train=f"{train_loss:.3g}", val=f"{val_loss:.3g}", best=best["epoch"], refresh=False)
-            if on_epoch_end is not None:
-                on_epoch_end(rows[-1])
-    finally:
-        bar.close()
 
-    # --- restore the best weights, write the policy, plot ---------------------------------------------------
+def _record(cfg: TrainConfig, prog: _Progress, net, train_loss: float, val_loss: float, lr: float,
+            wall: float) -> None:
+    """Append epoch ``prog.epoch``'s curve row, update the best weights and set ``prog.stopped`` (patience
+    exhausted: "early_stopping"; ``epochs`` reached: "max_epochs")."""
+    if val_loss < prog.best["val_loss"] * (1 - cfg.min_delta):
+        prog.best = {"epoch": prog.epoch, "val_loss": val_loss, "bad_epochs": 0}
+        prog.best_state = _weights(net)
+    else:
+        prog.best["bad_epochs"] += 1
+    prog.wall = wall
+    prog.rows.append({"epoch": prog.epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr,
+                      "wall_time": wall})
+    if prog.best["bad_epochs"] >= cfg.patience:
+        prog.stopped = "early_stopping"
+    elif prog.epoch >= cfg.epochs:
+        prog.stopped = "max_epochs"
+
+
+def _checkpoint(run: Path, prog: _Progress, net, opt, plateau) -> None:
+    """Write the resume checkpoint ``last.pt``."""
+    from seqampc.policies.checkpoint import save_torch_state
+
+    save_torch_state(run / _STATE, {
+        "epoch": prog.epoch, "model": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+        "optimizer": opt.state_dict(), "plateau": plateau.state_dict() if plateau is not None else {},
+        "best": prog.best, "best_model": prog.best_state, "rows": prog.rows, "wall_time": prog.wall,
+        "stopped": prog.stopped})
+
+
+def _save_best(cfg: TrainConfig, run: Path, net, prog: _Progress, tr_ds, manifests: dict, identity: dict,
+               n_train: int) -> None:
+    """Restore the best weights into ``net`` (moved to the CPU) and write ``policy.*`` and ``curves.png``."""
+    from seqampc import data
+    from seqampc.policies.checkpoint import save_policy
     from seqampc.systems import modules_for
+    from seqampc.utils.provenance import provenance
 
-    net.load_state_dict(best_state)
+    system, design = tr_ds.system, tr_ds.design
+    net.load_state_dict(prog.best_state)
     net.to("cpu")
     save_policy(run, net, {
         "system": system.name, "system_config": system.config_dict(), "system_hash": system.config_hash(),
@@ -490,13 +504,73 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
         "K_delta": np.asarray(design.K_delta).tolist(),
         "datasets": manifests, "dataset_manifest_hash": manifests["train"]["hash"], "run_identity": identity,
         "seed": cfg.seed,
-        "fraction": cfg.fraction, "n_train": train_src.n, "train_config": dataclasses.asdict(cfg),
-        "best_epoch": best["epoch"], "best_val_loss": best["val_loss"], "epochs_run": epoch, "stopped": stopped,
-        "provenance": provenance(cfg.seed)})
-    plot_curves(run, rows, best["epoch"], f"{cfg.policy} on {system.name}: {train_src.n} samples, best epoch "
-                                          f"{best['epoch']}")
-    write_run("done", stopped=stopped, best_epoch=best["epoch"], best_val_loss=best["val_loss"], epochs_run=epoch,
-              wall_time=wall)
+        "fraction": cfg.fraction, "n_train": n_train, "train_config": dataclasses.asdict(cfg),
+        "best_epoch": prog.best["epoch"], "best_val_loss": prog.best["val_loss"], "epochs_run": prog.epoch,
+        "stopped": prog.stopped, "provenance": provenance(cfg.seed)})
+    plot_curves(run, prog.rows, prog.best["epoch"], f"{cfg.policy} on {system.name}: {n_train} samples, best epoch "
+                                                    f"{prog.best['epoch']}")
+
+
+def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[dict], None] | None = None,
+          report: Callable[[str], None] | None = None) -> TrainResult:
+    """Train (or resume training) a policy on ``data_dir``, early-stopping on ``val_dir``; writes ``out``.
+
+    ``report(message)`` receives one-line progress messages (the CLI prints them); ``cfg.progress`` switches the
+    per-epoch tqdm bar. ``on_epoch_end(row)`` is called after each epoch's row is recorded (an exception there
+    aborts the run as a crash would; the run resumes from its last checkpoint).
+    """
+    from tqdm import tqdm
+
+    from seqampc.utils.io import atomic_write_text
+    from seqampc.utils.provenance import provenance
+
+    say = report or (lambda m: None)
+    device = resolve_device(cfg.device)
+    tr_ds, va_ds, manifests, identity = _identity(cfg, data_dir, val_dir)
+    system, design = tr_ds.system, tr_ds.design
+    run, state = _open_run(out, system, identity)
+    train_src, val_src, in_memory = _sources(cfg, tr_ds, va_ds, device)
+    say(f"{system.name}: {train_src.n} train / {val_src.n} val samples "
+        f"({'in memory' if in_memory else 'streamed from Zarr'}, {device})")
+    net, opt, plateau = _model(cfg, system, design, train_src, device)
+    prog = _start(cfg, state, net, opt, plateau, train_src, val_src, run, say)
+
+    meta_run = {"format": "seqampc-run", "system": system.name, "identity": identity, "train_config":
+                dataclasses.asdict(cfg), "datasets": manifests, "n_train": train_src.n, "n_val": val_src.n,
+                "in_memory": in_memory, "device": str(device), "provenance": provenance(cfg.seed)}
+
+    def write_run(status: str, **kw) -> None:
+        atomic_write_text(run / _RUN, json.dumps({**meta_run, "status": status, **kw}, indent=1, default=str))
+
+    write_run("running")
+    _write_curves(run, prog.rows)
+    t_start = time.perf_counter() - prog.wall
+    bar = tqdm(total=cfg.epochs, initial=prog.epoch, desc=f"{cfg.policy}/{system.name}", unit="epoch",
+               disable=not cfg.progress or prog.stopped is not None, dynamic_ncols=True, leave=False)
+    try:
+        while prog.stopped is None:
+            prog.epoch += 1
+            train_loss, lr = _train_epoch(cfg, net, opt, plateau, train_src, prog.epoch)
+            val_loss = _mean_loss(net, val_src, cfg.batch_size)
+            if not math.isfinite(val_loss):
+                val_loss = float("inf")
+            if plateau is not None:
+                plateau.step(val_loss)
+            _record(cfg, prog, net, train_loss, val_loss, lr, time.perf_counter() - t_start)
+            _write_curves(run, prog.rows)
+            if prog.stopped is not None or prog.epoch % cfg.checkpoint_every == 0:
+                _checkpoint(run, prog, net, opt, plateau)
+            bar.update(1)
+            bar.set_postfix(train=f"{train_loss:.3g}", val=f"{val_loss:.3g}", best=prog.best["epoch"], refresh=False)
+            if on_epoch_end is not None:
+                on_epoch_end(prog.rows[-1])
+    finally:
+        bar.close()
+
+    _save_best(cfg, run, net, prog, tr_ds, manifests, identity, train_src.n)
+    best = prog.best
+    write_run("done", stopped=prog.stopped, best_epoch=best["epoch"], best_val_loss=best["val_loss"],
+              epochs_run=prog.epoch, wall_time=prog.wall)
     return TrainResult(run_dir=str(run), policy=cfg.policy, n_parameters=net.n_parameters(), best_epoch=best["epoch"],
-                       best_val_loss=best["val_loss"], epochs_run=epoch, stopped=stopped, n_train=train_src.n,
-                       n_val=val_src.n, wall_time=wall, curve=rows)
+                       best_val_loss=best["val_loss"], epochs_run=prog.epoch, stopped=prog.stopped,
+                       n_train=train_src.n, n_val=val_src.n, wall_time=prog.wall, curve=prog.rows)
