@@ -269,7 +269,7 @@ def no_data(monkeypatch):
 @pytest.mark.parametrize("opt, value, what", [
     ("--epochs", "0", ">= 1"), ("--epochs", "2.5", "expects an integer"), ("--epochs", "many", "expects an integer"),
     ("--patience", "0", ">= 1"), ("--batch-size", "0", ">= 1"), ("--batch-size", "-8", ">= 1"),
-    ("--lr", "nan", "finite"), ("--lr", "inf", "finite"), ("--lr", "0", "> 0"), ("--lr", "fast", "expects a number"),
+    ("--lr", "nan", "finite"), ("--lr", "inf", "finite"), ("--lr", "0", "> 0"), ("--lr", "fast", "expects a float"),
     ("--fraction", "0", "> 0 and <= 1"), ("--fraction", "1.5", "<= 1"), ("--fraction", "nan", "finite"),
     ("--seed", "-1", ">= 0"), ("--checkpoint-every", "0", ">= 1"),
     ("--device", "tpu", "auto, cpu or cuda"), ("--lr-schedule", "linear", "plateau, cosine, constant"),

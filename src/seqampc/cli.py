@@ -194,15 +194,19 @@ def cmd_generate(args) -> int:
     return 0
 
 
+EXPERT_CONFIG = "seqampc.expert.nmpc:ExpertConfig"
+EXPERT_FIELDS = ("backend", "max_iter", "hessian", "fallback", "tol")
+"""The ExpertConfig fields ``seqampc generate`` takes as options (flag, type, default and help from the
+dataclass: :mod:`seqampc.utils.cli_fields`)."""
+
+
 def _expert_config(args):
     from seqampc.expert import ExpertConfig
+    from seqampc.utils.cli_fields import field_values, option_errors
 
-    kw = {}
-    if args.backend is not None:
-        kw["backend"] = args.backend
-    if args.max_iter is not None:
-        kw["max_iter"] = _int_arg("--max-iter", args.max_iter)
-    return ExpertConfig(**kw)
+    given = field_values(args, EXPERT_CONFIG, EXPERT_FIELDS)  # types checked, errors name the option
+    with option_errors(EXPERT_FIELDS):
+        return ExpertConfig(**given)
 
 
 def _pct(a, q):
@@ -311,10 +315,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", default="0", metavar="S")
     p.add_argument("--split", default="train", choices=["train", "val", "test"])
     p.add_argument("--chunk-size", default=str(DEFAULT_CHUNK_SIZE), metavar="C", help="attempts per chunk")
-    p.add_argument("--backend", default=None, help="expert back-end (default: the ExpertConfig default)")
-    p.add_argument("--max-iter", default=None, metavar="I",
-                   help="solver iteration limit (default 60); infeasible attempts run to it, so a limit just above "
-                        "what accepted solves need (see `seqampc inspect`) cuts their cost")
+    from seqampc.utils.cli_fields import add_field_options
+
+    add_field_options(p, EXPERT_CONFIG, EXPERT_FIELDS, metavars={"backend": "auto|fatrop|ipopt", "max_iter": "I",
+                                                                 "hessian": "auto|exact|gauss_newton",
+                                                                 "fallback": "none|fatrop|ipopt", "tol": "TOL"},
+                      helps={"max_iter": "; infeasible attempts run to it, so a limit just above what accepted "
+                                         "solves need (see `seqampc inspect`) cuts their cost"})
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_generate)
 

@@ -7,8 +7,15 @@
 
 from __future__ import annotations
 
-from seqampc.utils.options import float_option as _float
-from seqampc.utils.options import int_option as _int
+from seqampc.utils.cli_fields import add_field_options, field_values, option_errors
+
+EVAL_CONFIG = "seqampc.evaluation.evaluate:EvalConfig"
+EVAL_FIELDS = ("rollouts", "open_loop_points", "duration", "disturbance", "disturbance_bound", "expert_rollouts",
+               "seed", "naive_saturation", "project_inputs", "figures")
+"""The :class:`~seqampc.evaluation.EvalConfig` fields ``seqampc evaluate`` takes as options (flag, type, default
+and help from the dataclass: :mod:`seqampc.utils.cli_fields`)."""
+EVAL_FLAGS = {"disturbance_bound": "--eps", "naive_saturation": "--no-saturation",
+              "project_inputs": "--no-projection", "figures": "--no-figures"}
 
 
 def cmd_evaluate(args) -> int:
@@ -16,17 +23,11 @@ def cmd_evaluate(args) -> int:
 
     threads = resolve_threads(args.threads)  # before the heavy imports below
 
-    from seqampc.evaluation import EvalConfig, evaluate
+    from seqampc.evaluation import evaluate
     from seqampc.utils.io import check_writable
 
     check_writable(args.out, "--out")  # a file or an unwritable place: one line now, not after the work
-    cfg = EvalConfig(
-        rollouts=_int("--rollouts", args.rollouts, 1), open_loop_points=_int("--open-loop-points", args.open_loop_points, 1),
-        duration=None if args.duration is None else _float("--duration", args.duration), disturbance=args.disturbance,
-        disturbance_bound=None if args.eps is None else _float("--eps", args.eps),
-        expert_rollouts=min(_int("--expert-rollouts", args.expert_rollouts, 0), _int("--rollouts", args.rollouts, 1)),
-        seed=_int("--seed", args.seed, 0), figures=not args.no_figures, progress=not args.quiet,
-        naive_saturation=not args.no_saturation, project_inputs=not args.no_projection)
+    cfg = config_from_args(args)
     with limit_threads(threads):
         m = evaluate(args.run, args.data, args.out, cfg)
     ol = m["open_loop"]
@@ -34,6 +35,19 @@ def cmd_evaluate(args) -> int:
           f"{ol['successor_feasible_pct']:.1f}% at the successor")
     print(f"wrote {args.out}/metrics.json" + "".join(f", {args.out}/{f}" for f in m.get("figures", {}).values()))
     return 0
+
+
+def config_from_args(args):
+    """The :class:`~seqampc.evaluation.EvalConfig` of the ``seqampc evaluate`` options (only those given; the
+    rest are the dataclass defaults); ``--expert-rollouts`` is capped at ``--rollouts``. One line naming the
+    option on a bad value."""
+    from seqampc.evaluation.evaluate import EvalConfig
+
+    given = field_values(args, EVAL_CONFIG, EVAL_FIELDS, flags=EVAL_FLAGS)  # parsed by the field types
+    given["expert_rollouts"] = min(given.get("expert_rollouts", EvalConfig.expert_rollouts),
+                                   given.get("rollouts", EvalConfig.rollouts))  # a prefix of the rollouts
+    with option_errors(EVAL_FIELDS, flags=EVAL_FLAGS):
+        return EvalConfig(progress=not args.quiet, **given)
 
 
 def cmd_report(args) -> int:
@@ -51,19 +65,10 @@ def add_parsers(sub) -> None:
     p.add_argument("--run", required=True, metavar="RUN", help="run folder of seqampc train")
     p.add_argument("--data", required=True, metavar="TEST", help="test dataset (seqampc generate --split test)")
     p.add_argument("--out", required=True, metavar="EVAL", help="output folder (metrics.json, figures)")
-    p.add_argument("--rollouts", default="1000", metavar="R", help="closed-loop rollouts (default 1000)")
-    p.add_argument("--open-loop-points", default="1000", metavar="M", help="open-loop test points (default 1000)")
-    p.add_argument("--duration", default=None, metavar="S", help="closed-loop length [s] (default per system)")
-    p.add_argument("--disturbance", action="store_true", help="also run the plant with the bounded input disturbance")
-    p.add_argument("--eps", default=None, metavar="EPS", help="disturbance bound (default: the system's)")
-    p.add_argument("--expert-rollouts", default="20", metavar="K",
-                   help="rollouts also run with the expert (cost ratio; default 20)")
-    p.add_argument("--seed", default="0", metavar="S", help="selects test points and disturbances")
-    p.add_argument("--no-saturation", action="store_true",
-                   help="apply the naive policy's input without clipping it to the actuator limits")
-    p.add_argument("--no-projection", action="store_true",
-                   help="check proposals as they are, without clipping them to the tightened input box")
-    p.add_argument("--no-figures", action="store_true")
+    add_field_options(p, EVAL_CONFIG, EVAL_FIELDS, flags=EVAL_FLAGS,
+                      metavars={"rollouts": "R", "open_loop_points": "M", "duration": "S", "disturbance_bound": "EPS",
+                                "expert_rollouts": "K", "seed": "S"},
+                      helps={"expert_rollouts": " (at most --rollouts)"})
     p.add_argument("--threads", default=None, metavar="N",
                    help="PyTorch threads of this process (default $SEQAMPC_THREADS or 1; see README)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -63,39 +63,36 @@ def default_target_tolerance(system) -> float:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """What ``seqampc evaluate`` measures.
-
-    Attributes:
-        open_loop_points: test points for the open-loop study (all points if the data has fewer).
-        rollouts: closed-loop rollouts (random test points; the data must hold at least this many).
-        duration: closed-loop length [s] (``None``: :func:`default_duration`).
-        disturbance: also run the closed loop with the bounded input disturbance ``||d||_inf <= eps``.
-        disturbance_bound: ``eps`` (``None``: the system's ``disturbance`` field, which the design assumes).
-        expert_rollouts: rollouts (a prefix of the closed-loop ones) also run with the expert, for the cost
-            ratio and the expert's target rate (each costs ``steps`` NMPC solves).
-        target_tolerance: ``None``: :func:`default_target_tolerance`.
-        examples: example rollouts stored in ``rollouts.npz`` for the figures.
-        naive_saturation: clip the naive policy's inputs to the actuator limits (see
-            :mod:`seqampc.evaluation.closed_loop`).
-        project_inputs: the safety wrapper (and the open-loop check) clip proposals to the tightened input box
-            before checking them (:class:`seqampc.safety.SafetyFilter`).
-        seed: selects the test points and the disturbance sequences.
-        figures: render the PNG figures.
-    """
+    """What ``seqampc evaluate`` measures (each field's docstring is also its ``--option`` help)."""
 
     open_loop_points: int = 1000
+    """Test points for the open-loop study (all points if the data has fewer)."""
     rollouts: int = 1000
+    """Closed-loop rollouts (random test points; the data must hold at least this many)."""
     duration: float | None = None
+    """Closed-loop length [s] (None: :func:`default_duration`, per system)."""
     disturbance: bool = False
+    """Also run the closed loop with the bounded input disturbance ``||d||_inf <= eps``."""
     disturbance_bound: float | None = None
+    """The disturbance bound ``eps`` (None: the system's ``disturbance`` field, which the design assumes)."""
     expert_rollouts: int = 20
+    """Rollouts (a prefix of the closed-loop ones) also run with the expert, for the cost ratio and the expert's
+    target rate (each costs ``steps`` NMPC solves)."""
     target_tolerance: float | None = None
+    """Distance to the target that counts as reached (None: :func:`default_target_tolerance`)."""
     examples: int = 4
+    """Example rollouts stored in ``rollouts.npz`` for the figures."""
     seed: int = 0
+    """Selects the test points and the disturbance sequences."""
     naive_saturation: bool = True
+    """Clip the naive policy's inputs to the actuator limits (see :mod:`seqampc.evaluation.closed_loop`)."""
     project_inputs: bool = True
+    """Clip proposals to the tightened input box before the safety wrapper (and the open-loop check) checks them
+    (:class:`seqampc.safety.SafetyFilter`)."""
     figures: bool = True
+    """Render the PNG figures."""
     progress: bool = True
+    """Show progress bars."""
 
     def __post_init__(self) -> None:
         from seqampc.utils.config import check_fields

@@ -14,26 +14,33 @@ from __future__ import annotations
 import sys
 
 from seqampc.errors import SeqampcError
+from seqampc.utils.cli_fields import add_field_options, field_values, option_errors, option_name
 
 __all__ = ["add_parser", "check_paths", "cmd_train", "config_from_args"]
 
 
-def _number(name: str, v, kind=float, low=None, high=None, low_open=False):
-    """``v`` (a command-line string) as ``kind``, finite and within ``[low, high]`` (``(low, high]`` if
-    ``low_open``), or one line naming the option ``name``."""
-    import math
+TRAIN_CONFIG = "seqampc.training.loop:TrainConfig"
+TRAIN_FIELDS = ("fraction", "epochs", "patience", "batch_size", "lr", "lr_schedule", "device", "seed",
+                "checkpoint_every")
+"""The :class:`~seqampc.training.TrainConfig` fields ``seqampc train`` takes as options (flag, type, default and
+help from the dataclass: :mod:`seqampc.utils.cli_fields`)."""
+POLICY_CONFIG = "seqampc.policies.rnn:RNNConfig"
+POLICY_FIELDS = ("step_input", "target")
+"""Policy config fields (``TrainConfig.policy_config``) taken as options; ``target`` is also an MLPConfig field."""
+_RANGES = {"fraction": (0, 1, True), "epochs": (1, None, False), "patience": (1, None, False),
+           "batch_size": (1, None, False), "lr": (0, None, True), "seed": (0, None, False),
+           "checkpoint_every": (1, None, False)}
+"""``(low, high, low_open)`` of the numeric options: TrainConfig checks the same, but constructing it imports
+torch (its policy_config check), and a mistyped number must fail before that."""
 
-    try:
-        x = kind(v)
-    except (TypeError, ValueError):
-        raise SeqampcError(f"{name} expects {'an integer' if kind is int else 'a number'}, got {v!r}") from None
-    if kind is float and not math.isfinite(x):
-        raise SeqampcError(f"{name} must be a finite number; got {v!r}")
+
+def _check_range(name: str, text: str, x, low=None, high=None, low_open=False) -> None:
+    """One line naming the option ``name`` if ``x`` (parsed from ``text``) is outside ``[low, high]`` (``(low,
+    high]`` if ``low_open``)."""
     if (low is not None and (x <= low if low_open else x < low)) or (high is not None and x > high):
         lo = "" if low is None else f"{'>' if low_open else '>='} {low}"
         hi = "" if high is None else f"<= {high}"
-        raise SeqampcError(f"{name} must be {' and '.join(b for b in (lo, hi) if b)}; got {v!r}")
-    return x
+        raise SeqampcError(f"{name} must be {' and '.join(b for b in (lo, hi) if b)}; got {text!r}")
 
 
 def add_parser(subparsers):
@@ -43,20 +50,15 @@ def add_parser(subparsers):
     p.add_argument("--val", required=True, metavar="DIR", help="validation dataset (early stopping)")
     p.add_argument("--policy", required=True, metavar="mlp|rnn", help="mlp (AMPC) or rnn (Seq-AMPC)")
     p.add_argument("--out", required=True, metavar="RUN", help="run folder (rerun to resume)")
-    p.add_argument("--fraction", default="1.0", metavar="f", help="fraction in (0, 1] of the training set")
-    p.add_argument("--epochs", default="1000", metavar="E")
-    p.add_argument("--patience", default="100", metavar="P", help="early-stopping patience in epochs")
-    p.add_argument("--batch-size", default="256", metavar="B")
-    p.add_argument("--lr", default="1e-3", metavar="LR", help="initial Adam learning rate")
-    p.add_argument("--lr-schedule", default="plateau", metavar="plateau|cosine|constant")
-    p.add_argument("--device", default="auto", metavar="auto|cpu|cuda")
+    add_field_options(p, TRAIN_CONFIG, TRAIN_FIELDS,
+                      metavars={"fraction": "f", "epochs": "E", "patience": "P", "batch_size": "B", "lr": "LR",
+                                "lr_schedule": "plateau|cosine|constant", "device": "auto|cpu|cuda", "seed": "S",
+                                "checkpoint_every": "K"})
+    add_field_options(p, POLICY_CONFIG, POLICY_FIELDS,
+                      metavars={"step_input": "state|prev_input|rollout", "target": "v|u"},
+                      helps={"step_input": " (rnn only)"})
     p.add_argument("--threads", default=None, metavar="N",
                    help="PyTorch threads of this process (default $SEQAMPC_THREADS or 1; see README)")
-    p.add_argument("--seed", default="0", metavar="S")
-    p.add_argument("--step-input", default=None, metavar="state|prev_input|rollout",
-                   help="rnn: what the cell receives at each step (default state)")
-    p.add_argument("--target", default=None, metavar="v|u", help="predicted target (default v = u - K_delta x)")
-    p.add_argument("--checkpoint-every", default="1", metavar="K", help="resume checkpoint every K epochs")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
     return p
@@ -67,26 +69,21 @@ def config_from_args(args):
     imported or a dataset is opened (the numeric ones first: they need nothing but the strings)."""
     from seqampc.training.loop import LR_SCHEDULES, TrainConfig
 
-    opts = dict(fraction=_number("--fraction", args.fraction, float, 0, 1, low_open=True),
-                epochs=_number("--epochs", args.epochs, int, 1), patience=_number("--patience", args.patience, int, 1),
-                batch_size=_number("--batch-size", args.batch_size, int, 1),
-                lr=_number("--lr", args.lr, float, 0, low_open=True), seed=_number("--seed", args.seed, int, 0),
-                checkpoint_every=_number("--checkpoint-every", args.checkpoint_every, int, 1))
-    if args.lr_schedule not in LR_SCHEDULES:
-        raise SeqampcError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}; got {args.lr_schedule!r}")
-    if args.device not in ("auto", "cpu", "cuda"):
-        raise SeqampcError(f"--device must be auto, cpu or cuda; got {args.device!r}")
+    opts = field_values(args, TRAIN_CONFIG, TRAIN_FIELDS)  # types (NaN, inf refused), named by the option
+    for name, (low, high, low_open) in _RANGES.items():
+        if name in opts:
+            _check_range(option_name(name), getattr(args, name), opts[name], low, high, low_open)
+    if opts.get("lr_schedule", "plateau") not in LR_SCHEDULES:
+        raise SeqampcError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}; got {opts['lr_schedule']!r}")
+    if opts.get("device", "auto") not in ("auto", "cpu", "cuda"):
+        raise SeqampcError(f"--device must be auto, cpu or cuda; got {opts['device']!r}")
     if args.policy not in ("mlp", "rnn"):  # = seqampc.policies.KINDS, which TrainConfig checks again (with torch)
         raise SeqampcError(f"unknown policy {args.policy!r}; choose --policy mlp or rnn")
-    pc = {}
-    if args.step_input is not None:
-        if args.policy != "rnn":
-            raise SeqampcError("--step-input applies to --policy rnn only")
-        pc["step_input"] = args.step_input
-    if args.target is not None:
-        pc["target"] = args.target
-    return TrainConfig(policy=args.policy, policy_config=pc, lr_schedule=args.lr_schedule, device=args.device,
-                       progress=not args.quiet, **opts)
+    pc = field_values(args, POLICY_CONFIG, POLICY_FIELDS)
+    if "step_input" in pc and args.policy != "rnn":
+        raise SeqampcError("--step-input applies to --policy rnn only")
+    with option_errors(TRAIN_FIELDS + POLICY_FIELDS):
+        return TrainConfig(policy=args.policy, policy_config=pc, progress=not args.quiet, **opts)
 
 
 def check_paths(args) -> None:
