@@ -48,7 +48,8 @@ def test_source_reading_agrees_with_the_dataclass(spec):
 
 def test_help_is_the_first_sentence():
     info = config_fields("seqampc.expert.nmpc:ExpertConfig")
-    assert info["max_iter"].help == "Iteration limit of the NLP solver; it is also the cheap rejection of infeasible states"
+    assert info["max_iter"].help == ("Iteration limit of the NLP solver; it is also the cheap rejection of "
+                                     "infeasible states")
     assert config_fields("seqampc.training.loop:TrainConfig")["batch_size"].help == "Minibatch size"
 
 

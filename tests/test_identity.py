@@ -204,8 +204,8 @@ def test_study_skips_exactly_the_current_stages(get_design, tmp_path):
     from seqampc.study.presets import StudyConfig, SystemStudy
 
     get_design("kinematic_vehicle")  # the session's cached design: the design stage is current from the start
-    st = SystemStudy("kinematic_vehicle", n_train=8, n_val=4, n_test=4, epochs=1, patience=1, rollouts=2,
-                     open_loop_points=4, expert_rollouts=0, disturbance=False)
+    st = SystemStudy("kinematic_vehicle", n_train=8, n_val=4, n_test=4, train={"epochs": 1, "patience": 1},
+                     evaluate={"rollouts": 2, "open_loop_points": 4, "expert_rollouts": 0, "disturbance": False})
     cfg = StudyConfig(name="tiny", systems=(st,), workers=1)
 
     def stages(c):
@@ -217,7 +217,8 @@ def test_study_skips_exactly_the_current_stages(get_design, tmp_path):
     assert stages(cfg) == ["generate train", "generate val", "generate test", "train mlp_s0", "evaluate mlp_s0",
                            "train rnn_s0", "evaluate rnn_s0"]
     assert stages(cfg) == []
-    assert stages(dataclasses.replace(cfg, systems=(dataclasses.replace(st, rollouts=3),))) == \
+    more = dataclasses.replace(cfg, systems=(dataclasses.replace(st, evaluate={**st.evaluate, "rollouts": 3}),))
+    assert stages(more) == \
         ["evaluate mlp_s0", "evaluate rnn_s0"]
     shutil.rmtree(tmp_path / "runs" / "kinematic_vehicle" / "rnn_s0")
-    assert stages(dataclasses.replace(cfg, systems=(dataclasses.replace(st, rollouts=3),))) == ["train rnn_s0"]
+    assert stages(more) == ["train rnn_s0"]

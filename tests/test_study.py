@@ -130,7 +130,7 @@ def test_study_config_validation():
     from seqampc.study import PRESETS, SystemStudy
 
     with pytest.raises(SeqampcError, match="rollouts"):
-        SystemStudy("kinematic_vehicle", n_train=10, n_val=5, n_test=5, rollouts=10)
+        SystemStudy("kinematic_vehicle", n_train=10, n_val=5, n_test=5, evaluate={"rollouts": 10})
     with pytest.raises(SeqampcError, match="no system"):
         PRESETS["ci"].select(["nope"])
 

@@ -15,47 +15,112 @@ from seqampc.errors import SeqampcError
 __all__ = ["PRESETS", "StudyConfig", "SystemStudy"]
 
 
+_PER_RUN = {"train": ("policy", "fraction", "seed", "device", "progress"), "evaluate": ("seed", "progress")}
+"""Fields the study sets for every run itself (the run's policy, fraction and seed; the device of the command)."""
+STUDY_EVAL_DEFAULTS = {"disturbance": True}
+"""EvalConfig fields where a study differs from ``seqampc evaluate``: it also runs the disturbed plant."""
+
+
 @dataclass(frozen=True)
 class SystemStudy:
-    """One benchmark of a study: data sizes, training budget and evaluation sizes."""
+    """One benchmark of a study: data sizes, and the stage configs as overrides of their dataclasses
+    (:class:`~seqampc.training.TrainConfig`, :class:`~seqampc.evaluation.EvalConfig`,
+    :class:`~seqampc.expert.ExpertConfig`); :meth:`train_config`, :meth:`eval_config` and :meth:`expert_config`
+    are the configs the study runs with. Every override is checked against its dataclass on construction."""
 
     system: str
     n_train: int
     n_val: int
     n_test: int
-    epochs: int = 200
-    patience: int = 40
-    batch_size: int = 256
-    lr: float = 1e-3
+    train: dict = field(default_factory=dict)
+    """TrainConfig fields of every training run (e.g. ``{"epochs": 200, "patience": 30}``; the rest: its
+    defaults). ``checkpoint_every`` defaults to ``max(1, min(10, epochs // 10))``."""
+    rnn: dict = field(default_factory=dict)
+    """TrainConfig fields of the Seq-AMPC runs on top of ``train`` (e.g. ``{"epochs": 50}``: an RNN epoch costs
+    ~10x an MLP epoch on a CPU)."""
+    evaluate: dict = field(default_factory=dict)
+    """EvalConfig fields of every evaluation, over :data:`STUDY_EVAL_DEFAULTS`; ``open_loop_points`` is capped at
+    ``n_test`` and ``expert_rollouts`` at ``rollouts``."""
+    expert: dict = field(default_factory=dict)
+    """ExpertConfig fields of the data generation (e.g. ``{"max_iter": 36}``: accepted solves need few iterations,
+    infeasible attempts run to the limit; see the ExpertConfig.max_iter docstring)."""
     fractions: tuple[float, ...] = (1.0,)
     """Training fractions for Seq-AMPC (the data-scaling table); AMPC always trains on the full set."""
-    rollouts: int = 1000
-    open_loop_points: int = 1000
-    expert_rollouts: int = 20
-    disturbance: bool = True
-    rnn_epochs: int | None = None
-    """Epoch limit of Seq-AMPC (None: ``epochs``); an RNN epoch costs ~10x an MLP epoch on a CPU."""
     seeds: tuple[int, ...] | None = None
     """Training seeds of this system (None: the study's)."""
     disturbance_seeds: tuple[int, ...] | None = None
     """Seeds whose evaluation also runs the disturbed plant (None: all; only with ``disturbance``)."""
-    expert_max_iter: int | None = None
-    """Generation: the expert's iteration limit (None: ExpertConfig's 300). Accepted solves need few iterations
-    (measured over datasets: quadcopter median 19, 99.9th percentile 34, max 37 of 1500; dynamic vehicle max 18);
-    infeasible attempts run to the limit, so a lower one cuts their cost (dynamic vehicle: median 3.8 s per
-    rejected attempt at 300; quadcopter: 61 ms at 80, 29 ms at 40)."""
     preset: str | None = None
+    """System preset (``seqampc.systems.make(..., preset=)``), e.g. "compact"."""
     overrides: dict = field(default_factory=dict)
+    """System config fields."""
 
     def __post_init__(self) -> None:
-        for f in ("n_train", "n_val", "n_test", "epochs", "patience", "batch_size", "rollouts", "open_loop_points"):
+        for f in ("n_train", "n_val", "n_test"):
             v = getattr(self, f)
-            if not (isinstance(v, int) and v >= 1):
+            if isinstance(v, bool) or not (isinstance(v, int) and v >= 1):
                 raise SeqampcError(f"study {self.system}: {f} must be a positive integer; got {v!r}")
-        if self.rollouts > self.n_test:
-            raise SeqampcError(f"study {self.system}: rollouts ({self.rollouts}) > n_test ({self.n_test})")
         if not self.fractions or any(not (0 < f <= 1) for f in self.fractions):
             raise SeqampcError(f"study {self.system}: fractions must lie in (0, 1]; got {self.fractions}")
+        for name in ("train", "rnn", "evaluate", "expert", "overrides"):
+            object.__setattr__(self, name, dict(getattr(self, name)))
+        rollouts = self._eval_fields().get("rollouts")
+        if rollouts is not None and isinstance(rollouts, int) and rollouts > self.n_test:
+            raise SeqampcError(f"study {self.system}: rollouts ({rollouts}) > n_test ({self.n_test})")
+        self.train_config("mlp"), self.train_config("rnn"), self.eval_config(), self.expert_config()  # validates
+
+    def _check(self, what: str, cls, given: dict, per_run=()):
+        """``given`` as keyword arguments of ``cls``: unknown or per-run fields raise, naming ``what``."""
+        valid = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(given) - valid) or sorted(set(given) & set(per_run))
+        if bad:
+            why = "set per run by the study" if set(bad) <= set(per_run) else f"not a field of {cls.__name__}"
+            raise SeqampcError(f"study {self.system}: {what} {', '.join(map(repr, bad))}: {why}")
+
+    def _eval_fields(self) -> dict:
+        from seqampc.evaluation.evaluate import EvalConfig
+
+        merged = {**STUDY_EVAL_DEFAULTS, **self.evaluate}
+        self._check("evaluate", EvalConfig, self.evaluate, _PER_RUN["evaluate"])
+        return merged
+
+    def _make(self, what: str, cls, kw: dict):
+        try:
+            return cls(**kw)
+        except SeqampcError as exc:
+            raise SeqampcError(f"study {self.system}: {what}: {exc}") from None
+
+    def train_config(self, policy: str, fraction: float = 1.0, seed: int = 0, device: str = "auto",
+                     progress: bool = True):
+        """The :class:`~seqampc.training.TrainConfig` of the run ``policy`` / ``fraction`` / ``seed``."""
+        from seqampc.training.loop import TrainConfig
+
+        self._check("train", TrainConfig, self.train, _PER_RUN["train"])
+        self._check("rnn", TrainConfig, self.rnn, _PER_RUN["train"])
+        epochs = self.train.get("epochs", TrainConfig.epochs)
+        kw = {"checkpoint_every": max(1, min(10, epochs // 10)) if isinstance(epochs, int) else 1, **self.train,
+              **(self.rnn if policy == "rnn" else {})}
+        return self._make("train", TrainConfig, dict(kw, policy=policy, fraction=fraction, seed=seed, device=device,
+                                                     progress=progress))
+
+    def eval_config(self, seed: int = 0, progress: bool = True):
+        """The :class:`~seqampc.evaluation.EvalConfig` of the evaluation of a run trained with ``seed``."""
+        from seqampc.evaluation.evaluate import EvalConfig
+
+        kw = self._eval_fields()
+        kw["disturbance"] = bool(kw["disturbance"]) and (self.disturbance_seeds is None
+                                                         or seed in self.disturbance_seeds)
+        kw["open_loop_points"] = min(kw.get("open_loop_points", EvalConfig.open_loop_points), self.n_test)
+        kw["expert_rollouts"] = min(kw.get("expert_rollouts", EvalConfig.expert_rollouts),
+                                    kw.get("rollouts", EvalConfig.rollouts))
+        return self._make("evaluate", EvalConfig, dict(kw, seed=seed, progress=progress))
+
+    def expert_config(self):
+        """The :class:`~seqampc.expert.ExpertConfig` of the data generation."""
+        from seqampc.expert.nmpc import ExpertConfig
+
+        self._check("expert", ExpertConfig, self.expert)
+        return self._make("expert", ExpertConfig, self.expert)
 
 
 @dataclass(frozen=True)
@@ -95,20 +160,23 @@ PRESETS: dict[str, StudyConfig] = {
     "demo": StudyConfig(
         name="demo",
         description="kinematic vehicle only, small data and short training (the README's run command)",
-        systems=(SystemStudy("kinematic_vehicle", n_train=2000, n_val=300, n_test=300, epochs=60, patience=20,
-                             rollouts=200, open_loop_points=300, expert_rollouts=8, disturbance=True),),
+        systems=(SystemStudy("kinematic_vehicle", n_train=2000, n_val=300, n_test=300,
+                             train={"epochs": 60, "patience": 20},
+                             evaluate={"rollouts": 200, "open_loop_points": 300, "expert_rollouts": 8,
+                                       "disturbance": True}),),
     ),
     # CI: every stage on every system, tiny sizes (minutes on 2 cores)
     "ci": StudyConfig(
         name="ci",
         description="all three systems end to end with tiny sizes (CI's smoke test of the study)",
         systems=(
-            SystemStudy("quadcopter", n_train=120, n_val=30, n_test=30, epochs=3, patience=3, fractions=(1.0, 0.25),
-                        rollouts=20, open_loop_points=30, expert_rollouts=2, preset="compact", expert_max_iter=80),
-            SystemStudy("kinematic_vehicle", n_train=120, n_val=30, n_test=30, epochs=3, patience=3, rollouts=20,
-                        open_loop_points=30, expert_rollouts=2),
-            SystemStudy("dynamic_vehicle", n_train=24, n_val=8, n_test=8, epochs=2, patience=2, rollouts=4,
-                        open_loop_points=8, expert_rollouts=0, expert_max_iter=60),
+            SystemStudy("quadcopter", n_train=120, n_val=30, n_test=30, train={"epochs": 3, "patience": 3},
+                        fractions=(1.0, 0.25), evaluate={"rollouts": 20, "open_loop_points": 30, "expert_rollouts": 2},
+                        preset="compact", expert={"max_iter": 80}),
+            SystemStudy("kinematic_vehicle", n_train=120, n_val=30, n_test=30, train={"epochs": 3, "patience": 3},
+                        evaluate={"rollouts": 20, "open_loop_points": 30, "expert_rollouts": 2}),
+            SystemStudy("dynamic_vehicle", n_train=24, n_val=8, n_test=8, train={"epochs": 2, "patience": 2},
+                        evaluate={"rollouts": 4, "open_loop_points": 8, "expert_rollouts": 0}, expert={"max_iter": 60}),
         ),
     ),
     # the committed results/: about five hours on a 2-core CPU machine (results/REPORT.md has the wall
@@ -118,14 +186,16 @@ PRESETS: dict[str, StudyConfig] = {
         description="the committed results: about five hours on a 2-core CPU machine without a GPU",
         seeds=(0, 1, 2),
         systems=(
-            SystemStudy("quadcopter", n_train=96000, n_val=1000, n_test=1000, epochs=30, patience=10,
-                        rnn_epochs=20, fractions=(1.0, 0.25, 0.1), rollouts=1000, open_loop_points=1000,
-                        expert_rollouts=10, preset="compact", seeds=(0, 1), expert_max_iter=36),
-            SystemStudy("kinematic_vehicle", n_train=3000, n_val=400, n_test=1000, epochs=200, patience=30,
-                        rnn_epochs=50, rollouts=1000, open_loop_points=1000, expert_rollouts=10),
-            SystemStudy("dynamic_vehicle", n_train=800, n_val=200, n_test=1000, epochs=200, patience=30,
-                        rnn_epochs=50, rollouts=1000, open_loop_points=1000, expert_rollouts=2,
-                        disturbance_seeds=(0,), expert_max_iter=60),
+            SystemStudy("quadcopter", n_train=96000, n_val=1000, n_test=1000, train={"epochs": 30, "patience": 10},
+                        rnn={"epochs": 20}, fractions=(1.0, 0.25, 0.1),
+                        evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},
+                        preset="compact", seeds=(0, 1), expert={"max_iter": 36}),
+            SystemStudy("kinematic_vehicle", n_train=3000, n_val=400, n_test=1000,
+                        train={"epochs": 200, "patience": 30}, rnn={"epochs": 50},
+                        evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10}),
+            SystemStudy("dynamic_vehicle", n_train=800, n_val=200, n_test=1000, train={"epochs": 200, "patience": 30},
+                        rnn={"epochs": 50}, evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
+                        disturbance_seeds=(0,), expert={"max_iter": 60}),
         ),
     ),
 }

@@ -1,4 +1,5 @@
-"""Run a :class:`~seqampc.study.presets.StudyConfig` stage by stage (each stage resumable and timed).
+"""Run a :class:`~seqampc.study.presets.StudyConfig` stage by stage (each stage resumable and timed); the configs
+of the stages are the presets' (``SystemStudy.expert_config``, ``train_config``, ``eval_config``).
 
 Layout of ``OUT``::
 
@@ -95,10 +96,9 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
 
 def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bool, say) -> Path:
     from seqampc import data, design
-    from seqampc.evaluation import EvalConfig, evaluate, evaluation_identity
+    from seqampc.evaluation import evaluate, evaluation_identity
     from seqampc.evaluation.report import build_report
-    from seqampc.expert import ExpertConfig
-    from seqampc.training import TrainConfig, run_identity, train
+    from seqampc.training import run_identity, train
     from seqampc.utils.identity import is_current
 
     out = Path(out)
@@ -124,7 +124,7 @@ def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bo
         done = is_current("design", design.artefact_path(system), design.identity(system))
         dsg = stages.run(f"{name}: design", lambda system=system: design.get(system), skip=done) or design.get(system)
         sizes = {"train": st.n_train, "val": st.n_val, "test": st.n_test}
-        expert = ExpertConfig(max_iter=st.expert_max_iter) if st.expert_max_iter else ExpertConfig()
+        expert = st.expert_config()
         for split, n in sizes.items():
             path = ddir / split
             identity = data.dataset_identity(system, dsg, expert, seed=_SPLIT_SEEDS[split], split=split)
@@ -138,20 +138,13 @@ def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bo
             for pol, frac in jobs:
                 rn = run_name(pol, frac, seed)
                 run = out / "runs" / name / rn
-                epochs = st.rnn_epochs if (pol == "rnn" and st.rnn_epochs) else st.epochs
-                tcfg = TrainConfig(policy=pol, epochs=epochs, patience=st.patience, batch_size=st.batch_size,
-                                   lr=st.lr, fraction=frac, seed=seed, device=device, progress=progress,
-                                   checkpoint_every=max(1, min(10, st.epochs // 10)))
+                tcfg = st.train_config(pol, frac, seed, device=device, progress=progress)
                 stages.run(f"{name}: train {rn}",
                            lambda tcfg=tcfg, run=run, ddir=ddir: train(tcfg, ddir / "train", ddir / "val", run),
                            skip=(run / "run.json").exists()  # (the identity opens and checks both datasets)
                            and is_current("run", run, run_identity(tcfg, ddir / "train", ddir / "val")))
                 edir = out / "eval" / name / rn
-                ecfg = EvalConfig(open_loop_points=min(st.open_loop_points, st.n_test), rollouts=st.rollouts,
-                                  disturbance=st.disturbance and (st.disturbance_seeds is None
-                                                                  or seed in st.disturbance_seeds),
-                                  expert_rollouts=min(st.expert_rollouts, st.rollouts), seed=seed,
-                                  progress=progress)
+                ecfg = st.eval_config(seed, progress=progress)
                 stages.run(f"{name}: evaluate {rn}",
                            lambda ecfg=ecfg, run=run, edir=edir, ddir=ddir: evaluate(run, ddir / "test", edir, ecfg,
                                                                                      say=say),

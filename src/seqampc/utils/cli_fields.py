@@ -122,8 +122,8 @@ def add_field_options(parser: argparse.ArgumentParser, spec: str, fields, *, fla
 
     ``flags``: another flag for a field (``{"disturbance_bound": "--eps"}``; required for a bool field that
     defaults to True, e.g. ``{"figures": "--no-figures"}``); ``metavars``: the value's placeholder (default: the
-    field name in capitals); ``helps``: text appended to the docstring's help (with its own leading space or ``;``). Every option has ``dest`` = the
-    field name and ``default=None``."""
+    field name in capitals); ``helps``: text appended to the docstring's help (with its own leading space or
+    ``;``). Every option has ``dest`` = the field name and ``default=None``."""
     info = config_fields(spec)
     flags, metavars, helps = flags or {}, metavars or {}, helps or {}
     helps = {k: v.replace("%", "%%") for k, v in helps.items()}
