@@ -150,11 +150,11 @@ def run_system(name, args, workdir):
         res["eager"] = bench_variant(pol.decisions, np_filter.step, eager_ctrl, visits, args.repeats,
                                      args.max_seconds)
         ts = deploy.TorchScriptPolicy(deploy.export_torchscript(pol, workdir / f"{name}-{kind}.pt"), system=s)
-        res["torchscript"] = bench_variant(ts, cf.raw, deploy.DeployedController(ts, cf), visits, args.repeats,
+        res["torchscript"] = bench_variant(ts, cf.raw, deploy.DeployedController(cf, ts), visits, args.repeats,
                                            args.max_seconds)
         if deploy.onnx_available():
             ox = deploy.OnnxPolicy(deploy.export_onnx(pol, workdir / f"{name}-{kind}.onnx"), system=s, threads=1)
-            res["onnx"] = bench_variant(ox, cf.raw, deploy.DeployedController(ox, cf), visits, args.repeats,
+            res["onnx"] = bench_variant(ox, cf.raw, deploy.DeployedController(cf, ox), visits, args.repeats,
                                         args.max_seconds)
         exp_med = out["expert_warm"]["median_ms"]
         for v in ("eager", "torchscript", "onnx"):

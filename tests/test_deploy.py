@@ -162,7 +162,7 @@ def test_deployed_controller_matches_safe_controller(get_design):
         return f
 
     ref = SafeController(SafetyFilter(s, d), propose("ref"))
-    dep = deploy.DeployedController(propose("dep"), compiled("kinematic_vehicle", get_design))
+    dep = deploy.DeployedController(compiled("kinematic_vehicle", get_design), propose("dep"))
     ref.reset(Vc)
     dep.reset(Vc)
     xr = xd = x

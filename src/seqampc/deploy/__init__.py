@@ -5,7 +5,7 @@
 >>> filt = deploy.compile_filter(s, d)              # C code via gcc, cached; SX VM without a compiler
 >>> pol = policies.load("runs/quad-rnn")                                    # doctest: +SKIP
 >>> deploy.export_onnx(pol, "quad-rnn.onnx")                                # doctest: +SKIP
->>> ctrl = deploy.DeployedController(deploy.OnnxPolicy("quad-rnn.onnx"), filt)   # doctest: +SKIP
+>>> ctrl = deploy.DeployedController(filt, deploy.OnnxPolicy("quad-rnn.onnx"))   # doctest: +SKIP
 >>> ctrl.reset(V_init); u = ctrl(x)                                         # doctest: +SKIP
 
 * :mod:`seqampc.deploy.filter` -- :func:`compile_filter`, :class:`CompiledFilter`, :func:`build_safe_step`

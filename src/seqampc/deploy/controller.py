@@ -13,15 +13,20 @@ __all__ = ["DeployedController"]
 class DeployedController:
     """``reset(V_init)`` with a safe candidate, then ``u = ctrl(x, p)`` every sampling period.
 
-    Like :class:`seqampc.safety.SafeController`, on the deployment path: ``propose(x, p) -> V [N, nu]`` is a
-    runner (:class:`~seqampc.deploy.OnnxPolicy`, :class:`~seqampc.deploy.TorchScriptPolicy`, or any callable) and
-    ``filt`` a :class:`~seqampc.deploy.CompiledFilter`. A runner that raises or returns the wrong shape proposes
-    NaN (inadmissible). The candidate is kept between calls (``candidate``); ``accepted`` tells whether the last
-    proposal was applied, and :attr:`last` rebuilds the full :class:`~seqampc.safety.FilterStep` on demand.
+    Like :class:`seqampc.safety.SafeController` (the same arguments, in the same order), on the deployment path:
+    ``filt`` is a :class:`~seqampc.deploy.CompiledFilter` and ``propose(x, p) -> V [N, nu]`` a runner
+    (:class:`~seqampc.deploy.OnnxPolicy`, :class:`~seqampc.deploy.TorchScriptPolicy`, or any callable). A runner
+    that raises or returns the wrong shape proposes NaN (inadmissible). The candidate is kept between calls
+    (``candidate``); ``accepted`` tells whether the last proposal was applied, and :attr:`last` rebuilds the full
+    :class:`~seqampc.safety.FilterStep` on demand.
     """
 
-    def __init__(self, propose, filt) -> None:
-        self.propose, self.filter = propose, filt
+    def __init__(self, filt, propose) -> None:
+        if not hasattr(filt, "raw"):
+            raise SeqampcError(f"DeployedController(filt, propose): filt must be a CompiledFilter "
+                               f"(deploy.compile_filter), got {type(filt).__name__}; the filter comes first, then "
+                               f"the policy runner, as in SafeController")
+        self.filter, self.propose = filt, propose
         s = filt.system
         self.N, self.nu, self.nx = filt.N, s.nu, s.nx
         self.candidate: np.ndarray | None = None

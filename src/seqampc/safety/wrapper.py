@@ -163,6 +163,10 @@ class SafeController:
     """
 
     def __init__(self, filt: SafetyFilter, propose) -> None:
+        if not isinstance(filt, SafetyFilter):
+            raise SeqampcError(f"SafeController(filt, propose): filt must be a SafetyFilter, got "
+                               f"{type(filt).__name__}; the filter comes first, then the proposal function, as in "
+                               f"deploy.DeployedController")
         self.filter, self.propose = filt, propose
         self.candidate: np.ndarray | None = None
         self.last: FilterStep | None = None

@@ -1,0 +1,140 @@
+"""The public API the README documents: every ``from seqampc... import X`` and every ``module.attr`` use of an
+imported seqampc module in its python code blocks, and every dotted ``seqampc.x.y`` name anywhere in it, exists;
+``SafeController`` and ``DeployedController`` take ``(filt, propose)`` and say so when given the other order."""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from seqampc.errors import SeqampcError
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+_BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
+_DOTTED = re.compile(r"(?<![\w/.$-])seqampc(?:\.[A-Za-z_]\w*)+")
+
+
+def _resolve(dotted: str):
+    """The object named ``a.b.c``: the longest importable module prefix, then attributes; AttributeError if not."""
+    parts = dotted.split(".")
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ModuleNotFoundError:
+            continue
+        for name in parts[i:]:
+            obj = getattr(obj, name)  # AttributeError: documented but missing
+        return obj
+    raise AttributeError(dotted)
+
+
+def _trees(code: str):
+    """The block parsed as a whole, or line by line where a block is pseudo-code (lines that do not parse are
+    skipped)."""
+    try:
+        yield ast.parse(code)
+    except SyntaxError:
+        for line in code.splitlines():
+            try:
+                yield ast.parse(line.strip())
+            except SyntaxError:
+                continue
+
+
+def _chain(node: ast.Attribute):
+    """``(name, [attr, ...])`` of ``name.attr1.attr2`` (None if the chain does not start at a plain name)."""
+    attrs = []
+    while isinstance(node, ast.Attribute):
+        attrs.append(node.attr)
+        node = node.value
+    return (node.id, attrs[::-1]) if isinstance(node, ast.Name) else None
+
+
+def documented_names(text: str) -> set[str]:
+    """Dotted names the README's python blocks use from seqampc (imports and attributes of imported modules)."""
+    names: set[str] = set()
+    for code in _BLOCK.findall(text):
+        modules: dict[str, str] = {}  # local name -> seqampc module it is bound to in this block
+        for tree in _trees(code):
+            for node in ast.walk(tree):
+                if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "seqampc":
+                    for a in node.names:
+                        full = f"{node.module}.{a.name}"
+                        names.add(full)
+                        modules[a.asname or a.name] = full
+                elif isinstance(node, ast.Import):
+                    for a in node.names:
+                        if a.name.split(".")[0] == "seqampc":  # import seqampc.x (binds seqampc) / ... as y
+                            names.add(a.name)
+                            modules[a.asname or "seqampc"] = a.name if a.asname else "seqampc"
+            for node in ast.walk(tree):  # a name the block assigns is a variable, not the module
+                if isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+                    modules.pop(node.id, None)
+            for node in ast.walk(tree):
+                c = _chain(node) if isinstance(node, ast.Attribute) else None
+                if c and c[0] in modules:
+                    names.add(".".join([modules[c[0]], *c[1]]))
+    for m in _DOTTED.finditer(text):
+        names.add(m.group(0))
+    return names
+
+
+def test_documented_names_are_importable():
+    names = documented_names(README.read_text())
+    # the README does document these; if one disappears from it the parser is probably broken
+    assert {"seqampc.systems.make", "seqampc.design.get", "seqampc.safety.SafetyFilter",
+            "seqampc.deploy.DeployedController", "seqampc.data.open_dataset", "seqampc.policies.load"} <= names
+    missing = []
+    for name in sorted(names):
+        try:
+            _resolve(name)
+        except AttributeError:
+            missing.append(name)
+    assert not missing, f"README documents names that do not exist: {missing}"
+
+
+def test_documented_names_parser_catches_a_missing_name():
+    text = ("```python\nfrom seqampc import systems, nosuchmodule\nfrom seqampc.data import open_dataset, Nope\n"
+            "s = systems.make('x'); systems.no_such_function(s); x = s.nx\n```\n"
+            "```python\nimport seqampc.utils as u\nfrom seqampc import design\ndesign = compute(s)\n"
+            "design.K_delta; u.threads.nothing\n```\n"
+            "prose names `seqampc.systems.NoSuchClass` and a path ~/.cache/seqampc.stuff\n")
+    names = documented_names(text)
+    assert names == {"seqampc.systems", "seqampc.nosuchmodule", "seqampc.data.open_dataset", "seqampc.data.Nope",
+                     "seqampc.systems.make", "seqampc.systems.no_such_function", "seqampc.systems.NoSuchClass",
+                     "seqampc.utils", "seqampc.design", "seqampc.utils.threads", "seqampc.utils.threads.nothing",
+                     "seqampc.data"}  # not design.K_delta (a variable there); seqampc.data: the dotted text
+    bad = set()
+    for n in names:
+        try:
+            _resolve(n)
+        except AttributeError:
+            bad.add(n)
+    assert bad == {"seqampc.nosuchmodule", "seqampc.data.Nope", "seqampc.systems.no_such_function",
+                   "seqampc.systems.NoSuchClass", "seqampc.utils.threads.nothing"}
+
+
+def test_controllers_take_filter_then_proposal(get_design):
+    import inspect
+
+    from seqampc import deploy, safety, systems
+
+    for cls in (safety.SafeController, deploy.DeployedController):
+        assert list(inspect.signature(cls).parameters) == ["filt", "propose"], cls
+    s = systems.make("kinematic_vehicle")
+    f = safety.SafetyFilter(s, get_design("kinematic_vehicle"))
+
+    def propose(x, p):
+        return np.zeros((s.N, s.nu))
+
+    ctrl = safety.SafeController(filt=f, propose=propose)  # keywords work too
+    assert ctrl.filter is f and ctrl.propose is propose
+    with pytest.raises(SeqampcError, match=r"SafeController\(filt, propose\).*SafetyFilter, got function"):
+        safety.SafeController(propose, f)
+    with pytest.raises(SeqampcError, match=r"DeployedController\(filt, propose\).*CompiledFilter.*got function"):
+        deploy.DeployedController(propose, f)
