@@ -146,6 +146,9 @@ def test_evaluate_options_build_the_eval_config(tmp_path, capsys, no_data):
     for argv, line in ((("--rollouts", "0"), "error: --rollouts must be an integer >= 1; got 0"),
                        (("--eps", "2"), "error: --eps must be in [0, 1); got 2.0"),
                        (("--duration", "nan"), "error: --duration must be a finite number; got nan"),
+                       (("--seed", "-1"), "error: --seed must be an integer >= 0; got -1"),
+                       (("--expert-rollouts", "-1"),
+                        "error: --expert-rollouts must be an integer in [0, rollouts=1000]; got -1"),
                        (("--expert-rollouts", "x"), "error: --expert-rollouts expects an integer (e.g. 20), got 'x'")):
         assert cli.main([str(a) for a in (*base, *argv)]) == 2
         assert capsys.readouterr().err.strip() == line

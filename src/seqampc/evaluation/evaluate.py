@@ -111,8 +111,9 @@ class EvalConfig:
             raise SeqampcError(f"disturbance_bound must be in [0, 1); got {self.disturbance_bound!r}")
         if self.target_tolerance is not None and not self.target_tolerance > 0:
             raise SeqampcError(f"target_tolerance must be > 0; got {self.target_tolerance!r}")
-        if not (isinstance(self.examples, int) and self.examples >= 0) or not isinstance(self.seed, int):
-            raise SeqampcError("examples must be an integer >= 0 and seed an integer")
+        for f in ("examples", "seed"):  # a seed seeds numpy's generators, which refuse negative ones
+            if not (isinstance(getattr(self, f), int) and getattr(self, f) >= 0):
+                raise SeqampcError(f"{f} must be an integer >= 0; got {getattr(self, f)!r}")
 
 
 def _load(run_dir, data_dir):
