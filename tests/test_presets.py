@@ -96,6 +96,7 @@ def test_caps_and_defaults():
     (dict(rnn={"epochs": 0}), r"^study kinematic_vehicle: train: epochs must be a positive integer; got 0$"),
     (dict(train={"lr": float("nan")}), r"^study kinematic_vehicle: train: lr must be a finite number"),
     (dict(evaluate={"rollouts": 10}), r"^study kinematic_vehicle: rollouts \(10\) > n_test \(5\)$"),
+    (dict(evaluate={}), r"^study kinematic_vehicle: rollouts \(1000\) > n_test \(5\)$"),  # EvalConfig's default
     (dict(evaluate={"roll_outs": 1}), r"evaluate 'roll_outs': not a field of EvalConfig"),
     (dict(expert={"max_iter": 0}), r"^study kinematic_vehicle: expert: expert max_iter must be a positive integer"),
     (dict(expert={"backend": "x"}), r"unknown expert backend 'x'"),

@@ -64,8 +64,10 @@ class SystemStudy:
             raise SeqampcError(f"study {self.system}: fractions must lie in (0, 1]; got {self.fractions}")
         for name in ("train", "rnn", "evaluate", "expert", "overrides"):
             object.__setattr__(self, name, dict(getattr(self, name)))
-        rollouts = self._eval_fields().get("rollouts")
-        if rollouts is not None and isinstance(rollouts, int) and rollouts > self.n_test:
+        from seqampc.evaluation.evaluate import EvalConfig
+
+        rollouts = self._eval_fields().get("rollouts", EvalConfig.rollouts)  # the test set must hold them
+        if isinstance(rollouts, int) and rollouts > self.n_test:
             raise SeqampcError(f"study {self.system}: rollouts ({rollouts}) > n_test ({self.n_test})")
         self.train_config("mlp"), self.train_config("rnn"), self.eval_config(), self.expert_config()  # validates
 
