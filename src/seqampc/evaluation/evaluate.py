@@ -236,10 +236,6 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None,
 
     Returns the metrics dict (also written to ``out_dir/metrics.json``).
     """
-    from tqdm.auto import tqdm
-
-    from seqampc import expert as sexpert
-
     from seqampc.utils.io import check_writable
 
     cfg = cfg or EvalConfig()
@@ -280,6 +276,42 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None,
     steps = int(round((cfg.duration or default_duration(s)) / s.Ts))  # noqa: RUF046 -- numpy floats round to floats
     tol = cfg.target_tolerance or default_target_tolerance(s)
     eps = s.disturbance if cfg.disturbance_bound is None else cfg.disturbance_bound
+    metrics_cl, examples = _closed_loops(cfg, filt, propose, x1, V1, p, steps, tol, eps, timings, say)
+
+    # ---- files
+    metrics = _metrics(cfg, policy, run_dir, data_dir, ds, ol, metrics_cl, steps, tol, eps)
+    curves = Path(run_dir) / "curves.json"
+    rows = json.loads(curves.read_text()) if curves.exists() else []
+    atomic_write_text(out / "curves.json", json.dumps(rows, indent=0))
+    if examples is not None:
+        tmp = out / "rollouts.tmp.npz"
+        np.savez_compressed(tmp, **examples)
+        tmp.replace(out / "rollouts.npz")
+    figs = {}
+    if cfg.figures:
+        t2 = time.perf_counter()
+        figs = _figures(s, out, rows, metrics, examples, say)
+        timings["figures_s"] = time.perf_counter() - t2
+    metrics["figures"] = figs
+    timings["total_s"] = time.perf_counter() - t0
+    metrics["timings_s"] = timings
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1, default=_json_default))
+    return metrics
+
+
+def _closed_loops(cfg: EvalConfig, filt: SafetyFilter, propose, x1, V1, p, steps: int, tol: float, eps: float,
+                  timings: dict, say) -> tuple[dict, dict | None]:
+    """The closed-loop study from the post-action states ``x1 [B, nx]`` with candidates ``V1 [B, N, nu]``: the
+    naive and wrapped policy (and, on the first ``expert_rollouts``, the wrapped expert) for ``steps`` steps on
+    the nominal plant and, with ``cfg.disturbance``, under the input disturbance ``||d||_inf <= eps``.
+
+    Returns ``({"closed_loop": block[, "closed_loop_disturbed": block]}, nominal example rollouts)``; each
+    plant's wall time goes into ``timings``."""
+    from tqdm.auto import tqdm
+
+    from seqampc import expert as sexpert
+
+    s, design = filt.system, filt.design
     plants = [("nominal", 0.0)] + ([("disturbed", float(eps))] if cfg.disturbance else [])
     mpc = sexpert.RobustNMPC(s, design) if cfg.expert_rollouts else None
     metrics_cl, examples = {}, None
@@ -301,12 +333,17 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None,
         if label == "nominal":
             examples = _examples(s, res, p, cfg.examples, tol)
         say(_summary_line(key, metrics_cl[key]))
+    return metrics_cl, examples
 
-    # ---- files
+
+def _metrics(cfg: EvalConfig, policy, run_dir, data_dir, ds, ol: dict, metrics_cl: dict, steps: int, tol: float,
+             eps: float) -> dict:
+    """``metrics.json`` without ``figures`` and ``timings_s`` (see the module docstring for the keys)."""
+    s = policy.system
     meta = policy.meta
     run_json = Path(run_dir) / "run.json"
     run_info = json.loads(run_json.read_text()) if run_json.exists() else {}
-    metrics = {
+    return {
         "schema": 1, "system": s.name, "system_config": s.config_dict(), "system_hash": s.config_hash(),
         "policy": policy.kind, "policy_label": POLICY_LABELS.get(policy.kind, policy.kind),
         "seed": int(meta.get("seed", 0)), "eval_seed": cfg.seed, "run": str(run_dir), "data": str(data_dir),
@@ -316,30 +353,13 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None,
                      "best_val_loss": float(meta.get("best_val_loss", math.nan)), "stopped": meta.get("stopped"),
                      "wall_s": float(run_info.get("wall_time", math.nan)),
                      "device": run_info.get("device")},
-        "test_data": {"n": int(M), "manifest": _manifest(ds)},
+        "test_data": {"n": int(len(ds)), "manifest": _manifest(ds)},
         "open_loop": ol, **metrics_cl,
         "eval_config": dataclasses.asdict(cfg) | {"steps": steps, "target_tolerance": tol,
                                                   "disturbance_bound": float(eps)},
         "provenance": provenance(cfg.seed) | {"command": " ".join(["seqampc"] + sys.argv[1:])
                                               if Path(sys.argv[0]).name == "seqampc" else " ".join(sys.argv)},
     }
-    curves = Path(run_dir) / "curves.json"
-    rows = json.loads(curves.read_text()) if curves.exists() else []
-    atomic_write_text(out / "curves.json", json.dumps(rows, indent=0))
-    if examples is not None:
-        tmp = out / "rollouts.tmp.npz"
-        np.savez_compressed(tmp, **examples)
-        tmp.replace(out / "rollouts.npz")
-    figs = {}
-    if cfg.figures:
-        t2 = time.perf_counter()
-        figs = _figures(s, out, rows, metrics, examples, say)
-        timings["figures_s"] = time.perf_counter() - t2
-    metrics["figures"] = figs
-    timings["total_s"] = time.perf_counter() - t0
-    metrics["timings_s"] = timings
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1, default=_json_default))
-    return metrics
 
 
 def _cached_expert(mpc, filt, x1, V1, p, steps, D, progress, label) -> dict:
