@@ -138,3 +138,20 @@ def test_controllers_take_filter_then_proposal(get_design):
         safety.SafeController(propose, f)
     with pytest.raises(SeqampcError, match=r"DeployedController\(filt, propose\).*CompiledFilter.*got function"):
         deploy.DeployedController(propose, f)
+
+
+def test_design_reports_messages_through_report(tmp_path):
+    """``design.get(report=)`` (like ``data.generate`` and ``training.train``) sends one-line messages to a
+    callable; a cached design sends none."""
+    from seqampc import design, systems
+
+    s = systems.make("kinematic_vehicle")
+    cfg = design.DesignConfig(n_verify=200, n_grid=8)
+    msgs: list[str] = []
+    d = design.get(s, cfg, directory=tmp_path, report=msgs.append)
+    assert msgs and all(isinstance(m, str) and "\n" not in m and "tube LMI" in m for m in msgs)
+    # the kinematic vehicle has no contraction (rho >= 1): the messages name the growth rates tried
+    assert d.rho >= 1.0 and any("growth rate" in m for m in msgs)
+    again: list[str] = []
+    design.get(s, cfg, directory=tmp_path, report=again.append)
+    assert again == []

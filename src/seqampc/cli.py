@@ -83,7 +83,7 @@ def _design(system, args, quiet=False):
     cached = path.exists() and not getattr(args, "recompute", False)
     if not quiet:
         print(f"{system.name}: {'loading cached' if cached else 'computing'} robust design ({path})", flush=True)
-    return design.get(system, recompute=getattr(args, "recompute", False), progress=say), path
+    return design.get(system, recompute=getattr(args, "recompute", False), report=say), path
 
 
 def _sample_start(system):

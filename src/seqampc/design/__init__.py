@@ -64,8 +64,10 @@ def load(path: str | os.PathLike, system: System | None = None) -> RobustDesign:
 
 
 def get(system: System, config: DesignConfig | None = None, *, directory: Path | None = None, recompute: bool = False,
-        progress=None) -> RobustDesign:
-    """The verified design of ``system``: loaded from the cache, or computed, verified and cached."""
+        report=None) -> RobustDesign:
+    """The verified design of ``system``: loaded from the cache, or computed, verified and cached.
+
+    ``report(message)`` receives one-line progress messages while a design is computed."""
     cfg = config or DesignConfig()
     path = artefact_path(system, cfg, directory)
     if path.exists() and not recompute:
@@ -73,7 +75,7 @@ def get(system: System, config: DesignConfig | None = None, *, directory: Path |
             return load(path, system)
         except SeqampcError:
             pass  # corrupt cache entry: recompute and overwrite
-    design = compute_design(system, cfg, progress=progress)
+    design = compute_design(system, cfg, report=report)
     payload = {"format": "seqampc-design", "format_version": 1, "design": design.to_dict(),
                "provenance": provenance()}
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -628,12 +628,12 @@ def _terminal_ingredients(system: System, cfg: DesignConfig, rng: np.random.Gene
     return P, K_f, alpha, alpha_s
 
 
-def compute_design(system: System, config: DesignConfig | None = None, progress=None) -> RobustDesign:
+def compute_design(system: System, config: DesignConfig | None = None, report=None) -> RobustDesign:
     """Compute and verify the robust design of ``system``. Raises on infeasibility or failed verification.
 
-    ``progress(message)`` receives one-line progress messages (the tube LMI rates tried)."""
+    ``report(message)`` receives one-line progress messages (the tube LMI rates tried)."""
     cfg = config or DesignConfig()
-    say = progress or (lambda msg: None)
+    say = report or (lambda msg: None)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
     p0 = system.default_params() if system.n_p else None
