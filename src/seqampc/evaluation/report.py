@@ -702,101 +702,125 @@ def _pick(entries: list[EvalEntry]) -> EvalEntry:
     return next((e for e in entries if e.seed == 0), entries[0])
 
 
-def _figures(groups, out_dir: Path, report_dir: Path, notes: list[str]) -> list[str]:
-    from seqampc.evaluation.figures import learning_curves, trajectory_caption, trajectory_figure
+def _learning_curve_lines(s: str, groups, fig_dir: Path, rel, notes: list[str]) -> list[str]:
+    """System ``s``'s learning-curve figure: per policy the group of the largest data fraction, seed 0 (else the
+    smallest seed); Markdown lines (image and caption), or none."""
+    from seqampc.evaluation.figures import learning_curves
 
-    out = []
-    fig_dir = out_dir
-    rel = lambda p: Path(os.path.relpath(p, report_dir)).as_posix()
-    systems = _order({s for (s, _p, _f) in groups}, _SYSTEM_ORDER)
-    for s in systems:
-        lines = []
-        # learning curves: per policy the group of the largest data fraction, seed 0 (else the smallest seed)
-        sets, bests, used = [], [], []
-        for p in _order({p for (s2, p, _f) in groups if s2 == s}, _POLICY_ORDER):
-            f = max(f for (s2, p2, f) in groups if (s2, p2) == (s, p))
-            e = _pick(groups[(s, p, f)])
-            cpath = e.dir / "curves.json"
-            if not cpath.is_file():
-                notes.append(f"{_sys_name(s)} {_pol_name(p)}: {rel(cpath)} missing, no learning curve drawn.")
-                continue
-            try:
-                rows = json.loads(cpath.read_text())
-            except (OSError, json.JSONDecodeError) as exc:
-                notes.append(f"{rel(cpath)}: unreadable ({exc}); no learning curve drawn.")
-                continue
-            lab = e.label + ("" if math.isclose(f, 1.0) else f" {_fraction_label(f)}")
-            sets.append((lab, rows))
-            bests.append(_get(e.metrics, "training", "best_epoch"))
-            used.append(e)
-        if sets:
-            try:
-                png = learning_curves(sets, fig_dir / f"{s}_learning_curves.png",
-                                      title=f"{_sys_name(s)}: learning curves", best_epochs=bests)
-                src = ", ".join(f"{e.id} (seed {e.seed})" for e in used)
-                lines += [f"![{_sys_name(s)} learning curves]({rel(png)})", "",
-                          (f"*Learning curves, {_sys_name(s)}: validation (solid) and training (dashed) loss; circle: "
-                          f"best epoch (restored weights). From the curves.json of {src}.*"), ""]
-            except SeqampcError as exc:
-                notes.append(f"{_sys_name(s)} learning curves not drawn: {exc}")
-        # data scaling curves of a (system, policy) with several fractions
-        for p in _order({p for (s2, p, _f) in groups if s2 == s}, _POLICY_ORDER):
-            fr = sorted((f for (s2, p2, f) in groups if (s2, p2) == (s, p)), reverse=True)
-            if len(fr) < 2:
-                continue
-            sets, bests, used = [], [], []
-            for f in fr:
-                e = _pick(groups[(s, p, f)])
-                cpath = e.dir / "curves.json"
-                try:
-                    rows = json.loads(cpath.read_text())
-                except (OSError, json.JSONDecodeError):
-                    continue  # a missing or unreadable curves.json just leaves that fraction out of this figure
-                if rows:
-                    sets.append((_fraction_label(f), rows))
-                    bests.append(_get(e.metrics, "training", "best_epoch"))
-                    used.append(e)
-            if len(sets) >= 2:
-                png = learning_curves(sets, fig_dir / f"{s}_{p}_scaling_curves.png",
-                                      title=f"{_sys_name(s)} {_pol_name(p)}: training-set fraction",
-                                      best_epochs=bests)
-                lines += [f"![{_sys_name(s)} {_pol_name(p)} scaling]({rel(png)})", "",
-                          (f"*Learning curves by training-set fraction, {_sys_name(s)} {_pol_name(p)} "
-                          f"({', '.join(e.id for e in used)}).*"), ""]
-        # trajectory: Seq-AMPC preferred, largest fraction, seed 0
-        pols = _order({p for (s2, p, _f) in groups if s2 == s}, ("rnn", "mlp"))
-        p = pols[0]
+    sets, bests, used = [], [], []
+    for p in _order({p for (s2, p, _f) in groups if s2 == s}, _POLICY_ORDER):
         f = max(f for (s2, p2, f) in groups if (s2, p2) == (s, p))
         e = _pick(groups[(s, p, f)])
-        npz = e.dir / "rollouts.npz"
-        target = fig_dir / f"{s}_trajectory.png"
-        how = None
-        if npz.is_file():
-            try:
-                trajectory_figure(e.metrics["system_config"], npz, target,
-                                  title=f"{_sys_name(s)}, {e.label}: naive vs safe (example 0)")
-                how = f"Re-rendered from {rel(npz)}"
-            except (SeqampcError, KeyError) as exc:
-                notes.append(f"{rel(npz)}: trajectory figure not re-rendered ({exc}).")
-        if how is None:
-            name = _get(e.metrics, "figures", "trajectory")
-            src_png = e.dir / name if name else None
-            if src_png is not None and src_png.is_file():
-                shutil.copyfile(src_png, target)
-                how = f"Copied from {rel(src_png)}"
-            else:
-                notes.append(f"{_sys_name(s)}: no rollouts.npz or trajectory figure in {rel(e.dir)}; "
-                             f"no trajectory figure.")
-        if how is not None:
-            try:
-                from seqampc.systems import from_config
+        cpath = e.dir / "curves.json"
+        if not cpath.is_file():
+            notes.append(f"{_sys_name(s)} {_pol_name(p)}: {rel(cpath)} missing, no learning curve drawn.")
+            continue
+        try:
+            rows = json.loads(cpath.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            notes.append(f"{rel(cpath)}: unreadable ({exc}); no learning curve drawn.")
+            continue
+        lab = e.label + ("" if math.isclose(f, 1.0) else f" {_fraction_label(f)}")
+        sets.append((lab, rows))
+        bests.append(_get(e.metrics, "training", "best_epoch"))
+        used.append(e)
+    if not sets:
+        return []
+    try:
+        png = learning_curves(sets, fig_dir / f"{s}_learning_curves.png",
+                              title=f"{_sys_name(s)}: learning curves", best_epochs=bests)
+    except SeqampcError as exc:
+        notes.append(f"{_sys_name(s)} learning curves not drawn: {exc}")
+        return []
+    src = ", ".join(f"{e.id} (seed {e.seed})" for e in used)
+    return [f"![{_sys_name(s)} learning curves]({rel(png)})", "",
+            (f"*Learning curves, {_sys_name(s)}: validation (solid) and training (dashed) loss; circle: "
+             f"best epoch (restored weights). From the curves.json of {src}.*"), ""]
 
-                what = trajectory_caption(from_config(e.metrics["system_config"]))
-            except (SeqampcError, KeyError, TypeError):
-                what = "naive (orange) vs safe wrapped (blue) closed loop, red cross at the naive's first violation"
-            lines += [f"![{_sys_name(s)} trajectory]({rel(target)})", "",
-                      (f"*{_sys_name(s)}, {e.label} ({e.id}, seed {e.seed}): {what}; grey: steps in which the safe "
-                      f"candidate was applied. {how}.*"), ""]
+
+def _scaling_lines(s: str, groups, fig_dir: Path, rel) -> list[str]:
+    """System ``s``'s data-scaling figures: learning curves by training-set fraction of each policy with
+    several fractions; Markdown lines."""
+    from seqampc.evaluation.figures import learning_curves
+
+    lines = []
+    for p in _order({p for (s2, p, _f) in groups if s2 == s}, _POLICY_ORDER):
+        fr = sorted((f for (s2, p2, f) in groups if (s2, p2) == (s, p)), reverse=True)
+        if len(fr) < 2:
+            continue
+        sets, bests, used = [], [], []
+        for f in fr:
+            e = _pick(groups[(s, p, f)])
+            cpath = e.dir / "curves.json"
+            try:
+                rows = json.loads(cpath.read_text())
+            except (OSError, json.JSONDecodeError):
+                continue  # a missing or unreadable curves.json just leaves that fraction out of this figure
+            if rows:
+                sets.append((_fraction_label(f), rows))
+                bests.append(_get(e.metrics, "training", "best_epoch"))
+                used.append(e)
+        if len(sets) >= 2:
+            png = learning_curves(sets, fig_dir / f"{s}_{p}_scaling_curves.png",
+                                  title=f"{_sys_name(s)} {_pol_name(p)}: training-set fraction",
+                                  best_epochs=bests)
+            lines += [f"![{_sys_name(s)} {_pol_name(p)} scaling]({rel(png)})", "",
+                      (f"*Learning curves by training-set fraction, {_sys_name(s)} {_pol_name(p)} "
+                       f"({', '.join(e.id for e in used)}).*"), ""]
+    return lines
+
+
+def _trajectory_lines(s: str, groups, fig_dir: Path, rel, notes: list[str]) -> list[str]:
+    """System ``s``'s trajectory figure (Seq-AMPC preferred, largest fraction, seed 0): re-rendered from the
+    evaluation's ``rollouts.npz``, else copied from its PNG; Markdown lines, or none."""
+    from seqampc.evaluation.figures import trajectory_caption, trajectory_figure
+
+    pols = _order({p for (s2, p, _f) in groups if s2 == s}, ("rnn", "mlp"))
+    p = pols[0]
+    f = max(f for (s2, p2, f) in groups if (s2, p2) == (s, p))
+    e = _pick(groups[(s, p, f)])
+    npz = e.dir / "rollouts.npz"
+    target = fig_dir / f"{s}_trajectory.png"
+    how = None
+    if npz.is_file():
+        try:
+            trajectory_figure(e.metrics["system_config"], npz, target,
+                              title=f"{_sys_name(s)}, {e.label}: naive vs safe (example 0)")
+            how = f"Re-rendered from {rel(npz)}"
+        except (SeqampcError, KeyError) as exc:
+            notes.append(f"{rel(npz)}: trajectory figure not re-rendered ({exc}).")
+    if how is None:
+        name = _get(e.metrics, "figures", "trajectory")
+        src_png = e.dir / name if name else None
+        if src_png is not None and src_png.is_file():
+            shutil.copyfile(src_png, target)
+            how = f"Copied from {rel(src_png)}"
+        else:
+            notes.append(f"{_sys_name(s)}: no rollouts.npz or trajectory figure in {rel(e.dir)}; "
+                         f"no trajectory figure.")
+            return []
+    try:
+        from seqampc.systems import from_config
+
+        what = trajectory_caption(from_config(e.metrics["system_config"]))
+    except (SeqampcError, KeyError, TypeError):
+        what = "naive (orange) vs safe wrapped (blue) closed loop, red cross at the naive's first violation"
+    return [f"![{_sys_name(s)} trajectory]({rel(target)})", "",
+            (f"*{_sys_name(s)}, {e.label} ({e.id}, seed {e.seed}): {what}; grey: steps in which the safe "
+             f"candidate was applied. {how}.*"), ""]
+
+
+def _figures(groups, out_dir: Path, report_dir: Path, notes: list[str]) -> list[str]:
+    """The report's "Figures" section: per system its learning curves, data-scaling curves and trajectory
+    (PNGs written to ``out_dir``, linked relative to ``report_dir``); problems go to ``notes``."""
+    out = []
+
+    def rel(p):
+        return Path(os.path.relpath(p, report_dir)).as_posix()
+
+    for s in _order({s for (s, _p, _f) in groups}, _SYSTEM_ORDER):
+        lines = (_learning_curve_lines(s, groups, out_dir, rel, notes) + _scaling_lines(s, groups, out_dir, rel)
+                 + _trajectory_lines(s, groups, out_dir, rel, notes))
         if lines:
             out += [f"### {_sys_name(s)}", ""] + lines
     return (["## Figures", ""] + out) if out else []
@@ -829,45 +853,20 @@ def _sources(entries: list[EvalEntry], report_dir: Path) -> list[str]:
             + _table(header, rows) + [""] + details + [""])
 
 
-def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: evaluation report") -> Path:
-    """Write a Markdown report of the EVAL directories ``eval_dirs`` to ``out_md`` (figures in ``figures/`` next
-    to it) and return its path.
-
-    Args:
-        eval_dirs: EVAL directories written by ``seqampc evaluate`` (each with a ``metrics.json``; the metrics
-            file itself is accepted too). Directories of one (system, policy, training fraction) with different
-            seeds are aggregated as seeds (mean ± std over seeds, pooled n).
-        out_md: the Markdown file to write (its folder is created).
-        title: the report's heading.
-
-    Raises:
-        SeqampcError: no directories given, or a directory without a readable ``metrics.json``.
-    """
-    from seqampc.utils.io import atomic_write_text
-    from seqampc.utils.provenance import provenance
-
-    eval_dirs = [eval_dirs] if isinstance(eval_dirs, (str, os.PathLike)) else list(eval_dirs)
-    if not eval_dirs:
-        raise SeqampcError("build_report needs at least one EVAL directory (written by `seqampc evaluate`)")
-    entries = [load_eval(d) for d in eval_dirs]
+def _unique(entries) -> list[EvalEntry]:
+    """``entries`` without repeats of a metrics file (first occurrence kept)."""
     seen, unique = set(), []
     for e in entries:
         key = e.metrics_path.resolve()
         if key not in seen:
             seen.add(key)
             unique.append(e)
-    entries = unique
-    out_md = Path(out_md)
-    out_md.parent.mkdir(parents=True, exist_ok=True)
-    report_dir = out_md.parent
-    groups = _group(entries)
-    k = 1
-    for es in groups.values():
-        for e in es:
-            e.id = f"M{k}"
-            k += 1
-    entries = [e for es in groups.values() for e in es]
+    return unique
 
+
+def _coverage_notes(groups, entries: list[EvalEntry]) -> list[str]:
+    """The report's notes on what the evaluations cover: systems without paper numbers, (system, policy) pairs
+    missing or only trained on a fraction, seeds repeated within a group, several system configs of one system."""
     notes: list[str] = []
     present = {(s, p) for (s, p, _f) in groups}
     full = {(s, p) for (s, p, f) in groups if math.isclose(f, 1.0)}
@@ -892,7 +891,42 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
         if len(cfgs) > 1:
             notes.append(f"{_sys_name(s)}: the evaluations use {len(cfgs)} different system configs "
                          f"(`system_config` of the metrics); rows are not strictly comparable.")
+    return notes
 
+
+def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: evaluation report") -> Path:
+    """Write a Markdown report of the EVAL directories ``eval_dirs`` to ``out_md`` (figures in ``figures/`` next
+    to it) and return its path.
+
+    Args:
+        eval_dirs: EVAL directories written by ``seqampc evaluate`` (each with a ``metrics.json``; the metrics
+            file itself is accepted too). Directories of one (system, policy, training fraction) with different
+            seeds are aggregated as seeds (mean ± std over seeds, pooled n).
+        out_md: the Markdown file to write (its folder is created).
+        title: the report's heading.
+
+    Raises:
+        SeqampcError: no directories given, or a directory without a readable ``metrics.json``.
+    """
+    from seqampc.utils.io import atomic_write_text
+    from seqampc.utils.provenance import provenance
+
+    eval_dirs = [eval_dirs] if isinstance(eval_dirs, (str, os.PathLike)) else list(eval_dirs)
+    if not eval_dirs:
+        raise SeqampcError("build_report needs at least one EVAL directory (written by `seqampc evaluate`)")
+    entries = _unique(load_eval(d) for d in eval_dirs)
+    out_md = Path(out_md)
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    report_dir = out_md.parent
+    groups = _group(entries)
+    k = 1
+    for es in groups.values():
+        for e in es:
+            e.id = f"M{k}"
+            k += 1
+    entries = [e for es in groups.values() for e in es]
+
+    notes = _coverage_notes(groups, entries)
     t1 = _table1(groups)
     t2, t2b = _table2(groups)
     t3 = _table3(groups, notes)
