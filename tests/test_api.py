@@ -155,3 +155,38 @@ def test_design_reports_messages_through_report(tmp_path):
     again: list[str] = []
     design.get(s, cfg, directory=tmp_path, report=again.append)
     assert again == []
+
+
+LONG = 80
+"""Lines (docstring included) above which a function in src/ needs a ``# long: <reason>`` comment."""
+
+
+def long_functions(root: Path) -> list[str]:
+    """``path:line name (n lines)`` of every function over :data:`LONG` lines under ``root`` without a comment
+    line starting ``# long:`` right above its ``def`` (or its decorators) or on the ``def`` line."""
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        text = path.read_text()
+        lines = text.splitlines()
+        for node in ast.walk(ast.parse(text)):
+            if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            n = node.end_lineno - node.lineno + 1
+            first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+            above = lines[first - 2].strip() if first > 1 else ""
+            reason = "# long:" in lines[node.lineno - 1] or above.startswith("# long:")
+            if n > LONG and not reason:
+                found.append(f"{path.relative_to(root.parent)}:{node.lineno} {node.name} ({n} lines)")
+    return found
+
+
+def test_no_long_function_without_a_reason(tmp_path):
+    src = Path(__file__).resolve().parents[1] / "src"
+    assert long_functions(src) == []
+    # the check itself: a long function is found, a commented one and a short one are not
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    body = "".join(f"    x{i} = {i}\n" for i in range(LONG))
+    (pkg / "m.py").write_text(f"def long_one():\n{body}\n\n# long: one table\ndef kept():\n{body}\n\n"
+                              f"def short():\n    return 1\n")
+    assert long_functions(pkg) == [f"pkg/m.py:1 long_one ({LONG + 1} lines)"]

@@ -105,6 +105,52 @@ def is_current(path, samples: int, identity: dict) -> bool:
     return attrs is not None and bool(attrs.get("complete")) and int(attrs.get("n_samples", 0)) >= samples
 
 
+def _check_arguments(samples, chunk_size, seed, split, executor, workers):
+    """``(samples, chunk_size, seed, workers)`` validated (one-line :class:`SeqampcError` naming the option)."""
+    samples = _positive_int("--samples", samples)
+    chunk_size = _positive_int("--chunk-size", chunk_size)
+    seed = check_seed(seed)
+    check_split(split)
+    if executor not in ("local", "ray"):
+        raise SeqampcError(f"unknown executor {executor!r}; choose local or ray")
+    if workers is not None:
+        workers = _positive_int("--workers", workers)
+    return samples, chunk_size, seed, workers
+
+
+def _drawn_here(system, seed: int, split: str, chunk_size: int, res: dict, from_disk: bool) -> bool:
+    """Whether a chunk result holds the initial states (and parameters) this process draws for its index. A
+    mismatching chunk from disk is corrupt (False); one from a worker means another seqampc version (raises)."""
+    x0, p = sample_chunk(system, seed, split, int(res["index"]), chunk_size)
+    if np.array_equal(res["x0"], x0) and np.array_equal(res["p"], p):
+        return True
+    if from_disk:
+        return False
+    raise SeqampcError(f"a worker returned chunk {int(res['index'])} with other initial states than this "
+                       f"process draws; run the same seqampc version on every worker")
+
+
+def _describe(system, design, expert_config, seed: int, split: str, chunk_size: int):
+    """``(design, identity, meta)`` of the dataset: the design (default ``seqampc.design.get(system)``, refused
+    if it belongs to another system config), :func:`dataset_identity` and the attributes stored beside it."""
+    from seqampc import design as design_mod
+    from seqampc.expert import ExpertConfig
+    from seqampc.systems import modules_for
+    from seqampc.utils.provenance import provenance
+
+    cfg = expert_config or ExpertConfig()
+    d = design if design is not None else design_mod.get(system)
+    require_same("robust design", {"system": system.name, "system_hash": system.config_hash()}, d.identity(),
+                 "the design", "pass the design of this system config")
+    identity = dataset_identity(system, d, cfg, seed=seed, split=split, chunk_size=chunk_size)
+    modules = modules_for(system)  # workers import these before rebuilding the system; recorded for readers
+    meta = {"system": system.name, "system_modules": modules, "design": d.to_dict(),
+            "status_names": list(STATUS_NAMES),
+            "sizes": {"nx": system.nx, "nu": system.nu, "n_p": system.n_p, "N": system.N},
+            "provenance": provenance(seed)}
+    return d, identity, meta
+
+
 def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", chunk_size: int = DEFAULT_CHUNK_SIZE,
              workers: int | None = None, executor: str = "local", ray_address: str | None = None,
              expert_config=None, design=None, progress: bool = True, report=None) -> GenerationSummary:
@@ -120,31 +166,10 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
         expert_config: :class:`seqampc.expert.ExpertConfig` (default fatrop).
         design: the :class:`RobustDesign` (default ``seqampc.design.get(system)``).
     """
-    from seqampc import design as design_mod
-    from seqampc.expert import ExpertConfig
-    from seqampc.utils.provenance import provenance
-
-    samples = _positive_int("--samples", samples)
-    chunk_size = _positive_int("--chunk-size", chunk_size)
-    seed = check_seed(seed)
-    check_split(split)
-    if executor not in ("local", "ray"):
-        raise SeqampcError(f"unknown executor {executor!r}; choose local or ray")
-    if workers is not None:
-        workers = _positive_int("--workers", workers)
+    samples, chunk_size, seed, workers = _check_arguments(samples, chunk_size, seed, split, executor, workers)
     say = report or (lambda m: print(m, file=sys.stderr, flush=True))
-    cfg = expert_config or ExpertConfig()
-    d = design if design is not None else design_mod.get(system)
-    require_same("robust design", {"system": system.name, "system_hash": system.config_hash()}, d.identity(),
-                 "the design", "pass the design of this system config")
-    ddict = d.to_dict()
-    identity = dataset_identity(system, d, cfg, seed=seed, split=split, chunk_size=chunk_size)
-    from seqampc.systems import modules_for
-
-    modules = modules_for(system)  # workers import these before rebuilding the system; recorded for readers
-    meta = {"system": system.name, "system_modules": modules, "design": ddict, "status_names": list(STATUS_NAMES),
-            "sizes": {"nx": system.nx, "nu": system.nu, "n_p": system.n_p, "N": system.N},
-            "provenance": provenance(seed)}
+    d, identity, meta = _describe(system, design, expert_config, seed, split, chunk_size)
+    ddict, modules = meta["design"], meta["system_modules"]
     shapes = trailing_shapes(system.nx, system.nu, system.n_p, system.N)
     t0 = time.perf_counter()
     old = DatasetWriter.existing(out, identity)
@@ -165,13 +190,7 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
         corrupt = writer.n_corrupt
 
         def check_result(res: dict, from_disk: bool) -> bool:
-            x0, p = sample_chunk(system, seed, split, int(res["index"]), chunk_size)
-            if np.array_equal(res["x0"], x0) and np.array_equal(res["p"], p):
-                return True
-            if from_disk:
-                return False
-            raise SeqampcError(f"a worker returned chunk {int(res['index'])} with other initial states than this "
-                               f"process draws; run the same seqampc version on every worker")
+            return _drawn_here(system, seed, split, chunk_size, res, from_disk)
 
         for i in sorted(pending):
             if not check_result(pending[i], True):
