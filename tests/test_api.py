@@ -1,6 +1,8 @@
 """The public API the README documents: every ``from seqampc... import X`` and every ``module.attr`` use of an
-imported seqampc module in its python code blocks, and every dotted ``seqampc.x.y`` name anywhere in it, exists;
-``SafeController`` and ``DeployedController`` take ``(filt, propose)`` and say so when given the other order."""
+imported seqampc module in its python code blocks, every dotted ``seqampc.x.y`` name anywhere in it and every
+inline-code ``subpackage.attr`` (``expert.check_sequences``) exists; ``SafeController`` and ``DeployedController``
+take ``(filt, propose)`` and say so when given the other order; ``design.get`` reports through ``report=``; no
+function in src/ is over 80 lines without a ``# long:`` reason."""
 
 from __future__ import annotations
 
@@ -17,6 +19,16 @@ from seqampc.errors import SeqampcError
 README = Path(__file__).resolve().parents[1] / "README.md"
 _BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
 _DOTTED = re.compile(r"(?<![\w/.$-])seqampc(?:\.[A-Za-z_]\w*)+")
+_SPAN = re.compile(r"`[^`\n]+`")
+_FILE_SUFFIXES = {"py", "json", "md", "csv", "png", "npz", "pt", "zarr", "toml", "txt", "sh", "onnx", "so", "c"}
+
+
+def _subpackages() -> list[str]:
+    import pkgutil
+
+    import seqampc
+
+    return sorted(m.name for m in pkgutil.iter_modules(seqampc.__path__) if m.ispkg)
 
 
 def _resolve(dotted: str):
@@ -81,6 +93,12 @@ def documented_names(text: str) -> set[str]:
                     names.add(".".join([modules[c[0]], *c[1]]))
     for m in _DOTTED.finditer(text):
         names.add(m.group(0))
+    # inline code in the prose: `expert.check_sequences`, `study.run_study(...)` (a subpackage, then attributes)
+    sub = re.compile(r"(?<![\w./$-])(?:" + "|".join(_subpackages()) + r")(?:\.[A-Za-z_]\w*)+")
+    for span in _SPAN.findall(_BLOCK.sub("", text)):
+        for m in sub.finditer(span):
+            if m.group(0).rsplit(".", 1)[1] not in _FILE_SUFFIXES:
+                names.add("seqampc." + m.group(0))
     return names
 
 
@@ -103,12 +121,14 @@ def test_documented_names_parser_catches_a_missing_name():
             "s = systems.make('x'); systems.no_such_function(s); x = s.nx\n```\n"
             "```python\nimport seqampc.utils as u\nfrom seqampc import design\ndesign = compute(s)\n"
             "design.K_delta; u.threads.nothing\n```\n"
-            "prose names `seqampc.systems.NoSuchClass` and a path ~/.cache/seqampc.stuff\n")
+            "prose names `seqampc.systems.NoSuchClass` and a path ~/.cache/seqampc.stuff, the code spans "
+            "`expert.no_such_check(x)`, `s.step`, `design.py` and `expert.RobustNMPC`\n")
     names = documented_names(text)
     assert names == {"seqampc.systems", "seqampc.nosuchmodule", "seqampc.data.open_dataset", "seqampc.data.Nope",
                      "seqampc.systems.make", "seqampc.systems.no_such_function", "seqampc.systems.NoSuchClass",
                      "seqampc.utils", "seqampc.design", "seqampc.utils.threads", "seqampc.utils.threads.nothing",
-                     "seqampc.data"}  # not design.K_delta (a variable there); seqampc.data: the dotted text
+                     "seqampc.data", "seqampc.expert.no_such_check", "seqampc.expert.RobustNMPC"}
+    # not design.K_delta (a variable there), s.step (no module), design.py (a file); seqampc.data: the dotted text
     bad = set()
     for n in names:
         try:
@@ -116,7 +136,7 @@ def test_documented_names_parser_catches_a_missing_name():
         except AttributeError:
             bad.add(n)
     assert bad == {"seqampc.nosuchmodule", "seqampc.data.Nope", "seqampc.systems.no_such_function",
-                   "seqampc.systems.NoSuchClass", "seqampc.utils.threads.nothing"}
+                   "seqampc.systems.NoSuchClass", "seqampc.utils.threads.nothing", "seqampc.expert.no_such_check"}
 
 
 def test_controllers_take_filter_then_proposal(get_design):
