@@ -1,4 +1,4 @@
-"""The training loop: :func:`train`, a short driver over one helper per step (run folder, data, model, resume
+"""The training loop: :func:`train`, a short driver over one helper per step (run folder, data splits, model, resume
 state, epoch, record, checkpoint, best policy).
 
 Per epoch: shuffle (a generator seeded by ``(seed, epoch)``, so a resumed run draws the same batches), Adam steps
@@ -367,7 +367,7 @@ def _open_run(out, system, identity: dict):
     return run, state
 
 
-def _sources(cfg: TrainConfig, tr_ds, va_ds, device):
+def _splits(cfg: TrainConfig, tr_ds, va_ds, device):
     """``(train_src, val_src, in_memory)``: the ``fraction`` subset of ``tr_ds`` and all of ``va_ds``, in memory if
     both fit in ``memory_limit_gb`` (float32 rows), streamed from Zarr otherwise."""
     from seqampc import policies
@@ -529,7 +529,7 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
     tr_ds, va_ds, manifests, identity = _identity(cfg, data_dir, val_dir)
     system, design = tr_ds.system, tr_ds.design
     run, state = _open_run(out, system, identity)
-    train_src, val_src, in_memory = _sources(cfg, tr_ds, va_ds, device)
+    train_src, val_src, in_memory = _splits(cfg, tr_ds, va_ds, device)
     say(f"{system.name}: {train_src.n} train / {val_src.n} val samples "
         f"({'in memory' if in_memory else 'streamed from Zarr'}, {device})")
     net, opt, plateau = _model(cfg, system, design, train_src, device)
