@@ -2,9 +2,10 @@
 
     python benchmarks/expert_speed.py [--n quadcopter=100 kinematic_vehicle=100 dynamic_vehicle=20] [--seed 0]
 
-"landed": ``ExpertConfig(max_iter=300, hessian="exact")`` on CasADi's SX virtual machine (the expert before
-issue #14). "new": ``ExpertConfig()`` (iteration cap 60 as the cheap rejection, the dynamic vehicle's
-Gauss-Newton Hessian) with NLP functions compiled through :mod:`seqampc.expert.codegen`. Both solve every state
+"landed": ``ExpertConfig(max_iter=300, hessian="exact", tol=1e-8)`` on CasADi's SX virtual machine with IPOPT's
+default MUMPS settings (the expert before issue #14). "new": ``ExpertConfig()`` (iteration cap 60 as the cheap
+rejection, the dynamic vehicle's Gauss-Newton Hessian and tolerance 1e-6, ``nmpc.IPOPT_MUMPS``) with NLP functions
+compiled through :mod:`seqampc.expert.codegen`. Both solve every state
 in turn (interleaved, so machine load hits both alike); every solve is a cold start. Initial states: the
 quadcopter's ``compact`` box (the study's sampling box) and Hose et al.'s box, the vehicles' arena with
 random obstacle scenarios, each system with today's terminal set. Reported per system: verified-feasible
@@ -22,6 +23,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from unittest import mock
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import single_thread, write_results
@@ -32,9 +34,10 @@ import numpy as np
 from tqdm import tqdm
 
 from seqampc import design, systems
-from seqampc.expert import ExpertConfig, RobustNMPC
+from seqampc.expert import ExpertConfig, RobustNMPC, nmpc
 
-LANDED = ExpertConfig(max_iter=300, hessian="exact")
+LANDED = ExpertConfig(max_iter=300, hessian="exact", tol=1e-8)
+LANDED_MUMPS = {"mumps_scaling": 77, "mumps_permuting_scaling": 7, "mumps_pivot_order": 7}  # IPOPT's defaults
 CASES = {  # label -> (system, preset, default n)
     "quadcopter (compact box)": ("quadcopter", "compact", 100),
     "quadcopter (Hose et al.'s box)": ("quadcopter", None, 40),
@@ -85,7 +88,8 @@ def run(label, n, seed, cache_root):
     rng = np.random.default_rng(seed)
     P = s.sample_scenarios(rng, n) if s.n_p else [None] * n
     X0 = np.stack([s.sample_initial_states(rng, 1, P[i])[0] for i in range(n)])
-    landed = RobustNMPC(s, d, LANDED, codegen=False)
+    with mock.patch.dict(nmpc.IPOPT_MUMPS, LANDED_MUMPS):
+        landed = RobustNMPC(s, d, LANDED, codegen=False)
     new, t_compile, t_load = build_new(s, d, cache_root / label.split()[0])
     rows = {"landed": [], "new": []}
     for i in tqdm(range(n), desc=label, unit="state"):
@@ -139,8 +143,9 @@ def main():
             f"{fmt(a['rejected_median_iter'], '.0f')} / {fmt(b['rejected_median_iter'], '.0f')} | "
             f"{r['compile_s']:.1f} / {r['load_s']:.2f} |")
     table = "\n".join(lines) + (
-        f"\n\nlanded = `{LANDED!r}` on the SX VM; new = `ExpertConfig()` resolved per system (see the JSON's "
-        f"`config`), compiled (`-O1`, cached). Interleaved per state, cold starts, one thread, seed {args.seed}; "
+        f"\n\nlanded = `{LANDED!r}` on the SX VM with IPOPT's default MUMPS settings; new = `ExpertConfig()` "
+        f"resolved per system (see the JSON's `config`), compiled (`-O1`, cached). Interleaved per state, cold "
+        f"starts, one thread, seed {args.seed}; "
         f"wall time {time.time() - t0:.0f} s. The machine was shared with other jobs: compare the two columns of "
         f"one row, not rows across runs.\n")
     print(table)

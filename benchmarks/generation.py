@@ -162,7 +162,7 @@ def before_after(args) -> None:
 
     todo = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.samples}
     chunks = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.chunk_sizes}
-    paths = {"landed": (ExpertConfig(max_iter=300, hessian="exact"), "0"), "new": (ExpertConfig(), "1")}
+    paths = {"landed": (ExpertConfig(max_iter=300, hessian="exact", tol=1e-8), "0"), "new": (ExpertConfig(), "1")}
     probe = _Probe()
     t_all = time.time()
     results = {}

@@ -118,6 +118,47 @@ def test_gauss_newton_hessian_reaches_the_exact_hessian_optimum(get_design):
         ExpertConfig(hessian="bfgs")
 
 
+def test_tolerance_none_takes_the_systems_preferred_tol(get_design):
+    assert ExpertConfig().tol is None
+    kin = systems.make("kinematic_vehicle")
+    dyn = systems.make("dynamic_vehicle")
+    assert RobustNMPC(kin, get_design("kinematic_vehicle"), ExpertConfig(backend="ipopt")).config.tol == 1e-8
+    assert dyn.preferred_tol == 1e-6
+    assert RobustNMPC(kin, get_design("kinematic_vehicle"), ExpertConfig(tol=1e-7)).config.tol == 1e-7
+    for bad in (0.0, 1.0, -1e-6):
+        with pytest.raises(SeqampcError, match="expert tol must be in"):
+            ExpertConfig(tol=bad)
+
+
+def test_ipopt_mumps_settings_change_neither_iterates_nor_optimum(get_design):
+    """nmpc.IPOPT_MUMPS (no KKT scaling, AMD ordering) against IPOPT's default MUMPS settings: pure linear
+    algebra, so the same iteration count and the same optimum on feasible and infeasible states."""
+    from unittest import mock
+
+    from seqampc.expert import nmpc
+
+    s = systems.make("kinematic_vehicle")
+    d = get_design("kinematic_vehicle")
+    cfg = ExpertConfig(backend="ipopt")
+    new = RobustNMPC(s, d, cfg)
+    with mock.patch.dict(nmpc.IPOPT_MUMPS, {"mumps_scaling": 77, "mumps_permuting_scaling": 7,
+                                            "mumps_pivot_order": 7}):
+        default = RobustNMPC(s, d, cfg)
+    assert nmpc.IPOPT_MUMPS["mumps_scaling"] == 0
+    rng = np.random.default_rng(3)
+    P = s.sample_scenarios(rng, 6)
+    feasible = 0
+    for p in P:
+        x0 = s.sample_initial_states(rng, 1, p)[0]
+        a, b = default.solve(x0, p), new.solve(x0, p)
+        assert (a.status, a.iterations, a.feasible) == (b.status, b.iterations, b.feasible)
+        if a.feasible:
+            feasible += 1
+            assert b.cost == pytest.approx(a.cost, rel=1e-9)
+            np.testing.assert_allclose(b.U, a.U, atol=1e-7)
+    assert feasible >= 3
+
+
 def test_status_contract(get_design):
     """Malformed calls raise; every well-formed call is a status; fatrop never says "infeasible"."""
     s = systems.make("quadcopter")
@@ -151,7 +192,7 @@ def test_dynamic_vehicle_compiled_step_reaches_the_landed_optimum(get_design, mo
     assert new.config.hessian == "gauss_newton" and new.config.backend == "ipopt"
     assert new.compiler is None and "compiled step" in new.codegen_skipped
     assert len(list(tmp_path.glob("expert/dynamic_vehicle-*-step/step-*.so"))) == 1
-    landed = RobustNMPC(s, d, ExpertConfig(max_iter=300, hessian="exact"), codegen=False)
+    landed = RobustNMPC(s, d, ExpertConfig(max_iter=300, hessian="exact", tol=1e-8), codegen=False)
     x0 = np.zeros(s.nx)
     x0[:4] = s.start
     a, b = landed.solve(x0, s.default_params()), new.solve(x0, s.default_params())

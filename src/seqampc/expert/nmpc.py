@@ -30,7 +30,7 @@ from seqampc.expert.codegen import building, codegen_enabled, compiled_step, jit
 from seqampc.expert.feasibility import check_sequences
 from seqampc.systems.base import System
 
-__all__ = ["BACKENDS", "HESSIANS", "STATUSES", "ExpertConfig", "ExpertResult", "RobustNMPC"]
+__all__ = ["BACKENDS", "HESSIANS", "IPOPT_MUMPS", "STATUSES", "ExpertConfig", "ExpertResult", "RobustNMPC"]
 
 BACKENDS = ("fatrop", "ipopt")
 HESSIANS = ("exact", "gauss_newton")
@@ -39,6 +39,11 @@ CODEGEN_MAX_INSTRUCTIONS = 50_000
 -O1: the quadcopter (12.6k) compiles in ~17 s, the kinematic vehicle (4.2k) in ~7 s; the dynamic vehicle
 (139k: 40 stages of the 8-substep RK4) did not finish in 9 minutes (7 GB), and at -O0 it took 6 minutes and ran
 slower than the SX VM; it stays on the VM."""
+IPOPT_MUMPS = {"mumps_scaling": 0, "mumps_permuting_scaling": 0, "mumps_pivot_order": 0}
+"""MUMPS settings of every IPOPT solve: no scaling of the KKT matrix and AMD ordering (the defaults compute a
+scaling and choose an ordering in every factorisation). Pure linear algebra: on the benchmark states the iterates
+are the same (same iteration counts, optima equal to 1e-15 on the kinematic vehicle and quadcopter, to 1e-9 on
+the dynamic vehicle), and a dynamic vehicle solve takes ~25% less time (``benchmarks/results/expert_speed.md``)."""
 STATUSES = ("success", "acceptable", "max_iter", "infeasible", "failed", "invalid_input")
 """Normalised statuses (the raw solver string is kept in ``ExpertResult.raw_status``). The contract is one rule:
 a call that cannot describe a problem (``x0``/``p`` of the wrong shape, ``p`` missing) raises
@@ -65,8 +70,11 @@ class ExpertConfig:
     median of 94-157; at 60 the benchmark lost no accepted state (dataset generation: 1 of ~400 kinematic
     states, ``benchmarks/results/generation_before_after.md``). A max_iter result is still a candidate
     (``accept_max_iter``)."""
-    tol: float = 1e-8
-    """Solver optimality tolerance."""
+    tol: float | None = None
+    """Solver optimality tolerance (IPOPT: of the scaled NLP error); None: the system's ``preferred_tol``
+    (1e-8 unless the system sets another; the dynamic vehicle: 1e-6, measured in
+    ``benchmarks/results/expert_speed.md``: 17 instead of 20 iterations per accepted state, the same verified
+    states, optima within 6e-9 relative of the exact-Hessian 1e-8 solution)."""
     backoff: float = 1e-5
     """Extra constraint back-off inside the solver, so its solutions pass the NumPy check (tolerance 1e-6)."""
     accept_max_iter: bool = True
@@ -89,7 +97,7 @@ class ExpertConfig:
             raise SeqampcError(f"unknown expert backend {self.backend!r}; choose one of auto, {', '.join(BACKENDS)}")
         if not (isinstance(self.max_iter, int) and self.max_iter > 0):
             raise SeqampcError(f"expert max_iter must be a positive integer; got {self.max_iter!r}")
-        if not (0 < self.tol < 1):
+        if self.tol is not None and not (0 < self.tol < 1):
             raise SeqampcError(f"expert tol must be in (0, 1); got {self.tol!r}")
         if self.fallback is not None and self.fallback not in BACKENDS:
             raise SeqampcError(f"unknown fallback backend {self.fallback!r}; choose one of {', '.join(BACKENDS)} or None")
@@ -150,6 +158,8 @@ class RobustNMPC:
         if cfg.hessian == "auto":
             h = getattr(system, "preferred_hessian", "exact")
             cfg = dataclasses.replace(cfg, hessian=h if cfg.backend == "ipopt" else "exact")
+        if cfg.tol is None:
+            cfg = dataclasses.replace(cfg, tol=float(getattr(system, "preferred_tol", 1e-8)))
         if cfg.hessian == "gauss_newton" and cfg.backend != "ipopt":
             raise SeqampcError(f"expert hessian 'gauss_newton' needs backend 'ipopt' (fatrop derives its own "
                                f"Hessian); got backend {cfg.backend!r}")
@@ -270,7 +280,7 @@ class RobustNMPC:
             extra = {"hess_lag": hess} if hess is not None else {}
             opti.solver("ipopt", {"expand": expand, "print_time": False, **jit, **extra},
                         {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "sb": "yes",
-                         "constr_viol_tol": 1e-9, "mu_strategy": "adaptive"})
+                         "constr_viol_tol": 1e-9, "mu_strategy": "adaptive", **IPOPT_MUMPS})
 
     # ----------------------------------------------------------------------------------------------------
     def _guess_function(self) -> ca.Function:

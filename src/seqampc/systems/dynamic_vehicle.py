@@ -61,6 +61,9 @@ class DynamicVehicle(VehicleScenarioMixin, System):
     preferred_backend: ClassVar[str] = "ipopt"
     # ExpertConfig(hessian="auto"): without the RK4's second derivatives (same optima; benchmarks/expert_speed.md)
     preferred_hessian: ClassVar[str] = "gauss_newton"
+    # ExpertConfig(tol=None): IPOPT stops at a scaled NLP error of 1e-6 (17 instead of 20 iterations per accepted
+    # state; same verified states, optima within 6e-9 relative of the 1e-8 exact-Hessian ones; expert_speed.md)
+    preferred_tol: ClassVar[float] = 1e-6
 
     N: int = 40
     """Prediction horizon [steps] (paper: 40)."""
