@@ -215,3 +215,56 @@ def test_terminal_margin_benchmark_on_the_ci_study(ci_study):
     assert "| expert |" in mod.table(res)
     with pytest.raises(SystemExit, match="ellipsoid"):
         mod.measure(out, "kinematic_vehicle", points=10)
+
+
+CI_METRICS_FIXTURE = __import__("pathlib").Path(__file__).parent / "data" / "ci_study_metrics.json"
+_METRIC_SECTIONS = ("open_loop", "closed_loop", "closed_loop_disturbed", "training", "n_parameters")
+
+
+def ci_metrics(out) -> dict:
+    """``{"<system>/<run>": {"<section>/<key>/...": number}}``: every numeric leaf of the evaluations' metrics
+    sections (open and closed loop, disturbed, training outcome) of a study directory, without wall-clock
+    times. ``python tests/test_study.py <study dir>`` writes them to the committed fixture."""
+
+    def leaves(d, pre, acc):
+        if isinstance(d, dict):
+            for k, v in d.items():
+                leaves(v, f"{pre}/{k}" if pre else k, acc)
+        elif isinstance(d, list):
+            for i, v in enumerate(d):
+                leaves(v, f"{pre}/{i}", acc)
+        elif isinstance(d, (int, float)) and not isinstance(d, bool) and not pre.endswith(("wall_s", "_time")):
+            acc[pre] = float(d)
+        return acc
+
+    res = {}
+    for path in sorted(out.glob("eval/*/*/metrics.json")):
+        m = json.loads(path.read_text())
+        res[f"{path.parent.parent.name}/{path.parent.name}"] = leaves({k: m[k] for k in _METRIC_SECTIONS if k in m},
+                                                                      "", {})
+    return res
+
+
+def test_ci_study_metrics_match_the_committed_fixture(ci_study):
+    """The CI preset's metrics agree to 1e-9 with ``tests/data/ci_study_metrics.json``, produced by the code
+    before the robust OCP moved into :class:`seqampc.design.tube.TubeProblem` (issue #13: the move changes no
+    result). The fixture is only valid while the CI preset and the defaults of the expert, data generation,
+    training and evaluation stay fixed (and on this platform's NumPy/PyTorch arithmetic, which the trained
+    networks depend on); a deliberate change of any of them regenerates it with
+    ``python tests/test_study.py <study dir of the CI preset>``, saying so in the commit."""
+    out, _, _ = ci_study
+    got, want = ci_metrics(out), json.loads(CI_METRICS_FIXTURE.read_text())
+    assert sorted(got) == sorted(want)
+    for run, ref in want.items():
+        assert sorted(got[run]) == sorted(ref), run
+        for key, v in ref.items():
+            g = got[run][key]
+            assert (np.isnan(g) and np.isnan(v)) or abs(g - v) <= 1e-9 * max(1.0, abs(v)), (run, key, g, v)
+
+
+if __name__ == "__main__":  # regenerate the fixture from a finished CI study directory
+    import sys
+    from pathlib import Path
+
+    CI_METRICS_FIXTURE.parent.mkdir(exist_ok=True)
+    CI_METRICS_FIXTURE.write_text(json.dumps(ci_metrics(Path(sys.argv[1])), indent=1, sort_keys=True) + "\n")

@@ -53,7 +53,8 @@ import numpy as np
 
 from seqampc.design.robust import RobustDesign
 from seqampc.errors import SeqampcError
-from seqampc.expert.feasibility import CONSTRAINT_TOL, input_bounds
+from seqampc.design.tube import TubeProblem
+from seqampc.expert.feasibility import CONSTRAINT_TOL
 from seqampc.safety.wrapper import FilterStep
 from seqampc.systems.base import CasadiOps, System
 from seqampc.utils.identity import cache_root, design_artefact_hash, require_same
@@ -156,25 +157,61 @@ def _quad(d: list, W: np.ndarray):
 # --------------------------------------------------------------------------------------------------------------
 # the symbolic safety step
 # --------------------------------------------------------------------------------------------------------------
-class _Model:
-    """The system's component functions evaluated with :data:`NAN_FAITHFUL` on SX component lists."""
+class _SXAlgebra:
+    """The :class:`~seqampc.design.tube.TubeProblem` algebra on SX component lists, NaN-faithful: the system's
+    component functions evaluated with :data:`NAN_FAITHFUL`, matrix products that poison the entries NumPy's
+    ``0 * inf`` would make NaN, and NaN-propagating clipping."""
 
-    def __init__(self, system: System, ps: list) -> None:
-        self.m, self.ps = system.components(NAN_FAITHFUL), ps
+    def __init__(self, system: System) -> None:
+        self.m = system.components(NAN_FAITHFUL)
+
+    @staticmethod
+    def matvec(M, xs):
+        return _matvec(np.asarray(M, dtype=float), xs)
+
+    @staticmethod
+    def add(a, b):
+        return [x + y for x, y in zip(a, b)]
+
+    @staticmethod
+    def sub(a, b):
+        return [x - y for x, y in zip(a, b)]
+
+    @staticmethod
+    def clip(u, lo, hi):  # np.minimum(np.maximum(u, lo), hi): +-inf bounds leave u (and NaN) as it is
+        return [NAN_FAITHFUL.fmin(NAN_FAITHFUL.fmax(u[i], lo[i]), hi[i]) for i in range(len(u))]
+
+    @staticmethod
+    def quad(e, W):
+        return _quad(e, np.asarray(W, dtype=float))
+
+    def ref(self, ps):
         xr, ur = self.m.reference(ps)
-        self.xr, self.ur = [_sx(c) for c in xr], [_sx(c) for c in ur]
+        return [_sx(c) for c in xr], [_sx(c) for c in ur]
 
-    def step(self, x, u):
-        return [_sx(c) for c in self.m.step(x, u, self.ps)]
+    def step(self, x, u, ps):
+        return [_sx(c) for c in self.m.step(x, u, ps)]
 
-    def g(self, x, u):
-        return [_sx(c) for c in self.m.constraints(x, u, self.ps)]
+    def g(self, x, u, ps):
+        return [_sx(c) for c in self.m.constraints(x, u, ps)]
 
-    def hold(self, x):
-        return [_sx(c) for c in self.m.hold_input(x, self.ps)]
+    def hold(self, x, ps):
+        return [_sx(c) for c in self.m.hold_input(x, ps)]
 
-    def h(self, x):
-        return [_sx(c) for c in self.m.terminal_equalities(x, self.ps)]
+    def h(self, x, ps):
+        return [_sx(c) for c in self.m.terminal_equalities(x, ps)]
+
+    def stage_cost(self, x, u, ps):
+        return _sx(self.m.stage_cost(x, u, ps))
+
+    @staticmethod
+    def finite_or_zero(xs):
+        finite = _all([_finite(a) for a in xs])
+        return [ca.if_else(finite, a, 0.0) for a in xs], finite
+
+    @staticmethod
+    def nan_unless(finite, a):
+        return [_nan_if_not(finite, c) for c in a]
 
 
 def _syms(system: System):
@@ -186,98 +223,79 @@ def _syms(system: System):
 _CALL = {"never_inline": True}  # kept as call nodes: the generated C has one copy of each piece, not N
 
 
-def _stage_function(system: System, design: RobustDesign, tol: float, project: bool) -> ca.Function:
+def _stage_function(tp: TubeProblem, tol: float, project: bool) -> ca.Function:
     """``stage(x, v, p, cs, u_lo, u_hi) -> (u, x_next, ok, l, finite, v_applied)``: ``u = K_delta x + v`` (clipped
     to ``[u_lo, u_hi]`` with ``project``, NaN-propagating like NumPy), the tightened stage check
     ``g(x, u, p) + cs <= tol`` (every entry), the stage cost, whether ``x`` and ``u`` are finite, and the decision
     actually applied (``u - K_delta x`` with ``project``, else ``v`` itself)."""
+    system = tp.system
     x, p, xs, ps = _syms(system)
     v = ca.SX.sym("v", system.nu)
     cs = ca.SX.sym("cs", system.n_g)
     lo = ca.SX.sym("u_lo", system.nu)
     hi = ca.SX.sym("u_hi", system.nu)
-    m = _Model(system, ps)
-    fb = _matvec(np.asarray(design.K_delta, dtype=float), xs)
-    u = [fb[i] + v[i] for i in range(system.nu)]
-    if project:  # np.minimum(np.maximum(u, lo), hi): +-inf bounds leave u (and NaN) as it is
-        u = [NAN_FAITHFUL.fmin(NAN_FAITHFUL.fmax(u[i], lo[i]), hi[i]) for i in range(system.nu)]
-        v_applied = [u[i] - fb[i] for i in range(system.nu)]
-    else:
-        v_applied = [v[i] for i in range(system.nu)]
-    g = m.g(xs, u)
+    la = _SXAlgebra(system)
+    vs = ca.vertsplit(v)
+    u = tp.applied_input(la, xs, vs, 0, ([ca.vertsplit(lo)], [ca.vertsplit(hi)]) if project else None)
+    v_applied = tp.decision(la, xs, u) if project else vs
+    g = la.g(xs, u, ps)
     ok = _all([g[j] + cs[j] <= tol for j in range(len(g))])
-    cost = (_quad([a - b for a, b in zip(xs, m.xr)], system.Q)
-            + _quad([a - b for a, b in zip(u, m.ur)], system.R))
+    cost = tp.stage_cost(la, xs, u, ps)
     finite = _all([_finite(a) for a in xs + u])
     return ca.Function("stage", [x, v, p, cs, lo, hi],
-                       [ca.vertcat(*u), ca.vertcat(*m.step(xs, u)), ok, cost, finite, ca.vertcat(*v_applied)],
+                       [ca.vertcat(*u), ca.vertcat(*la.step(xs, u, ps)), ok, cost, finite, ca.vertcat(*v_applied)],
                        ["x", "v", "p", "cs", "u_lo", "u_hi"], ["u", "x_next", "ok", "l", "finite", "v_applied"], _CALL)
 
 
-def _terminal_function(system: System, design: RobustDesign, tol: float) -> ca.Function:
+def _terminal_function(tp: TubeProblem, tol: float) -> ca.Function:
     """``terminal(x_N, p) -> (ok, V_f, finite)``: terminal-set check of ``x_N`` (false if not finite), terminal
     cost ``||x_N - x_ref||_P^2`` at the raw ``x_N``, and whether ``x_N`` is finite."""
-    x, p, xs, ps = _syms(system)
-    m = _Model(system, ps)
-    finite_N = _all([_finite(a) for a in xs])
-    xN_safe = [ca.if_else(finite_N, a, 0.0) for a in xs]
-    if system.terminal == "ellipsoid":
-        val = _quad([a - b for a, b in zip(xN_safe, m.xr)], design.P)
-        lvl = float(design.terminal_level)
+    x, p, xs, ps = _syms(tp.system)
+    la = _SXAlgebra(tp.system)
+    xN_safe, finite_N = la.finite_or_zero(xs)
+    if tp.terminal == "ellipsoid":
+        val = tp.terminal_value(la, xN_safe, ps)
+        lvl = float(tp.terminal_level)
         term = (val - lvl) <= tol * max(1.0, lvl)
     else:
-        tt = np.asarray(design.terminal_tightening, dtype=float)
-        z = xN_safe
+        tt = np.asarray(tp.terminal_tightening, dtype=float)
+        zs, uzs = tp.braking(la, xN_safe, ps)
         flags = []
-        z_last = z
-        for _ in range(system.terminal_brake_steps + 1):
-            uz = m.hold(z)
-            gz = m.g(z, uz)
+        for z, uz in zip(zs, uzs):
+            gz = la.g(z, uz, ps)
             flags += [gz[j] + float(tt[j]) <= tol for j in range(len(gz))]
-            z_last = z
-            z = m.step(z, uz)
-        flags += [ca.fabs(hj) <= tol for hj in m.h(z_last)]
+        flags += [ca.fabs(hj) <= tol for hj in la.h(zs[-1], ps)]
         term = _all(flags)
-    vf = _quad([a - b for a, b in zip(xs, m.xr)], design.P)
+    vf = tp.terminal_value(la, xs, ps)
     return ca.Function("terminal", [x, p], [ca.logic_and(term, finite_N), vf, finite_N], ["x", "p"],
                        ["ok", "V_f", "finite"], _CALL)
 
 
-def _shift_function(system: System, design: RobustDesign) -> ca.Function:
-    """``shift_input(x_N, p) -> v_N = K_f(x_N) - K_delta x_N`` as in :meth:`SafetyFilter.shift` (NaN if ``x_N``
-    is not finite)."""
-    x, p, xs, ps = _syms(system)
-    m = _Model(system, ps)
-    finite = _all([_finite(a) for a in xs])
-    xz = [ca.if_else(finite, a, 0.0) for a in xs]
-    if system.terminal == "stop":
-        kf = m.hold(xz)
-    else:
-        e = [a - b for a, b in zip(xz, m.xr)]
-        kf = [m.ur[i] + d for i, d in enumerate(_matvec(np.asarray(design.K_f, dtype=float), e))]
-    fb = _matvec(np.asarray(design.K_delta, dtype=float), xz)
-    vN = [_nan_if_not(finite, kf[i] - fb[i]) for i in range(system.nu)]
+def _shift_function(tp: TubeProblem) -> ca.Function:
+    """``shift_input(x_N, p) -> v_N = K_f(x_N) - K_delta x_N`` (:meth:`TubeProblem.shift_input`, as in
+    :meth:`SafetyFilter.shift`; NaN if ``x_N`` is not finite)."""
+    x, p, xs, ps = _syms(tp.system)
+    vN = tp.shift_input(_SXAlgebra(tp.system), xs, ps)
     return ca.Function("shift_input", [x, p], [ca.vertcat(*vN)], ["x", "p"], ["v_N"], _CALL)
 
 
-def _check(system: System, design: RobustDesign, fns, bounds, x0: ca.SX, p: ca.SX, V: ca.SX):
+def _check(tp: TubeProblem, fns, bounds, x0: ca.SX, p: ca.SX, V: ca.SX):
     """Rollout and check of one decision sequence: ``(X, U, V_applied, state_ok, terminal_ok, cost)`` (cost inf if
     not finite)."""
     stage, terminal = fns
     lo, hi = bounds
-    cs = np.asarray(design.c, dtype=float)[None, :] * np.asarray(design.s, dtype=float)[:-1, None]  # [N, n_g]
-    X, U, Va, oks, fins = [x0], [], [], [], []
-    total = ca.SX(0)
-    for k in range(system.N):
+    cs = tp.stage_tightening  # [N, n_g]
+    X, U, Va, oks, fins, ls = [x0], [], [], [], [], [ca.SX(0)]
+    for k in range(tp.N):
         u, xn, ok, l, fin, va = stage(X[-1], V[k, :].T, p, ca.DM(cs[k]), ca.DM(lo[k]), ca.DM(hi[k]))
         U.append(u)
         Va.append(va.T)
         X.append(xn)
         oks.append(ok)
         fins.append(fin)
-        total = total + l
+        ls.append(l)
     term_ok, vf, fin_N = terminal(X[-1], p)
-    total = total + vf
+    total = tp.cost(ls, vf)
     # NaN/inf anywhere in the rollout -> inf (that is when NumPy's full quadratic forms are not finite)
     cost_finite = _all([_finite(total), fin_N] + fins)
     cost = ca.if_else(cost_finite, total, ca.inf)
@@ -286,12 +304,14 @@ def _check(system: System, design: RobustDesign, fns, bounds, x0: ca.SX, p: ca.S
 
 
 def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAINT_TOL, project: bool = True,
-                    name: str = "safe_step") -> ca.Function:
+                    name: str = "safe_step", *, problem: TubeProblem | None = None) -> ca.Function:
     """The single-state safety step as one SX :class:`casadi.Function` (see the module docstring).
 
     ``tol`` and ``project`` as in :class:`seqampc.safety.SafetyFilter`: with ``project`` both sequences' applied
     inputs are clipped to the tightened input box of each stage (:func:`seqampc.expert.feasibility.input_bounds`)
-    before the check, and the chosen sequence is shifted in its applied decisions ``U - K_delta X``.
+    before the check, and the chosen sequence is shifted in its applied decisions ``U - K_delta X``. ``problem``:
+    the robust OCP (:class:`seqampc.design.tube.TubeProblem`; default the design's own) whose formulas the graph
+    evaluates on the NaN-faithful SX algebra.
 
     The model pieces (one stage of the rollout and check, the terminal check, the terminal controller) are SX
     functions embedded as call nodes, so the generated C holds each once instead of ``2 N`` times.
@@ -303,14 +323,17 @@ def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAIN
     p = ca.SX.sym("p", s.n_p)
     Vc = ca.SX.sym("V_candidate", N, nu)
     Vp = ca.SX.sym("V_proposal", N, nu)
-    fns = (_stage_function(s, design, tol, project), _terminal_function(s, design, tol))
+    tp = problem if problem is not None else TubeProblem.default(system, design)
+    if tp.system is not system or tp.design is not design:
+        raise SeqampcError("build_safe_step: the TubeProblem belongs to another system or design")
+    fns = (_stage_function(tp, tol, project), _terminal_function(tp, tol))
     if project:
-        bounds = input_bounds(s, design)
+        bounds = tp.input_bounds()
     else:
         bounds = (np.full((N, nu), -np.inf), np.full((N, nu), np.inf))
-    shift = _shift_function(s, design)
-    Xc, Uc, Vc_a, state_c, term_c, cost_c = _check(s, design, fns, bounds, x, p, Vc)
-    Xp, Up, Vp_a, state_p, term_p, cost_p = _check(s, design, fns, bounds, x, p, Vp)
+    shift = _shift_function(tp)
+    Xc, Uc, Vc_a, state_c, term_c, cost_c = _check(tp, fns, bounds, x, p, Vc)
+    Xp, Up, Vp_a, state_p, term_p, cost_p = _check(tp, fns, bounds, x, p, Vp)
     cand_ok = ca.logic_and(state_c, term_c)
     # a proposal with any NaN/inf entry is inadmissible as such (as in SafetyFilter; not repaired by projection)
     fin_p = _all([_finite(Vp[i, j]) for i in range(N) for j in range(nu)])
@@ -484,7 +507,8 @@ class CompiledFilter:
 
 
 def compile_filter(system: System, design: RobustDesign, codegen: bool = True, tol: float = CONSTRAINT_TOL,
-                   project: bool = True, directory: str | os.PathLike | None = None) -> CompiledFilter:
+                   project: bool = True, directory: str | os.PathLike | None = None, *,
+                   problem: TubeProblem | None = None) -> CompiledFilter:
     """The single-state safety step of ``system`` with its verified ``design``, ready to call.
 
     Args:
@@ -493,8 +517,10 @@ def compile_filter(system: System, design: RobustDesign, codegen: bool = True, t
         tol, project: as in :class:`seqampc.safety.SafetyFilter` (same defaults).
         directory: where compiled libraries are cached (default :func:`deploy_cache_dir`); a sub-directory
             ``<system>-<system hash>-<design artefact hash>-v<format>`` holds one library per generated source.
+        problem: the robust OCP (:class:`seqampc.design.tube.TubeProblem`; default the design's own); its
+            margins are constants of the generated source, so they enter the library's name.
     """
-    fn = build_safe_step(system, design, tol, project)
+    fn = build_safe_step(system, design, tol, project, problem=problem)
     library = None
     compiler = find_compiler() if codegen else None
     if compiler is not None:

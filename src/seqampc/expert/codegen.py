@@ -84,11 +84,14 @@ def expert_cache_dir() -> Path:
     return cache_root("expert")
 
 
-def problem_key(system, design, config) -> str:
-    """``<system>-<system hash>-<design artefact hash>-<expert config hash>``: one directory per problem."""
+def problem_key(system, design, config, problem=None) -> str:
+    """``<system>-<system hash>-<design artefact hash>-<expert config hash>``: one directory per problem (the
+    hash also covers the margins of a non-default :class:`~seqampc.design.tube.TubeProblem`)."""
     from seqampc.utils.identity import design_artefact_hash, stable_hash
 
     fields = {k: getattr(config, k) for k in config.__dataclass_fields__}
+    if problem is not None and not problem.is_default:
+        fields["tube_problem"] = problem.identity()
     return f"{system.name}-{system.config_hash()}-{design_artefact_hash(design)}-{stable_hash(fields, 10, default=str)}"
 
 
@@ -119,11 +122,11 @@ def _temporary_directory(directory: Path) -> Path:
     return Path(tempfile.mkdtemp(dir=root))
 
 
-def jit_options(system, design, config, compiler: str) -> dict:
+def jit_options(system, design, config, compiler: str, problem=None) -> dict:
     """CasADi Function options that JIT-compile through the caching wrapper, with temporary files in a fresh
     directory per build (the source name is fixed, so that the generated source, whose symbol prefix is derived
     from it, is the same in every build of the problem)."""
-    return jit_options_in(expert_cache_dir() / problem_key(system, design, config), compiler)
+    return jit_options_in(expert_cache_dir() / problem_key(system, design, config, problem), compiler)
 
 
 def jit_options_in(directory: Path, compiler: str) -> dict:

@@ -25,6 +25,7 @@ import casadi as ca
 import numpy as np
 
 from seqampc.design.robust import RobustDesign
+from seqampc.design.tube import CasadiAlgebra, TubeProblem
 from seqampc.errors import SeqampcError
 from seqampc.expert.codegen import building, codegen_enabled, compiled_step, jit_options
 from seqampc.expert.feasibility import check_sequences
@@ -136,10 +137,13 @@ class RobustNMPC:
     """The robust NMPC expert of one system and design; build once, call :meth:`solve` many times."""
 
     def __init__(self, system: System, design: RobustDesign, config: ExpertConfig | None = None,
-                 codegen: bool | None = None) -> None:
+                 codegen: bool | None = None, *, problem: TubeProblem | None = None) -> None:
         """Build the solver.
 
         Args:
+            problem: the robust OCP to solve (:class:`seqampc.design.tube.TubeProblem`, e.g. with extra
+                margins); default the design's own, ``TubeProblem.default(system, design)``. Its solutions are
+                verified against the same problem.
             codegen: JIT-compile the NLP functions with the system C compiler, cached on disk
                 (:mod:`seqampc.expert.codegen`; the first build of a problem compiles, later builds and other
                 processes load the cached objects). None: on unless ``SEQAMPC_EXPERT_CODEGEN=0``; without a
@@ -152,6 +156,9 @@ class RobustNMPC:
                      f"recompute it with `seqampc design --system {system.name}` for this config")
         self.system = system
         self.design = design
+        if problem is not None and (problem.system is not system or problem.design is not design):
+            raise SeqampcError("RobustNMPC: the TubeProblem belongs to another system or design")
+        self.problem = problem if problem is not None else TubeProblem.default(system, design)
         cfg = config or ExpertConfig()
         if cfg.backend == "auto":
             cfg = dataclasses.replace(cfg, backend=getattr(system, "preferred_backend", "fatrop"))
@@ -187,8 +194,7 @@ class RobustNMPC:
         X.append(opti.variable(nx))
         x0 = opti.parameter(nx)
         p = opti.parameter(n_p) if n_p else ca.DM.zeros(0, 1)
-        K = ca.DM(d.K_delta)
-        xr, _ur = cm.ref(p)
+        tp = self.problem
         cost = 0
         step, self._split = cm.step, False
         if self.compiler:
@@ -202,40 +208,38 @@ class RobustNMPC:
                 else:
                     self.codegen_skipped = f"~{size} SX instructions > {CODEGEN_MAX_INSTRUCTIONS}"
                 self.compiler = None  # gcc would take many minutes and gigabytes on one flat function
+        la = CasadiAlgebra(s, step)  # the TubeProblem's formulas on CasADi vectors, with the (compiled) step
         step_rows: list[int] = []  # rows that contain the model step (their curvature is left out by "gauss_newton")
+        stage_costs = []
         for k in range(N):
-            uk = K @ X[k] + V[k]
+            uk = tp.applied_input(la, X[k], V[k])
             step_rows.extend(range(opti.ng, opti.ng + nx))
-            opti.subject_to(X[k + 1] == step(X[k], uk, p))
+            opti.subject_to(X[k + 1] == la.step(X[k], uk, p))
             if k == 0:
                 opti.subject_to(X[0] == x0)
-            tight = ca.DM(d.tightening(k) + cfg.backoff)
-            opti.subject_to(cm.g(X[k], uk, p) <= -tight)
-            cost = cost + cm.cost(X[k], uk, p)
-        eN = X[N] - xr
-        Pm = ca.DM(d.P)
-        cost = cost + ca.bilin(Pm, eN, eN)
+            tight = ca.DM(tp.stage_tightening[k] + cfg.backoff)
+            opti.subject_to(la.g(X[k], uk, p) <= -tight)
+            stage_costs.append(tp.stage_cost(la, X[k], uk, p))
+        eN = tp.terminal_error(la, X[N], p)
+        # one error expression, two quadratic forms (cost and constraint): sharing the form would change the
+        # derivatives' rounding and so the iterates of a solve stopped at max_iter
+        cost = tp.cost(stage_costs, tp.terminal_value(la, X[N], p, eN))
         if s.terminal == "ellipsoid":
-            level = d.terminal_level
+            level = tp.terminal_level
             if level <= 0:
                 raise SeqampcError(f"{s.name}: the tightened terminal set is empty; reduce the disturbance bound")
-            opti.subject_to(ca.bilin(Pm, eN, eN) <= level * (1 - 1e-6) - cfg.backoff)
+            opti.subject_to(tp.terminal_value(la, X[N], p, eN) <= level * (1 - 1e-6) - cfg.backoff)
         else:
             # safe stop: the M-step braking rollout of K_f from x_N keeps the terminally tightened constraints
             # and ends at rest (for M > 0 the rest state is reached by construction of K_f; M = 0: h(x_N) = 0)
-            tight_f = -ca.DM(d.terminal_tightening + cfg.backoff)
-            z = X[N]
-            for j in range(s.terminal_brake_steps):
-                uz = cm.hold(z, p)
+            tight_f = -ca.DM(tp.terminal_tightening + cfg.backoff)
+            zs, uzs = tp.braking(la, X[N], p)
+            for j, (z, uz) in enumerate(zip(zs, uzs)):
                 if j:
                     step_rows.extend(range(opti.ng, opti.ng + cm.g.size1_out(0)))
-                opti.subject_to(cm.g(z, uz, p) <= tight_f)
-                z = step(z, uz, p)
-            if s.terminal_brake_steps == 0:
-                opti.subject_to(cm.h(X[N], p) == 0)
-            else:
-                step_rows.extend(range(opti.ng, opti.ng + cm.g.size1_out(0)))
-            opti.subject_to(cm.g(z, cm.hold(z, p), p) <= tight_f)
+                if j == tp.brake_steps == 0:
+                    opti.subject_to(la.h(z, p) == 0)
+                opti.subject_to(la.g(z, uz, p) <= tight_f)
         opti.minimize(cost)
         # One Function (x0, p, z_init) -> z over all stage-ordered variables z = [x_0, v_0, ..., x_N]: calling it
         # skips Opti's per-solve bookkeeping (measured ~20 ms on the kinematic vehicle vs 0.4 ms here).
@@ -243,7 +247,7 @@ class RobustNMPC:
         p_in = p if n_p else opti.parameter(0)
         self._opti, self._X, self._V, self._x0, self._p = opti, X, V, x0, p
         # the NLP functions are generated and compiled (or loaded from the cache) here
-        jit = jit_options(s, d, cfg, self.compiler) if self.compiler else {}
+        jit = jit_options(s, d, cfg, self.compiler, tp) if self.compiler else {}
         hess = self._gauss_newton_hessian(opti, step_rows) if cfg.hessian == "gauss_newton" else None
         with building(jit):
             self._build_solver(opti, cfg, jit, hess, expand=not self._split)
@@ -353,7 +357,7 @@ class RobustNMPC:
                 self._fallback_solver = RobustNMPC(self.system, self.design,
                                                    dataclasses.replace(self.config, backend=fb, fallback=None,
                                                                        hessian="auto"),
-                                                   codegen=self._codegen_arg)
+                                                   codegen=self._codegen_arg, problem=self.problem)
             r2 = self._fallback_solver._solve_once(x0, p, warm_start)
             r2.solve_time += r.solve_time
             r2.info["fallback_from"] = {"backend": self.config.backend, "status": r.status}
@@ -393,7 +397,7 @@ class RobustNMPC:
     def _finish(self, x0, p, X, U, V, status, raw, iters, solve_time) -> ExpertResult:
         s = self.system
         candidate = status in ("success", "acceptable") or (status == "max_iter" and self.config.accept_max_iter)
-        chk = check_sequences(s, self.design, x0, U, p if s.n_p else None)
+        chk = check_sequences(s, self.design, x0, U, p if s.n_p else None, problem=self.problem)
         dyn_err = float(np.max(np.abs(chk.X - X))) if np.all(np.isfinite(X)) else float("inf")
         feasible = bool(candidate and chk.feasible and dyn_err <= 1e-5)
         return ExpertResult(x0=x0, p=p, X=chk.X, U=U, V=V, cost=float(chk.cost), status=status, raw_status=raw,
@@ -423,19 +427,15 @@ class RobustNMPC:
         return "failed"
 
     def shift(self, result: ExpertResult) -> tuple[np.ndarray, np.ndarray]:
-        """Warm start for the next step: drop stage 0 and append the terminal controller's input."""
-        s, d = self.system, self.design
+        """Warm start for the next step: drop stage 0 and append the terminal controller's input
+        (:meth:`TubeProblem.terminal_input`, as decision ``K_f(x_N) - K_delta x_N``) and its successor state."""
+        s, tp = self.system, self.problem
+        pp = result.p if s.n_p else None
         X, V = result.X, result.V
         xN = X[-1]
-        pp = result.p if s.n_p else None
-        if s.terminal == "stop":
-            uN = s.hold_input(xN, pp)
-        else:
-            xr, ur = s.reference(pp)
-            uN = ur + d.K_f @ (xN - xr)
-        vN = uN - d.K_delta @ xN
+        uN = tp.terminal_input(tp.numpy, xN, pp)
         xN1 = s.step(xN, uN, pp)
-        return np.vstack([X[1:], xN1[None]]), np.vstack([V[1:], vN[None]])
+        return np.vstack([X[1:], xN1[None]]), np.vstack([V[1:], tp.decision(tp.numpy, xN, uN)[None]])
 
     def closed_loop(self, x0, p=None, steps: int = 10, progress=None) -> list[ExpertResult]:
         """Receding-horizon simulation on the nominal model with warm starts; stops early on failure."""

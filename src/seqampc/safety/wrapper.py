@@ -27,7 +27,8 @@ import numpy as np
 
 from seqampc.design.robust import RobustDesign
 from seqampc.errors import SeqampcError
-from seqampc.expert.feasibility import CONSTRAINT_TOL, check_decisions, terminal_input
+from seqampc.design.tube import TubeProblem
+from seqampc.expert.feasibility import CONSTRAINT_TOL, check_decisions, shift_decisions
 from seqampc.systems.base import System
 
 __all__ = ["FilterStep", "SafeController", "SafetyFilter", "initial_candidate"]
@@ -75,15 +76,20 @@ class SafetyFilter:
             brakes or steers hard, and a network overshoots them by a little: unprojected, such a proposal fails
             the State check for a violation a saturating actuator would never produce. The projection is a
             fixed function of the proposal, so the check still decides on exactly what is applied.
+        problem: the robust OCP to check and shift against (:class:`seqampc.design.tube.TubeProblem`, e.g. with
+            extra margins); default the design's own, ``TubeProblem.default(system, design)``.
     """
 
-    def __init__(self, system: System, design: RobustDesign, tol: float = CONSTRAINT_TOL, project: bool = True) -> None:
+    def __init__(self, system: System, design: RobustDesign, tol: float = CONSTRAINT_TOL, project: bool = True, *,
+                 problem: TubeProblem | None = None) -> None:
         from seqampc.utils.identity import require_same
 
         require_same("robust design", {"system": system.name, "system_hash": system.config_hash()},
                      {"system": design.system, "system_hash": design.system_hash}, "the design",
                      "compute the design of this system config")
         self.system, self.design, self.tol, self.project = system, design, tol, project
+        self.problem = problem if problem is not None else TubeProblem.default(system, design)
+        """The robust OCP checked and shifted (:class:`seqampc.design.tube.TubeProblem`; default: the design's)."""
         self.N = system.N
 
     def _p(self, p, batch):
@@ -96,13 +102,7 @@ class SafetyFilter:
 
     def shift(self, X: np.ndarray, V: np.ndarray, p=None) -> np.ndarray:
         """``[V_1..V_{N-1}, K_f(x_N) - K_delta x_N]`` for predictions ``X [..., N+1, nx]``, ``V [..., N, nu]``."""
-        xN = X[..., -1, :]
-        pb = self._p(p, xN.shape[:-1])
-        finite = np.all(np.isfinite(xN), axis=-1, keepdims=True)
-        xN_safe = np.where(finite, xN, 0.0)
-        vN = terminal_input(self.system, self.design, xN_safe, pb) - xN_safe @ self.design.K_delta.T
-        vN = np.where(finite, vN, np.nan)
-        return np.concatenate([V[..., 1:, :], vN[..., None, :]], axis=-2)
+        return shift_decisions(self.system, self.design, X, V, self._p(p, X.shape[:-2]), problem=self.problem)
 
     def step(self, x, V_candidate, V_proposal, p=None) -> FilterStep:
         """One step of Algorithm 1 from states ``x [..., nx]`` (see the module docstring).
@@ -125,9 +125,9 @@ class SafetyFilter:
         # admissible already, so projecting it changes nothing beyond the tolerance
         both = np.stack([np.broadcast_to(Vc, batch + Vc.shape[-2:]), np.broadcast_to(Vp, batch + Vp.shape[-2:])])
         chk = check_decisions(s, self.design, x[None], both, None if pb is None else pb[None], tol=self.tol,
-                              project=self.project)
+                              project=self.project, problem=self.problem)
         if self.project:  # the decisions actually applied: U - K_delta X along the (clipped) rollout
-            both = chk.U - chk.X[..., :-1, :] @ self.design.K_delta.T
+            both = self.problem.decision(self.problem.numpy, chk.X[..., :-1, :], chk.U)
         # a proposal with any NaN/inf entry is inadmissible as such (not repaired by the projection)
         finite = np.all(np.isfinite(Vp), axis=(-1, -2))
         cand_ok = chk.feasible[0]

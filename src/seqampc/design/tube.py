@@ -1,0 +1,319 @@
+"""The robust optimal control problem, written once: :class:`TubeProblem`.
+
+The tube MPC problem of a system and its robust design (paper, eq. (1)-(4)) is, for decisions ``v_0..v_{N-1}``:
+
+* **rollout** ``u_k = K_delta x_k + v_k`` (optionally clipped to the tightened input box of stage ``k``),
+  ``x_{k+1} = f(x_k, u_k, p)``;
+* **stage constraints** ``g(x_k, u_k, p) + t_k <= 0`` with the per-stage tightening
+  ``t_k = c s_k + stage_margin`` (``stage_tightening [N, n_g]``);
+* **terminal constraint**: ellipsoid ``||x_N - x_ref||_P^2 <= terminal_level`` (the design's
+  ``(sqrt(alpha) - alpha_s s_N)^2`` times ``terminal_scale``), or safe stop: the ``M``-step braking rollout of the
+  hold controller from ``x_N`` (:meth:`TubeProblem.braking`) keeps ``g + terminal_tightening <= 0`` and ends at
+  rest (``h(z_M) = 0``);
+* **terminal input** ``K_f(x_N)`` (ellipsoid: ``u_ref + K_f (x_N - x_ref)``; safe stop: the hold input) and the
+  **shift** ``[v_1..v_{N-1}, K_f(x_N) - K_delta x_N]``;
+* **cost** ``sum_k l(x_k, u_k, p) + ||x_N - x_ref||_P^2`` (``l`` the system's stage cost).
+
+The formulas are methods that take an *algebra* ``la``: the vector operations (``matvec``, ``add``, ``clip``,
+``quad``, ...) and the system's model (``step``, ``g``, ``hold``, ``h``, ``ref``, ``stage_cost``) in one
+representation, the way :class:`~seqampc.systems.System` writes its model over ``ops``. Three algebras evaluate
+them: :class:`NumpyAlgebra` (batched arrays ``[..., n]``, NaN propagating: the admissibility check of
+:mod:`seqampc.expert.feasibility` and the safety wrapper), :class:`CasadiAlgebra` (CasADi column vectors: the
+expert's ``Opti`` problem, written stage by stage for fatrop) and the NaN-faithful SX algebra of
+:mod:`seqampc.deploy.filter` (component lists: the compiled safety filter). How each compares the values with
+its tolerance (solver back-off, check tolerance) stays with the evaluator; what is constrained, by how much,
+and what is applied lives here.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from seqampc.design.robust import RobustDesign
+from seqampc.errors import SeqampcError
+from seqampc.systems.base import System
+
+__all__ = ["CasadiAlgebra", "NumpyAlgebra", "TubeProblem"]
+
+
+class _ArrayAlgebra:
+    """Vector sums of array-like vectors (NumPy arrays, CasADi matrices)."""
+
+    @staticmethod
+    def add(a, b):
+        return a + b
+
+    @staticmethod
+    def sub(a, b):
+        return a - b
+
+
+class NumpyAlgebra(_ArrayAlgebra):
+    """Batched NumPy vectors ``[..., n]`` with the system's unchecked model (:attr:`System.numpy`): NaN and inf
+    propagate (callers silence floating-point warnings). ``p`` is ``[..., n_p]`` (empty for ``n_p == 0``)."""
+
+    def __init__(self, system: System) -> None:
+        self.system, self.m = system, system.numpy
+
+    @staticmethod
+    def matvec(M, x):
+        return x @ np.asarray(M).T
+
+    @staticmethod
+    def clip(u, lo, hi):
+        return np.minimum(np.maximum(u, lo), hi)
+
+    @staticmethod
+    def quad(e, W):
+        return np.einsum("...i,ij,...j->...", e, W, e)
+
+    def _pp(self, p):
+        return p if self.system.n_p else None
+
+    def ref(self, p):
+        return self.m.reference(self._pp(p))
+
+    def step(self, x, u, p):
+        return self.m.step(x, u, self._pp(p))
+
+    def g(self, x, u, p):
+        return self.m.constraints(x, u, self._pp(p))
+
+    def hold(self, x, p):
+        return self.m.hold_input(x, self._pp(p))
+
+    def h(self, x, p):
+        return self.m.terminal_equalities(x, self._pp(p))
+
+    def stage_cost(self, x, u, p):
+        return self.m.stage_cost(x, u, self._pp(p))
+
+    @staticmethod
+    def finite_or_zero(x):
+        """``(x with every non-finite vector replaced by 0, finite [..., 1])``."""
+        finite = np.all(np.isfinite(x), axis=-1, keepdims=True)
+        return np.where(finite, x, 0.0), finite
+
+    @staticmethod
+    def nan_unless(finite, a):
+        return np.where(finite, a, np.nan)
+
+
+class CasadiAlgebra(_ArrayAlgebra):
+    """CasADi column vectors (SX or MX) with the system's CasADi functions; ``step`` may be replaced (the
+    expert's compiled model step)."""
+
+    def __init__(self, system: System, step: ca.Function | None = None) -> None:
+        self.cm = system.casadi
+        self._step = step if step is not None else self.cm.step
+
+    @staticmethod
+    def matvec(M, x):
+        return ca.DM(np.asarray(M, dtype=float)) @ x
+
+    @staticmethod
+    def clip(u, lo, hi):
+        return ca.fmin(ca.fmax(u, ca.DM(lo)), ca.DM(hi))
+
+    @staticmethod
+    def quad(e, W):
+        return ca.bilin(ca.DM(np.asarray(W, dtype=float)), e, e)
+
+    def ref(self, p):
+        return self.cm.ref(p)
+
+    def step(self, x, u, p):
+        return self._step(x, u, p)
+
+    def g(self, x, u, p):
+        return self.cm.g(x, u, p)
+
+    def hold(self, x, p):
+        return self.cm.hold(x, p)
+
+    def h(self, x, p):
+        return self.cm.h(x, p)
+
+    def stage_cost(self, x, u, p):
+        return self.cm.cost(x, u, p)
+
+    @staticmethod
+    def finite_or_zero(x):
+        return x, True
+
+    @staticmethod
+    def nan_unless(finite, a):
+        return a
+
+
+class TubeProblem:
+    """The robust OCP of ``system`` with its verified ``design`` (see the module docstring).
+
+    Args:
+        stage_margin: extra tightening added to every stage constraint and to the terminal (stop-set)
+            tightening, ``>= 0``; a scalar or ``[n_g]`` (same units as ``g``). 0 is the paper's problem.
+        terminal_scale: factor in ``(0, 1]`` on the tightened terminal level (ellipsoid systems). 1 is the
+            paper's problem.
+
+    Attributes (arrays, read only): ``K_delta [nu, nx]``, ``K_f [nu, nx]``, ``P [nx, nx]``,
+    ``stage_tightening [N, n_g]`` (``c s_k + stage_margin``), ``terminal_tightening [n_g]`` (``c s_inf +
+    stage_margin``), ``terminal_level`` (float), ``N``, ``terminal`` ("ellipsoid" or "stop"),
+    ``brake_steps`` (``M``).
+    """
+
+    def __init__(self, system: System, design: RobustDesign, *, stage_margin=0.0, terminal_scale: float = 1.0) -> None:
+        N = len(design.s) - 1
+        if N != system.N:
+            raise SeqampcError(f"design horizon {N} != system horizon {system.N}; recompute the design")
+        margin = np.asarray(stage_margin, dtype=float)
+        if margin.shape not in ((), (system.n_g,)) or not np.all(np.isfinite(margin)) or np.any(margin < 0):
+            raise SeqampcError(f"stage_margin must be a finite number >= 0 or {system.n_g} of them; got {stage_margin!r}")
+        if not (isinstance(terminal_scale, (int, float)) and 0 < terminal_scale <= 1):
+            raise SeqampcError(f"terminal_scale must be in (0, 1]; got {terminal_scale!r}")
+        self.system, self.design = system, design
+        self.N, self.terminal = N, system.terminal
+        self.brake_steps = system.terminal_brake_steps if system.terminal == "stop" else 0
+        self.stage_margin, self.terminal_scale = margin, float(terminal_scale)
+        self.K_delta = np.asarray(design.K_delta, dtype=float)
+        self.K_f = None if design.K_f is None else np.asarray(design.K_f, dtype=float)
+        self.P = np.asarray(design.P, dtype=float)
+        tight = design.c * design.s[:-1, None]  # [N, n_g]; c_j s_k
+        term = design.terminal_tightening
+        if np.any(margin):
+            tight, term = tight + margin, term + margin
+        self.stage_tightening = tight
+        self.terminal_tightening = term
+        level = design.terminal_level
+        self.terminal_level = float(level * terminal_scale) if terminal_scale != 1 else level
+        for a in (self.stage_tightening, self.terminal_tightening, self.K_delta, self.P):
+            a.setflags(write=False)
+        self._bounds = None
+        self.numpy = NumpyAlgebra(system)
+        """The NumPy algebra of this problem's system (batched, NaN-faithful)."""
+
+    @classmethod
+    def default(cls, system: System, design: RobustDesign) -> TubeProblem:
+        """The paper's problem (no extra margins) of ``system`` and ``design``, cached on the design."""
+        cached = design.__dict__.get("_tube_problem")
+        if cached is not None and cached.system is system:
+            return cached
+        tp = cls(system, design)
+        design.__dict__["_tube_problem"] = tp  # per-design cache (not a dataclass field)
+        return tp
+
+    @property
+    def is_default(self) -> bool:
+        """No extra margins (the paper's problem)."""
+        return not np.any(self.stage_margin) and self.terminal_scale == 1.0
+
+    def identity(self) -> dict:
+        """The margins (what distinguishes this problem from the design's default one)."""
+        return {"stage_margin": self.stage_margin.tolist(), "terminal_scale": self.terminal_scale}
+
+    # --- the formulas (over an algebra ``la``) ----------------------------------------------------------------
+    def applied_input(self, la, x, v, k: int | None = None, bounds=None):
+        """``u = K_delta x + v``; with ``bounds = (u_lo, u_hi)`` (``[N, nu]``) clipped to row ``k``."""
+        u = la.add(la.matvec(self.K_delta, x), v)
+        if bounds is not None:
+            u = la.clip(u, bounds[0][k], bounds[1][k])
+        return u
+
+    def decision(self, la, x, u):
+        """The decision that applies ``u`` at ``x``: ``v = u - K_delta x``."""
+        return la.sub(u, la.matvec(self.K_delta, x))
+
+    def rollout(self, la, x0, vs, p, bounds=None) -> tuple[list, list]:
+        """Nominal rollout of decisions ``vs`` (a sequence of ``N`` decision vectors) -> ``(xs [N+1], us [N])``."""
+        xs, us = [x0], []
+        for k, v in enumerate(vs):
+            u = self.applied_input(la, xs[-1], v, k, bounds)
+            us.append(u)
+            xs.append(la.step(xs[-1], u, p))
+        return xs, us
+
+    def terminal_input(self, la, xN, p):
+        """The terminal controller ``K_f(x_N)`` (ellipsoid: ``u_ref + K_f (x_N - x_ref)``; stop: hold input)."""
+        if self.terminal == "stop":
+            return la.hold(xN, p)
+        xr, ur = la.ref(p)
+        return la.add(ur, la.matvec(self.K_f, la.sub(xN, xr)))
+
+    def shift_input(self, la, xN, p):
+        """The decision appended by the shift, ``K_f(x_N) - K_delta x_N`` (NaN where ``x_N`` is not finite)."""
+        xz, finite = la.finite_or_zero(xN)
+        return la.nan_unless(finite, self.decision(la, xz, self.terminal_input(la, xz, p)))
+
+    def terminal_value(self, la, xN, p, error=None):
+        """``||x_N - x_ref||_P^2``: the terminal cost and the ellipsoid's constraint function (``error``: the
+        :meth:`terminal_error` if already computed, so that symbolic callers share one expression)."""
+        return la.quad(self.terminal_error(la, xN, p) if error is None else error, self.P)
+
+    @staticmethod
+    def terminal_error(la, xN, p):
+        """``x_N - x_ref``."""
+        xr, _ = la.ref(p)
+        return la.sub(xN, xr)
+
+    def braking(self, la, xN, p) -> tuple[list, list]:
+        """Safe stop: the braking rollout ``z_0 = x_N``, ``z_{j+1} = f(z_j, K_f(z_j))`` -> ``(zs [M+1], us
+        [M+1])`` with ``us[j] = K_f(z_j)``; each ``g(z_j, us[j]) + terminal_tightening <= 0`` and ``h(z_M) = 0``
+        (for ``M > 0`` the rest state is reached by construction of ``K_f``, so the expert leaves the equality
+        out; the checks verify it). Stop-set systems only."""
+        if self.terminal != "stop":
+            raise SeqampcError(f"{self.system.name} has an ellipsoidal terminal set: no braking rollout")
+        zs, us = [xN], []
+        for j in range(self.brake_steps + 1):
+            us.append(la.hold(zs[-1], p))
+            if j < self.brake_steps:
+                zs.append(la.step(zs[-1], us[-1], p))
+        return zs, us
+
+    @staticmethod
+    def cost(stage_costs, terminal_value):
+        """``V = sum_k l_k + V_f``: the stage costs ``l_k`` (:meth:`stage_cost`) summed in stage order plus the
+        terminal cost ``V_f = ||x_N - x_ref||_P^2`` (:meth:`terminal_value`)."""
+        total = stage_costs[0]
+        for lk in stage_costs[1:]:
+            total = total + lk
+        return total + terminal_value
+
+    @staticmethod
+    def stage_cost(la, x, u, p):
+        """The system's stage cost ``l(x, u, p)``."""
+        return la.stage_cost(x, u, p)
+
+    # --- derived data ----------------------------------------------------------------------------------------
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Tightened input box ``(u_lo, u_hi)`` ``[N, nu]`` per stage, from the constraint rows that are pure
+        input bounds (``g_j = +-(u_i - b)``: no state dependence, unit slope in one input), tightened by
+        ``stage_tightening[k, j]``; ``-inf``/``inf`` for inputs without such rows. Detected numerically from the
+        CasADi Jacobians at random points."""
+        if self._bounds is not None:
+            return self._bounds
+        system = self.system
+        rng = np.random.default_rng(0)
+        xlo, xhi, ulo, uhi = system.operating_box()
+        p = system.default_params() if system.n_p else np.zeros(0)
+        rows = None
+        for _ in range(3):
+            x, u = rng.uniform(xlo, xhi), rng.uniform(ulo, uhi)
+            gx, gu = (np.asarray(a) for a in system.casadi.dg(x, u, p))
+            g = np.asarray(system.casadi.g(x, u, p)).ravel()
+            here = {}
+            for j in range(g.size):
+                nz = np.flatnonzero(gu[j])
+                if np.any(gx[j]) or nz.size != 1 or abs(abs(gu[j, nz[0]]) - 1) > 1e-12:
+                    continue
+                i, sgn = int(nz[0]), float(np.sign(gu[j, nz[0]]))
+                here[j] = (i, sgn, round(float(u[i] - sgn * g[j]), 12))  # g = sgn (u_i - b)  ->  b = u_i - sgn g
+            rows = here if rows is None else {j: v for j, v in rows.items() if here.get(j) == v}
+        lo, hi = np.full((self.N, system.nu), -np.inf), np.full((self.N, system.nu), np.inf)
+        for j, (i, sgn, b) in rows.items():
+            tight = self.stage_tightening[:, j]
+            if sgn > 0:
+                hi[:, i] = np.minimum(hi[:, i], b - tight)
+            else:
+                lo[:, i] = np.maximum(lo[:, i], b + tight)
+        self._bounds = (lo, hi)
+        return lo, hi

@@ -1,0 +1,99 @@
+"""The robust OCP's one home, :class:`seqampc.design.tube.TubeProblem`: its data equal the design's, a change in
+it (extra margins) reaches the expert's constraints, the NumPy check and the compiled filter alike, and its
+formulas give the same numbers on every algebra."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from seqampc import systems
+from seqampc.design.tube import CasadiAlgebra, TubeProblem
+from seqampc.errors import SeqampcError
+
+
+@pytest.mark.parametrize("name", ["quadcopter", "kinematic_vehicle"])
+def test_default_problem_is_the_designs(name, get_design):
+    s, d = systems.make(name), get_design(name)
+    tp = TubeProblem.default(s, d)
+    assert TubeProblem.default(s, d) is tp and tp.is_default and tp.N == s.N
+    for k in range(s.N):
+        assert np.array_equal(tp.stage_tightening[k], d.tightening(k))  # bit for bit: no margin added
+    assert np.array_equal(tp.terminal_tightening, d.terminal_tightening)
+    assert tp.terminal_level == d.terminal_level
+    m = np.linspace(0.0, 0.01, s.n_g)
+    tm = TubeProblem(s, d, stage_margin=m, terminal_scale=0.5)
+    assert not tm.is_default
+    np.testing.assert_allclose(tm.stage_tightening, tp.stage_tightening + m, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(tm.terminal_tightening, tp.terminal_tightening + m, rtol=0, atol=1e-15)
+    assert tm.terminal_level == pytest.approx(0.5 * d.terminal_level, rel=1e-15)
+    lo0, hi0 = tp.input_bounds()
+    lo, hi = tm.input_bounds()
+    assert np.all(hi <= hi0) and np.all(lo >= lo0) and np.any(hi < hi0)  # the margin tightens the input box too
+
+
+@pytest.mark.parametrize("bad", [dict(stage_margin=-0.1), dict(stage_margin=float("nan")), dict(stage_margin=[0.1]),
+                                 dict(terminal_scale=0.0), dict(terminal_scale=1.5)])
+def test_bad_margins_are_refused_in_one_line(bad, get_design):
+    s = systems.make("kinematic_vehicle")
+    with pytest.raises(SeqampcError) as e:
+        TubeProblem(s, get_design("kinematic_vehicle"), **bad)
+    assert "\n" not in str(e.value) and ("stage_margin" in str(e.value) or "terminal_scale" in str(e.value))
+
+
+def test_a_margin_reaches_the_expert_the_check_and_the_filter(get_design):
+    """Extra margins on the steering, acceleration and obstacle rows: the expert's solution of the default
+    problem (active on those rows) fails the NumPy check and the compiled filter of the margined problem, and
+    the expert built on the margined problem keeps the margin and passes both."""
+    from seqampc.deploy.filter import compile_filter
+    from seqampc.expert import RobustNMPC
+    from seqampc.expert.feasibility import CONSTRAINT_TOL, check_decisions
+
+    name = "kinematic_vehicle"
+    s, d = systems.make(name), get_design(name)
+    p = s.default_params()
+    x0 = s.default_initial_state(p)
+    rows = [0, 1, 2, 3, 10, 11]
+    m = np.zeros(s.n_g)
+    m[rows] = 0.02
+    tp0, tp = TubeProblem.default(s, d), TubeProblem(s, d, stage_margin=m)
+    r0 = RobustNMPC(s, d).solve(x0, p)
+    r = RobustNMPC(s, d, problem=tp).solve(x0, p)
+    assert r0.feasible and r.feasible and r.cost > r0.cost
+    # the expert's constraints moved: with the default tightening its solution keeps the margin on those rows
+    g = s.constraints(r.X[:-1], r.U, np.broadcast_to(p, (s.N, s.n_p))) + tp0.stage_tightening
+    assert g[:, rows].max() <= -0.02 + CONSTRAINT_TOL
+    g0 = s.constraints(r0.X[:-1], r0.U, np.broadcast_to(p, (s.N, s.n_p))) + tp0.stage_tightening
+    assert g0[:, rows].max() > -0.02  # ... which the default solution does not
+    # the NumPy check
+    assert check_decisions(s, d, x0, r0.V, p).state_ok and check_decisions(s, d, x0, r.V, p, problem=tp).state_ok
+    assert not check_decisions(s, d, x0, r0.V, p, problem=tp).state_ok
+    # the compiled filter (same graph on the SX VM)
+    f0, f = compile_filter(s, d, codegen=False), compile_filter(s, d, codegen=False, problem=tp)
+    assert not f0.step(x0, r0.V, r0.V, p).state_fail
+    assert f.step(x0, r0.V, r0.V, p).state_fail and not f.step(x0, r.V, r.V, p).state_fail
+    with pytest.raises(SeqampcError, match="another system or design"):
+        RobustNMPC(s, type(d).from_dict(d.to_dict()), problem=tp)  # an equal design, but not the problem's
+
+
+@pytest.mark.parametrize("name", ["quadcopter", "kinematic_vehicle"])
+def test_formulas_agree_on_numpy_and_casadi(name, get_design):
+    """The shift's appended decision, the terminal value and the braking rollout: one formula, evaluated on
+    NumPy arrays and on CasADi vectors, gives the same numbers."""
+    s, d = systems.make(name), get_design(name)
+    tp = TubeProblem.default(s, d)
+    x, p = ca.SX.sym("x", s.nx), ca.SX.sym("p", s.n_p)
+    la = CasadiAlgebra(s)
+    zM = tp.braking(la, x, p)[0][-1] if s.terminal == "stop" else x  # (no braking rollout for an ellipsoid)
+    fn = ca.Function("f", [x, p], [tp.shift_input(la, x, p), tp.terminal_value(la, x, p), zM])
+    rng = np.random.default_rng(0)
+    pp = s.default_params() if s.n_p else np.zeros(0)
+    xs = s.sample_initial_states(rng, 5, pp if s.n_p else None)
+    for xi in xs:
+        vN, vf, zM = (np.asarray(a).ravel() for a in fn(xi, pp))
+        pb = pp if s.n_p else np.zeros(0)
+        np.testing.assert_allclose(tp.shift_input(tp.numpy, xi, pb), vN, rtol=1e-12, atol=1e-12)
+        assert tp.terminal_value(tp.numpy, xi, pb) == pytest.approx(vf[0], rel=1e-12)
+        if s.terminal == "stop":
+            np.testing.assert_allclose(tp.braking(tp.numpy, xi, pb)[0][-1], zM, rtol=1e-12, atol=1e-12)
