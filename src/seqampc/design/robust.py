@@ -463,10 +463,12 @@ def _verify_stop(system, design_tight, rng, n):
     h = system.terminal_equalities(xn, p)
     held = list(system.position_indices) or list(range(system.nx))
     moved = np.abs(xn[:, held] - x[:, held]).max()
-    # the braking controller brings any state of the operating box to rest in terminal_brake_steps steps
-    z = rng.uniform(xlo, xhi, size=(n, system.nx))
-    for _ in range(system.terminal_brake_steps):
-        z = system.step(z, system.hold_input(z, p), p)
+    # the braking controller brings any state of the operating box to rest in terminal_brake_steps steps (the
+    # OCP's braking rollout, seqampc.design.tube.braking_rollout)
+    from seqampc.design.tube import NumpyAlgebra, braking_rollout
+
+    z = braking_rollout(NumpyAlgebra(system), system.terminal_brake_steps, rng.uniform(xlo, xhi, size=(n, system.nx)),
+                        p)[0][-1]
     h_brake = np.abs(system.terminal_equalities(z, p)).max() if system.terminal_brake_steps else 0.0
     return float(-max(np.abs(h).max(), h_brake)), float(-moved)
 

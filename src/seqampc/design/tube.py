@@ -27,14 +27,18 @@ and what is applied lives here.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import casadi as ca
 import numpy as np
 
-from seqampc.design.robust import RobustDesign
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
 
-__all__ = ["CasadiAlgebra", "NumpyAlgebra", "TubeProblem"]
+if TYPE_CHECKING:  # robust.py verifies with braking_rollout, so the import goes one way only at run time
+    from seqampc.design.robust import RobustDesign
+
+__all__ = ["CasadiAlgebra", "NumpyAlgebra", "TubeProblem", "braking_rollout"]
 
 
 class _ArrayAlgebra:
@@ -145,6 +149,18 @@ class CasadiAlgebra(_ArrayAlgebra):
     @staticmethod
     def nan_unless(finite, a):
         return a
+
+
+def braking_rollout(la, brake_steps: int, x, p) -> tuple[list, list]:
+    """The safe stop's braking rollout ``z_0 = x``, ``z_{j+1} = f(z_j, K_f(z_j))`` (``K_f``: the hold input) ->
+    ``(zs [M+1], us [M+1])`` with ``us[j] = K_f(z_j)``, ``M = brake_steps`` (:meth:`TubeProblem.braking`; the
+    design verifies with it that ``K_f`` brings the operating box to rest, before a problem exists)."""
+    zs, us = [x], []
+    for j in range(brake_steps + 1):
+        us.append(la.hold(zs[-1], p))
+        if j < brake_steps:
+            zs.append(la.step(zs[-1], us[-1], p))
+    return zs, us
 
 
 class TubeProblem:
@@ -262,12 +278,7 @@ class TubeProblem:
         out; the checks verify it). Stop-set systems only."""
         if self.terminal != "stop":
             raise SeqampcError(f"{self.system.name} has an ellipsoidal terminal set: no braking rollout")
-        zs, us = [xN], []
-        for j in range(self.brake_steps + 1):
-            us.append(la.hold(zs[-1], p))
-            if j < self.brake_steps:
-                zs.append(la.step(zs[-1], us[-1], p))
-        return zs, us
+        return braking_rollout(la, self.brake_steps, xN, p)
 
     @staticmethod
     def cost(stage_costs, terminal_value):
