@@ -16,7 +16,6 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import single_thread, write_results
@@ -47,7 +46,7 @@ def closed_loop(mpc, x0, p, steps):
             return {"ok": False, "reached": False, "fallbacks": fallbacks, "traj": np.array(traj), "t": None}
         x = X[1]  # the plant is the nominal model
         traj.append(x)
-        cand = mpc.shift(SimpleNamespace(X=X, V=V, p=p))
+        cand = mpc.shift_prediction(X, V, p)
         warm = cand
         if np.linalg.norm(x[:2] - xr[:2]) <= 0.1 and abs(x[3]) <= 0.1:
             return {"ok": True, "reached": True, "fallbacks": fallbacks, "traj": np.array(traj), "t": (t + 1) * s.Ts}

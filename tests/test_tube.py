@@ -97,3 +97,22 @@ def test_formulas_agree_on_numpy_and_casadi(name, get_design):
         assert tp.terminal_value(tp.numpy, xi, pb) == pytest.approx(vf[0], rel=1e-12)
         if s.terminal == "stop":
             np.testing.assert_allclose(tp.braking(tp.numpy, xi, pb)[0][-1], zM, rtol=1e-12, atol=1e-12)
+
+
+def test_expert_and_wrapper_shift_alike(get_design):
+    """The expert's warm-start shift and the wrapper's candidate shift append the same decision
+    (:meth:`TubeProblem.shift_input`), and the expert's successor state is the nominal step under it."""
+    from seqampc.expert import RobustNMPC
+    from seqampc.safety import SafetyFilter
+
+    s, d = systems.make("kinematic_vehicle"), get_design("kinematic_vehicle")
+    p = s.default_params()
+    mpc = RobustNMPC(s, d)
+    r = mpc.solve(s.default_initial_state(p), p)
+    X1, V1 = mpc.shift(r)
+    X2, V2 = mpc.shift_prediction(r.X, r.V, p)
+    assert np.array_equal(X1, X2) and np.array_equal(V1, V2)
+    Vw = SafetyFilter(s, d).shift(r.X, r.V, p)
+    np.testing.assert_allclose(V1, Vw, rtol=0, atol=1e-12)
+    assert np.array_equal(V1[:-1], r.V[1:])
+    np.testing.assert_allclose(X1[-1], s.step(r.X[-1], d.K_delta @ r.X[-1] + V1[-1], p), rtol=0, atol=1e-12)

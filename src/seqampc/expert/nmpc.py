@@ -429,9 +429,13 @@ class RobustNMPC:
     def shift(self, result: ExpertResult) -> tuple[np.ndarray, np.ndarray]:
         """Warm start for the next step: drop stage 0 and append the terminal controller's input
         (:meth:`TubeProblem.terminal_input`, as decision ``K_f(x_N) - K_delta x_N``) and its successor state."""
+        return self.shift_prediction(result.X, result.V, result.p)
+
+    def shift_prediction(self, X: np.ndarray, V: np.ndarray, p=None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`shift` of a prediction ``X [N+1, nx]``, ``V [N, nu]`` with scenario ``p`` (e.g. a kept
+        candidate rather than a solver result) -> ``(X' [N+1, nx], V' [N, nu])``."""
         s, tp = self.system, self.problem
-        pp = result.p if s.n_p else None
-        X, V = result.X, result.V
+        pp = p if s.n_p else None
         xN = X[-1]
         uN = tp.terminal_input(tp.numpy, xN, pp)
         xN1 = s.step(xN, uN, pp)
