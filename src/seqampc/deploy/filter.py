@@ -12,6 +12,9 @@ graph::
 (default, as in ``SafetyFilter``) the applied inputs are clipped to the tightened input box before the check, so
 a finite overshoot becomes its bound; a proposal with any NaN or inf entry is inadmissible.
 
+The rollout, tightening, terminal check, shift and cost are the formulas of
+:class:`seqampc.design.tube.TubeProblem` (``problem=``), evaluated on a NaN-faithful SX algebra (component lists).
+
 **Exactly the same decisions as the NumPy check** (:func:`seqampc.expert.check_decisions`), NaN and inf included.
 Plain CasADi differs from NumPy in three places that matter for non-finite inputs, and the graph is built so that
 none of them changes a decision:

@@ -9,6 +9,9 @@ The artefact is a JSON file named ``<system>-<system hash>-<design config hash>.
 (``$SEQAMPC_CACHE/designs``, default ``~/.cache/seqampc/designs``; :mod:`seqampc.utils.identity`), holding every
 matrix, the verification margins, the full system and design config, timings and package versions. Its identity
 (:func:`identity`, :meth:`RobustDesign.identity`) is the system name, system hash and design config hash.
+
+The robust OCP the design enables is :class:`TubeProblem` (:mod:`seqampc.design.tube`), the one definition that
+the expert, the admissibility check, the safety wrapper and the compiled filter evaluate.
 """
 
 from __future__ import annotations
@@ -18,13 +21,15 @@ import os
 from pathlib import Path
 
 from seqampc.design.robust import DesignConfig, RobustDesign, compute_design
+from seqampc.design.tube import TubeProblem
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
 from seqampc.utils.identity import cache_root, design_config_hash, require_same
 from seqampc.utils.io import atomic_write_text
 from seqampc.utils.provenance import provenance
 
-__all__ = ["DesignConfig", "RobustDesign", "artefact_path", "cache_dir", "compute_design", "get", "identity", "load"]
+__all__ = ["DesignConfig", "RobustDesign", "TubeProblem", "artefact_path", "cache_dir", "compute_design", "get",
+           "identity", "load"]
 
 
 def cache_dir() -> Path:

@@ -3,7 +3,8 @@
 Decision variables ``x_0..x_N`` (multiple shooting) and ``v_0..v_{N-1}``; applied inputs
 ``u_k = K_delta x_k + v_k``; dynamics ``x_{k+1} = f(x_k, u_k, p)``; tightened constraints
 ``g(x_k, u_k, p) + c s_k + backoff <= 0``; terminal set (tightened ellipsoid or safe stop); cost
-``sum_k l(x_k, u_k, p) + (x_N - x_ref)^T P (x_N - x_ref)``.
+``sum_k l(x_k, u_k, p) + (x_N - x_ref)^T P (x_N - x_ref)``. These are the formulas of
+:class:`seqampc.design.tube.TubeProblem` (``RobustNMPC(..., problem=)``), evaluated on CasADi vectors.
 
 The problem is written stage by stage (per stage: dynamics first, then the path constraints) so fatrop's
 structure detection finds the OCP structure. The *description* (:class:`ExpertConfig`) is separate from the
