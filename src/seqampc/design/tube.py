@@ -184,7 +184,8 @@ class TubeProblem:
             raise SeqampcError(f"design horizon {N} != system horizon {system.N}; recompute the design")
         margin = np.asarray(stage_margin, dtype=float)
         if margin.shape not in ((), (system.n_g,)) or not np.all(np.isfinite(margin)) or np.any(margin < 0):
-            raise SeqampcError(f"stage_margin must be a finite number >= 0 or {system.n_g} of them; got {stage_margin!r}")
+            raise SeqampcError(f"stage_margin must be a finite number >= 0 or {system.n_g} of them; "
+                               f"got {stage_margin!r}")
         if not (isinstance(terminal_scale, (int, float)) and 0 < terminal_scale <= 1):
             raise SeqampcError(f"terminal_scale must be in (0, 1]; got {terminal_scale!r}")
         self.system, self.design = system, design
