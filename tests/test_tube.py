@@ -116,3 +116,32 @@ def test_expert_and_wrapper_shift_alike(get_design):
     np.testing.assert_allclose(V1, Vw, rtol=0, atol=1e-12)
     assert np.array_equal(V1[:-1], r.V[1:])
     np.testing.assert_allclose(X1[-1], s.step(r.X[-1], d.K_delta @ r.X[-1] + V1[-1], p), rtol=0, atol=1e-12)
+
+
+def test_a_terminal_scale_reaches_the_expert_the_check_and_the_filter(get_design):
+    """A smaller terminal level (quadcopter, ellipsoid): the expert's terminal row bound scales, and the default
+    expert solution, whose terminal value lies above the scaled level, fails the terminal check of the NumPy
+    check and of the filter built on the scaled problem."""
+    import casadi as ca
+
+    from seqampc.deploy.filter import compile_filter
+    from seqampc.expert import RobustNMPC
+    from seqampc.expert.feasibility import check_decisions
+
+    s, d = systems.make("quadcopter"), get_design("quadcopter")
+    mpc0 = RobustNMPC(s, d)
+    r0 = mpc0.solve(s.default_initial_state())
+    assert r0.feasible
+    tp0 = TubeProblem.default(s, d)
+    vf = float(tp0.terminal_value(tp0.numpy, r0.X[-1], np.zeros(0)))
+    scale = 0.5 * vf / d.terminal_level
+    assert 0 < scale < 0.5
+    tp = TubeProblem(s, d, terminal_scale=scale)
+    ub = [np.asarray(ca.Function("ub", [m._x0], [m._opti.ubg])(np.zeros(s.nx))).ravel()
+          for m in (mpc0, RobustNMPC(s, d, problem=tp))]
+    (rows,) = np.nonzero(ub[0] != ub[1])
+    assert rows.size == 1 and ub[1][rows[0]] == pytest.approx(scale * d.terminal_level * (1 - 1e-6) - 1e-5, rel=1e-12)
+    assert check_decisions(s, d, r0.x0, r0.V).terminal_ok
+    assert not check_decisions(s, d, r0.x0, r0.V, problem=tp).terminal_ok
+    f0, f = compile_filter(s, d, codegen=False), compile_filter(s, d, codegen=False, problem=tp)
+    assert not f0.step(r0.x0, r0.V, r0.V).terminal_fail and f.step(r0.x0, r0.V, r0.V).terminal_fail
