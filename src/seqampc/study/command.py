@@ -71,7 +71,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_study)
 
-    p = sub.add_parser("demo", help="small end-to-end demo on the kinematic vehicle (<= 10 min on 2 cores)")
+    p = sub.add_parser("demo", help="small end-to-end demo on the kinematic vehicle (~3.5 min on 2 cores)")
     p.add_argument("--out", default="demo", metavar="DIR", help="output folder (default ./demo)")
     p.add_argument("--device", default="auto", help="training device auto | cpu | cuda")
     p.add_argument("--threads", default=None, metavar="N",

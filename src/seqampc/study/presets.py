@@ -158,7 +158,7 @@ class StudyConfig:
 
 
 PRESETS: dict[str, StudyConfig] = {
-    # README's run command: kinematic vehicle, small, <= 10 min on 2 cores
+    # README's run command: kinematic vehicle, small, ~3.5 min on 2 cores (measured: README "Quick start")
     "demo": StudyConfig(
         name="demo",
         description="kinematic vehicle only, small data and short training (the README's run command)",
