@@ -195,7 +195,7 @@ def cmd_generate(args) -> int:
 
 
 EXPERT_CONFIG = "seqampc.expert.nmpc:ExpertConfig"
-EXPERT_FIELDS = ("backend", "max_iter", "hessian", "fallback", "tol")
+EXPERT_FIELDS = ("backend", "max_iter", "hessian", "fallback", "tol", "stage_margin", "terminal_eta")
 """The ExpertConfig fields ``seqampc generate`` takes as options (flag, type, default and help from the
 dataclass: :mod:`seqampc.utils.cli_fields`)."""
 
@@ -319,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_field_options(p, EXPERT_CONFIG, EXPERT_FIELDS, metavars={"backend": "auto|fatrop|ipopt", "max_iter": "I",
                                                                  "hessian": "auto|exact|gauss_newton",
-                                                                 "fallback": "none|fatrop|ipopt", "tol": "TOL"},
+                                                                 "fallback": "none|fatrop|ipopt", "tol": "TOL",
+                                                                 "stage_margin": "F", "terminal_eta": "ETA"},
                       helps={"max_iter": "; infeasible attempts run to it, so a limit just above what accepted "
                                          "solves need (see `seqampc inspect`) cuts their cost"})
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -14,7 +14,6 @@ chunks in any order; the parent
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 from dataclasses import dataclass
@@ -32,7 +31,7 @@ from seqampc.data.storage import (
     design_hash,
     trailing_shapes,
 )
-from seqampc.data.verify import verify_samples
+from seqampc.data.verify import expert_problem, verify_samples
 from seqampc.errors import SeqampcError
 from seqampc.utils.identity import require_same, stable_hash
 
@@ -89,7 +88,7 @@ def dataset_identity(system, design, expert_config=None, *, seed: int = 0, split
     check_split(split)
     return {"format_version": FORMAT_VERSION, "system_config": system.config_dict(),
             "system_hash": system.config_hash(), "design_hash": design_hash(design.to_dict()),
-            "expert": dataclasses.asdict(expert_config or ExpertConfig()), "seed": check_seed(seed),
+            "expert": (expert_config or ExpertConfig()).identity(), "seed": check_seed(seed),
             "split": split, "chunk_size": chunk_size}
 
 
@@ -225,14 +224,15 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
                              executor=executor, regenerated_corrupt=corrupt)
 
 
-def _split_chunk(system, design, res: dict, need: int):
-    """Verify one chunk result; -> (accepted rows dict, rejected rows dict, record) taking at most ``need``."""
+def _split_chunk(system, design, res: dict, need: int, problem=None):
+    """Verify one chunk result (against ``problem``, the expert's :class:`TubeProblem`); -> (accepted rows dict,
+    rejected rows dict, record) taking at most ``need``."""
     feas = res["feasible"].astype(bool)
     ok = np.zeros_like(feas)
     if feas.any():
         j = np.flatnonzero(feas)
         ok[j] = verify_samples(system, design, res["x0"][j], res["p"][j], res["X"][j], res["U"][j], res["V"][j],
-                               res["cost"][j])
+                               res["cost"][j], problem=problem)
     status = res["status"].astype(np.int8).copy()
     status[feas & ~ok] = STATUS_NAMES.index("failed_check")
     acc = np.flatnonzero(ok)
@@ -260,6 +260,7 @@ def _run(writer: DatasetWriter, ex, pending: dict, samples: int, task_base: dict
     next_submit = writer.committed_chunks
     max_inflight = 2 * max(1, ex.workers)
     t_rate = {"attempts": 0, "accepted": 0}
+    problem = expert_problem(system, design, task_base["expert"])  # the expert's (possibly tighter) problem
 
     def commit_ready():
         parts_a, parts_r, recs = [], [], []
@@ -267,7 +268,7 @@ def _run(writer: DatasetWriter, ex, pending: dict, samples: int, task_base: dict
         while writer.committed_chunks + len(recs) in pending and n < samples:
             i = writer.committed_chunks + len(recs)
             res = pending.pop(i)
-            a, r, rec = _split_chunk(system, design, res, samples - n)
+            a, r, rec = _split_chunk(system, design, res, samples - n, problem)
             t_rate["attempts"] += int(res["x0"].shape[0])
             t_rate["accepted"] += rec["accepted"] + rec["surplus"]
             n += rec["accepted"]

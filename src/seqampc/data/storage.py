@@ -358,15 +358,19 @@ class Dataset:
         return {self.status_names[c]: int(n) for c, n in zip(*np.unique(codes, return_counts=True))}
 
     def verify(self, indices=None, batch: int = 4096) -> np.ndarray:
-        """Re-verify samples (all, or ``indices``) with :func:`seqampc.data.verify.verify_samples` -> bool ``[n]``."""
-        from seqampc.data.verify import verify_samples
+        """Re-verify samples (all, or ``indices``) with :func:`seqampc.data.verify.verify_samples` -> bool ``[n]``,
+        against the problem the expert solved (the design's own, or the tighter one of the identity's expert
+        ``stage_margin``/``terminal_eta``: :func:`seqampc.data.verify.expert_problem`)."""
+        from seqampc.data.verify import expert_problem, verify_samples
+
+        problem = expert_problem(self.system, self.design, self.attrs.get("expert"))
 
         idx = np.arange(self.n_samples) if indices is None else np.asarray(indices, dtype=np.int64)
         out = np.zeros(idx.size, dtype=bool)
         for s in range(0, idx.size, batch):
             j = idx[s: s + batch]
             out[s: s + batch] = verify_samples(self.system, self.design, self.x0[j], self.p[j], self.X[j],
-                                               self.U[j], self.V[j], self.cost[j])
+                                               self.U[j], self.V[j], self.cost[j], problem=problem)
         return out
 
 

@@ -6,7 +6,9 @@ A sample ``(x0 [nx], p [n_p], X [N+1, nx], U [N, nu], V [N, nu], cost)`` passes 
 * ``X`` is the nominal rollout of ``U`` from ``x0``: ``X[k+1] = f(X[k], U[k], p)`` (relative 1e-9);
 * ``U == K_delta X[:-1] + V`` (relative 1e-9);
 * the tightened constraints hold at every stage and ``X[N]`` is in the tightened terminal set
-  (:func:`seqampc.expert.check_sequences`, tolerance ``CONSTRAINT_TOL``);
+  (:func:`seqampc.expert.check_sequences`, tolerance ``CONSTRAINT_TOL``), of the problem the expert solved: the
+  design's own, or with the expert's ``stage_margin``/``terminal_eta`` (recorded in the dataset identity) the
+  tighter one (:func:`expert_problem`), so a margin dataset's samples all keep that slack;
 * the stored cost equals the recomputed ``sum_k l(X_k, U_k) + V_f(X_N)`` (relative 1e-9).
 """
 
@@ -18,7 +20,7 @@ from seqampc.design.robust import RobustDesign
 from seqampc.expert.feasibility import check_sequences
 from seqampc.systems.base import System
 
-__all__ = ["REL_TOL", "verify_samples"]
+__all__ = ["REL_TOL", "expert_problem", "verify_samples"]
 
 REL_TOL = 1e-9
 """Relative tolerance of the equality checks (rollout, ``U = K X + V``, cost)."""
@@ -30,9 +32,20 @@ def _close(a: np.ndarray, b: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
     return np.all(ok, axis=axes)
 
 
-def verify_samples(system: System, design: RobustDesign, x0, p, X, U, V, cost) -> np.ndarray:
+def expert_problem(system: System, design: RobustDesign, expert: dict | None):
+    """The :class:`~seqampc.design.tube.TubeProblem` the expert of a dataset identity's ``expert`` dict solved
+    (:meth:`seqampc.expert.ExpertConfig.problem`; the design's own when the dict has no margins)."""
+    from seqampc.expert import ExpertConfig
+
+    e = expert or {}
+    cfg = ExpertConfig(stage_margin=e.get("stage_margin", 0.0), terminal_eta=e.get("terminal_eta", 0.0))
+    return cfg.problem(system, design)
+
+
+def verify_samples(system: System, design: RobustDesign, x0, p, X, U, V, cost, *, problem=None) -> np.ndarray:
     """Per-sample pass/fail ``[n]`` (bool) for batched arrays ``x0 [n, nx]``, ``p [n, n_p]``, ``X [n, N+1, nx]``,
-    ``U [n, N, nu]``, ``V [n, N, nu]``, ``cost [n]``."""
+    ``U [n, N, nu]``, ``V [n, N, nu]``, ``cost [n]``; constraints checked against ``problem`` (a
+    :class:`~seqampc.design.tube.TubeProblem`, default the design's own; see :func:`expert_problem`)."""
     x0, p, X, U, V, cost = (np.asarray(a, dtype=float) for a in (x0, p, X, U, V, cost))
     n = x0.shape[0]
     if n == 0:
@@ -45,7 +58,7 @@ def verify_samples(system: System, design: RobustDesign, x0, p, X, U, V, cost) -
     x0s = np.where(safe, x0, 0.0)
     Us = np.where(safe[..., None], U, 0.0)
     ps = np.where(safe, p, system.default_params()) if system.n_p else None
-    chk = check_sequences(system, design, x0s, Us, ps)
+    chk = check_sequences(system, design, x0s, Us, ps, problem=problem)
     ok = finite & chk.feasible
     ok &= np.all(X[:, 0, :] == x0, axis=1)
     ok &= _close(X, chk.X, (1, 2))

@@ -373,7 +373,7 @@ def _cached_expert(mpc, filt, x1, V1, p, steps, D, progress, label) -> dict:
 
     s = mpc.system
     h = hashlib.sha256()
-    h.update(json.dumps([s.config_hash(), filt.design.to_dict(), dataclasses.asdict(mpc.config), steps],
+    h.update(json.dumps([s.config_hash(), filt.design.to_dict(), mpc.config.identity(), steps],
                         sort_keys=True, default=str).encode())
     for a in (x1, V1, p if p is not None else np.zeros(0), D):
         h.update(np.ascontiguousarray(a, dtype=float).tobytes())

@@ -89,7 +89,7 @@ def problem_key(system, design, config, problem=None) -> str:
     hash also covers the margins of a non-default :class:`~seqampc.design.tube.TubeProblem`)."""
     from seqampc.utils.identity import design_artefact_hash, stable_hash
 
-    fields = {k: getattr(config, k) for k in config.__dataclass_fields__}
+    fields = config.identity()  # the margin fields at 0 are left out: the keys of earlier builds stay valid
     if problem is not None and not problem.is_default:
         fields["tube_problem"] = problem.identity()
     return f"{system.name}-{system.config_hash()}-{design_artefact_hash(design)}-{stable_hash(fields, 10, default=str)}"

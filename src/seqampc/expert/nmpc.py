@@ -90,6 +90,18 @@ class ExpertConfig:
     """Back-end retried when the first one returns no verified solution (e.g. "ipopt" behind fatrop: on the
     kinematic vehicle it lifts the verified rate from 97.5% to 99%, but on mostly-infeasible quadcopter samples
     each infeasible state then costs an extra IPOPT run of up to max_iter iterations). None disables it."""
+    stage_margin: float = 0.0
+    """Extra tightening of every stage (and stop-set) constraint, relative to the constraint's scale
+    (``System.constraint_scales()``): the expert solves with ``g_j + c_j s_k + stage_margin * scale_j <= 0``, so its
+    solutions keep that much slack against the design's own tightened set, which the safety wrapper checks (slack
+    a learned policy's error can spend). ``>= 0``; 0 is the design's problem."""
+    terminal_eta: float = 0.0
+    """Shrinks the expert's terminal level to ``(1 - terminal_eta)`` times the design's (ellipsoid systems; the
+    stop-set systems take the stage margin instead). In ``[0, 1)``; 0 is the design's problem."""
+
+    MARGIN_FIELDS = ("stage_margin", "terminal_eta")
+    """Fields left out of :meth:`identity` at their default 0 (so datasets of the design's problem keep the
+    identity they had before the fields existed)."""
 
     def __post_init__(self) -> None:
         from seqampc.utils.config import check_fields
@@ -107,6 +119,34 @@ class ExpertConfig:
             raise SeqampcError(f"unknown expert hessian {self.hessian!r}; choose one of auto, {', '.join(HESSIANS)}")
         if not (0 <= self.backoff < 1e-2):
             raise SeqampcError(f"expert backoff must be in [0, 1e-2); got {self.backoff!r}")
+        if not (0 <= self.stage_margin < 1):
+            raise SeqampcError(f"expert stage_margin must be in [0, 1) (a fraction of each constraint's scale); "
+                               f"got {self.stage_margin!r}")
+        if not (0 <= self.terminal_eta < 1):
+            raise SeqampcError(f"expert terminal_eta must be in [0, 1); got {self.terminal_eta!r}")
+
+    @property
+    def has_margins(self) -> bool:
+        """True iff the expert solves a tighter problem than the design's (``stage_margin`` or ``terminal_eta``)."""
+        return bool(self.stage_margin or self.terminal_eta)
+
+    def identity(self) -> dict:
+        """The fields as a dict (``dataclasses.asdict``) without the margin fields at their default 0."""
+        d = dataclasses.asdict(self)
+        for k in self.MARGIN_FIELDS:
+            if not d[k]:
+                del d[k]
+        return d
+
+    def problem(self, system: System, design: RobustDesign) -> TubeProblem:
+        """The robust OCP this expert solves: the design's own (``TubeProblem.default``) without margins, else
+        ``TubeProblem(system, design, stage_margin=stage_margin * system.constraint_scales(),
+        terminal_scale=1 - terminal_eta)``."""
+        if not self.has_margins:
+            return TubeProblem.default(system, design)
+        scales = np.asarray(system.constraint_scales(), dtype=float)
+        return TubeProblem(system, design, stage_margin=self.stage_margin * scales,
+                           terminal_scale=1.0 - self.terminal_eta)
 
 
 @dataclass
@@ -159,8 +199,11 @@ class RobustNMPC:
         self.design = design
         if problem is not None and (problem.system is not system or problem.design is not design):
             raise SeqampcError("RobustNMPC: the TubeProblem belongs to another system or design")
-        self.problem = problem if problem is not None else TubeProblem.default(system, design)
         cfg = config or ExpertConfig()
+        if problem is not None and cfg.has_margins:
+            raise SeqampcError("RobustNMPC: pass either problem= or an ExpertConfig with stage_margin/terminal_eta, "
+                               "not both")
+        self.problem = problem if problem is not None else cfg.problem(system, design)
         if cfg.backend == "auto":
             cfg = dataclasses.replace(cfg, backend=getattr(system, "preferred_backend", "fatrop"))
         if cfg.hessian == "auto":
