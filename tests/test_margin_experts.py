@@ -117,3 +117,21 @@ def test_terminal_eta_shrinks_the_experts_terminal_level(get_design):
     assert VN0 > (1 - eta) * d.terminal_level  # the default expert ends outside the shrunk level: not vacuous
     with pytest.raises(SeqampcError, match="not both"):
         RobustNMPC(s, d, ExpertConfig(terminal_eta=eta), problem=tp)
+
+
+def test_generate_cli_records_the_margin_and_inspect_shows_it(get_design, tmp_path, capsys):
+    from seqampc import cli
+
+    get_design("kinematic_vehicle")
+    out = tmp_path / "cli"
+    rc = cli.main(["generate", "--system", "kinematic_vehicle", "--samples", "2", "--out", str(out), "--workers", "1",
+                   "--chunk-size", "4", "--stage-margin", "0.05", "--terminal-eta", "0.1", "--quiet"])
+    assert rc == 0
+    assert data.open_dataset(out).attrs["expert"]["stage_margin"] == 0.05
+    assert data.open_dataset(out).attrs["expert"]["terminal_eta"] == 0.1
+    capsys.readouterr()
+    assert cli.main(["inspect", str(out)]) == 0
+    assert "stage_margin 0.05, terminal_eta 0.1" in capsys.readouterr().out
+    assert cli.main(["generate", "--system", "kinematic_vehicle", "--samples", "2", "--out", str(tmp_path / "x"),
+                     "--stage-margin", "-0.1"]) == 2
+    assert "--stage-margin must be in [0, 1)" in capsys.readouterr().err

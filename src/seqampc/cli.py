@@ -222,7 +222,8 @@ def cmd_inspect(args) -> int:
     c = a["counts"]
     n = len(ds)
     print(f"{ds.path}: {a['format']} v{a['format_version']}, {a['system']} ({a['system_hash']}), split {a['split']}, "
-          f"seed {a['seed']}, chunk size {a['chunk_size']}, expert {a['expert']['backend']}")
+          f"seed {a['seed']}, chunk size {a['chunk_size']}, expert {a['expert']['backend']}"
+          + "".join(f", {k} {a['expert'][k]:g}" for k in ("stage_margin", "terminal_eta") if a["expert"].get(k)))
     print(f"  samples {n} (target {a.get('target_samples', '?')}, {'complete' if a.get('complete') else 'INCOMPLETE: rerun generate'}), "
           f"{a['committed_chunks']} chunks, {c['attempts']} attempts, acceptance "
           f"{100 * n / max(1, c['attempts'] - c['surplus']):.1f}%, surplus dropped {c['surplus']}")
