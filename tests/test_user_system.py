@@ -256,7 +256,7 @@ def test_user_system_end_to_end(di, tmp_path, design_cache, capsys):
                            "--epochs", 3, "--quiet")
     assert rc == 0, err
     policy_meta = json.loads((run / "policy.json").read_text())
-    assert policy_meta["system"] == "double_integrator" and policy_meta["system_modules"] == [str(EXAMPLE)]
+    assert policy_meta["system"] == "double_integrator" and str(EXAMPLE) in policy_meta["system_modules"]
 
     ev = tmp_path / "eval"
     rc, out, err = run_cli(capsys, *mod, "evaluate", "--run", run, "--data", test, "--out", ev, "--rollouts", 10,
@@ -284,7 +284,7 @@ def test_ray_tasks_import_the_user_module(di, tmp_path, design_cache):
     assert ray.executor == "ray" and ray.samples == local.samples == 24
     a, b = data.open_dataset(tmp_path / "local"), data.open_dataset(tmp_path / "ray")
     np.testing.assert_array_equal(np.asarray(a.U[:]), np.asarray(b.U[:]))
-    assert b.attrs["system_modules"] == [str(EXAMPLE)]
+    assert str(EXAMPLE) in b.attrs["system_modules"]  # with any other user module this process loaded
 
 
 # ----------------------------------------------------------------------------------------------------------
