@@ -175,6 +175,65 @@ def test_deployed_controller_matches_safe_controller(get_design):
     assert not dep.accepted  # the crash was an inadmissible proposal
 
 
+@pytest.mark.parametrize("name, gate, codegen", [("quadcopter", "leq", False), ("quadcopter", "decrease", True),
+                                                  ("kinematic_vehicle", "decrease", False)])
+def test_compiled_gate_agrees_with_safety_filter(name, gate, codegen, get_design, design_cache):
+    """The leq and decrease gates: the same decisions, costs and stage costs as SafetyFilter on the proposals of
+    the strict test, with decrease bounds around the proposal's and the candidate's costs, NaN and +-inf."""
+    s, d, x, p, Vc, Vopt = scenario(name, get_design)
+    cf = deploy.compile_filter(s, d, codegen=codegen, gate=gate, gamma=0.5)
+    assert cf.gate == gate and cf.function.n_in() == (5 if gate == "decrease" else 4)
+    if codegen:
+        assert cf.compiled == (deploy.find_compiler() is not None)
+    rng = np.random.default_rng(4)
+    Vp = proposals(s, Vc, Vopt, rng)
+    n = len(Vp)
+    pb = None if p is None else np.broadcast_to(p, (n, s.n_p))
+    f = SafetyFilter(s, d, gate=gate, gamma=0.5)
+    base = f.step(x, np.broadcast_to(Vc, Vp.shape), Vp, pb)
+    bound = None
+    if gate == "decrease":
+        ref_c = np.where(np.isfinite(base.proposal_cost), base.proposal_cost, base.candidate_cost)
+        # (not exactly a proposal's cost: the two implementations' sums may differ in the last bit)
+        bound = ref_c * rng.choice([1 - 1e-9, 1 + 1e-9, 1.5, 0.5], n)
+        bound[rng.random(n) < 0.15] = np.nan
+        bound[:3] = [np.inf, -np.inf, np.nan]
+    ref = f.step(x, np.broadcast_to(Vc, Vp.shape), Vp, pb, cost_bound=bound)
+    for i in range(n):
+        got = cf.step(x, Vc, Vp[i], p, cost_bound=None if bound is None else bound[i])
+        assert_same(ref, got, i)
+        for fld in ("cost", "stage_cost"):
+            np.testing.assert_allclose(getattr(got, fld), getattr(ref, fld)[i], rtol=1e-9)
+    # the gate matters on these proposals: the tie (row 0) is applied, unlike under strict
+    assert ref.accepted[0]  # decrease: row 0 has the bound inf
+    if gate == "decrease":
+        strict = SafetyFilter(s, d).step(x, np.broadcast_to(Vc, Vp.shape), Vp, pb)
+        assert (ref.accepted != strict.accepted).any()
+
+
+def test_deployed_controller_matches_safe_controller_with_decrease_gate(get_design):
+    s, d, x, p, Vc, Vopt = scenario("quadcopter", get_design)
+    rng = np.random.default_rng(7)
+    noise = [s_ * rng.normal(size=Vc.shape) for s_ in (0.0, 1e-3, 1e-2, 0.3, 1e-3)]
+    ref = SafeController(SafetyFilter(s, d, gate="decrease", gamma=0.5),
+                         lambda x, p: (Vopt if k[0] == 0 else ref.candidate) + noise[k[0]])
+    dep = deploy.DeployedController(deploy.compile_filter(s, d, codegen=False, gate="decrease", gamma=0.5),
+                                    lambda x, p: (Vopt if k[0] == 0 else dep.candidate) + noise[k[0]])
+    k = [0]
+    ref.reset(Vc)
+    dep.reset(Vc)
+    xr = xd = x
+    accepted = []
+    for k[0] in range(len(noise)):
+        ur, ud = ref(xr, p), dep(xd, p)
+        np.testing.assert_allclose(ud, ur, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(dep.last.cost, ref.last.cost, rtol=1e-9)
+        assert dep.accepted == bool(ref.last.accepted)
+        accepted.append(dep.accepted)
+        xr, xd = s.step(xr, ur, p), s.step(xd, ud, p)
+    assert any(accepted[1:]) and not all(accepted)  # both outcomes after the first step (history in use)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # exported policies
 # --------------------------------------------------------------------------------------------------------------

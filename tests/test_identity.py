@@ -222,3 +222,31 @@ def test_study_skips_exactly_the_current_stages(get_design, tmp_path):
         ["evaluate mlp_s0", "evaluate rnn_s0"]
     shutil.rmtree(tmp_path / "runs" / "kinematic_vehicle" / "rnn_s0")
     assert stages(more) == ["train rnn_s0"]
+
+
+def test_evaluation_identity_records_the_cost_gate(tmp_path):
+    """A changed gate (or gamma) is a different evaluation; metrics from before the gate was recorded count as
+    the strict gate."""
+    from seqampc.evaluation import EvalConfig, evaluation_identity
+
+    run, ev = tmp_path / "run", tmp_path / "eval"
+    run.mkdir()
+    ev.mkdir()
+    rid = {"config": {"lr": 0.001}}
+    (run / "run.json").write_text(json.dumps({"status": "done", "identity": rid}))
+    cfg = EvalConfig(rollouts=4, expert_rollouts=2, progress=False)
+    stored = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    legacy = {k: v for k, v in stored.items() if k not in ("gate", "gamma")}
+    for written in (stored, legacy):
+        (ev / "metrics.json").write_text(json.dumps({"eval_config": written, "run_identity": rid}))
+        assert ident.is_current("evaluation", ev, evaluation_identity(cfg, run))
+        for other in (EvalConfig(rollouts=4, expert_rollouts=2, gate="leq"),
+                      EvalConfig(rollouts=4, expert_rollouts=2, gate="decrease", gamma=0.5)):
+            assert not ident.is_current("evaluation", ev, evaluation_identity(other, run))
+    dec = EvalConfig(rollouts=4, expert_rollouts=2, gate="decrease", gamma=0.5)
+    (ev / "metrics.json").write_text(json.dumps({"eval_config": dataclasses.asdict(dec), "run_identity": rid}))
+    assert ident.is_current("evaluation", ev, evaluation_identity(dec, run))
+    assert not ident.is_current("evaluation", ev, evaluation_identity(EvalConfig(
+        rollouts=4, expert_rollouts=2, gate="decrease", gamma=1.0), run))
+    with pytest.raises(SeqampcError, match="gate must be one of"):
+        EvalConfig(gate="<")

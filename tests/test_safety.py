@@ -246,3 +246,83 @@ def test_filter_refuses_a_design_of_another_system(get_design):
     s = systems.make("kinematic_vehicle", n_obs=1)
     with pytest.raises(SeqampcError, match="design"):
         SafetyFilter(s, get_design("kinematic_vehicle"))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# cost gates
+# --------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("kw, match", [({"gate": "lt"}, "gate must be one of strict, leq, decrease"),
+                                       ({"gamma": 0.0}, r"\(0, 1\]"),
+                                       ({"gamma": 1.5}, r"\(0, 1\]"), ({"gamma": True}, "gamma"),
+                                       ({"gamma": "0.5"}, "gamma"), ({"gamma": float("nan")}, "gamma")])
+def test_gate_options_are_validated(kw, match, get_design):
+    s, d = systems.make("quadcopter"), get_design("quadcopter")
+    with pytest.raises(SeqampcError, match=match) as e:
+        SafetyFilter(s, d, **kw)
+    assert "\n" not in str(e.value)
+
+
+def test_gate_decisions_on_ties_and_bounds(get_design):
+    """A tie (the candidate proposed again) passes leq and decrease-without-history, not strict; the decrease
+    gate accepts a proposal dearer than the candidate iff it is within the bound."""
+    s, d, _f, x1, V1, p, _ = case("quadcopter", get_design)
+    f = {g: SafetyFilter(s, d, gate=g, gamma=0.5) for g in ("strict", "leq", "decrease")}
+    tie = {g: f[g].step(x1, V1, V1, p) for g in f}
+    assert not tie["strict"].accepted and tie["strict"].cost_fail
+    assert tie["leq"].accepted and not tie["leq"].cost_fail
+    assert tie["decrease"].accepted  # no last step: leq
+    np.testing.assert_allclose(tie["leq"].cost, tie["leq"].candidate_cost)
+    np.testing.assert_allclose(tie["leq"].stage_cost, s.stage_cost(x1, tie["leq"].u))
+    Vp = V1.copy()
+    Vp[0] += 0.05  # admissible, dearer than the candidate
+    one = f["decrease"].step(x1, V1, Vp, p)
+    assert not one.state_fail and not one.terminal_fail and one.proposal_cost > one.candidate_cost
+    assert not f["strict"].step(x1, V1, Vp, p).accepted and not one.accepted  # NaN/None bound: leq
+    for bound, ok in ((one.proposal_cost * (1 + 1e-12), True), (one.proposal_cost * (1 - 1e-12), False)):
+        st_ = f["decrease"].step(x1, V1, Vp, p, cost_bound=bound)
+        assert bool(st_.accepted) == ok and bool(st_.cost_fail) == (not ok)
+        np.testing.assert_allclose(st_.cost, st_.proposal_cost if ok else st_.candidate_cost)
+    nan = f["decrease"].step(x1, V1, Vp, p, cost_bound=np.nan)
+    assert not nan.accepted  # NaN bound: the candidate's cost
+
+
+_NOISE = st.lists(st.tuples(st.sampled_from([0.0, 1e-4, 1e-3, 1e-2, 1e-1]), st.integers(0, 2**31 - 1)),
+                  min_size=6, max_size=6)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(plan=_NOISE, gamma=st.sampled_from([0.1, 0.5, 1.0]))
+def test_decrease_gate_decreases_the_applied_cost(plan, gamma, get_design):
+    """Quadcopter, nominal plant, proposals = expert solution (first) or candidate + noise: whenever the gate
+    applied a proposal, ``J_t <= J_{t-1} - gamma l_{t-1}`` exactly; and the candidate meets it too up to the
+    design's verified terminal decrease margin, so the whole applied cost sequence decreases."""
+    s, d, _f, x1, V1, p, _ = case("quadcopter", get_design)
+    r1 = expert.RobustNMPC(s, d).solve(x1, p) if "quad_r1" not in _CASES else _CASES["quad_r1"]
+    _CASES["quad_r1"] = r1
+    f = SafetyFilter(s, d, gate="decrease", gamma=gamma)
+    queue = [r1.V] + [None] * len(plan)
+
+    def propose(x, pp):
+        k = len(log)
+        if queue[k] is not None:
+            return queue[k]
+        scale, seed = plan[k - 1]
+        return ctrl.candidate + scale * np.random.default_rng(seed).standard_normal(ctrl.candidate.shape)
+
+    ctrl, log, x = SafeController(f, propose), [], x1
+    ctrl.reset(V1)
+    for _ in range(len(queue)):
+        u = ctrl(x, p)
+        log.append(ctrl.last)
+        x = s.step(x, u, p)
+    assert log[0].accepted  # the expert's re-solve is cheaper than the shifted candidate
+    for prev, cur in zip(log, log[1:]):
+        bound = prev.cost - gamma * prev.stage_cost
+        assert cur.candidate_ok
+        if cur.accepted:
+            assert cur.cost <= bound  # by construction
+        else:  # the candidate: the terminal decrease is verified on samples (benchmarks/gate_decrease.py: worst
+            # miss 5e-7 J over 300 expert solutions)
+            slack = max(0.0, -d.verification["terminal_decrease_margin"]) * d.alpha + 1e-6 * max(1.0, prev.cost)
+            assert cur.cost <= prev.cost - prev.stage_cost + slack
+            assert cur.cost <= bound + slack

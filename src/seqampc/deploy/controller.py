@@ -54,7 +54,8 @@ class DeployedController:
                 proposal = self._nan
         except Exception:  # noqa: BLE001 - a crashing policy is just an inadmissible proposal
             proposal = self._nan
-        out = self.filter.raw(x, self.candidate, proposal, p)
+        bound = self.filter.cost_bound(None if self._last_raw is None else self.last)
+        out = self.filter.raw(x, self.candidate, proposal, p, bound)
         self._last_raw = [np.array(o) for o in out]
         self.candidate = self._last_raw[1]
         self.accepted = bool(self._last_raw[2].item() != 0)
@@ -65,8 +66,6 @@ class DeployedController:
         """The last step as a :class:`~seqampc.safety.FilterStep` (None before the first call)."""
         if self._last_raw is None:
             return None
-        u, V_next, acc, st, te, ch, cok, X, cp, cc = self._last_raw
-        return FilterStep(u=u.reshape(self.nu), V_next=V_next, X=X, accepted=np.bool_(acc.item() != 0),
-                          state_fail=np.bool_(st.item() == 0), terminal_fail=np.bool_(te.item() == 0),
-                          cost_fail=np.bool_(ch.item() == 0), candidate_ok=np.bool_(cok.item() != 0),
-                          proposal_cost=np.float64(cp.item()), candidate_cost=np.float64(cc.item()))
+        from seqampc.deploy.filter import step_from_raw
+
+        return step_from_raw(self._last_raw, self.nu)

@@ -3,9 +3,14 @@
 :func:`build_safe_step` writes :meth:`seqampc.safety.SafetyFilter.step` (for one state) as one SX expression
 graph::
 
-    safe_step(x [nx], p [n_p], V_candidate [N, nu], V_proposal [N, nu])
+    safe_step(x [nx], p [n_p], V_candidate [N, nu], V_proposal [N, nu] (, cost_bound))
         -> (u [nu], V_next [N, nu], accepted, state_ok, terminal_ok, cheaper, candidate_ok,
-            X [N+1, nx], proposal_cost, candidate_cost)
+            X [N+1, nx], proposal_cost, candidate_cost, cost, stage_cost)
+
+``cheaper`` is the cost gate's verdict (``gate=``: ``strict``, ``leq`` or ``decrease``, as in
+:class:`seqampc.safety.SafetyFilter`); only the ``decrease`` gate's function has the fifth input ``cost_bound``
+(``J_{t-1} - gamma l_{t-1}``, NaN at the first step), and ``cost`` / ``stage_cost`` are the applied cost and
+``l(x, u)`` from which the caller forms the next bound.
 
 ``state_ok`` / ``terminal_ok`` are the proposal's checks (the ``FilterStep`` fields ``state_fail`` /
 ``terminal_fail`` are their negations, ``cost_fail = not cheaper``); the flags are 0/1 doubles. With ``project``
@@ -58,7 +63,7 @@ from seqampc.design.robust import RobustDesign
 from seqampc.errors import SeqampcError
 from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL
-from seqampc.safety.wrapper import FilterStep
+from seqampc.safety.wrapper import FilterStep, check_gate
 from seqampc.systems.base import CasadiOps, System
 from seqampc.utils.identity import cache_root, design_artefact_hash, require_same
 
@@ -73,7 +78,7 @@ __all__ = [
 ]
 
 OUTPUTS = ("u", "V_next", "accepted", "state_ok", "terminal_ok", "cheaper", "candidate_ok", "X", "proposal_cost",
-           "candidate_cost")
+           "candidate_cost", "cost", "stage_cost")
 """Output names of ``safe_step``, in order."""
 
 _DBL_MAX = float(np.finfo(float).max)
@@ -283,8 +288,8 @@ def _shift_function(tp: TubeProblem) -> ca.Function:
 
 
 def _check(tp: TubeProblem, fns, bounds, x0: ca.SX, p: ca.SX, V: ca.SX):
-    """Rollout and check of one decision sequence: ``(X, U, V_applied, state_ok, terminal_ok, cost)`` (cost inf if
-    not finite)."""
+    """Rollout and check of one decision sequence: ``(X, U, V_applied, state_ok, terminal_ok, cost, l_0)`` (cost
+    inf if not finite; ``l_0`` the first stage cost)."""
     stage, terminal = fns
     lo, hi = bounds
     cs = tp.stage_tightening  # [N, n_g]
@@ -303,23 +308,26 @@ def _check(tp: TubeProblem, fns, bounds, x0: ca.SX, p: ca.SX, V: ca.SX):
     cost_finite = _all([_finite(total), fin_N] + fins)
     cost = ca.if_else(cost_finite, total, ca.inf)
     state_ok = ca.logic_and(_all(oks), cost_finite)
-    return X, U, ca.vertcat(*Va), state_ok, term_ok, cost
+    return X, U, ca.vertcat(*Va), state_ok, term_ok, cost, ls[1]
 
 
 def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAINT_TOL, project: bool = True,
-                    name: str = "safe_step", *, problem: TubeProblem | None = None) -> ca.Function:
+                    name: str = "safe_step", *, problem: TubeProblem | None = None, gate: str = "strict",
+                    gamma: float = 1.0) -> ca.Function:
     """The single-state safety step as one SX :class:`casadi.Function` (see the module docstring).
 
     ``tol`` and ``project`` as in :class:`seqampc.safety.SafetyFilter`: with ``project`` both sequences' applied
     inputs are clipped to the tightened input box of each stage (:func:`seqampc.expert.feasibility.input_bounds`)
     before the check, and the chosen sequence is shifted in its applied decisions ``U - K_delta X``. ``problem``:
     the robust OCP (:class:`seqampc.design.tube.TubeProblem`; default the design's own) whose formulas the graph
-    evaluates on the NaN-faithful SX algebra.
+    evaluates on the NaN-faithful SX algebra. ``gate``, ``gamma``: the cost gate (module docstring); ``gamma``
+    only enters through the caller's ``cost_bound``.
 
     The model pieces (one stage of the rollout and check, the terminal check, the terminal controller) are SX
     functions embedded as call nodes, so the generated C holds each once instead of ``2 N`` times.
     """
     _check_match(system, design)
+    check_gate(gate, gamma)
     s = system
     N, nu, nx = s.N, s.nu, s.nx
     x = ca.SX.sym("x", nx)
@@ -335,22 +343,31 @@ def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAIN
     else:
         bounds = (np.full((N, nu), -np.inf), np.full((N, nu), np.inf))
     shift = _shift_function(tp)
-    Xc, Uc, Vc_a, state_c, term_c, cost_c = _check(tp, fns, bounds, x, p, Vc)
-    Xp, Up, Vp_a, state_p, term_p, cost_p = _check(tp, fns, bounds, x, p, Vp)
+    Xc, Uc, Vc_a, state_c, term_c, cost_c, lc = _check(tp, fns, bounds, x, p, Vc)
+    Xp, Up, Vp_a, state_p, term_p, cost_p, lp = _check(tp, fns, bounds, x, p, Vp)
     cand_ok = ca.logic_and(state_c, term_c)
     # a proposal with any NaN/inf entry is inadmissible as such (as in SafetyFilter; not repaired by projection)
     fin_p = _all([_finite(Vp[i, j]) for i in range(N) for j in range(nu)])
     state_p, term_p = ca.logic_and(state_p, fin_p), ca.logic_and(term_p, fin_p)
     admissible = ca.logic_and(state_p, term_p)
-    cheaper = cost_p < cost_c
+    ins, names = [x, p, Vc, Vp], ["x", "p", "V_candidate", "V_proposal"]
+    if gate == "strict":
+        cheaper = cost_p < cost_c
+    elif gate == "leq":
+        cheaper = cost_p <= cost_c
+    else:  # decrease: at most the bound; no last step (NaN bound): at most the candidate's cost
+        bound = ca.SX.sym("cost_bound")
+        ins, names = ins + [bound], names + ["cost_bound"]
+        cheaper = cost_p <= ca.if_else(_not_nan(bound), bound, cost_c)
     accepted = ca.logic_and(admissible, ca.logic_or(cheaper, ca.logic_not(cand_ok)))
     V = ca.if_else(accepted, Vp_a, Vc_a)
     Xmat = ca.if_else(accepted, ca.horzcat(*Xp).T, ca.horzcat(*Xc).T)  # [N+1, nx]
     u = ca.if_else(accepted, Up[0], Uc[0])
     vN = shift(Xmat[N, :].T, p)
     V_next = ca.vertcat(V[1:, :], vN.T)
-    outs = [u, V_next, accepted, state_p, term_p, cheaper, cand_ok, Xmat, cost_p, cost_c]
-    return ca.Function(name, [x, p, Vc, Vp], outs, ["x", "p", "V_candidate", "V_proposal"], list(OUTPUTS))
+    outs = [u, V_next, accepted, state_p, term_p, cheaper, cand_ok, Xmat, cost_p, cost_c,
+            ca.if_else(accepted, cost_p, cost_c), ca.if_else(accepted, lp, lc)]
+    return ca.Function(name, ins, outs, names, list(OUTPUTS))
 
 
 def _check_match(system: System, design: RobustDesign) -> None:
@@ -441,8 +458,9 @@ class CompiledFilter:
     """
 
     def __init__(self, system: System, design: RobustDesign, sx_function: ca.Function, library: Path | None,
-                 tol: float, project: bool) -> None:
+                 tol: float, project: bool, gate: str = "strict", gamma: float = 1.0) -> None:
         self.system, self.design, self.tol, self.project = system, design, tol, project
+        self.gate, self.gamma = gate, float(gamma)
         self.N = system.N
         self.sx_function = sx_function
         self.library = library
@@ -466,8 +484,14 @@ class CompiledFilter:
             raise SeqampcError(f"p must have shape ({s.n_p},); got {p.shape}")
         return p
 
-    def raw(self, x, V_candidate, V_proposal, p=None) -> list[np.ndarray]:
+    def cost_bound(self, last: FilterStep | None) -> float:
+        """The ``decrease`` gate's bound ``J_{t-1} - gamma l_{t-1}`` after step ``last`` (NaN: no last step)."""
+        return float("nan") if last is None else float(last.cost - self.gamma * last.stage_cost)
+
+    def raw(self, x, V_candidate, V_proposal, p=None, cost_bound: float = float("nan")) -> list[np.ndarray]:
         """The function's outputs (see :data:`OUTPUTS`) as arrays; fast path, no shape checks beyond NumPy's.
+        ``cost_bound``: the ``decrease`` gate's bound (:meth:`cost_bound`; NaN: no last step; other gates ignore
+        it).
 
         With the compiled library the returned arrays are the internal result buffers (overwritten by the next
         call): copy what you keep.
@@ -480,14 +504,20 @@ class CompiledFilter:
                 ins[1][:, 0] = pv
             ins[2][...] = V_candidate
             ins[3][...] = V_proposal
+            if len(ins) > 4:
+                ins[4][...] = cost_bound
             self._fast()
             return self._fast.outs
-        res = self.function(np.asarray(x, dtype=float), pv, np.asarray(V_candidate, dtype=float),
-                            np.asarray(V_proposal, dtype=float))
+        args = [np.asarray(x, dtype=float), pv, np.asarray(V_candidate, dtype=float),
+                np.asarray(V_proposal, dtype=float)]
+        if self.function.n_in() > 4:
+            args.append(float(cost_bound))
+        res = self.function(*args)
         return [np.asarray(r) for r in res]
 
-    def step(self, x, V_candidate, V_proposal, p=None) -> FilterStep:
-        """One step of Algorithm 1 from a single state ``x [nx]`` (same fields as :meth:`SafetyFilter.step`)."""
+    def step(self, x, V_candidate, V_proposal, p=None, cost_bound=None) -> FilterStep:
+        """One step of Algorithm 1 from a single state ``x [nx]`` (same fields as :meth:`SafetyFilter.step`;
+        ``cost_bound`` as there: None or NaN without a last step)."""
         s = self.system
         x = np.asarray(x, dtype=float)
         Vc = np.asarray(V_candidate, dtype=float)
@@ -497,21 +527,28 @@ class CompiledFilter:
         for name, V in (("V_candidate", Vc), ("V_proposal", Vp)):
             if V.shape != (self.N, s.nu):
                 raise SeqampcError(f"{name} must have shape ({self.N}, {s.nu}); got {V.shape}")
-        u, V_next, acc, st, te, ch, cok, X, cp, cc = self.raw(x, Vc, Vp, p)
-        return FilterStep(u=np.array(u).reshape(s.nu), V_next=np.array(V_next), X=np.array(X),
-                          accepted=np.bool_(acc.item() != 0), state_fail=np.bool_(st.item() == 0),
-                          terminal_fail=np.bool_(te.item() == 0), cost_fail=np.bool_(ch.item() == 0),
-                          candidate_ok=np.bool_(cok.item() != 0), proposal_cost=np.float64(cp.item()),
-                          candidate_cost=np.float64(cc.item()))
+        return step_from_raw(self.raw(x, Vc, Vp, p, float("nan") if cost_bound is None else float(cost_bound)),
+                             s.nu)
 
     def __repr__(self) -> str:
         how = f"compiled {self.library.name}" if self.compiled else "SX virtual machine"
         return f"CompiledFilter({self.system.name}, {how})"
 
 
+def step_from_raw(out, nu: int) -> FilterStep:
+    """A :class:`~seqampc.safety.FilterStep` from the outputs of ``safe_step`` (copied)."""
+    u, V_next, acc, st, te, ch, cok, X, cp, cc, cost, l0 = out
+    return FilterStep(u=np.array(u).reshape(nu), V_next=np.array(V_next), X=np.array(X),
+                      accepted=np.bool_(acc.item() != 0), state_fail=np.bool_(st.item() == 0),
+                      terminal_fail=np.bool_(te.item() == 0), cost_fail=np.bool_(ch.item() == 0),
+                      candidate_ok=np.bool_(cok.item() != 0), proposal_cost=np.float64(cp.item()),
+                      candidate_cost=np.float64(cc.item()), cost=np.float64(cost.item()),
+                      stage_cost=np.float64(l0.item()))
+
+
 def compile_filter(system: System, design: RobustDesign, codegen: bool = True, tol: float = CONSTRAINT_TOL,
                    project: bool = True, directory: str | os.PathLike | None = None, *,
-                   problem: TubeProblem | None = None) -> CompiledFilter:
+                   problem: TubeProblem | None = None, gate: str = "strict", gamma: float = 1.0) -> CompiledFilter:
     """The single-state safety step of ``system`` with its verified ``design``, ready to call.
 
     Args:
@@ -522,12 +559,14 @@ def compile_filter(system: System, design: RobustDesign, codegen: bool = True, t
             ``<system>-<system hash>-<design artefact hash>-v<format>`` holds one library per generated source.
         problem: the robust OCP (:class:`seqampc.design.tube.TubeProblem`; default the design's own); its
             margins are constants of the generated source, so they enter the library's name.
+        gate, gamma: the cost gate, as in :class:`seqampc.safety.SafetyFilter` (default ``"strict"``); the gate is
+            part of the generated source (and so of the library's name).
     """
-    fn = build_safe_step(system, design, tol, project, problem=problem)
+    fn = build_safe_step(system, design, tol, project, problem=problem, gate=gate, gamma=gamma)
     library = None
     compiler = find_compiler() if codegen else None
     if compiler is not None:
         root = Path(directory) if directory is not None else deploy_cache_dir()
         sub = root / f"{system.name}-{system.config_hash()}-{design_artefact_hash(design)}-v{_FORMAT}"
         library = _compile(fn, sub, compiler)
-    return CompiledFilter(system, design, fn, library, tol, project)
+    return CompiledFilter(system, design, fn, library, tol, project, gate, gamma)

@@ -126,6 +126,7 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
     flags = {k: np.zeros((B, steps), dtype=bool) for k in
              ("accepted", "state_fail", "terminal_fail", "cost_fail", "candidate_ok")} if wrapped else {}
     Vc = np.array(V_init, dtype=float) if wrapped else None
+    last = None  # the wrapped loop's last FilterStep (the decrease gate's bound)
     for t in range(steps):
         xs = np.concatenate([X[m][:, t] for m in modes])
         ps = None if pb is None else np.concatenate([pb] * len(modes))
@@ -141,8 +142,8 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
                     if saturate:
                         u = np.clip(u, u_lo, u_hi)  # NaN stays NaN
             else:
-                st = filt.step(x, Vc, Vp, pb)
-                u, Vc = st.u, st.V_next
+                st = filt.step(x, Vc, Vp, pb, cost_bound=filt.cost_bound(last))
+                u, Vc, last = st.u, st.V_next, st
                 flags["accepted"][:, t] = st.accepted
                 flags["state_fail"][:, t] = st.state_fail
                 flags["terminal_fail"][:, t] = st.terminal_fail

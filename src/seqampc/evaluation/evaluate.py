@@ -40,6 +40,7 @@ from seqampc.evaluation.closed_loop import ExpertProposer, disturbance_sequence,
 from seqampc.evaluation.open_loop import open_loop
 from seqampc.evaluation.stats import mean_ci, pct, put_pct
 from seqampc.safety import SafetyFilter, initial_candidate
+from seqampc.safety.wrapper import check_gate
 from seqampc.utils.io import atomic_write_text
 from seqampc.utils.provenance import provenance
 
@@ -89,6 +90,11 @@ class EvalConfig:
     project_inputs: bool = True
     """Clip proposals to the tightened input box before the safety wrapper (and the open-loop check) checks them
     (:class:`seqampc.safety.SafetyFilter`)."""
+    gate: str = "strict"
+    """Cost gate of the safety wrapper: strict (the paper's J(proposal) < J(candidate)), leq (<=) or decrease
+    (J(proposal) <= last applied cost - gamma * last stage cost; see README "Safety wrapper")."""
+    gamma: float = 1.0
+    """Fraction of the last stage cost the decrease gate demands, in (0, 1] (only used with --gate decrease)."""
     figures: bool = True
     """Render the PNG figures."""
     progress: bool = True
@@ -111,6 +117,7 @@ class EvalConfig:
             raise SeqampcError(f"disturbance_bound must be in [0, 1); got {self.disturbance_bound!r}")
         if self.target_tolerance is not None and not self.target_tolerance > 0:
             raise SeqampcError(f"target_tolerance must be > 0; got {self.target_tolerance!r}")
+        check_gate(self.gate, self.gamma)
         for f in ("examples", "seed"):  # a seed seeds numpy's generators, which refuse negative ones
             if not (isinstance(getattr(self, f), int) and getattr(self, f) >= 0):
                 raise SeqampcError(f"{f} must be an integer >= 0; got {getattr(self, f)!r}")
@@ -250,7 +257,7 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None,
                            f"generate more test data or lower --rollouts")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    filt = SafetyFilter(s, design, project=cfg.project_inputs)
+    filt = SafetyFilter(s, design, project=cfg.project_inputs, gate=cfg.gate, gamma=cfg.gamma)
     rng = np.random.default_rng(cfg.seed)
     perm = rng.permutation(M)
     n_ol = min(cfg.open_loop_points, M)
@@ -373,8 +380,10 @@ def _cached_expert(mpc, filt, x1, V1, p, steps, D, progress, label) -> dict:
 
     s = mpc.system
     h = hashlib.sha256()
-    h.update(json.dumps([s.config_hash(), filt.design.to_dict(), mpc.config.identity(), steps],
-                        sort_keys=True, default=str).encode())
+    key = [s.config_hash(), filt.design.to_dict(), mpc.config.identity(), steps]  # margins at 0 left out
+    if filt.gate != "strict":  # the gate decides what the wrapped expert applies (strict: the key it always had)
+        key.append([filt.gate, filt.gamma])
+    h.update(json.dumps(key, sort_keys=True, default=str).encode())
     for a in (x1, V1, p if p is not None else np.zeros(0), D):
         h.update(np.ascontiguousarray(a, dtype=float).tobytes())
     path = cache_root("expert_closed_loop") / f"{s.name}-{h.hexdigest()[:20]}.npz"

@@ -10,13 +10,35 @@ One step from state ``x`` with the stored safe candidate ``V~`` and the policy's
 1. check both with :func:`seqampc.expert.check_decisions` (nominal rollout; tightened stage constraints
    ``g + c s_k <= tol``; terminal set; cost ``V(x, .)``); NaN, inf or absurd proposals are simply inadmissible;
 2. the proposal is *admissible* iff its stage (``State``) and terminal (``Term.``) checks pass; it is applied iff
-   admissible and strictly cheaper than the candidate (``Cost``), or admissible while the candidate itself fails
-   its check (only possible off-nominal; the anchor implementation does the same);
+   admissible and it passes the cost gate (``Cost``, below), or admissible while the candidate itself fails its
+   check (only possible off-nominal; the anchor implementation does the same);
 3. apply the first input ``u_0 = K_delta x + v_0`` of the chosen sequence; the next candidate is the chosen
    sequence shifted by one with the terminal controller appended, ``v_N = K_f(x_N) - K_delta x_N``.
 
+Costs. The *cost of a sequence* at ``x`` is ``J(x, V) = sum_k l(x_k, u_k) + ||x_N - x_ref||_P^2`` along its
+nominal (projected) rollout (:func:`seqampc.expert.check_decisions`' ``cost``; ``inf`` when not finite). The
+*candidate's cost* is the cost of the stored candidate (the last chosen sequence shifted) at the new state ``x``;
+the *applied cost* ``J_t`` of a step is the cost of the sequence it chose, and ``l_t = l(x_t, u_t)`` the stage cost
+of the input it applied (``FilterStep.cost`` / ``FilterStep.stage_cost``).
+
+Cost gates (``gate=``; the proposal's ``Cost`` check):
+
+* ``"strict"`` (default; the paper's rule, used for its tables): ``J(x, V^) < J(x, V~)``;
+* ``"leq"``: ``J(x, V^) <= J(x, V~)`` (what the anchor implementation does; accepts ties);
+* ``"decrease"``: ``J(x_t, V^) <= J_{t-1} - gamma l_{t-1}`` with ``gamma in (0, 1]`` (``gamma=``), the last
+  step's applied cost and stage cost passed as ``cost_bound`` (:meth:`SafetyFilter.cost_bound`); without a last
+  step (NaN bound) it is ``leq``. An applied proposal thus decreases the applied cost by at least
+  ``gamma l_{t-1}`` by construction, on every system and under disturbances. Whether the *whole* applied sequence
+  decreases depends on the candidate (applied when the proposal fails): the shifted candidate costs
+  ``J_{t-1} - l_{t-1} + [l(x_N, K_f(x_N)) + V_f(x_{N+1}) - V_f(x_N)]``, so it meets the bound on the nominal plant
+  when the terminal cost decreases under ``K_f`` by at least the stage cost. That is the quadcopter's verified
+  terminal condition (ellipsoid; up to the design's ``terminal_decrease_margin``). The vehicles' braking stop
+  set holds the stopped state, so the bracket is ``l(x_N, u_hold) >= 0`` and the candidate does not meet the
+  bound in general: there ``decrease`` is the rule "apply the proposal if it decreases the cost as promised,
+  otherwise the candidate", and the promise is the per-proposal one (README "Safety wrapper").
+
 The reasons a proposal was not applied are recorded per step (several may apply): ``state_fail``,
-``terminal_fail``, ``cost_fail`` (not strictly cheaper than the candidate, ``inf`` cost included).
+``terminal_fail``, ``cost_fail`` (the cost gate failed, ``inf`` cost included).
 """
 
 from __future__ import annotations
@@ -31,7 +53,10 @@ from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL, check_decisions, shift_decisions
 from seqampc.systems.base import System
 
-__all__ = ["FilterStep", "SafeController", "SafetyFilter", "initial_candidate"]
+__all__ = ["GATES", "FilterStep", "SafeController", "SafetyFilter", "initial_candidate"]
+
+GATES = ("strict", "leq", "decrease")
+"""The cost gates of :class:`SafetyFilter` (module docstring)."""
 
 
 @dataclass
@@ -46,6 +71,8 @@ class FilterStep:
         state_fail, terminal_fail, cost_fail: why the proposal failed (each ``[...]``; several may hold).
         candidate_ok: the candidate passed its own check ``[...]`` (always true on the nominal plant).
         proposal_cost, candidate_cost: ``V(x, .)`` of both ``[...]`` (``inf`` when not finite).
+        cost: applied cost ``J_t``, the cost of the chosen sequence ``[...]`` (``inf`` when not finite).
+        stage_cost: ``l(x, u)`` of the applied input ``[...]``.
     """
 
     u: np.ndarray
@@ -58,6 +85,8 @@ class FilterStep:
     candidate_ok: np.ndarray
     proposal_cost: np.ndarray
     candidate_cost: np.ndarray
+    cost: np.ndarray
+    stage_cost: np.ndarray
 
     @property
     def intervened(self) -> np.ndarray:
@@ -78,11 +107,17 @@ class SafetyFilter:
             fixed function of the proposal, so the check still decides on exactly what is applied.
         problem: the robust OCP to check and shift against (:class:`seqampc.design.tube.TubeProblem`, e.g. with
             extra margins); default the design's own, ``TubeProblem.default(system, design)``.
+        gate: the cost gate, ``"strict"`` (default, the paper's ``<``), ``"leq"`` (``<=``) or ``"decrease"``
+            (module docstring).
+        gamma: the decrease fraction of the ``"decrease"`` gate, in ``(0, 1]``.
     """
 
     def __init__(self, system: System, design: RobustDesign, tol: float = CONSTRAINT_TOL, project: bool = True, *,
-                 problem: TubeProblem | None = None) -> None:
+                 problem: TubeProblem | None = None, gate: str = "strict", gamma: float = 1.0) -> None:
         from seqampc.utils.identity import require_same
+
+        check_gate(gate, gamma)
+        self.gate, self.gamma = gate, float(gamma)
 
         require_same("robust design", {"system": system.name, "system_hash": system.config_hash()},
                      {"system": design.system, "system_hash": design.system_hash}, "the design",
@@ -104,10 +139,18 @@ class SafetyFilter:
         """``[V_1..V_{N-1}, K_f(x_N) - K_delta x_N]`` for predictions ``X [..., N+1, nx]``, ``V [..., N, nu]``."""
         return shift_decisions(self.system, self.design, X, V, self._p(p, X.shape[:-2]), problem=self.problem)
 
-    def step(self, x, V_candidate, V_proposal, p=None) -> FilterStep:
+    def cost_bound(self, last: FilterStep | None) -> np.ndarray | None:
+        """The ``"decrease"`` gate's bound ``J_{t-1} - gamma l_{t-1}`` after step ``last`` (None: no last step)."""
+        if last is None:
+            return None
+        return np.asarray(last.cost - self.gamma * last.stage_cost, dtype=float)
+
+    def step(self, x, V_candidate, V_proposal, p=None, cost_bound=None) -> FilterStep:
         """One step of Algorithm 1 from states ``x [..., nx]`` (see the module docstring).
 
         ``V_candidate``, ``V_proposal``: ``[..., N, nu]``; ``p``: ``[..., n_p]`` for systems with scenarios.
+        ``cost_bound``: ``[...]``, the ``"decrease"`` gate's bound :meth:`cost_bound` of the last step (None or NaN
+        where there is none: then the gate is ``"leq"``); ignored by the other gates.
         """
         s = self.system
         x = np.asarray(x, dtype=float)
@@ -134,15 +177,35 @@ class SafetyFilter:
         prop_state, prop_term = chk.state_ok[1] & finite, chk.terminal_ok[1] & finite
         cost_c, cost_p = chk.cost[0], chk.cost[1]
         admissible = prop_state & prop_term
-        cheaper = cost_p < cost_c
+        if self.gate == "strict":
+            cheaper = cost_p < cost_c
+        elif self.gate == "leq" or cost_bound is None:
+            cheaper = cost_p <= cost_c
+        else:
+            b = np.broadcast_to(np.asarray(cost_bound, dtype=float), batch)
+            cheaper = cost_p <= np.where(np.isnan(b), cost_c, b)
         accepted = admissible & (cheaper | ~cand_ok)
         pick = accepted[..., None, None]
         V = np.where(pick, both[1], both[0])
         X = np.where(pick, chk.X[1], chk.X[0])
         U = np.where(pick, chk.U[1], chk.U[0])
-        return FilterStep(u=U[..., 0, :], V_next=self.shift(X, V, pb), X=X, accepted=accepted,
+        u = U[..., 0, :]
+        with np.errstate(all="ignore"):
+            l0 = self.problem.stage_cost(self.problem.numpy, x, u, pb)
+        return FilterStep(u=u, V_next=self.shift(X, V, pb), X=X, accepted=accepted,
                           state_fail=~prop_state, terminal_fail=~prop_term, cost_fail=~cheaper,
-                          candidate_ok=cand_ok, proposal_cost=cost_p, candidate_cost=cost_c)
+                          candidate_ok=cand_ok, proposal_cost=cost_p, candidate_cost=cost_c,
+                          cost=np.where(accepted, cost_p, cost_c), stage_cost=np.asarray(l0, dtype=float))
+
+
+def check_gate(gate, gamma) -> None:
+    """One-line :class:`SeqampcError` unless ``gate`` is one of :data:`GATES` and ``gamma`` is in ``(0, 1]``."""
+    if gate not in GATES:
+        raise SeqampcError(f"gate must be one of {', '.join(GATES)} (the safety wrapper's cost gate); got {gate!r}")
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float, np.floating, np.integer)) \
+            or not 0.0 < float(gamma) <= 1.0:
+        raise SeqampcError(f"gamma must be a number in (0, 1] (the decrease gate's fraction of the stage cost); "
+                           f"got {gamma!r}")
 
 
 def initial_candidate(system: System, design: RobustDesign, X: np.ndarray, V: np.ndarray, p=None):
@@ -176,7 +239,7 @@ class SafeController:
         if V_init.shape != (self.filter.N, self.filter.system.nu):
             raise SeqampcError(f"the initial candidate must have shape ({self.filter.N}, "
                                f"{self.filter.system.nu}); got {V_init.shape}")
-        self.candidate = V_init
+        self.candidate, self.last = V_init, None
 
     def __call__(self, x, p=None) -> np.ndarray:
         if self.candidate is None:
@@ -188,6 +251,6 @@ class SafeController:
             proposal = np.full_like(self.candidate, np.nan)
         if proposal.shape != self.candidate.shape:
             proposal = np.full_like(self.candidate, np.nan)
-        st = self.filter.step(x, self.candidate, proposal, p)
+        st = self.filter.step(x, self.candidate, proposal, p, cost_bound=self.filter.cost_bound(self.last))
         self.candidate, self.last = st.V_next, st
         return st.u

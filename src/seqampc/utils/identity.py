@@ -196,7 +196,8 @@ def _evaluation_current(metrics: dict, identity: dict) -> bool:
     """Requested settings equal the stored ones (fields the request leaves at None are resolved by evaluate() and
     not compared) and the evaluated run is the run as it is now: its ``run.json`` identity, or for metrics written
     before ``run_identity`` was recorded, its ``n_train`` and ``best_val_loss``."""
-    old = metrics.get("eval_config", {})
+    # metrics written before the cost gate was recorded used the strict gate
+    old = {"gate": "strict", "gamma": 1.0, **metrics.get("eval_config", {})}
     if differing_fields(identity["eval_config"], old):
         return False
     run = identity["run"]
