@@ -326,3 +326,30 @@ def test_decrease_gate_decreases_the_applied_cost(plan, gamma, get_design):
             slack = max(0.0, -d.verification["terminal_decrease_margin"]) * d.alpha + 1e-6 * max(1.0, prev.cost)
             assert cur.cost <= prev.cost - prev.stage_cost + slack
             assert cur.cost <= bound + slack
+
+
+def test_simulate_carries_the_decrease_bound(get_design):
+    """The lock-step closed loop passes each step's bound to the next: same decisions as a manual loop."""
+    s, d, _f, x1, V1, p, _ = case("quadcopter", get_design)
+    f = SafetyFilter(s, d, gate="decrease", gamma=0.5)
+    props = [V1 + 1e-3 * np.random.default_rng(k).standard_normal(V1.shape) for k in range(5)]
+    calls = []
+
+    def propose(x, pp):
+        calls.append(0)
+        return props[len(calls) - 1][None]
+
+    res = simulate(f, propose, x1[None], V1[None], None, len(props), naive=False)["wrapped"]
+    x, Vc, last, acc = x1, V1, None, []
+    for Vp in props:
+        st_ = f.step(x, Vc, Vp, None, cost_bound=f.cost_bound(last))
+        acc.append(bool(st_.accepted))
+        x, Vc, last = s.step(x, st_.u), st_.V_next, st_
+    assert res.flags["accepted"][0].tolist() == acc
+    np.testing.assert_allclose(res.X[0, -1], x, rtol=1e-12, atol=1e-12)
+    x, Vc, acc_leq = x1, V1, []  # without the bound (leq at every step) the decisions differ on these proposals
+    for Vp in props:
+        st_ = f.step(x, Vc, Vp, None)
+        acc_leq.append(bool(st_.accepted))
+        x, Vc = s.step(x, st_.u), st_.V_next
+    assert acc_leq != acc
