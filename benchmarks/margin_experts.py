@@ -1,7 +1,7 @@
 """Margin experts: does training on a tighter expert (ExpertConfig.stage_margin / terminal_eta) make a small policy's
 proposals pass the design's own check more often?
 
-    python benchmarks/margin_experts.py [--system kinematic_vehicle] [--margins 0 0.05 0.1] [--etas 0]
+    python benchmarks/margin_experts.py [--system kinematic_vehicle] [--preset P] [--margins 0 0.05 0.1] [--etas 0]
                                         [--train 400] [--val 100] [--test 200] [--epochs 300] [--workers 1]
 
 For each (stage_margin, terminal_eta): generate train/val datasets with that expert (seeds fixed, so margin 0 is
@@ -10,12 +10,14 @@ feasibility (:func:`seqampc.evaluation.open_loop`, inputs projected as the wrapp
 tightened set at one common test set: the test split of the default expert (margin 0), so every margin is judged
 at the same states. Also reports the expert's acceptance (the tighter problem rejects more states) and the
 smallest stage slack of the stored samples (units of each constraint's scale). Writes
-benchmarks/results/margin_experts.{md,json}. Datasets and runs go to a temporary folder.
+benchmarks/results/margin_experts.{md,json} (other systems: margin_experts_<system>.{md,json}). Datasets and runs
+go to a temporary folder.
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import tempfile
 import time
@@ -48,6 +50,7 @@ def min_slack(system, design, ds) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--system", default="kinematic_vehicle")
+    ap.add_argument("--preset", default=None, help="system preset (e.g. compact for the quadcopter)")
     ap.add_argument("--margins", type=float, nargs="+", default=[0.0, 0.05, 0.1])
     ap.add_argument("--etas", type=float, nargs="+", default=[0.0])
     ap.add_argument("--train", type=int, default=400)
@@ -56,7 +59,7 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=300)
     ap.add_argument("--workers", type=int, default=1)
     a = ap.parse_args()
-    s = systems.make(a.system)
+    s = systems.make(a.system, preset=a.preset)
     d = design_mod.get(s)
     root = Path(tempfile.mkdtemp(prefix="margin_experts_"))
     kw = {"progress": False, "workers": a.workers, "design": d}
@@ -85,17 +88,22 @@ def main() -> None:
                    "best_val_loss": res.best_val_loss, "generation_s": t_gen, **ol}
             rows.append(row)
             print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
-    table = (f"{a.system}: {a.train} train / {a.val} val samples per expert, MLP 2x64 (target v), {a.epochs} "
-             f"epochs; open loop at {a.test} test states of the default expert (test split, seed 0), inputs projected, "
+    table = (f"{a.system}{f' (preset {a.preset})' if a.preset else ''}: {a.train} train / {a.val} val samples per "
+             f"expert, MLP 2x64 (target v), {a.epochs} epochs; open loop at {a.test} test states of the default "
+             f"expert (test split, seed 0), inputs projected, "
              f"checked against the design's own tightened set.\n\n"
              "| stage_margin | terminal_eta | expert acceptance | min stage slack / scale | best val loss "
-             "| feasible at x0 | successor feasible | state fail | terminal fail |\n|---|---|---|---|---|---|---|---|---|\n")
+             "| feasible at x0 | successor feasible | state fail | terminal fail |\n"
+             "|---|---|---|---|---|---|---|---|---|\n")
     for r in rows:
         ci = r["successor_feasible_pct_ci95"]
         table += (f"| {r['stage_margin']:g} | {r['terminal_eta']:g} | {r['acceptance_pct']:.1f}% "
-                  f"| {r['min_slack']:.4f} | {r['best_val_loss']:.4g} | {r['feasible_pct']:.1f}% | {r['successor_feasible_pct']:.1f}% "
+                  f"| {r['min_slack']:.4f} | {r['best_val_loss']:.4g} | {r['feasible_pct']:.1f}% "
+                  f"| {r['successor_feasible_pct']:.1f}% "
                   f"[{ci[0]:.1f}, {ci[1]:.1f}] | {r['state_fail_pct']:.1f}% | {r['terminal_fail_pct']:.1f}% |\n")
-    md, _ = write_results("margin_experts", table, {"rows": rows, "args": vars(a)})
+    name = "margin_experts" if a.system == "kinematic_vehicle" else f"margin_experts_{a.system}"
+    md, _ = write_results(name, table, {"rows": rows, "args": vars(a)})
+    shutil.rmtree(root, ignore_errors=True)
     print(table)
     print(f"-> {md}")
 
