@@ -327,3 +327,20 @@ def test_every_command_is_documented():
     for c in cmds:
         assert re.search(rf"^seqampc {c}\b", section, re.M), f"README 'Command line' does not list `seqampc {c}`"
         assert re.search(rf"^\s+seqampc {c}\b", doc, re.M), f"cli.py docstring does not list `seqampc {c}`"
+
+
+def test_a_closed_pipe_ends_quietly(tmp_path):
+    """`seqampc ... | head` closes the pipe early: exit quietly (status 141, like a shell tool), no traceback."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom seqampc import cli\n"
+            "class Closed:\n"
+            "    def write(self, s): raise BrokenPipeError(32, 'Broken pipe')\n"
+            "    def flush(self): pass\n"
+            "    def fileno(self): return sys.__stdout__.fileno()\n"
+            "sys.stdout = Closed()\n"
+            "sys.exit(cli.main(['systems']))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 141, r.stderr
+    assert "Traceback" not in r.stderr and "BrokenPipeError" not in r.stderr
