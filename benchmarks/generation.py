@@ -90,6 +90,11 @@ def _parent_cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def _pairs(items) -> dict[str, int]:
+    """``["quadcopter=96", ...]`` -> ``{"quadcopter": 96, ...}`` (the ``--samples`` / ``--chunk-sizes`` values)."""
+    return {kv.split("=")[0]: int(kv.split("=")[1]) for kv in items}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", nargs="*", default=[f"{k}={v}" for k, v in DEFAULT_SAMPLES.items()])
@@ -115,8 +120,7 @@ def main():
         js = json.loads((RESULTS / "generation.json").read_text())
         print(render(js["results"], js["chunk_sizes"], js["seed"], js.get("wall_s", float("nan")), js.get("preset")))
         return
-    todo = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.samples}
-    chunks = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.chunk_sizes}
+    todo, chunks = _pairs(args.samples), _pairs(args.chunk_sizes)
     probe = _Probe()
     t_all = time.time()
     results = {}
@@ -160,8 +164,7 @@ def before_after(args) -> None:
 
     from seqampc.expert import ExpertConfig
 
-    todo = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.samples}
-    chunks = {kv.split("=")[0]: int(kv.split("=")[1]) for kv in args.chunk_sizes}
+    todo, chunks = _pairs(args.samples), _pairs(args.chunk_sizes)
     paths = {"landed": (ExpertConfig(max_iter=300, hessian="exact", tol=1e-8), "0"), "new": (ExpertConfig(), "1")}
     probe = _Probe()
     t_all = time.time()

@@ -49,11 +49,7 @@ buffers (a few microseconds of overhead) and falls back to the SX virtual machin
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import shutil
-import subprocess
-import tempfile
 from pathlib import Path
 
 import casadi as ca
@@ -65,6 +61,7 @@ from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL
 from seqampc.safety.wrapper import FilterStep, check_gate
 from seqampc.systems.base import CasadiOps, System
+from seqampc.utils.ccompile import compile_library, find_compiler
 from seqampc.utils.identity import cache_root, design_artefact_hash, require_same
 
 __all__ = [
@@ -384,35 +381,10 @@ def deploy_cache_dir() -> Path:
     return cache_root("deploy")
 
 
-def find_compiler() -> str | None:
-    """``$CC``, ``gcc`` or ``cc`` (whichever is found first), or None."""
-    for cand in (os.environ.get("CC"), "gcc", "cc"):
-        if cand and shutil.which(cand):
-            return shutil.which(cand)
-    return None
-
-
 def _compile(fn: ca.Function, directory: Path, compiler: str) -> Path:
-    """Generate C for ``fn`` and compile it into ``directory`` (skipped when the cached library exists)."""
-    directory.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        cname = f"{fn.name()}.c"
-        gen = ca.CodeGenerator(cname, {"with_header": False})
-        gen.add(fn)
-        gen.generate(str(tmp) + os.sep)  # the prefix is the output directory
-        src = Path(tmp) / cname
-        key = hashlib.sha256(src.read_bytes() + " ".join(_CFLAGS).encode() + compiler.encode()).hexdigest()[:12]
-        so = directory / f"{fn.name()}-{key}.so"
-        if so.exists():
-            return so
-        tmp_so = Path(tmp) / so.name
-        proc = subprocess.run([compiler, *_CFLAGS, str(src), "-o", str(tmp_so), "-lm"], check=False,
-                              capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise SeqampcError(f"compiling {src.name} with {compiler} failed (compile_filter(..., codegen=False) "
-                               f"uses the SX virtual machine instead):\n{proc.stderr[-2000:]}")
-        os.replace(tmp_so, so)  # atomic: concurrent builders of the same source write identical files
-    return so
+    """Generate C for ``fn`` and compile it into ``directory`` (the cached library when it exists)."""
+    return compile_library([fn], directory, fn.name(), compiler, _CFLAGS,
+                           "compile_filter(..., codegen=False) uses the SX virtual machine instead")
 
 
 class _CtypesCall:

@@ -22,14 +22,12 @@ import hashlib
 import os
 import shutil
 import stat
-import subprocess
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
-from seqampc.errors import SeqampcError
 
 __all__ = ["CFLAGS", "building", "codegen_enabled", "compiled_step", "compiler_wrapper", "expert_cache_dir",
            "jit_options", "jit_options_in", "problem_key", "remove_sources"]
@@ -174,29 +172,10 @@ def compiled_step(system, compiler: str, directory: Path | None = None):
     per stage instead of flattening the RK4 of every stage into one expression."""
     import casadi as ca
 
+    from seqampc.utils.ccompile import compile_library
+
     fn = system.casadi.step
     directory = directory or expert_cache_dir() / f"{system.name}-{system.config_hash()}-step"
-    directory.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        gen = ca.CodeGenerator("seqampc_step.c", {"with_header": False})
-        gen.add(fn)
-        gen.add(fn.jacobian())
-        gen.generate(str(tmp) + os.sep)
-        src = Path(tmp) / "seqampc_step.c"
-        flags = [*CFLAGS, "-fPIC", "-shared"]
-        key = hashlib.sha256(src.read_bytes() + " ".join(flags + [compiler]).encode()).hexdigest()[:20]
-        so = directory / f"step-{key}.so"
-        with open(str(so) + ".lock", "a") as lock:
-            with contextlib.suppress(ImportError):
-                import fcntl
-
-                fcntl.flock(lock, fcntl.LOCK_EX)
-            if not so.exists():
-                out = Path(tmp) / so.name
-                proc = subprocess.run([compiler, *flags, str(src), "-o", str(out), "-lm"], check=False,
-                                      capture_output=True, text=True)
-                if proc.returncode != 0:
-                    raise SeqampcError(f"compiling the {system.name} model step with {compiler} failed (set "
-                                       f"SEQAMPC_EXPERT_CODEGEN=0 to use the SX VM):\n{proc.stderr[-2000:]}")
-                os.replace(out, so)
+    so = compile_library([fn, fn.jacobian()], directory, "step", compiler, [*CFLAGS, "-fPIC", "-shared"],
+                         "set SEQAMPC_EXPERT_CODEGEN=0 to use the SX VM")
     return ca.external("step", str(so))

@@ -1,0 +1,64 @@
+"""C compilation of CasADi functions into cached shared libraries.
+
+Used by the compiled safety filter (:func:`seqampc.deploy.compile_filter`) and the expert's compiled model step
+(:func:`seqampc.expert.codegen.compiled_step`). A library is named by the SHA-256 of its generated source, the
+flags and the compiler, so a changed function gives a new library and an existing one is loaded, not rebuilt;
+one process compiles a given library at a time (file lock) and publishes it atomically.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+from seqampc.errors import SeqampcError
+
+__all__ = ["compile_library", "find_compiler"]
+
+
+def find_compiler() -> str | None:
+    """``$CC``, ``gcc`` or ``cc`` (whichever is found first), or None."""
+    for cand in (os.environ.get("CC"), "gcc", "cc"):
+        if cand and shutil.which(cand):
+            return shutil.which(cand)
+    return None
+
+
+def compile_library(functions: Sequence, directory: Path, name: str, compiler: str, flags: Sequence[str],
+                    fallback: str) -> Path:
+    """Generate C for the CasADi ``functions`` (one source ``<name>.c``) and compile it into
+    ``directory/<name>-<key>.so``, ``key`` the hash of source, flags and compiler; returns the library's path
+    (an existing library of the same key is returned as is). ``flags`` must make a shared library
+    (``-fPIC -shared``). A failed compilation raises :class:`SeqampcError` with the compiler's output and
+    ``fallback`` (what to do instead)."""
+    import casadi as ca
+
+    directory.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        for fn in functions:
+            gen.add(fn)
+        gen.generate(str(tmp) + os.sep)  # the prefix is the output directory
+        src = Path(tmp) / f"{name}.c"
+        key = hashlib.sha256(src.read_bytes() + b"\0" + " ".join([*flags, compiler]).encode()).hexdigest()[:16]
+        so = directory / f"{name}-{key}.so"
+        with open(str(so) + ".lock", "a") as lock:
+            with contextlib.suppress(ImportError):  # one compiler per library; others wait and load it
+                import fcntl
+
+                fcntl.flock(lock, fcntl.LOCK_EX)
+            if not so.exists():
+                out = Path(tmp) / so.name
+                proc = subprocess.run([compiler, *flags, str(src), "-o", str(out), "-lm"], check=False,
+                                      capture_output=True, text=True)
+                if proc.returncode != 0:
+                    raise SeqampcError(f"compiling {src.name} with {compiler} failed ({fallback}):\n"
+                                       f"{proc.stderr[-2000:]}")
+                os.replace(out, so)  # atomic
+    return so
