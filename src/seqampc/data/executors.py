@@ -1,7 +1,8 @@
 """Where chunks are solved: in-process, a local process pool, or Ray tasks. All run :func:`solve_chunk`.
 
-A *task* is a JSON-able dict (system config, design dict, expert config, seed, split, chunk index and size);
-nothing user-defined is pickled. Each worker process builds its :class:`~seqampc.expert.RobustNMPC` once per
+A *task* is a JSON-able dict (system config, design dict, expert config, seed, split, chunk index and size; for
+labelled states (:mod:`seqampc.data.label`) also the chunk's own ``x0`` and ``p`` as nested lists); nothing
+user-defined is pickled. Each worker process builds its :class:`~seqampc.expert.RobustNMPC` once per
 (system hash, design hash, expert config) and reuses it for every chunk (module-level cache).
 
 A chunk *result* is a dict of NumPy arrays (``C`` = chunk size, the attempts of that chunk, in order)::
@@ -60,13 +61,18 @@ def _expert(task: dict):
 
 
 def solve_chunk(task: dict) -> dict:
-    """Draw chunk ``task["index"]``'s attempts from its seeded stream and solve each with the expert (cold start)."""
+    """Draw chunk ``task["index"]``'s attempts from its seeded stream (or take the task's given ``x0``, ``p``) and
+    solve each with the expert (cold start)."""
     from seqampc.data.sampling import sample_chunk
 
     t0 = time.perf_counter()
     system, mpc = _expert(task)
     C = int(task["size"])
-    x0, p = sample_chunk(system, task["seed"], task["split"], task["index"], C)
+    if "x0" in task:  # given states (seqampc.data.label)
+        x0 = np.asarray(task["x0"], dtype=float).reshape(C, system.nx)
+        p = np.asarray(task["p"], dtype=float).reshape(C, system.n_p)
+    else:
+        x0, p = sample_chunk(system, task["seed"], task["split"], task["index"], C)
     N, nx, nu = system.N, system.nx, system.nu
     out = {
         "index": np.int64(task["index"]), "x0": x0, "p": p,

@@ -12,8 +12,13 @@ Layout of ``DIR`` (``M`` = committed samples, ``R`` = rejected attempts kept)::
     DIR/status [M]          code into attrs["status_names"]         int8
     DIR/iterations [M]      solver iterations                       int32
     DIR/solve_time [M]      solver wall time per sample [s]         float64
+    DIR/round [M]           optional: the DAgger round that labelled the row (1, 2, ...)  int16
     DIR/rejected/{x0, p, status, iterations, solve_time} [R, ...]   every failed or refused attempt
     DIR/pending/chunk_<i>.npz   chunks finished out of order (not part of the Zarr hierarchy; removed when done)
+
+``round`` exists only in datasets of labelled states (:func:`seqampc.data.label.label`, ``seqampc aggregate``; listed
+in ``attrs["optional_arrays"]``, with ``attrs["labels"]`` = ``{"states_hash", "n_states", "round"}`` in their
+identity and manifest); a dataset without it is round 0 (expert data from sampled starts): :meth:`Dataset.rounds`.
 
 Visibility rule: only rows ``< attrs["n_samples"]`` (``< attrs["n_rejected"]`` in ``rejected/``) exist; the writer
 appends whole chunks in chunk order and updates the attrs after the arrays (Zarr's local store writes every
@@ -56,12 +61,17 @@ FORMAT = "seqampc-dataset"
 FORMAT_VERSION = 1
 SAMPLE_ARRAYS = ("x0", "p", "U", "V", "X", "cost", "status", "iterations", "solve_time")
 REJECTED_ARRAYS = ("x0", "p", "status", "iterations", "solve_time")
-_DTYPES = {"status": "int8", "iterations": "int32"}
+OPTIONAL_ARRAYS = ("round",)
+"""Per-sample arrays a dataset may have (named in ``attrs["optional_arrays"]``): ``round`` [M] int16."""
+_DTYPES = {"status": "int8", "iterations": "int32", "round": "int16"}
 IDENTITY_KEYS = ("format_version", "system_config", "system_hash", "design_hash", "expert", "seed", "split",
                  "chunk_size")
 """Attributes that define a dataset's content: a rerun must match all of them to continue it."""
 MANIFEST_KEYS = ("system", "system_hash", "design_hash", "expert", "seed", "split", "chunk_size", "format_version")
 """Attributes a dataset's manifest (:meth:`Dataset.manifest`) copies, with ``n_samples``, into its hash."""
+OPTIONAL_IDENTITY_KEYS = ("labels",)
+"""Identity attributes only some datasets have (``labels``: datasets of given states); a dataset without one is
+compared as None, and its manifest (and so its hash) leaves the key out."""
 
 
 design_hash = design_content_hash
@@ -72,7 +82,7 @@ of a dataset (:func:`seqampc.utils.identity.design_content_hash`)."""
 def trailing_shapes(nx: int, nu: int, n_p: int, N: int) -> dict[str, tuple[int, ...]]:
     """Per-sample shape of every sample array."""
     return {"x0": (nx,), "p": (n_p,), "U": (N, nu), "V": (N, nu), "X": (N + 1, nx), "cost": (), "status": (),
-            "iterations": (), "solve_time": ()}
+            "iterations": (), "solve_time": (), "round": ()}
 
 
 def _rows_per_chunk(shapes: dict) -> int:
@@ -195,7 +205,10 @@ class Dataset:
         for prefix, names, n in (("", SAMPLE_ARRAYS, self.n_samples), ("rejected/", REJECTED_ARRAYS, self.n_rejected)):
             for name in names:
                 self._arrays[prefix + name] = self._open_array(prefix + name, shapes[name], n)
-        for name in SAMPLE_ARRAYS:
+        self.optional_arrays = tuple(n for n in OPTIONAL_ARRAYS if n in (self.attrs.get("optional_arrays") or ()))
+        for name in self.optional_arrays:
+            self._arrays[name] = self._open_array(name, shapes[name], self.n_samples)
+        for name in SAMPLE_ARRAYS + self.optional_arrays:
             setattr(self, name, Rows(self._arrays[name], self.n_samples))
         self.rejected = type("Rejected", (), {})()
         for name in REJECTED_ARRAYS:
@@ -278,7 +291,8 @@ class Dataset:
         Not detected: bit flips that still decode (Zarr's zstd codec stores no checksum); :meth:`verify`
         re-checks the content of the samples.
         """
-        for prefix, names, n in (("", SAMPLE_ARRAYS, self.n_samples), ("rejected/", REJECTED_ARRAYS, self.n_rejected)):
+        for prefix, names, n in (("", SAMPLE_ARRAYS + self.optional_arrays, self.n_samples),
+                                 ("rejected/", REJECTED_ARRAYS, self.n_rejected)):
             for name in names:
                 self._check_array(prefix + name, self._arrays[prefix + name], n, block_bytes)
 
@@ -325,7 +339,16 @@ class Dataset:
     def identity(self) -> dict:
         """The fields that define the content (``IDENTITY_KEYS``; what ``seqampc.data.dataset_identity`` returns for
         the arguments that generated it): two datasets of one identity hold the same samples in the same order."""
-        return {k: self.attrs.get(k) for k in IDENTITY_KEYS}
+        out = {k: self.attrs.get(k) for k in IDENTITY_KEYS}
+        out.update({k: self.attrs[k] for k in OPTIONAL_IDENTITY_KEYS if k in self.attrs})
+        return out
+
+    def rounds(self) -> np.ndarray:
+        """The DAgger round of every row ``[M]`` (int16): the stored ``round`` array, or zeros for a dataset of
+        sampled starts (``seqampc generate``)."""
+        if "round" in self.optional_arrays:
+            return np.asarray(self.round[:], dtype=np.int16)
+        return np.zeros(self.n_samples, dtype=np.int16)
 
     def manifest(self) -> dict:
         """What a training run and an evaluation record about this dataset: system, hashes, expert, seed, split,
@@ -333,6 +356,7 @@ class Dataset:
         the run identity) and the resolved ``path`` (not hashed)."""
         a = self.attrs
         m = {k: a.get(k) for k in MANIFEST_KEYS}
+        m.update({k: a[k] for k in OPTIONAL_IDENTITY_KEYS if k in a})  # labelled states: which, which round
         m["n_samples"] = len(self)
         m["hash"] = dataset_manifest_hash(m)
         m["path"] = str(self.path.resolve())
@@ -426,7 +450,8 @@ class DatasetWriter:
         if attrs.get("format") != FORMAT:
             raise SeqampcError(f"--out {path} holds a Zarr group that is not a seqampc dataset; choose another "
                                f"--out or delete it")
-        require_same("dataset", {k: identity[k] for k in IDENTITY_KEYS}, attrs, f"--out {path}",
+        want = {k: identity.get(k) for k in IDENTITY_KEYS + OPTIONAL_IDENTITY_KEYS}
+        require_same("dataset", want, {k: attrs.get(k) for k in want}, f"--out {path}",
                      f"choose another --out or delete {path}")
         return attrs
 
@@ -450,7 +475,9 @@ class DatasetWriter:
         self.attrs = attrs
         rows = _rows_per_chunk(shapes)
         rej = self.group.require_group("rejected")
-        for grp, names in ((self.group, SAMPLE_ARRAYS), (rej, REJECTED_ARRAYS)):
+        self.sample_arrays = SAMPLE_ARRAYS + tuple(n for n in OPTIONAL_ARRAYS if n in (attrs.get("optional_arrays")
+                                                                                      or ()))
+        for grp, names in ((self.group, self.sample_arrays), (rej, REJECTED_ARRAYS)):
             for name in names:
                 if name not in grp:
                     tr = shapes[name]
@@ -501,7 +528,7 @@ class DatasetWriter:
         ``chunk_records``: per chunk ``{"index", "accepted", "rejected", "surplus", "rejected_by_status"}``.
         """
         n, r = self.n_samples, int(self.attrs["n_rejected"])
-        self._append(self.group, SAMPLE_ARRAYS, n, accepted)
+        self._append(self.group, self.sample_arrays, n, accepted)
         self._append(_array(self.group, "rejected"), REJECTED_ARRAYS, r, rejected)
         counts = json.loads(json.dumps(self.counts))
         for rec in chunk_records:
@@ -548,9 +575,10 @@ class DatasetWriter:
     def fingerprint(self) -> str:
         return stable_hash(_jsonable(self.identity), 16)
 
-    def load_pending(self, chunk_size: int, report=print) -> dict[int, dict]:
+    def load_pending(self, chunk_size, report=print) -> dict[int, dict]:
         """Valid pending chunks ``index -> result`` at or after the commit point; corrupt ones are reported and
-        deleted (they are regenerated), stale ones (already committed) deleted."""
+        deleted (they are regenerated), stale ones (already committed) deleted. ``chunk_size``: the attempts per
+        chunk, or a function ``index -> attempts`` (labelled states: the last chunk may be shorter)."""
         out: dict[int, dict] = {}
         self.n_corrupt = 0
         if not self.pending_dir.is_dir():
@@ -569,7 +597,7 @@ class DatasetWriter:
                 f.unlink(missing_ok=True)
                 continue
             try:
-                res = self._read_chunk(f, index, chunk_size)
+                res = self._read_chunk(f, index, chunk_size(index) if callable(chunk_size) else chunk_size)
             except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
                 report(f"pending chunk {f.name} is corrupt or truncated ({type(exc).__name__}: {exc}); regenerating it")
                 f.unlink(missing_ok=True)

@@ -3,7 +3,7 @@
     seqampc train --data DIR --val DIR --policy mlp|rnn --out RUN [--fraction f] [--epochs E] [--patience P]
                   [--batch-size B] [--lr LR] [--device auto|cpu|cuda] [--seed S] [--step-input ...]
                   [--target v|u] [--lr-schedule plateau|cosine|constant] [--checkpoint-every K] [--threads N]
-                  [--quiet]
+                  [--init-from RUN] [--quiet]
 
 Rerunning the same command on the same ``RUN`` resumes it from its last checkpoint (a larger ``--epochs``
 trains further). Mistakes raise :class:`SeqampcError` (one line ``error: ...``, exit status 2).
@@ -21,7 +21,7 @@ __all__ = ["add_parser", "check_paths", "cmd_train", "config_from_args"]
 
 TRAIN_CONFIG = "seqampc.training.loop:TrainConfig"
 TRAIN_FIELDS = ("fraction", "epochs", "patience", "batch_size", "lr", "lr_schedule", "device", "seed",
-                "checkpoint_every")
+                "checkpoint_every", "init_from")
 """The :class:`~seqampc.training.TrainConfig` fields ``seqampc train`` takes as options (flag, type, default and
 help from the dataclass: :mod:`seqampc.utils.cli_fields`)."""
 POLICY_CONFIG = "seqampc.policies.rnn:RNNConfig"
@@ -53,7 +53,7 @@ def add_parser(subparsers):
     add_field_options(p, TRAIN_CONFIG, TRAIN_FIELDS,
                       metavars={"fraction": "f", "epochs": "E", "patience": "P", "batch_size": "B", "lr": "LR",
                                 "lr_schedule": "plateau|cosine|constant", "device": "auto|cpu|cuda", "seed": "S",
-                                "checkpoint_every": "K"})
+                                "checkpoint_every": "K", "init_from": "RUN"})
     add_field_options(p, POLICY_CONFIG, POLICY_FIELDS,
                       metavars={"step_input": "state|prev_input|rollout", "target": "v|u"},
                       helps={"step_input": " (rnn only)"})

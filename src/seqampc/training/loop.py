@@ -82,6 +82,10 @@ class TrainConfig:
     """Fraction in (0, 1] of the training split to use (reproducible, nested subsets)."""
     seed: int = 0
     """Seed of the initialisation, the subset and the per-epoch shuffling."""
+    init_from: str = ""
+    """Warm start: a finished training run folder (or its policy.safetensors) whose best weights and normalisation
+    initialise the network ("" = a seeded random start). Its policy kind and config, system config and robust
+    design must be this run's; the run identity records the source's identity hash and weights hash."""
     device: str = "auto"
     """"auto" (CUDA when available), "cpu" or "cuda"."""
     checkpoint_every: int = 1
@@ -125,7 +129,13 @@ class TrainConfig:
 
     def identity(self) -> dict:
         d = dataclasses.asdict(self)
-        return {k: v for k, v in d.items() if k not in _NOT_IDENTITY}
+        out = {k: v for k, v in d.items() if k not in _NOT_IDENTITY}
+        out.pop("init_from")  # not its path (which may move) but what it holds; absent without a warm start
+        if self.init_from:
+            from seqampc.training.warm import source_identity
+
+            out["init_from"] = source_identity(self.init_from)
+        return out
 
 
 @dataclass
@@ -395,6 +405,10 @@ def _model(cfg: TrainConfig, system, design, train_src: _Source, device):
     torch.manual_seed(cfg.seed)
     net = policies.make(cfg.policy, system, K_delta=design.K_delta, **cfg.policy_config)
     net.set_normalization(Normalization.from_moments(*train_src.moments()))
+    if cfg.init_from:  # the source's weights and its normalisation replace the seeded start
+        from seqampc.training.warm import warm_start
+
+        warm_start(net, cfg, system, design)
     net.to(device)
     opt = adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)  # torch.optim.Adam, no dynamo import
     plateau = (torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=cfg.lr_factor, patience=cfg.lr_patience,

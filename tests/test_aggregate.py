@@ -1,0 +1,116 @@
+"""Warm start (TrainConfig.init_from), labelling given states (seqampc.data.label) and DAgger (seqampc aggregate)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from seqampc import data, systems
+from seqampc.errors import SeqampcError
+
+MLP_SMALL = {"widths": (16, 16)}
+FAST = {"batch_size": 8, "progress": False, "device": "cpu"}
+
+
+@pytest.fixture(scope="module")
+def kin(get_design, tmp_path_factory):
+    """Tiny kinematic-vehicle train / val datasets (16 / 8 samples)."""
+    get_design("kinematic_vehicle")
+    root = tmp_path_factory.mktemp("kin_dagger")
+    s = systems.make("kinematic_vehicle")
+    for split, n in (("train", 16), ("val", 8)):
+        data.generate(s, n, root / split, split=split, workers=1, chunk_size=8, progress=False)
+    return root / "train", root / "val"
+
+
+@pytest.fixture(scope="module")
+def source_run(kin, tmp_path_factory):
+    from seqampc.training import TrainConfig, train
+
+    tr, va = kin
+    out = tmp_path_factory.mktemp("src_run") / "run"
+    cfg = TrainConfig(policy="mlp", policy_config=MLP_SMALL, epochs=3, patience=100, **FAST)
+    return cfg, train(cfg, tr, va, out)
+
+
+# ---- warm start ----------------------------------------------------------------------------------------------
+def test_warm_start_reproduces_the_source_predictions_at_epoch_0(kin, source_run, tmp_path):
+    import dataclasses
+
+    import torch
+
+    from seqampc import policies
+    from seqampc.training import TrainConfig, train
+    from seqampc.training.warm import warm_start
+
+    tr, va = kin
+    cfg, res = source_run
+    src = policies.load(res.run_dir)
+    warm_cfg = dataclasses.replace(cfg, init_from=res.run_dir, epochs=1, seed=7)
+    ds = data.open_dataset(tr)
+    net = policies.make("mlp", ds.system, K_delta=ds.design.K_delta, **MLP_SMALL)
+    torch.manual_seed(123)
+    warm_start(net, warm_cfg, ds.system, ds.design)
+    x, p = np.asarray(ds.x0[:]), np.asarray(ds.p[:])
+    with torch.no_grad():
+        a = net(torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(p, dtype=torch.float32)).numpy()
+        b = src.net(torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(p, dtype=torch.float32)).numpy()
+    np.testing.assert_array_equal(a, b)
+    # the trainer's epoch 0 is the source's best network: the same validation loss, on another seed
+    r = train(warm_cfg, tr, va, tmp_path / "warm")
+    assert r.curve[0]["val_loss"] == pytest.approx(res.best_val_loss, rel=1e-12)
+    cold = train(dataclasses.replace(warm_cfg, init_from=""), tr, va, tmp_path / "cold")
+    assert cold.curve[0]["val_loss"] != pytest.approx(res.best_val_loss, rel=1e-3)
+    ident = json.loads((tmp_path / "warm" / "run.json").read_text())["identity"]["config"]
+    assert set(ident["init_from"]) == {"run_identity_hash", "weights_hash"}
+    assert "init_from" not in json.loads((tmp_path / "cold" / "run.json").read_text())["identity"]["config"]
+
+
+def test_warm_start_refuses_another_policy_config_or_a_missing_run(kin, source_run, tmp_path):
+    from seqampc.training import TrainConfig, train
+
+    tr, va = kin
+    _, res = source_run
+    bad = TrainConfig(policy="mlp", policy_config={"widths": (8,)}, epochs=1, init_from=res.run_dir, **FAST)
+    with pytest.raises(SeqampcError, match=r"warm start with other settings \(different policy_config"):
+        train(bad, tr, va, tmp_path / "a")
+    with pytest.raises(SeqampcError, match="--init-from .* does not exist"):
+        TrainConfig(policy="mlp", init_from=str(tmp_path / "nope"), **FAST).identity()
+
+
+# ---- labelling given states ----------------------------------------------------------------------------------
+def test_labelled_states_equal_a_direct_expert_solve_and_carry_their_round(kin, tmp_path):
+    from seqampc.data.label import label
+    from seqampc.expert import ExpertConfig, RobustNMPC
+
+    tr, _ = kin
+    ds = data.open_dataset(tr)
+    s, d = ds.system, ds.design
+    rng = np.random.default_rng(0)
+    x0 = np.asarray(ds.X[:5, 3]) + 0.01 * rng.standard_normal((5, s.nx))  # states near the demonstrations
+    x0[4] = x0[4] + 50.0  # far outside the arena: the expert cannot solve it
+    p = np.asarray(ds.p[:5])
+    out = tmp_path / "lab"
+    summ = label(s, x0, p, out, round=2, chunk_size=2, workers=1, design=d, progress=False)
+    lab = data.open_dataset(out)
+    mpc = RobustNMPC(s, d, ExpertConfig(**ds.attrs["expert"]))
+    direct = [mpc.solve(x0[i], p[i]) for i in range(5)]
+    ok = [i for i in range(5) if direct[i].feasible]
+    assert 4 not in ok and len(ok) >= 3
+    assert summ.samples == len(lab) == len(ok) and summ.attempts == 5
+    np.testing.assert_array_equal(np.asarray(lab.x0[:]), x0[ok])
+    np.testing.assert_allclose(np.asarray(lab.V[:]), np.stack([direct[i].V for i in ok]), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(lab.cost[:]), [direct[i].cost for i in ok], rtol=1e-9)
+    assert lab.rounds().tolist() == [2] * len(ok) and ds.rounds().tolist() == [0] * len(ds)
+    assert lab.n_rejected == 5 - len(ok) and np.asarray(lab.rejected.x0[:])[-1].tolist() == x0[4].tolist()
+    assert lab.verify().all()
+    lab.check_integrity()
+    assert lab.manifest()["labels"]["round"] == 2 and "labels" not in ds.manifest()
+    data.check_compatible(ds, lab)
+    # rerun: nothing to do; other states: refused in one line
+    again = label(s, x0, p, out, round=2, chunk_size=2, workers=1, design=d, progress=False)
+    assert again.new_samples == 0 and again.workers == 0
+    with pytest.raises(SeqampcError, match="different labels"):
+        label(s, x0[:4], p[:4], out, round=2, chunk_size=2, workers=1, design=d, progress=False)
