@@ -16,6 +16,7 @@ from seqampc.data.executors import STATUS_NAMES, make_executor, solve_chunk
 from seqampc.data.generate import DEFAULT_CHUNK_SIZE, GenerationSummary, dataset_identity, generate, is_current
 from seqampc.data.sampling import SPLITS, chunk_rng, sample_chunk
 from seqampc.data.storage import FORMAT, FORMAT_VERSION, Dataset, check_compatible, design_hash, open_dataset
+from seqampc.data.union import DatasetUnion, open_union
 from seqampc.data.verify import verify_samples
 
 __all__ = [
@@ -25,6 +26,7 @@ __all__ = [
            "SPLITS",
            "STATUS_NAMES",
            "Dataset",
+           "DatasetUnion",
            "GenerationSummary",
            "check_compatible",
            "chunk_rng",
@@ -34,6 +36,7 @@ __all__ = [
            "is_current",
            "make_executor",
            "open_dataset",
+           "open_union",
            "sample_chunk",
            "solve_chunk",
            "verify_samples",

@@ -1,9 +1,9 @@
 """The ``seqampc train`` command: ``add_parser(subparsers)`` registers it (wired in by :mod:`seqampc.cli`).
 
-    seqampc train --data DIR --val DIR --policy mlp|rnn --out RUN [--fraction f] [--epochs E] [--patience P]
-                  [--batch-size B] [--lr LR] [--device auto|cpu|cuda] [--seed S] [--step-input ...]
-                  [--target v|u] [--lr-schedule plateau|cosine|constant] [--checkpoint-every K] [--threads N]
-                  [--init-from RUN] [--quiet]
+    seqampc train --data DIR [--data DIR2 ...] --val DIR [--val DIR2 ...] --policy mlp|rnn --out RUN
+                  [--fraction f] [--epochs E] [--patience P] [--batch-size B] [--lr LR] [--device auto|cpu|cuda]
+                  [--seed S] [--step-input ...] [--target v|u] [--lr-schedule plateau|cosine|constant]
+                  [--checkpoint-every K] [--threads N] [--init-from RUN] [--quiet]
 
 Rerunning the same command on the same ``RUN`` resumes it from its last checkpoint (a larger ``--epochs``
 trains further). Mistakes raise :class:`SeqampcError` (one line ``error: ...``, exit status 2).
@@ -46,8 +46,11 @@ def _check_range(name: str, text: str, x, low=None, high=None, low_open=False) -
 def add_parser(subparsers):
     """Register ``train`` on an ``argparse`` subparsers object; returns the new parser."""
     p = subparsers.add_parser("train", help="train an AMPC (mlp) or Seq-AMPC (rnn) policy on a dataset")
-    p.add_argument("--data", required=True, metavar="DIR", help="training dataset (seqampc generate --split train)")
-    p.add_argument("--val", required=True, metavar="DIR", help="validation dataset (early stopping)")
+    p.add_argument("--data", required=True, metavar="DIR", action="append",
+                   help="training dataset (seqampc generate --split train); repeat to train on several compatible "
+                        "datasets (same system config and design) concatenated")
+    p.add_argument("--val", required=True, metavar="DIR", action="append",
+                   help="validation dataset (early stopping); may repeat like --data")
     p.add_argument("--policy", required=True, metavar="mlp|rnn", help="mlp (AMPC) or rnn (Seq-AMPC)")
     p.add_argument("--out", required=True, metavar="RUN", help="run folder (rerun to resume)")
     add_field_options(p, TRAIN_CONFIG, TRAIN_FIELDS,
@@ -93,9 +96,10 @@ def check_paths(args) -> None:
     from seqampc.utils.io import check_writable
 
     check_writable(args.out, "--out")
-    for opt, path in (("--data", args.data), ("--val", args.val)):
-        if not Path(path).exists():
-            raise SeqampcError(f"{opt} {path} does not exist; create it with `seqampc generate`")
+    for opt, paths in (("--data", args.data), ("--val", args.val)):
+        for path in [paths] if isinstance(paths, str) else paths:
+            if not Path(path).exists():
+                raise SeqampcError(f"{opt} {path} does not exist; create it with `seqampc generate`")
 
 
 def cmd_train(args) -> int:

@@ -14,8 +14,10 @@ Run folder ``RUN``: ``run.json`` (identity and status), ``policy.*``, ``last.pt`
 Calling :func:`train` again with the same settings on the same ``RUN`` resumes from ``last.pt`` (after a crash or
 to train further with a larger ``epochs``) and continues the same curve; other settings are refused.
 
-Data: the training subset (``fraction``) is the first ``ceil(fraction * M)`` indices of a permutation seeded by
-``seed`` (so smaller fractions are nested in larger ones). If it fits in ``memory_limit_gb`` it is loaded once
+Data: ``data_dir`` (and ``val_dir``) may name several compatible datasets, read as one concatenation
+(:class:`seqampc.data.DatasetUnion`). The training subset (``fraction``) is the first ``ceil(fraction * M)`` indices
+of a permutation seeded by ``seed`` over all ``M`` rows (of the union: not per dataset), so smaller fractions are
+nested in larger ones. If it fits in ``memory_limit_gb`` it is loaded once
 (on the GPU when training there); otherwise it is streamed from Zarr in blocks of ``stream_block`` rows (block
 order and rows within a block shuffled per epoch).
 """
@@ -183,16 +185,17 @@ def dataset_manifest(ds) -> dict:
 
 
 def _open(path, what: str):
-    from seqampc import data
+    """The dataset ``path`` (a path, or a sequence of paths read as one: :func:`seqampc.data.open_union`), each
+    part non-empty and every chunk of its rows decodable (a damaged file fails here, not mid-training)."""
+    from seqampc.data.union import as_paths, open_union
 
     if path is None:
         raise SeqampcError(f"{what} dataset missing; pass --{what} DIR")
-    if not Path(path).exists():
-        raise SeqampcError(f"{what} dataset {path} does not exist; create it with `seqampc generate`")
-    ds = data.open_dataset(path)
-    if len(ds) == 0:
-        raise SeqampcError(f"{what} dataset {path} is empty; (re)run `seqampc generate` for it")
-    ds.check_integrity()  # every chunk of the rows it claims decodes: a damaged file fails here, not mid-training
+    ds = open_union(path, what)
+    for part, p in zip(getattr(ds, "parts", [ds]), as_paths(path)):
+        if len(part) == 0:
+            raise SeqampcError(f"{what} dataset {p} is empty; (re)run `seqampc generate` for it")
+    ds.check_integrity()
     return ds
 
 
@@ -327,10 +330,13 @@ def _identity(cfg: TrainConfig, data_dir, val_dir):
     data.check_compatible(tr_ds, va_ds)
     system, design = tr_ds.system, tr_ds.design
     require_same("robust design", {"system": system.name, "system_hash": system.config_hash()}, design.identity(),
-                 f"the design of {data_dir}", "regenerate the dataset")
+                 f"the design of {tr_ds.path}", "regenerate the dataset")
     manifests = {"train": tr_ds.manifest(), "val": va_ds.manifest()}
     identity = {"config": cfg.identity(), "system_hash": system.config_hash(),
                 "train": manifests["train"]["hash"], "val": manifests["val"]["hash"]}
+    for split in ("train", "val"):  # several datasets: every part's hash too (one dataset: no such key)
+        if "parts" in manifests[split]:
+            identity[f"{split}_parts"] = [m["hash"] for m in manifests[split]["parts"]]
     return tr_ds, va_ds, manifests, json.loads(json.dumps(identity))
 
 
@@ -528,6 +534,10 @@ def _save_best(cfg: TrainConfig, run: Path, net, prog: _Progress, tr_ds, manifes
 def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[dict], None] | None = None,
           report: Callable[[str], None] | None = None) -> TrainResult:
     """Train (or resume training) a policy on ``data_dir``, early-stopping on ``val_dir``; writes ``out``.
+
+    ``data_dir`` and ``val_dir`` are each a path or a sequence of paths of compatible datasets (same system
+    config and design) read as one, rows concatenated in the order given (:func:`seqampc.data.open_union`); the
+    run identity then also lists every part's manifest hash (``train_parts``/``val_parts``).
 
     ``report(message)`` receives one-line progress messages (the CLI prints them); ``cfg.progress`` switches the
     per-epoch tqdm bar. ``on_epoch_end(row)`` is called after each epoch's row is recorded (an exception there
