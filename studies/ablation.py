@@ -1,0 +1,734 @@
+"""The ablation of issue #12: which lever makes the safety wrapper accept the learned proposals.
+
+    python studies/ablation.py [--out study_ablation] [--results results] [--systems S ...] [--seeds K ...]
+    python studies/ablation.py --report-only results
+
+One command reruns everything: for every system of :data:`BUDGET` it generates the datasets (baseline and margin
+expert), trains Seq-AMPC for every configuration and seed, evaluates every run (nominal and disturbed plant, a
+fixed test set, evaluation seed 0 for every configuration, so every configuration sees the same starts and
+disturbances), picks the best combination of levers by :func:`choose_best` (a rule, not by hand), trains and
+evaluates it, and renders ``RESULTS/ABLATION.md``. It drives the public API of the stages (``data.generate``,
+``training.train``, ``evaluation.evaluate``; ``seqampc augment`` / ``seqampc aggregate`` through the CLI) and skips
+every stage whose artefact is current (``seqampc.utils.identity.is_current``, timed by the study runner's stage
+log), so a rerun after a crash or kill continues where it stopped; ``--systems`` splits the work over processes
+(each system has its own stage log ``OUT/stages_<system>.json``).
+
+Outputs: ``OUT/`` (datasets, runs, evaluations; not committed) and, committed, ``RESULTS/ablation/<system>/
+<config>/seed<k>.json`` (one small JSON per configuration and seed: the metrics of the evaluation with command,
+date, machine, commit and the budget), ``RESULTS/ablation/<system>/stages.json`` (wall time of every stage) and
+``RESULTS/ABLATION.md``. ``--report-only RESULTS`` re-renders ``ABLATION.md`` from the committed JSON files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import shlex
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# --------------------------------------------------------------------------------------------------- the budget
+
+
+@dataclass(frozen=True)
+class SystemBudget:
+    """The fixed compute budget of one system: data sizes, training and evaluation settings, lever parameters.
+    Every configuration of a system trains with the same ``train`` settings and is evaluated with ``evaluate``."""
+
+    system: str
+    seeds: tuple[int, ...]
+    n_train: int
+    n_val: int
+    n_test: int
+    train: dict
+    """TrainConfig fields of every run (Seq-AMPC)."""
+    evaluate: dict
+    """EvalConfig fields of every evaluation (seed fixed to 0: the same starts for every configuration)."""
+    primary: tuple[str, str]
+    """(metric, "min" | "max") that decides whether a lever helps (see :func:`choose_best`)."""
+    preset: str | None = None
+    expert: dict = field(default_factory=dict)
+    """ExpertConfig fields of the data generation (the margin configuration adds ``margin``)."""
+    margin: dict = field(default_factory=dict)
+    """ExpertConfig margin fields of the margin-expert configuration (``stage_margin``, ``terminal_eta``)."""
+    feasibility: dict = field(default_factory=dict)
+    """TrainConfig fields of the feasibility-aware loss configuration."""
+    cost: dict = field(default_factory=dict)
+    """TrainConfig fields of the value-aware (MPC cost) loss configuration."""
+    augment: dict = field(default_factory=dict)
+    """``seqampc augment`` options (``copies``, ``tube_scale``)."""
+    dagger: dict = field(default_factory=dict)
+    """``seqampc aggregate`` options."""
+    gamma: float = 0.5
+    """gamma of the decrease gate."""
+    decrease_valid: bool = False
+    """Whether the shifted candidate meets the decrease bound on this system (benchmarks/results/gate_decrease.md:
+    quadcopter yes, vehicles no); only then may the decrease gate enter the best combination."""
+    workers: int = 1
+    """Generation processes."""
+
+
+BUDGET: dict[str, SystemBudget] = {
+    "kinematic_vehicle": SystemBudget(
+        "kinematic_vehicle", seeds=(0, 1, 2), n_train=3000, n_val=400, n_test=500,
+        train={"policy": "rnn", "epochs": 50, "patience": 20, "checkpoint_every": 5},
+        evaluate={"rollouts": 200, "open_loop_points": 500, "expert_rollouts": 100, "disturbance": True},
+        primary=("intervention_steps", "min"),
+        margin={"stage_margin": 0.05},
+        feasibility={"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibility_margin": 0.05},
+        cost={"cost_weight": 0.1},
+        augment={"copies": 1, "tube_scale": 1.0},
+        dagger={"rounds": 2},
+        decrease_valid=False),
+    "quadcopter": SystemBudget(
+        "quadcopter", seeds=(0, 1), n_train=5000, n_val=500, n_test=500, preset="compact",
+        expert={"max_iter": 36},
+        train={"policy": "rnn", "epochs": 60, "patience": 20, "checkpoint_every": 5},
+        evaluate={"rollouts": 200, "open_loop_points": 500, "expert_rollouts": 50, "disturbance": True},
+        primary=("successor_feasible", "max"),
+        margin={"stage_margin": 0.05, "terminal_eta": 0.1},
+        feasibility={"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibility_margin": 0.05},
+        cost={"cost_weight": 0.1},
+        augment={"copies": 1, "tube_scale": 1.0},
+        dagger={"rounds": 2},
+        decrease_valid=True),
+}
+"""The stated budget (2-core CPU machine shared with other jobs; everything in about two hours)."""
+
+THRESHOLD_POINTS = 2.0
+"""A lever helps only if it moves the primary metric by more than this many percentage points and more than the
+pooled seed standard deviation (see :func:`choose_best`)."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """One configuration: which data, which loss, which gate."""
+
+    name: str
+    levers: tuple[str, ...]
+    margin: bool = False
+    augment: bool = False
+    dagger: bool = False
+    train: dict = field(default_factory=dict)
+    gate: str = "strict"
+    gamma: float = 1.0
+    runs_of: str | None = None
+    """Evaluate the runs of this configuration (gate variants need no retraining)."""
+
+    def signature(self) -> tuple:
+        return (self.margin, self.augment, self.dagger, tuple(sorted(self.train.items())), self.gate, self.gamma)
+
+    def folder(self) -> str:
+        """Folder name of its runs and evaluations: the name, or for the combination the name and a hash of what
+        it combines (a combination chosen anew never reuses a run of another one)."""
+        if self.name != "best":
+            return self.name
+        from seqampc.utils.identity import stable_hash
+
+        return f"best_{stable_hash(list(self.signature()), 8)}"
+
+
+def single_levers(b: SystemBudget) -> list[Config]:
+    """The baseline and each lever alone."""
+    return [
+        Config("baseline", ()),
+        Config("margin", ("margin data",), margin=True),
+        Config("mae", ("MAE loss",), train={"loss": "mae"}),
+        Config("feasibility", ("feasibility loss",), train=dict(b.feasibility)),
+        Config("cost", ("cost loss",), train=dict(b.cost)),
+        Config("augment", ("augmentation",), augment=True),
+        Config("dagger", ("DAgger",), dagger=True),
+        Config("gate_leq", ("gate leq",), gate="leq", runs_of="baseline"),
+        Config("gate_decrease", (f"gate decrease (gamma {b.gamma:g})",), gate="decrease", gamma=b.gamma,
+               runs_of="baseline"),
+    ]
+
+
+# ------------------------------------------------------------------------------------- the best-combination rule
+
+
+def _mean_std(vals: list[float]) -> tuple[float, float, int]:
+    vals = [v for v in vals if v is not None and math.isfinite(v)]
+    if not vals:
+        return math.nan, math.nan, 0
+    m = sum(vals) / len(vals)
+    sd = math.sqrt(sum((v - m) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else 0.0
+    return m, sd, len(vals)
+
+
+def choose_best(b: SystemBudget, results: dict[str, list[dict]]) -> tuple[Config, list[dict]]:
+    """The best combination from the single-lever results ``results[config] = [seed record, ...]``.
+
+    Rule: a training lever (margin data, a loss, augmentation, DAgger) joins the combination iff its mean primary
+    metric (``b.primary``) over seeds beats the baseline's by more than ``THRESHOLD_POINTS`` and more than the
+    pooled seed standard deviation, and every seed's wrapped closed loop stayed 100% safe on both plants. A gate
+    joins iff it lowers the baseline runs' mean nominal intervention steps by the same margin, is valid on the
+    system (the decrease gate only where ``b.decrease_valid``), and is the better of the gates that qualify.
+    Levers without results (not run) are skipped. Returns the configuration and one decision row per lever."""
+    key, sense = b.primary
+    base = results.get("baseline") or []
+    rows, chosen = [], {}
+    cfgs = {c.name: c for c in single_levers(b)}
+    for name, cfg in cfgs.items():
+        if name == "baseline" or not results.get(name) or not base:
+            continue
+        gate = cfg.runs_of is not None
+        metric, msense = ("intervention_steps", "min") if gate else (key, sense)
+        mb, sb, _ = _mean_std([metric_of(r, metric) for r in base])
+        ml, sl, n = _mean_std([metric_of(r, metric) for r in results[name]])
+        gain = (mb - ml) if msense == "min" else (ml - mb)
+        need = max(THRESHOLD_POINTS, math.sqrt((sb ** 2 + sl ** 2) / 2))
+        safe = all(metric_of(r, "wrapped_safe") == 100.0 and metric_of(r, "wrapped_safe_disturbed") in (100.0, None)
+                   for r in results[name])
+        valid = not (cfg.gate == "decrease" and not b.decrease_valid)
+        helps = bool(gain > need and safe and valid)
+        why = ("" if valid else "decrease gate not valid on this system (the candidate misses the bound)") or (
+            "" if safe else "a wrapped rollout was unsafe")
+        rows.append({"config": name, "metric": metric, "baseline": mb, "value": ml, "gain": gain, "need": need,
+                     "n": n, "helps": helps, "note": why})
+        if helps:
+            chosen[name] = (gain, cfg)
+    gates = [(g, c) for n, (g, c) in chosen.items() if c.runs_of is not None]
+    gate = max(gates, key=lambda t: t[0])[1] if gates else None
+    train: dict = {}
+    for n, (_g, c) in chosen.items():
+        if c.runs_of is None:
+            train.update(c.train)
+    levers = tuple(lv for n, (_g, c) in chosen.items() if c.runs_of is None for lv in c.levers)
+    best = Config("best", levers + (gate.levers if gate else ()),
+                  margin="margin" in chosen, augment="augment" in chosen, dagger="dagger" in chosen, train=train,
+                  gate=gate.gate if gate else "strict", gamma=gate.gamma if gate else 1.0)
+    return best, rows
+
+
+# ---------------------------------------------------------------------------------------- metrics of a record
+
+
+_METRICS = {
+    "successor_feasible": ("open_loop", "successor_feasible_pct"),
+    "feasible": ("open_loop", "feasible_pct"),
+    "naive_safe": ("closed_loop", "naive_safe_pct"),
+    "wrapped_safe": ("closed_loop", "wrapped_safe_pct"),
+    "wrapped_safe_disturbed": ("closed_loop_disturbed", "wrapped_safe_pct"),
+    "intervention_steps": ("closed_loop", "intervention_steps_pct"),
+    "intervention_rollouts": ("closed_loop", "intervention_rollouts_pct"),
+    "intervention_steps_disturbed": ("closed_loop_disturbed", "intervention_steps_pct"),
+    "target_wrapped": ("closed_loop", "target_reached_pct"),
+    "target_naive": ("closed_loop", "naive_target_reached_pct"),
+    "target_expert": ("closed_loop", "expert", "target_reached_pct"),
+    "target_wrapped_disturbed": ("closed_loop_disturbed", "target_reached_pct"),
+    "cost_ratio": ("closed_loop", "cost_ratio", "mean"),
+    "reason_state": ("closed_loop", "reasons_pct", "state"),
+    "reason_terminal": ("closed_loop", "reasons_pct", "terminal"),
+    "reason_cost": ("closed_loop", "reasons_pct", "cost"),
+}
+
+
+def metric_of(rec: dict, name: str):
+    """A metric of a seed record (None where it was not measured)."""
+    d = rec.get("metrics", {})
+    for k in _METRICS[name]:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return float(d) if isinstance(d, (int, float)) and d is not None else None
+
+
+def record(system: str, cfg: Config, seed: int, metrics: dict, budget: SystemBudget, stage_s: dict,
+           command: str) -> dict:
+    """The committed per-seed JSON: the evaluation's numbers (open loop, both closed loops, training), the
+    configuration, the budget and the provenance."""
+    from seqampc.utils.provenance import provenance
+
+    keep = ("open_loop", "closed_loop", "closed_loop_disturbed", "training", "eval_config", "n_parameters")
+    return {"system": system, "config": cfg.name, "levers": list(cfg.levers), "seed": seed,
+            "configuration": dataclasses.asdict(cfg), "budget": dataclasses.asdict(budget),
+            "metrics": {k: metrics[k] for k in keep if k in metrics}, "stage_s": stage_s,
+            "command": command, "provenance": provenance(seed)}
+
+
+# ------------------------------------------------------------------------------------------------ the stages
+
+
+class Ablation:
+    """The stages of one system in ``out`` (datasets, runs, evaluations), each skipped when current."""
+
+    def __init__(self, b: SystemBudget, out: Path, results: Path, say=print, progress: bool = False) -> None:
+        from seqampc import design, systems
+        from seqampc.study.runner import _Stages
+        from seqampc.utils.identity import is_current
+
+        self.b, self.out, self.results, self.say, self.progress = b, Path(out), Path(results), say, progress
+        self.system = systems.make(b.system, preset=b.preset)
+        self.stages = _Stages(self.out / f"stages_{b.system}.json", say)
+        done = is_current("design", design.artefact_path(self.system), design.identity(self.system))
+        self.design = self.stages.run(f"{b.system}: design", lambda: design.get(self.system), skip=done) \
+            or design.get(self.system)
+        self.data = self.out / "data" / b.system
+        self.command = " ".join(shlex.quote(a) for a in ["python", "studies/ablation.py", *sys.argv[1:]])
+
+    def train_fields(self) -> set[str]:
+        from seqampc.training import TrainConfig
+
+        return {f.name for f in dataclasses.fields(TrainConfig)}
+
+    def available(self, cfg: Config) -> str:
+        """'' if the configuration can run at this commit, else why not."""
+        missing = sorted(set(cfg.train) - self.train_fields())
+        if missing:
+            return f"TrainConfig has no field {', '.join(missing)} at this commit"
+        for flag, cmd in ((cfg.augment, "augment"), (cfg.dagger, "aggregate")):
+            if flag and not _has_command(cmd):
+                return f"no `seqampc {cmd}` command at this commit"
+        return ""
+
+    def dataset(self, split: str, n: int, margin: bool) -> Path:
+        from seqampc import data
+        from seqampc.expert import ExpertConfig
+        from seqampc.utils.identity import is_current
+
+        name = split + ("_margin" if margin else "")
+        expert = ExpertConfig(**self.b.expert, **(self.b.margin if margin else {}))
+        path = self.data / name
+        ident = data.dataset_identity(self.system, self.design, expert, seed=0, split=split)
+        self.stages.run(f"{self.b.system}: generate {name} ({n})",
+                        lambda: data.generate(self.system, n, path, seed=0, split=split, workers=self.b.workers,
+                                              expert_config=expert, design=self.design, progress=self.progress,
+                                              report=self.say),
+                        skip=is_current("dataset", path, ident, samples=n))
+        return path
+
+    def augmented(self, base: Path, seed: int) -> Path:
+        """``seqampc augment`` of ``base`` (one augmented set per base dataset; seed 0)."""
+        a = self.b.augment
+        out = base.with_name(base.name + "_aug")
+        cmd = ["augment", "--data", str(base), "--out", str(out), "--copies", str(a["copies"]),
+               "--tube-scale", str(a["tube_scale"]), "--seed", "0"]
+        self.stages.run(f"{self.b.system}: augment {base.name}", lambda: _seqampc(cmd),
+                        skip=_complete_dataset(out))
+        return out
+
+    def train_config(self, cfg: Config, seed: int):
+        from seqampc.training import TrainConfig
+
+        return TrainConfig(**{**self.b.train, **cfg.train}, seed=seed, device="cpu", progress=self.progress)
+
+    def run(self, cfg: Config, seed: int) -> Path:
+        """Train (or find current) the run of ``cfg`` and ``seed``; returns the run folder."""
+        from seqampc.training import run_identity, train
+        from seqampc.utils.identity import is_current
+
+        b = self.b
+        tr = self.dataset("train", b.n_train, cfg.margin)
+        va = self.dataset("val", b.n_val, cfg.margin)
+        data = [tr, self.augmented(tr, seed)] if cfg.augment else tr
+        run = self.out / "runs" / b.system / cfg.folder() / f"s{seed}"
+        tcfg = self.train_config(cfg, seed)
+        if cfg.dagger:
+            return self.dagger(cfg, seed, data, va, run, tcfg)
+        current = (run / "run.json").exists() and is_current("run", run, run_identity(tcfg, data, va))
+        self.stages.run(f"{b.system}: train {cfg.folder()} s{seed}", lambda: train(tcfg, data, va, run),
+                        skip=current)
+        return run
+
+    def dagger(self, cfg: Config, seed: int, data, va: Path, run: Path, tcfg) -> Path:
+        """``seqampc aggregate``: DAgger rounds from the trained run of the same data and loss (warm start)."""
+        base = dataclasses.replace(cfg, dagger=False)  # the same data and loss without DAgger: an existing run
+        same = next((c for c in single_levers(self.b) if c.signature() == base.signature()), None)
+        start = self.run(dataclasses.replace(base, name=same.name) if same else base, seed)
+        d = self.b.dagger
+        cmd = ["aggregate", "--run", str(start), "--out", str(run), "--val", str(va), "--rounds", str(d["rounds"]),
+               "--seed", str(seed)]
+        self.stages.run(f"{self.b.system}: dagger {cfg.folder()} s{seed}", lambda: _seqampc(cmd),
+                        skip=(run / "run.json").exists() and json.loads((run / "run.json").read_text())
+                        .get("status") == "done")
+        return run
+
+    def evaluate(self, cfg: Config, seed: int, run: Path) -> dict:
+        from seqampc.evaluation import EvalConfig, evaluate, evaluation_identity
+        from seqampc.utils.identity import is_current
+
+        b = self.b
+        test = self.dataset("test", b.n_test, False)
+        ecfg = EvalConfig(**b.evaluate, gate=cfg.gate, gamma=cfg.gamma, seed=0, figures=False,
+                          progress=self.progress)
+        edir = self.out / "eval" / b.system / cfg.folder() / f"s{seed}"
+        self.stages.run(f"{b.system}: evaluate {cfg.folder()} s{seed}",
+                        lambda: evaluate(run, test, edir, ecfg, say=self.say),
+                        skip=is_current("evaluation", edir, evaluation_identity(ecfg, run)))
+        return json.loads((edir / "metrics.json").read_text())
+
+    def config(self, cfg: Config) -> list[dict]:
+        """Every seed of ``cfg``: train, evaluate, write its committed JSON; returns the seed records."""
+        why = self.available(cfg)
+        dst = self.results / "ablation" / self.b.system / cfg.name
+        if why:
+            self.say(f"[skip] {self.b.system}: {cfg.name}: {why}")
+            dst.mkdir(parents=True, exist_ok=True)
+            _write(dst / "unavailable.json", {"config": cfg.name, "levers": list(cfg.levers), "reason": why})
+            return []
+        (dst / "unavailable.json").unlink(missing_ok=True)
+        recs = []
+        for seed in self.b.seeds:
+            src = cfg if cfg.runs_of is None else dataclasses.replace(cfg, name=cfg.runs_of, gate="strict")
+            run = self.run(src, seed)
+            m = self.evaluate(cfg, seed, run)
+            st = {r["stage"]: r["wall_s"] for r in self.stages.rows}
+            times = {k: st.get(f"{self.b.system}: {k} {n} s{seed}") for k, n in
+                     (("train", src.folder()), ("dagger", src.folder()), ("evaluate", cfg.folder()))}
+            rec = record(self.b.system, cfg, seed, m, self.b, {k: v for k, v in times.items() if v is not None},
+                         self.command)
+            _write(dst / f"seed{seed}.json", rec)
+            recs.append(rec)
+        _write(self.results / "ablation" / self.b.system / "stages.json", self.stages.rows)
+        return recs
+
+    def all(self, only: list[str] | None = None) -> None:
+        """Every single-lever configuration (or those in ``only``), then, unless ``only``, the best combination."""
+        results = {}
+        for cfg in single_levers(self.b):
+            if only is None or cfg.name in only:
+                results[cfg.name] = self.config(cfg)
+        if only is not None and "best" not in only:
+            return
+        results = {name: recs for name, recs in load_results(self.results).get(self.b.system, {})
+                   .get("configs", {}).items() if name != "best"} | {k: v for k, v in results.items() if v}
+        best, rows = choose_best(self.b, results)
+        same = next((c for c in single_levers(self.b) if c.signature() == best.signature()), None)
+        _write(self.results / "ablation" / self.b.system / "decision.json",
+               {"best": dataclasses.asdict(best), "rows": rows, "same_as": same.name if same else None})
+        if same is None or not results.get(same.name):
+            self.config(best)
+            return
+        dst = self.results / "ablation" / self.b.system / "best"  # already measured: its records, relabelled
+        for old in dst.glob("seed*.json"):
+            old.unlink()
+        for rec in results[same.name]:
+            _write(dst / f"seed{rec['seed']}.json", rec | {"config": "best", "levers": list(best.levers),
+                                                           "same_as": same.name})
+
+
+def _has_command(name: str) -> bool:
+    exe = Path(sys.executable).parent / "seqampc"
+    return subprocess.run([str(exe), name, "--help"], capture_output=True, check=False).returncode == 0
+
+
+def _seqampc(args: list[str]) -> None:
+    exe = Path(sys.executable).parent / "seqampc"
+    r = subprocess.run([str(exe), *args, "--quiet"], check=False)
+    if r.returncode != 0:
+        raise SystemExit(f"error: seqampc {' '.join(args)} failed with status {r.returncode}")
+
+
+def _complete_dataset(path: Path) -> bool:
+    try:
+        attrs = json.loads((path / "zarr.json").read_text())["attributes"]
+    except (OSError, ValueError, KeyError):
+        return False
+    return bool(attrs.get("complete"))
+
+
+def _write(path: Path, obj) -> None:
+    from seqampc.utils.io import atomic_write_text
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(obj, indent=1, default=str) + "\n")
+
+
+# ------------------------------------------------------------------------------------------------ ABLATION.md
+
+
+_COLUMNS = [  # (header, metric(s)); two metrics share a cell as "a / b"
+    ("succ. feas. [%]", ("successor_feasible",)),
+    ("naive safe [%]", ("naive_safe",)),
+    ("wrapped safe nom. / dist. [%]", ("wrapped_safe", "wrapped_safe_disturbed")),
+    ("interv. steps [%]", ("intervention_steps",)),
+    ("interv. rollouts [%]", ("intervention_rollouts",)),
+    ("target wrapped / naive / expert [%]", ("target_wrapped", "target_naive", "target_expert")),
+    ("cost ratio", ("cost_ratio",)),
+    ("reasons state / term. / cost [%]", ("reason_state", "reason_terminal", "reason_cost")),
+]
+_DISTURBED = [("interv. steps, disturbed [%]", ("intervention_steps_disturbed",)),
+              ("target wrapped, disturbed [%]", ("target_wrapped_disturbed",))]
+
+
+def _fmt(vals: list, digits: int = 1) -> str:
+    m, sd, n = _mean_std(vals)
+    if n == 0:
+        return "—"
+    return f"{m:.{digits}f}" if n == 1 else f"{m:.{digits}f} ± {sd:.{digits}f}"
+
+
+def _cell(recs: list[dict], metrics: tuple[str, ...]) -> str:
+    digits = 2 if metrics == ("cost_ratio",) else 1
+    return " / ".join(_fmt([metric_of(r, k) for r in recs], digits) for k in metrics)
+
+
+def _n_line(recs: list[dict]) -> str:
+    """Sample counts of one seed: open-loop points / rollouts / steps (expert rollouts, cost-ratio pairs)."""
+    r = recs[0]["metrics"]
+    cl = r.get("closed_loop", {})
+    return (f"{r.get('open_loop', {}).get('n', '?')} / {cl.get('n', '?')} / {cl.get('n_steps', '?')} "
+            f"(expert {cl.get('expert', {}).get('n', 0)}, cost {cl.get('cost_ratio', {}).get('n', 0)})")
+
+
+def load_results(results: Path) -> dict[str, dict]:
+    """``{system: {"configs": {name: [seed records]}, "unavailable": {name: reason}, "decision": ...,
+    "stages": [...]}}`` from ``results/ablation/``."""
+    out: dict[str, dict] = {}
+    for sdir in sorted((Path(results) / "ablation").glob("*/")):
+        entry = {"configs": {}, "unavailable": {}, "decision": None, "stages": []}
+        for cdir in sorted(p for p in sdir.iterdir() if p.is_dir()):
+            recs = [json.loads(f.read_text()) for f in sorted(cdir.glob("seed*.json"))]
+            if recs:
+                entry["configs"][cdir.name] = sorted(recs, key=lambda r: r["seed"])
+            if (cdir / "unavailable.json").exists():
+                entry["unavailable"][cdir.name] = json.loads((cdir / "unavailable.json").read_text())["reason"]
+        for name in ("decision", "stages"):
+            if (sdir / f"{name}.json").exists():
+                entry[name] = json.loads((sdir / f"{name}.json").read_text())
+        out[sdir.name] = entry
+    return out
+
+
+def _order(names) -> list[str]:
+    known = [c.name for c in single_levers(BUDGET["kinematic_vehicle"])] + ["best"]
+    return sorted(names, key=lambda n: (known.index(n) if n in known else len(known), n))
+
+
+def _system_table(entry: dict) -> list[str]:
+    head = ["config", "levers", "seeds", "n per seed: points / rollouts / steps"] + [h for h, _ in _COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in _order(entry["configs"]):
+        recs = entry["configs"][name]
+        levers = ", ".join(recs[0]["levers"]) or "none"
+        seeds = f"{len(recs)} ({', '.join(str(r['seed']) for r in recs)})"
+        cells = [name, levers, seeds, _n_line(recs)] + [_cell(recs, m) for _, m in _COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _disturbed_table(entry: dict) -> list[str]:
+    head = ["config"] + [h for h, _ in _DISTURBED]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in _order(entry["configs"]):
+        lines.append("| " + " | ".join([name] + [_cell(entry["configs"][name], m) for _, m in _DISTURBED]) + " |")
+    return lines
+
+
+def acceptance(system: str, recs: list[dict]) -> list[dict]:
+    """The #12 acceptance targets for ``system`` checked on the seed records ``recs``: one row per target with
+    ``target``, ``value`` (text), ``met`` and ``gap`` (how far, in the target's units; 0 when met)."""
+    def per_seed(k):
+        return [metric_of(r, k) for r in recs]
+
+    def worst(vals, sense):
+        vals = [v for v in vals if v is not None]
+        return (max(vals) if sense == "max" else min(vals)) if vals else math.nan
+
+    rows = []
+    safe = per_seed("wrapped_safe") + per_seed("wrapped_safe_disturbed")
+    w = worst(safe, "min")
+    rows.append({"target": "wrapped safe 100% nominal and disturbed (every seed)", "value": f"min {w:.1f}%",
+                 "met": w == 100.0, "gap": max(0.0, 100.0 - w)})
+    steps = per_seed("intervention_steps")
+    m, _, _ = _mean_std(steps)
+    hi = worst(steps, "max")
+    rows.append({"target": "intervention steps <= 30% (nominal, every seed)",
+                 "value": f"mean {m:.1f}%, worst seed {hi:.1f}%", "met": hi <= 30.0, "gap": max(0.0, hi - 30.0)})
+    if system == "quadcopter":
+        sf = per_seed("successor_feasible")
+        lo = worst(sf, "min")
+        rows.append({"target": "Seq-AMPC successor feasibility >= 80% on every seed",
+                     "value": "seeds " + ", ".join(f"{v:.1f}%" for v in sf), "met": lo >= 80.0,
+                     "gap": max(0.0, 80.0 - lo)})
+    else:
+        tw, _, _ = _mean_std(per_seed("target_wrapped"))
+        te, _, _ = _mean_std(per_seed("target_expert"))
+        ratio = tw / te if te and te > 0 else math.nan
+        rows.append({"target": "wrapped target reached >= 80% of the expert's rate (nominal)",
+                     "value": f"{tw:.1f}% vs expert {te:.1f}% = {100 * ratio:.0f}% of it", "met": ratio >= 0.8,
+                     "gap": max(0.0, 0.8 * te - tw)})
+    return rows
+
+
+def _budget_lines(entry: dict) -> list[str]:
+    recs = next(iter(entry["configs"].values()))
+    b = recs[0]["budget"]
+    t = b["train"]
+    e = b["evaluate"]
+    return [f"- data: {b['n_train']} train / {b['n_val']} val / {b['n_test']} test expert samples"
+            f"{' (preset ' + b['preset'] + ')' if b.get('preset') else ''}, expert {b['expert'] or 'defaults'}; "
+            f"margin expert {b['margin']}",
+            f"- training: Seq-AMPC, {t.get('epochs')} epochs max (patience {t.get('patience')}), seeds "
+            f"{', '.join(map(str, b['seeds']))}; lever settings: feasibility {b['feasibility']}, cost {b['cost']}, "
+            f"augment {b['augment']}, DAgger {b['dagger']}",
+            f"- evaluation: {e.get('rollouts')} closed-loop rollouts (nominal and disturbed), "
+            f"{e.get('open_loop_points')} open-loop points, {e.get('expert_rollouts')} expert rollouts, evaluation "
+            f"seed 0 for every configuration (the same starts and disturbances); decrease gate gamma {b['gamma']:g} "
+            f"({'valid' if b['decrease_valid'] else 'not valid: the candidate misses the decrease bound'} here)",
+            f"- primary metric of the rule: nominal `{b['primary'][0]}` ({b['primary'][1]})"]
+
+
+def _decision_lines(entry: dict) -> list[str]:
+    dec = entry.get("decision")
+    if not dec:
+        return ["(no decision yet: the single-lever configurations have not all finished)"]
+    lines = ["| lever | metric | baseline | lever | gain | needed | seeds | helps |", "|" + "---|" * 8]
+    for r in dec["rows"]:
+        helps = ("yes" if r["helps"] else "no") + (f" ({r['note']})" if r["note"] else "")
+        lines.append(f"| {r['config']} | {r['metric']} | {r['baseline']:.1f} | {r['value']:.1f} | {r['gain']:+.1f} | "
+                     f"{r['need']:.1f} | {r['n']} | {helps} |")
+    best = dec["best"]
+    same = f" (identical to `{dec['same_as']}`, whose runs it reuses)" if dec.get("same_as") else ""
+    lines += ["", f"Best combination: **{', '.join(best['levers']) or 'the baseline (no lever helps)'}**{same}."]
+    return lines
+
+
+def _stage_lines(entry: dict) -> list[str]:
+    groups: dict[str, list[float]] = {}
+    for r in entry.get("stages") or []:
+        kind = r["stage"].split(": ", 1)[-1].split(" ")[0]
+        groups.setdefault(kind, []).append(float(r["wall_s"]) + float(r.get("interrupted_s", 0.0)))
+    if not groups:
+        return []
+    lines = ["| stage | count | total [s] | median [s] |", "|---|---|---|---|"]
+    for kind, v in sorted(groups.items()):
+        v = sorted(v)
+        lines.append(f"| {kind} | {len(v)} | {sum(v):.0f} | {v[len(v) // 2]:.1f} |")
+    return lines
+
+
+def _why_lines(recs: list[dict]) -> list[str]:
+    """What fails, measured: reasons over the intervention steps and the open-loop failure split."""
+    def mean(k, *path):
+        vals = []
+        for r in recs:
+            d = r["metrics"]
+            for p in path:
+                d = d.get(p, {}) if isinstance(d, dict) else {}
+            vals.append(d.get(k) if isinstance(d, dict) else None)
+        return _fmt(vals)
+
+    return [f"- of the nominal intervention steps, {mean('state', 'closed_loop', 'reasons_pct')}% fail State, "
+            f"{mean('terminal', 'closed_loop', 'reasons_pct')}% Term., {mean('cost', 'closed_loop', 'reasons_pct')}% "
+            f"Cost (a step can fail several); the candidate itself passed its check at "
+            f"{mean('candidate_ok_steps_pct', 'closed_loop')}% of steps",
+            f"- open loop: {mean('state_fail_pct', 'open_loop')}% of proposals fail State, "
+            f"{mean('terminal_fail_pct', 'open_loop')}% Term. at the test state"]
+
+
+def render(results: Path) -> str:
+    """The text of ``ABLATION.md`` from ``results/ablation/`` (the committed per-seed JSON files)."""
+    res = load_results(results)
+    lines = ["# Ablation of issue #12: proposals the safety wrapper accepts", "",
+             "Generated by `python studies/ablation.py` (rerun everything, resumable) or "
+             "`python studies/ablation.py --report-only results` (re-render from `results/ablation/`). Every cell is "
+             "mean ± standard deviation over the training seeds (one value: one seed); *n per seed* gives the "
+             "open-loop points / closed-loop rollouts / closed-loop steps each percentage is counted over (the "
+             "expert's target rate over its expert rollouts, the cost ratio over the rollouts where both stayed "
+             "safe). Closed-loop columns are the nominal plant unless marked; reasons are shares of the "
+             "intervention steps. Policy: Seq-AMPC. Gates other than `strict` evaluate the baseline's runs.", ""]
+    for system, entry in res.items():
+        if not entry["configs"]:
+            continue
+        first = next(iter(entry["configs"].values()))[0]
+        prov = first["provenance"]
+        lines += [f"## {system}", "", f"Command: `{first['command']}`; machine {prov['machine']}; commit "
+                  f"{prov['git_commit']}; first record {prov['date']}.", "", "Budget:", *_budget_lines(entry), "",
+                  *_system_table(entry), "", "Disturbed plant:", "", *_disturbed_table(entry), ""]
+        if entry["unavailable"]:
+            lines += ["Not run at this commit:", *[f"- `{k}`: {v}" for k, v in sorted(entry["unavailable"].items())],
+                      ""]
+        lines += ["### Which levers help (the rule of `choose_best`)", "",
+                  f"A training lever joins the best combination iff it improves the mean primary metric over the "
+                  f"baseline by more than {THRESHOLD_POINTS:g} points and more than the pooled seed standard "
+                  f"deviation (*needed*), with every wrapped rollout safe; a gate iff it lowers the nominal "
+                  f"intervention steps by as much and is valid on the system.", "", *_decision_lines(entry), ""]
+        best = entry["configs"].get("best")
+        if best:
+            lines += ["### Acceptance targets (#12) with the best combination", "",
+                      "| target | measured | met | missed by |", "|---|---|---|---|"]
+            for a in acceptance(system, best):
+                gap = "" if a["met"] else f"{a['gap']:.1f} points"
+                lines.append(f"| {a['target']} | {a['value']} | {'yes' if a['met'] else 'no'} | {gap} |")
+            lines += ["", "Why, measured (best combination):", *_why_lines(best), ""]
+        st = _stage_lines(entry)
+        if st:
+            lines += ["### Stage times", "", *st, ""]
+    disc = ROOT / "studies" / "ablation_discussion.md"
+    if disc.exists():
+        lines += [disc.read_text().rstrip(), ""]
+    return "\n".join(lines)
+
+
+def report_section(results: Path) -> str:
+    """The short "Improved controller" section of ``results/REPORT.md``: the best combination of each system beside
+    its baseline (both at the ablation's budget), linked to ``ABLATION.md``; '' without ablation results."""
+    res = load_results(results)
+    rows = []
+    for system, entry in res.items():
+        for name in ("baseline", "best"):
+            recs = entry["configs"].get(name)
+            if recs:
+                levers = ", ".join(recs[0]["levers"]) or "none"
+                rows.append([system, name, levers, str(len(recs))] + [_cell(recs, m) for _, m in _COLUMNS[:6]])
+    if not rows:
+        return ""
+    head = ["system", "config", "levers", "seeds"] + [h for h, _ in _COLUMNS[:6]]
+    return "\n".join(["## Improved controller (ablation's best configuration)", "",
+                      "Not the paper's protocol: Seq-AMPC at the ablation's smaller budget (its own datasets, "
+                      "training and test sets), with the levers of issue #12 the ablation's rule chose; the "
+                      "tables above stay computed with the strict gate. Details, every lever and the budget: "
+                      "[ABLATION.md](ABLATION.md).", "",
+                      "| " + " | ".join(head) + " |", "|" + "---|" * len(head),
+                      *["| " + " | ".join(r) + " |" for r in rows], ""])
+
+
+# ------------------------------------------------------------------------------------------------------ main
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="study_ablation", help="working folder (datasets, runs, evaluations)")
+    ap.add_argument("--results", default="results", help="folder of ablation/ and ABLATION.md (committed)")
+    ap.add_argument("--systems", nargs="*", default=None, help=f"subset of {', '.join(BUDGET)}")
+    ap.add_argument("--report-only", metavar="RESULTS", default=None,
+                    help="only re-render RESULTS/ABLATION.md from RESULTS/ablation/")
+    ap.add_argument("--configs", nargs="*", default=None,
+                    help="only these configurations (names of single_levers, or best); default all, then best")
+    ap.add_argument("--progress", action="store_true", help="progress bars")
+    args = ap.parse_args(argv)
+    if args.report_only is not None:
+        res = Path(args.report_only)
+        if not any((res / "ablation").glob("*/*/seed*.json")):
+            print(f"error: no ablation/<system>/<config>/seed<k>.json under {res}; run the ablation first",
+                  file=sys.stderr)
+            return 2
+        (res / "ABLATION.md").write_text(render(res))
+        print(f"re-rendered {res / 'ABLATION.md'}")
+        return 0
+    bad = [s for s in args.systems or [] if s not in BUDGET]
+    if bad:
+        print(f"error: --systems {bad[0]!r} is not in the budget; choose from {', '.join(BUDGET)}", file=sys.stderr)
+        return 2
+    from seqampc.utils.threads import limit_threads
+
+    with limit_threads(1):
+        for name in args.systems or list(BUDGET):
+            Ablation(BUDGET[name], Path(args.out), Path(args.results), progress=args.progress).all(args.configs)
+    res = Path(args.results)
+    (res / "ABLATION.md").write_text(render(res))
+    print(f"wrote {res / 'ABLATION.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

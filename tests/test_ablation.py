@@ -1,0 +1,136 @@
+"""studies/ablation.py: the best-combination rule, the acceptance check and the rendering of ABLATION.md and of
+the report's "Improved controller" section, on a small folder of synthetic per-seed records (no training)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def ab():
+    spec = importlib.util.spec_from_file_location("ablation_study", ROOT / "studies" / "ablation.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the class is built
+    try:
+        spec.loader.exec_module(mod)
+        yield mod
+    finally:
+        sys.modules.pop(spec.name, None)
+
+
+def _metrics(steps: float, succ: float, target: float, expert: float = 40.0, safe_dist: float = 100.0) -> dict:
+    cl = {"n": 200, "n_steps": 32000, "naive_safe_pct": 30.0, "wrapped_safe_pct": 100.0,
+          "intervention_steps_pct": steps, "intervention_rollouts_pct": 95.0, "target_reached_pct": target,
+          "naive_target_reached_pct": 5.0, "candidate_ok_steps_pct": 99.0,
+          "reasons_pct": {"n": 100, "state": 60.0, "terminal": 50.0, "cost": 30.0},
+          "cost_ratio": {"n": 90, "mean": 1.5}, "expert": {"n": 100, "target_reached_pct": expert}}
+    return {"open_loop": {"n": 500, "successor_feasible_pct": succ, "state_fail_pct": 40.0, "terminal_fail_pct": 55.0},
+            "closed_loop": cl, "closed_loop_disturbed": dict(cl, wrapped_safe_pct=safe_dist,
+                                                             intervention_steps_pct=steps + 1)}
+
+
+# config -> per-seed (intervention steps, successor feasibility, wrapped target reached)
+_KIN = {"baseline": [(80.0, 40.0, 4.0), (82.0, 42.0, 6.0), (84.0, 44.0, 8.0)],
+        "margin": [(70.0, 50.0, 30.0), (71.0, 51.0, 32.0), (72.0, 52.0, 34.0)],  # helps: -11 points
+        "mae": [(79.0, 41.0, 5.0), (81.0, 43.0, 6.0), (83.0, 45.0, 7.0)],  # -1 point: below the threshold
+        "gate_leq": [(80.0, 40.0, 4.0), (82.0, 42.0, 6.0), (84.0, 44.0, 8.0)],  # equal to strict
+        "gate_decrease": [(50.0, 40.0, 4.0), (52.0, 42.0, 6.0), (54.0, 44.0, 8.0)]}  # not valid on vehicles
+
+
+def _records(ab, table: dict, system: str = "kinematic_vehicle") -> dict[str, list[dict]]:
+    b = ab.BUDGET[system]
+    cfgs = {c.name: c for c in ab.single_levers(b)}
+    return {name: [ab.record(system, cfgs[name], seed, _metrics(*row), b, {"train": 10.0}, "python x.py")
+                   for seed, row in enumerate(rows)] for name, rows in table.items()}
+
+
+def _write(folder: Path, system: str, recs: dict[str, list[dict]]) -> None:
+    for name, rows in recs.items():
+        for r in rows:
+            p = folder / "ablation" / system / name / f"seed{r['seed']}.json"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_text(json.dumps(r))
+
+
+def test_rule_takes_the_lever_that_clearly_helps_and_refuses_an_invalid_gate(ab):
+    b = ab.BUDGET["kinematic_vehicle"]
+    best, rows = ab.choose_best(b, _records(ab, _KIN))
+    by = {r["config"]: r for r in rows}
+    assert by["margin"]["helps"] and by["margin"]["gain"] == pytest.approx(11.0)
+    assert by["margin"]["need"] == pytest.approx(2.0)  # both seed std are 1 and 2 -> pooled 1.58 < 2 points
+    assert not by["mae"]["helps"] and by["mae"]["gain"] == pytest.approx(1.0)
+    assert not by["gate_leq"]["helps"]
+    assert not by["gate_decrease"]["helps"] and "not valid" in by["gate_decrease"]["note"]
+    assert by["gate_decrease"]["gain"] == pytest.approx(30.0)  # measured, reported, but not chosen
+    assert best.margin and not best.augment and not best.dagger and best.train == {} and best.gate == "strict"
+    assert best.levers == ("margin data",)
+    same = next(c for c in ab.single_levers(b) if c.signature() == best.signature())
+    assert same.name == "margin"
+
+
+def test_rule_refuses_a_lever_with_an_unsafe_rollout_and_weighs_the_seed_spread(ab):
+    b = ab.BUDGET["kinematic_vehicle"]
+    recs = _records(ab, {"baseline": _KIN["baseline"], "mae": [(60.0, 40.0, 4.0), (80.0, 40.0, 4.0),
+                                                             (70.0, 40.0, 4.0)]})
+    best, rows = ab.choose_best(b, recs)  # gain 12 points, pooled std sqrt((4 + 100) / 2) = 7.2: helps
+    assert rows[0]["helps"] and rows[0]["need"] == pytest.approx((52.0) ** 0.5)
+    assert best.train == {"loss": "mae"}
+    recs["mae"][1]["metrics"]["closed_loop_disturbed"]["wrapped_safe_pct"] = 99.5
+    best, rows = ab.choose_best(b, recs)
+    assert not rows[0]["helps"] and "unsafe" in rows[0]["note"] and best.train == {}
+
+
+def test_acceptance_rows_say_how_far_each_target_is_missed(ab):
+    recs = _records(ab, {"margin": _KIN["margin"]})["margin"]
+    rows = ab.acceptance("kinematic_vehicle", recs)
+    safe, steps, target = rows
+    assert safe["met"] and "safe" in safe["target"]
+    assert not steps["met"] and steps["gap"] == pytest.approx(42.0)  # worst seed 72% against 30%
+    assert target["met"] and "= 80% of it" in target["value"]  # wrapped 32% vs expert 40%: 80% of it exactly
+    recs[0]["metrics"]["closed_loop"]["target_reached_pct"] = 27.0  # mean 31% < 32%: missed by 1 point
+    target = ab.acceptance("kinematic_vehicle", recs)[2]
+    assert not target["met"] and target["gap"] == pytest.approx(1.0)
+    quad = ab.acceptance("quadcopter", recs)
+    feas = next(r for r in quad if "successor" in r["target"])
+    assert not feas["met"] and feas["gap"] == pytest.approx(30.0)  # worst seed 50%
+
+
+def test_report_only_renders_the_committed_numbers(ab, tmp_path):
+    recs = _records(ab, _KIN)
+    best, rows = ab.choose_best(ab.BUDGET["kinematic_vehicle"], recs)
+    recs["best"] = [dict(r, config="best", levers=list(best.levers)) for r in recs["margin"]]
+    _write(tmp_path, "kinematic_vehicle", recs)
+    (tmp_path / "ablation" / "kinematic_vehicle" / "decision.json").write_text(json.dumps(
+        {"best": {"levers": list(best.levers)}, "rows": rows, "same_as": "margin"}))
+    assert ab.main(["--report-only", str(tmp_path)]) == 0
+    text = (tmp_path / "ABLATION.md").read_text()
+    base = next(line for line in text.splitlines() if line.startswith("| baseline |"))
+    cells = [c.strip() for c in base.strip("|").split("|")]
+    assert cells[2] == "3 (0, 1, 2)" and cells[3].startswith("500 / 200 / 32000")
+    assert cells[4] == "42.0 ± 2.0"  # successor feasibility 40, 42, 44
+    assert cells[6] == "100.0 ± 0.0 / 100.0 ± 0.0"
+    assert cells[7] == "82.0 ± 2.0"  # intervention steps
+    assert cells[9] == "6.0 ± 2.0 / 5.0 ± 0.0 / 40.0 ± 0.0"
+    assert cells[10] == "1.50 ± 0.00"
+    assert "| margin | intervention_steps | 82.0 | 71.0 | +11.0 | 2.0 | 3 | yes |" in text
+    assert "Best combination: **margin data** (identical to `margin`, whose runs it reuses)." in text
+    assert ("| intervention steps <= 30% (nominal, every seed) | mean 71.0%, worst seed 72.0% | no | 42.0 points |"
+            in text)
+    sec = ab.report_section(tmp_path)
+    assert sec.startswith("## Improved controller (ablation's best configuration)") and "ABLATION.md" in sec
+    best_row = next(line for line in sec.splitlines() if line.startswith("| kinematic_vehicle | best |"))
+    assert "| margin data | 3 | 51.0 ± 1.0 |" in best_row and "71.0 ± 1.0" in best_row
+
+
+def test_report_only_refuses_a_folder_without_records(ab, tmp_path, capsys):
+    assert ab.main(["--report-only", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: no ablation/") and err.count("\n") == 1
+    assert ab.report_section(tmp_path) == ""
