@@ -114,3 +114,113 @@ def test_labelled_states_equal_a_direct_expert_solve_and_carry_their_round(kin, 
     assert again.new_samples == 0 and again.workers == 0
     with pytest.raises(SeqampcError, match="different labels"):
         label(s, x0[:4], p[:4], out, round=2, chunk_size=2, workers=1, design=d, progress=False)
+
+
+# ---- DAgger rounds -------------------------------------------------------------------------------------------
+TINY = {"rounds": 1, "rollouts": 3, "steps": 4, "max_states": 6, "epochs": 2, "chunk_size": 1, "workers": 1,
+        "progress": False}
+
+
+@pytest.fixture(scope="module")
+def dagger_once(kin, source_run, tmp_path_factory):
+    """One uninterrupted round of TINY: ``(out, RoundResult)``."""
+    from seqampc.aggregation import AggregateConfig, aggregate
+
+    tr, va = kin
+    out = tmp_path_factory.mktemp("dagger_once") / "dagger"
+    (r1,) = aggregate(source_run[1].run_dir, tr, va, out, AggregateConfig(**TINY))
+    return out, r1
+
+
+def test_aggregate_one_round_writes_labelled_data_a_warm_started_run_and_metrics(kin, source_run, dagger_once):
+    import csv
+
+    from seqampc.aggregation import AggregateConfig, aggregate
+    from seqampc.training.warm import source_identity
+
+    tr, va = kin
+    _, res = source_run
+    out, r1 = dagger_once
+    m = json.loads((out / "round_1" / "metrics.json").read_text())
+    assert m == r1.metrics and m["round"] == 1
+    st = m["states"]
+    assert st["visited"] >= st["collected"] >= st["labelled"] == 6 >= st["accepted"] >= 1
+    lab = data.open_dataset(out / "round_1" / "data")
+    assert len(lab) == st["accepted"] and lab.rounds().tolist() == [1] * len(lab) and lab.verify().all()
+    assert lab.n_rejected == 6 - len(lab)
+    with np.load(out / "round_1" / "states.npz") as z:
+        saved = z["x0"]
+    both = np.concatenate([np.asarray(lab.x0[:]), np.asarray(lab.rejected.x0[:])])
+    assert sorted(map(tuple, both)) == sorted(map(tuple, saved))  # every collected state labelled once
+    run = json.loads((out / "round_1" / "run" / "run.json").read_text())
+    assert run["identity"]["config"]["init_from"] == source_identity(res.run_dir)
+    assert m["train"]["n_train"] == 16 + len(lab) and run["status"] == "done"
+    for key in ("naive_safe_pct", "wrapped_safe_pct", "intervention_steps_pct", "wrapped_safe_pct_disturbed"):
+        assert 0.0 <= m["rollouts"][key] <= 100.0 and 0.0 <= m["rollouts_after"][key] <= 100.0
+    assert m["rollouts"]["wrapped_safe_pct"] == 100.0 == m["rollouts"]["wrapped_safe_pct_disturbed"]
+    with open(out / "rounds.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["round"] for r in rows] == ["1"] and int(rows[0]["accepted"]) == len(lab)
+    # another config on the same folder: one line
+    from seqampc.aggregation import AggregateConfig as C
+
+    with pytest.raises(SeqampcError, match="DAgger folder with other settings"):
+        aggregate(res.run_dir, tr, va, out, C(**{**TINY, "rollouts": 4}))
+
+
+def _committed_chunks(path) -> int:
+    try:
+        return int(json.loads((path / "zarr.json").read_text())["attributes"]["committed_chunks"])
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+def test_aggregate_resumes_after_a_kill_without_recomputing_finished_work(kin, source_run, dagger_once, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from seqampc.cli import main
+
+    tr, va = kin
+    _, res = source_run
+    ref_out, ref = dagger_once
+    out = tmp_path / "dagger"
+    argv = ["aggregate", "--run", res.run_dir, "--data", str(tr), "--val", str(va), "--out", str(out),
+            "--rounds", "1", "--rollouts", "3", "--steps", "4", "--max-states", "6", "--epochs", "2",
+            "--chunk-size", "1", "--workers", "1", "--quiet"]
+    lab = out / "round_1" / "data"
+    proc = subprocess.Popen([sys.executable, "-m", "seqampc.cli", *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=os.environ.copy())
+    try:
+        t0 = time.monotonic()
+        while _committed_chunks(lab) < 1 and proc.poll() is None and time.monotonic() - t0 < 300:
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    done = _committed_chunks(lab)
+    assert 1 <= done < 6, "the kill must land while round 1 is being labelled"
+    before = data.open_dataset(lab)
+    first = {k: np.asarray(getattr(before, k)[:]) for k in ("x0", "solve_time", "iterations")}
+    assert not (out / "round_1" / "run").exists() and not (out / "round_1" / "metrics.json").exists()
+    assert main(argv) == 0
+    after, want = data.open_dataset(lab), data.open_dataset(ref_out / "round_1" / "data")
+    n = len(first["x0"])
+    for k, v in first.items():  # the rows committed before the kill were not solved again (same timings)
+        np.testing.assert_array_equal(np.asarray(getattr(after, k)[:n]), v)
+    for k in ("x0", "p", "V", "X", "U", "cost", "round"):
+        np.testing.assert_array_equal(np.asarray(getattr(after, k)[:]), np.asarray(getattr(want, k)[:]))
+    assert after.manifest()["hash"] == want.manifest()["hash"] and after.attrs["counts"]["attempts"] == 6
+    run_id = [json.loads((o / "round_1" / "run" / "run.json").read_text())["identity"] for o in (out, ref_out)]
+    assert run_id[0] == run_id[1]
+    m = json.loads((out / "round_1" / "metrics.json").read_text())
+    assert m["states"] == ref.metrics["states"] and m["rollouts"] == ref.metrics["rollouts"]
+    assert m["train"]["best_val_loss"] == ref.metrics["train"]["best_val_loss"]
+    # finished rounds are not redone: a rerun only reads them
+    mtime = (out / "round_1" / "metrics.json").stat().st_mtime_ns
+    assert main(argv) == 0 and (out / "round_1" / "metrics.json").stat().st_mtime_ns == mtime

@@ -8,6 +8,7 @@
     seqampc generate --system NAME --samples M --out DIR   a verified, resumable dataset of expert solutions
     seqampc inspect DIR                     size, config, acceptance, solve times; re-verifies samples
     seqampc train --data DIR --val DIR --policy mlp|rnn --out RUN   train AMPC / Seq-AMPC
+    seqampc aggregate --run RUN --data D --val V --out DIR [--rounds K]   DAgger: label visited states, retrain
     seqampc evaluate --run RUN --data TEST --out EVAL   open/closed-loop studies -> metrics.json + figures
     seqampc report EVAL... --out REPORT.md   the paper's tables side by side with its numbers
     seqampc study --preset demo|ci|full --out DIR   the whole study (resumable)
@@ -329,9 +330,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_generate)
 
+    from seqampc.aggregation.command import add_parser as add_aggregate_parser
     from seqampc.training.command import add_parser as add_train_parser
 
     add_train_parser(sub)
+    add_aggregate_parser(sub)
 
     from seqampc.evaluation.command import add_parsers as add_eval_parsers
     from seqampc.study.command import add_parsers as add_study_parsers

@@ -18,8 +18,8 @@ The dataset's identity is the expert's (:func:`seqampc.data.dataset_identity`, `
 from __future__ import annotations
 
 import hashlib
-import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -66,13 +66,14 @@ def label_identity(system, design, expert_config, x0, p, *, round: int, seed: in
 
 def label(system, x0, p, out, *, round: int = 1, seed: int = 0, chunk_size: int = DEFAULT_CHUNK_SIZE,  # noqa: A002
           workers: int | None = None, executor: str = "local", ray_address: str | None = None, expert_config=None,
-          design=None, progress: bool = True, report=None) -> GenerationSummary:
+          design=None, progress: bool = True,
+          log: Callable[[str], None] | None = None) -> GenerationSummary:
     """Label the states ``x0 [n, nx]`` (scenarios ``p [n, n_p]``, None without) with the expert into ``out``.
 
     Args:
         round: stored in every row's ``round`` (``>= 1``; 0 is reserved for data of sampled starts).
         seed: recorded as the dataset's ``seed`` (the content depends on the states only).
-        chunk_size, workers, executor, ray_address, expert_config, design, progress, report: as in
+        chunk_size, workers, executor, ray_address, expert_config, design, progress, log: as in
             :func:`seqampc.data.generate`.
 
     Returns a :class:`GenerationSummary` (``split`` "train"; ``samples`` accepted, ``rejected`` by status).
@@ -83,7 +84,7 @@ def label(system, x0, p, out, *, round: int = 1, seed: int = 0, chunk_size: int 
     if isinstance(round, bool) or not isinstance(round, (int, np.integer)) or round < 1:
         raise SeqampcError(f"round must be an integer >= 1; got {round!r}")
     chunk_size = _positive_int("--chunk-size", chunk_size)
-    say = report or (lambda m: print(m, file=sys.stderr, flush=True))
+    say = log or (lambda m: None)
     d, identity, meta = _describe(system, design, expert_config, seed, "train", chunk_size)
     identity["labels"] = {"states_hash": states_hash(x0, p), "n_states": int(x0.shape[0]), "round": int(round)}
     meta["optional_arrays"] = ["round"]
