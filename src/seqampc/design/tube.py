@@ -16,11 +16,12 @@ The tube MPC problem of a system and its robust design (paper, eq. (1)-(4)) is, 
 
 The formulas are methods that take an *algebra* ``la``: the vector operations (``matvec``, ``add``, ``clip``,
 ``quad``, ...) and the system's model (``step``, ``g``, ``hold``, ``h``, ``ref``, ``stage_cost``) in one
-representation, the way :class:`~seqampc.systems.System` writes its model over ``ops``. Three algebras evaluate
+representation, the way :class:`~seqampc.systems.System` writes its model over ``ops``. Four algebras evaluate
 them: :class:`NumpyAlgebra` (batched arrays ``[..., n]``, NaN propagating: the admissibility check of
 :mod:`seqampc.expert.feasibility` and the safety wrapper), :class:`CasadiAlgebra` (CasADi column vectors: the
-expert's ``Opti`` problem, written stage by stage for fatrop) and the NaN-faithful SX algebra of
-:mod:`seqampc.deploy.filter` (component lists: the compiled safety filter). How each compares the values with
+expert's ``Opti`` problem, written stage by stage for fatrop), the NaN-faithful SX algebra of
+:mod:`seqampc.deploy.filter` (component lists: the compiled safety filter) and :class:`TorchAlgebra` (batched,
+differentiable PyTorch tensors: the feasibility-aware training loss). How each compares the values with
 its tolerance (solver back-off, check tolerance) stays with the evaluator; what is constrained, by how much,
 and what is applied lives here.
 """
@@ -38,7 +39,7 @@ from seqampc.systems.base import System
 if TYPE_CHECKING:  # robust.py verifies with braking_rollout, so the import goes one way only at run time
     from seqampc.design.robust import RobustDesign
 
-__all__ = ["CasadiAlgebra", "NumpyAlgebra", "TubeProblem", "braking_rollout"]
+__all__ = ["CasadiAlgebra", "NumpyAlgebra", "TorchAlgebra", "TubeProblem", "braking_rollout"]
 
 
 class _ArrayAlgebra:
@@ -149,6 +150,98 @@ class CasadiAlgebra(_ArrayAlgebra):
     @staticmethod
     def nan_unless(finite, a):
         return a
+
+
+class TorchAlgebra(_ArrayAlgebra):
+    """Batched PyTorch tensors ``[..., n]`` (differentiable) with the system's PyTorch model (``step_torch``,
+    ``constraints_torch``, ``stage_cost_torch`` and the component functions over the ``TORCH`` namespace): the
+    training loss's feasibility penalty (:mod:`seqampc.training.feasibility`). Arrays of the problem (gains,
+    weights, bounds) are converted to the dtype and device of the tensor they act on. ``p`` is ``[..., n_p]``
+    (empty or None for ``n_p == 0``). NaN and inf propagate, as with :class:`NumpyAlgebra`."""
+
+    def __init__(self, system: System) -> None:
+        from seqampc.systems.base import TORCH
+
+        self.system, self.cm = system, system.components(TORCH)
+
+    @staticmethod
+    def _t(a, like):
+        import torch
+
+        return torch.as_tensor(np.array(a, dtype=float), dtype=like.dtype, device=like.device)  # a copy: writable
+
+    @classmethod
+    def matvec(cls, M, x):
+        return x @ cls._t(M, x).T
+
+    @classmethod
+    def clip(cls, u, lo, hi):
+        import torch
+
+        return torch.minimum(torch.maximum(u, cls._t(lo, u)), cls._t(hi, u))
+
+    @classmethod
+    def quad(cls, e, W):
+        import torch
+
+        return torch.einsum("...i,ij,...j->...", e, cls._t(W, e), e)
+
+    def _pp(self, p):
+        return p if self.system.n_p else None
+
+    def _pc(self, p):
+        return [p[..., i] for i in range(self.system.n_p)] if self.system.n_p else []
+
+    @classmethod
+    def _stack(cls, comps, like):
+        """Components (tensors or numbers) -> ``[*like.shape[:-1], len(comps)]`` on ``like``'s dtype/device."""
+        import torch
+
+        batch = like.shape[:-1]
+        if not comps:
+            return like.new_zeros(batch + (0,))
+        ts = [c if isinstance(c, torch.Tensor) else cls._t(c, like) for c in comps]
+        return torch.stack([t.expand(batch) if t.shape != batch else t for t in ts], dim=-1)
+
+    def ref(self, p):
+        if p is None:
+            raise SeqampcError("TorchAlgebra.ref needs p (an empty [..., 0] tensor for systems without scenario "
+                               "parameters): it fixes the dtype, device and batch of the set point")
+        xr, ur = self.cm.reference(self._pc(p))
+        return self._stack(xr, p), self._stack(ur, p)
+
+    def step(self, x, u, p):
+        return self.system.step_torch(x, u, self._pp(p))
+
+    def g(self, x, u, p):
+        return self.system.constraints_torch(x, u, self._pp(p))
+
+    def hold(self, x, p):
+        return self._stack(self.cm.hold_input(self._split(x), self._pc(p)), x)
+
+    def h(self, x, p):
+        return self._stack(self.cm.terminal_equalities(self._split(x), self._pc(p)), x)
+
+    def stage_cost(self, x, u, p):
+        return self.system.stage_cost_torch(x, u, self._pp(p))
+
+    @staticmethod
+    def _split(x):
+        return [x[..., i] for i in range(x.shape[-1])]
+
+    @staticmethod
+    def finite_or_zero(x):
+        """``(x with every non-finite vector replaced by 0, finite [..., 1])``."""
+        import torch
+
+        finite = torch.isfinite(x).all(dim=-1, keepdim=True)
+        return torch.where(finite, x, torch.zeros_like(x)), finite
+
+    @staticmethod
+    def nan_unless(finite, a):
+        import torch
+
+        return torch.where(finite, a, torch.full_like(a, float("nan")))
 
 
 def braking_rollout(la, brake_steps: int, x, p) -> tuple[list, list]:

@@ -39,10 +39,16 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.utils.identity import require_same
 
-__all__ = ["LR_SCHEDULES", "TrainConfig", "TrainResult", "dataset_manifest", "resolve_device", "run_identity",
-           "train"]
+__all__ = ["LOSSES", "LR_SCHEDULES", "TrainConfig", "TrainResult", "dataset_manifest", "resolve_device",
+           "run_identity", "train"]
 
 LR_SCHEDULES = ("plateau", "cosine", "constant")
+LOSSES = ("mse", "mae")
+"""Imitation losses (``TrainConfig.loss``)."""
+_PENALTY_WEIGHTS = ("feasibility_weight", "terminal_weight", "cost_weight")
+_OFF = {"loss": "mse", "feasibility_weight": 0.0, "terminal_weight": 0.0, "feasibility_margin": 0.0,
+        "cost_weight": 0.0}
+"""The loss fields' defaults, left out of the run identity when unchanged."""
 _STATE = "last.pt"
 _RUN = "run.json"
 _NOT_IDENTITY = ("epochs", "device", "progress", "checkpoint_every", "memory_limit_gb")
@@ -80,6 +86,21 @@ class TrainConfig:
     """Lower bound of the learning rate (plateau and cosine)."""
     grad_clip: float = 0.0
     """Clip the global gradient norm to this value (0: off)."""
+    loss: str = "mse"
+    """Imitation loss in normalised target units: "mse" (mean squared error) or "mae" (mean absolute error, what
+    the anchor implementations train with). The validation loss (early stopping, best weights) is the same kind."""
+    feasibility_weight: float = 0.0
+    """Weight of the stage penalty: mean hinge of the tightened stage constraints along the proposal's nominal
+    rollout, relative to each constraint's scale (:mod:`seqampc.training.feasibility`; 0: off)."""
+    terminal_weight: float = 0.0
+    """Weight of the terminal penalty: the proposal's terminal state outside the terminal set (ellipsoid level, or
+    the safe stop's braking rollout; 0: off)."""
+    feasibility_margin: float = 0.0
+    """Margin in [0, 1) of the penalties: stage hinges start at -margin constraint scales, the terminal hinge at
+    (1 - margin) of the terminal level."""
+    cost_weight: float = 0.0
+    """Weight of the value-aware term: the proposal's MPC cost relative to the expert label's, (J - J_label) /
+    J_label (0: off)."""
     fraction: float = 1.0
     """Fraction in (0, 1] of the training split to use (reproducible, nested subsets)."""
     seed: int = 0
@@ -119,11 +140,15 @@ class TrainConfig:
         for name in ("lr", "memory_limit_gb"):
             if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) > 0):
                 raise SeqampcError(f"{name} must be positive; got {getattr(self, name)!r}")
-        for name in ("weight_decay", "min_delta", "grad_clip", "min_lr"):
+        for name in ("weight_decay", "min_delta", "grad_clip", "min_lr") + _PENALTY_WEIGHTS:
             if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) >= 0):
                 raise SeqampcError(f"{name} must be >= 0; got {getattr(self, name)!r}")
         if not 0 < self.lr_factor < 1:
             raise SeqampcError(f"lr_factor must be in (0, 1); got {self.lr_factor!r}")
+        if self.loss not in LOSSES:
+            raise SeqampcError(f"loss must be one of {', '.join(LOSSES)}; got {self.loss!r}")
+        if not (isinstance(self.feasibility_margin, (int, float)) and 0 <= self.feasibility_margin < 1):
+            raise SeqampcError(f"feasibility_margin must be in [0, 1); got {self.feasibility_margin!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise SeqampcError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}; got {self.lr_schedule!r}")
         if self.device not in ("auto", "cpu", "cuda"):
@@ -133,6 +158,9 @@ class TrainConfig:
         d = dataclasses.asdict(self)
         out = {k: v for k, v in d.items() if k not in _NOT_IDENTITY}
         out.pop("init_from")  # not its path (which may move) but what it holds; absent without a warm start
+        for k, off in _OFF.items():  # the loss options at their defaults: absent (runs before them resume)
+            if out[k] == off:
+                out.pop(k)
         if self.init_from:
             from seqampc.training.warm import source_identity
 
@@ -263,24 +291,40 @@ class _Source:
         return mi, mo
 
 
-def _mean_loss(net, source: _Source, batch_size: int) -> float:
+def imitation_loss(err, kind: str = "mse"):
+    """The imitation loss of errors ``err [B, N, nu]`` (normalised target units) per sample ``[B]``: the mean
+    over stages and inputs of ``err^2`` ("mse") or ``|err|`` ("mae")."""
+    return (err.square() if kind == "mse" else err.abs()).mean(dim=(-1, -2))
+
+
+def _evaluate(net, source: _Source, batch_size: int, kind: str = "mse", penalty=None) -> tuple[float, dict]:
+    """``(mean imitation loss, parts)`` of ``net`` on ``source`` (no gradient); ``parts`` (only with a
+    ``penalty``): the mean penalty components and the share of proposals whose nominal rollout is feasible
+    (``"feasible"``, :meth:`seqampc.training.feasibility.FeasibilityPenalty.parts`)."""
     import torch
 
     net.eval()
-    total, n = 0.0, 0
+    total, n, sums = 0.0, 0, {}
     with torch.no_grad():
         for x, p, y in source.batches(max(batch_size, 4096)):
-            err = net(x, p) - net.normalize_target(y)
-            total += float(err.double().square().mean(dim=(-1, -2)).sum())
+            out = net(x, p)
+            total += float(imitation_loss((out - net.normalize_target(y)).double(), kind).sum())
             n += x.shape[0]
-    return total / max(n, 1)
+            if penalty is not None:
+                parts = penalty.parts(x, net.denormalize(out), p, label=y)
+                for k, v in parts.items():  # "feasible" is per sample, the components are batch means
+                    add = float(v.double().sum()) if k == "feasible" else float(v) * x.shape[0]
+                    sums[k] = sums.get(k, 0.0) + add
+    return total / max(n, 1), {k: v / max(n, 1) for k, v in sums.items()}
 
 
 def _write_curves(run: Path, rows: list[dict]) -> None:
     from seqampc.utils.io import atomic_write_text
 
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=["epoch", "train_loss", "val_loss", "lr", "wall_time"], lineterminator="\n")
+    base = ["epoch", "train_loss", "val_loss", "lr", "wall_time"]
+    names = base + [k for k in rows[0] if k not in base]  # + the loss components when a penalty is on
+    w = csv.DictWriter(buf, fieldnames=names, lineterminator="\n")
     w.writeheader()
     for r in rows:
         w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in r.items()})
@@ -288,28 +332,53 @@ def _write_curves(run: Path, rows: list[dict]) -> None:
     atomic_write_text(run / "curves.json", json.dumps(rows, indent=0))
 
 
-def plot_curves(run, rows: list[dict], best_epoch: int | None = None, title: str = "") -> Path:
-    """``curves.png``: train and validation loss (log scale) over epochs (matplotlib Agg, no pyplot state)."""
+def plot_curves(run, rows: list[dict], best_epoch: int | None = None, title: str = "", loss: str = "mse") -> Path:
+    """``curves.png``: train and validation loss (log scale) over epochs (matplotlib Agg, no pyplot state); with
+    the loss components in the rows (a feasibility penalty on), a second panel shows them and the validation
+    share of feasible nominal rollouts."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6, 4), dpi=110)
+    parts = "val_feasible" in rows[0]
+    fig = Figure(figsize=(6, 7 if parts else 4), dpi=110)
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
+    ax = fig.add_subplot(2 if parts else 1, 1, 1)
     ep = [r["epoch"] for r in rows]
     ax.semilogy(ep, [r["train_loss"] for r in rows], label="train")
     ax.semilogy(ep, [r["val_loss"] for r in rows], label="validation")
     if best_epoch is not None:
         ax.axvline(best_epoch, color="k", lw=0.8, ls="--", label=f"best (epoch {best_epoch})")
     ax.set_xlabel("epoch")
-    ax.set_ylabel("MSE (normalised target)")
+    ax.set_ylabel(f"{loss.upper()} (normalised target)")
     ax.set_title(title, fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
+    if parts:
+        _plot_parts(fig.add_subplot(2, 1, 2), ep, rows)
     fig.tight_layout()
     path = Path(run) / "curves.png"
     fig.savefig(path)
     return path
+
+
+def _plot_parts(ax, ep, rows) -> None:
+    """The penalty components (train solid, validation dashed; symlog: the cost term may be negative) and, on
+    a twin axis, the validation share of proposals with a feasible nominal rollout."""
+    from seqampc.training.feasibility import PARTS
+
+    for i, name in enumerate(PARTS):
+        for split, ls in (("train", "-"), ("val", "--")):
+            ax.plot(ep, [r[f"{split}_{name}"] for r in rows], ls=ls, color=f"C{i}", label=f"{split} {name}")
+    ax.set_yscale("symlog", linthresh=1e-4)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("penalty (unweighted)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    tw = ax.twinx()
+    tw.plot(ep, [100 * r["val_feasible"] for r in rows], color="k", lw=1.2, label="val feasible rollouts")
+    tw.set_ylim(0, 100)
+    tw.set_ylabel("val feasible nominal rollouts [%]")
+    tw.legend(fontsize=7, loc="upper right")
 
 
 def _lr_at(cfg: TrainConfig, epoch: int) -> float:
@@ -426,8 +495,32 @@ def _weights(net) -> dict:
     return {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
 
 
+def _penalty(cfg: TrainConfig, system, design):
+    """The feasibility penalty of ``cfg`` (:class:`~seqampc.training.feasibility.FeasibilityPenalty`), None when
+    every penalty weight is 0."""
+    if not any(getattr(cfg, k) > 0 for k in _PENALTY_WEIGHTS):
+        return None
+    from seqampc import policies
+    from seqampc.training.feasibility import FeasibilityPenalty
+
+    target = policies.make_config(cfg.policy, **cfg.policy_config).target
+    return FeasibilityPenalty(system, design, target, [getattr(cfg, k) for k in _PENALTY_WEIGHTS],
+                              cfg.feasibility_margin)
+
+
+def _part_columns(split: str, loss: float, parts: dict, penalty) -> dict:
+    """Curve columns ``{split}_{stage,terminal,cost,feasible}`` (and ``train_total``, the objective: imitation
+    plus the weighted penalties) of one split; none without a penalty."""
+    if penalty is None:
+        return {}
+    cols = {f"{split}_{k}": float(v) for k, v in parts.items()}
+    if split == "train":
+        cols["train_total"] = loss + sum(w * parts[k] for k, w in penalty.weights.items() if w > 0)
+    return cols
+
+
 def _start(cfg: TrainConfig, state, net, opt, plateau, train_src: _Source, val_src: _Source, run: Path,
-           say) -> _Progress:
+           say, penalty=None) -> _Progress:
     """Resume from ``state`` (weights, optimiser, schedule, counters and curve of the last checkpoint), or start a
     new run with curve row 0 (the untrained network); ``stopped`` says whether any epoch is left to run."""
     if state is not None:
@@ -443,8 +536,11 @@ def _start(cfg: TrainConfig, state, net, opt, plateau, train_src: _Source, val_s
             say(f"{run}: resuming after epoch {prog.epoch}")
     else:
         t_init = time.perf_counter()
-        l_tr, l_va = _mean_loss(net, train_src, cfg.batch_size), _mean_loss(net, val_src, cfg.batch_size)
-        prog = _Progress(rows=[{"epoch": 0, "train_loss": l_tr, "val_loss": l_va, "lr": cfg.lr, "wall_time": 0.0}],
+        (l_tr, p_tr), (l_va, p_va) = (_evaluate(net, src, cfg.batch_size, cfg.loss, penalty)
+                                      for src in (train_src, val_src))
+        row0 = {"epoch": 0, "train_loss": l_tr, "val_loss": l_va, "lr": cfg.lr, "wall_time": 0.0}
+        row0 |= _part_columns("train", l_tr, p_tr, penalty) | _part_columns("val", l_va, p_va, penalty)
+        prog = _Progress(rows=[row0],
                          epoch=0, best={"epoch": 0, "val_loss": l_va, "bad_epochs": 0}, best_state=_weights(net),
                          wall=time.perf_counter() - t_init)
     if prog.stopped != "early_stopping" and prog.epoch >= cfg.epochs:
@@ -454,9 +550,12 @@ def _start(cfg: TrainConfig, state, net, opt, plateau, train_src: _Source, val_s
     return prog
 
 
-def _train_epoch(cfg: TrainConfig, net, opt, plateau, train_src: _Source, epoch: int) -> tuple[float, float]:
+def _train_epoch(cfg: TrainConfig, net, opt, plateau, train_src: _Source, epoch: int,
+                 penalty=None) -> tuple[float, float, dict]:
     """Set epoch ``epoch``'s learning rate (cosine/constant schedules), run one pass of Adam steps over the
-    training subset shuffled by a generator seeded by ``(seed, epoch)``; returns ``(mean train loss, lr)``."""
+    training subset shuffled by a generator seeded by ``(seed, epoch)`` on the imitation loss (plus the
+    ``penalty``'s weighted components, if any); returns ``(mean train imitation loss, lr, curve columns of the
+    penalty components)``."""
     import torch
 
     if plateau is None:
@@ -465,23 +564,33 @@ def _train_epoch(cfg: TrainConfig, net, opt, plateau, train_src: _Source, epoch:
     lr = opt.param_groups[0]["lr"]
     net.train()
     gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
-    tot, n = 0.0, 0
+    tot, n, sums = 0.0, 0, {}
     for x, p, y in train_src.batches(cfg.batch_size, gen):
-        loss = (net(x, p) - net.normalize_target(y)).square().mean()
+        out = net(x, p)
+        err = out - net.normalize_target(y)
+        loss = err.square().mean() if cfg.loss == "mse" else err.abs().mean()
+        objective = loss
+        if penalty is not None:
+            parts = penalty.parts(x, net.denormalize(out), p, label=y)
+            objective = loss + penalty.loss(parts)
+            for k, v in parts.items():
+                add = float(v.double().sum()) if k == "feasible" else float(v.detach()) * x.shape[0]
+                sums[k] = sums.get(k, 0.0) + add
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        objective.backward()
         if cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
         opt.step()
         tot += float(loss.detach()) * x.shape[0]
         n += x.shape[0]
-    return tot / max(n, 1), lr
+    parts = {k: v / max(n, 1) for k, v in sums.items()}
+    return tot / max(n, 1), lr, _part_columns("train", tot / max(n, 1), parts, penalty)
 
 
 def _record(cfg: TrainConfig, prog: _Progress, net, train_loss: float, val_loss: float, lr: float,
-            wall: float) -> None:
-    """Append epoch ``prog.epoch``'s curve row, update the best weights and set ``prog.stopped`` (patience
-    exhausted: "early_stopping"; ``epochs`` reached: "max_epochs")."""
+            wall: float, parts: dict | None = None) -> None:
+    """Append epoch ``prog.epoch``'s curve row (plus the penalty columns ``parts``), update the best weights and
+    set ``prog.stopped`` (patience exhausted: "early_stopping"; ``epochs`` reached: "max_epochs")."""
     if val_loss < prog.best["val_loss"] * (1 - cfg.min_delta):
         prog.best = {"epoch": prog.epoch, "val_loss": val_loss, "bad_epochs": 0}
         prog.best_state = _weights(net)
@@ -489,7 +598,7 @@ def _record(cfg: TrainConfig, prog: _Progress, net, train_loss: float, val_loss:
         prog.best["bad_epochs"] += 1
     prog.wall = wall
     prog.rows.append({"epoch": prog.epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr,
-                      "wall_time": wall})
+                      "wall_time": wall} | (parts or {}))
     if prog.best["bad_epochs"] >= cfg.patience:
         prog.stopped = "early_stopping"
     elif prog.epoch >= cfg.epochs:
@@ -528,7 +637,7 @@ def _save_best(cfg: TrainConfig, run: Path, net, prog: _Progress, tr_ds, manifes
         "best_epoch": prog.best["epoch"], "best_val_loss": prog.best["val_loss"], "epochs_run": prog.epoch,
         "stopped": prog.stopped, "provenance": provenance(cfg.seed)})
     plot_curves(run, prog.rows, prog.best["epoch"], f"{cfg.policy} on {system.name}: {n_train} samples, best epoch "
-                                                    f"{prog.best['epoch']}")
+                                                    f"{prog.best['epoch']}", loss=cfg.loss)
 
 
 def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[dict], None] | None = None,
@@ -557,7 +666,8 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
     say(f"{system.name}: {train_src.n} train / {val_src.n} val samples "
         f"({'in memory' if in_memory else 'streamed from Zarr'}, {device})")
     net, opt, plateau = _model(cfg, system, design, train_src, device)
-    prog = _start(cfg, state, net, opt, plateau, train_src, val_src, run, say)
+    penalty = _penalty(cfg, system, design)
+    prog = _start(cfg, state, net, opt, plateau, train_src, val_src, run, say, penalty)
 
     meta_run = {"format": "seqampc-run", "system": system.name, "identity": identity, "train_config":
                 dataclasses.asdict(cfg), "datasets": manifests, "n_train": train_src.n, "n_val": val_src.n,
@@ -574,13 +684,14 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
     try:
         while prog.stopped is None:
             prog.epoch += 1
-            train_loss, lr = _train_epoch(cfg, net, opt, plateau, train_src, prog.epoch)
-            val_loss = _mean_loss(net, val_src, cfg.batch_size)
+            train_loss, lr, parts = _train_epoch(cfg, net, opt, plateau, train_src, prog.epoch, penalty)
+            val_loss, val_parts = _evaluate(net, val_src, cfg.batch_size, cfg.loss, penalty)
             if not math.isfinite(val_loss):
                 val_loss = float("inf")
             if plateau is not None:
                 plateau.step(val_loss)
-            _record(cfg, prog, net, train_loss, val_loss, lr, time.perf_counter() - t_start)
+            _record(cfg, prog, net, train_loss, val_loss, lr, time.perf_counter() - t_start,
+                    parts | _part_columns("val", val_loss, val_parts, penalty))
             _write_curves(run, prog.rows)
             if prog.stopped is not None or prog.epoch % cfg.checkpoint_every == 0:
                 _checkpoint(run, prog, net, opt, plateau)
