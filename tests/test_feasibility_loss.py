@@ -181,3 +181,15 @@ def test_bad_loss_options_are_refused_in_one_line(bad, match):
     with pytest.raises(SeqampcError) as e:
         TrainConfig(**bad)
     assert "\n" not in str(e.value) and match in str(e.value)
+
+
+@pytest.mark.parametrize("argv,match", [(["--feasibility-weight", "-1"], "--feasibility-weight must be >= 0"),
+                                        (["--feasibility-margin", "1"], "--feasibility-margin must be in [0, 1)"),
+                                        (["--loss", "l1"], "--loss must be mse or mae")])
+def test_train_command_refuses_bad_loss_options_in_one_line(argv, match, tmp_path, capsys):
+    from seqampc import cli
+
+    rc = cli.main(["train", "--data", str(tmp_path), "--val", str(tmp_path), "--policy", "rnn", "--out",
+                   str(tmp_path / "run"), *argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("error: ") and match in err[0], err

@@ -21,7 +21,8 @@ __all__ = ["add_parser", "check_paths", "cmd_train", "config_from_args"]
 
 TRAIN_CONFIG = "seqampc.training.loop:TrainConfig"
 TRAIN_FIELDS = ("fraction", "epochs", "patience", "batch_size", "lr", "lr_schedule", "device", "seed",
-                "checkpoint_every", "init_from")
+                "checkpoint_every", "init_from", "loss", "feasibility_weight", "terminal_weight", "feasibility_margin",
+                "cost_weight")
 """The :class:`~seqampc.training.TrainConfig` fields ``seqampc train`` takes as options (flag, type, default and
 help from the dataclass: :mod:`seqampc.utils.cli_fields`)."""
 POLICY_CONFIG = "seqampc.policies.rnn:RNNConfig"
@@ -29,7 +30,8 @@ POLICY_FIELDS = ("step_input", "target")
 """Policy config fields (``TrainConfig.policy_config``) taken as options; ``target`` is also an MLPConfig field."""
 _RANGES = {"fraction": (0, 1, True), "epochs": (1, None, False), "patience": (1, None, False),
            "batch_size": (1, None, False), "lr": (0, None, True), "seed": (0, None, False),
-           "checkpoint_every": (1, None, False)}
+           "checkpoint_every": (1, None, False), "feasibility_weight": (0, None, False),
+           "terminal_weight": (0, None, False), "cost_weight": (0, None, False), "feasibility_margin": (0, None, False)}
 """``(low, high, low_open)`` of the numeric options: TrainConfig checks the same, but constructing it imports
 torch (its policy_config check), and a mistyped number must fail before that."""
 
@@ -56,7 +58,9 @@ def add_parser(subparsers):
     add_field_options(p, TRAIN_CONFIG, TRAIN_FIELDS,
                       metavars={"fraction": "f", "epochs": "E", "patience": "P", "batch_size": "B", "lr": "LR",
                                 "lr_schedule": "plateau|cosine|constant", "device": "auto|cpu|cuda", "seed": "S",
-                                "checkpoint_every": "K", "init_from": "RUN"})
+                                "checkpoint_every": "K", "init_from": "RUN", "loss": "mse|mae",
+                                "feasibility_weight": "W", "terminal_weight": "W", "feasibility_margin": "M",
+                                "cost_weight": "W"})
     add_field_options(p, POLICY_CONFIG, POLICY_FIELDS,
                       metavars={"step_input": "state|prev_input|rollout", "target": "v|u"},
                       helps={"step_input": " (rnn only)"})
@@ -78,6 +82,8 @@ def config_from_args(args):
             _check_range(option_name(name), getattr(args, name), opts[name], low, high, low_open)
     if opts.get("lr_schedule", "plateau") not in LR_SCHEDULES:
         raise SeqampcError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}; got {opts['lr_schedule']!r}")
+    if opts.get("loss", "mse") not in ("mse", "mae"):  # = loop.LOSSES
+        raise SeqampcError(f"--loss must be mse or mae; got {opts['loss']!r}")
     if opts.get("device", "auto") not in ("auto", "cpu", "cuda"):
         raise SeqampcError(f"--device must be auto, cpu or cuda; got {opts['device']!r}")
     if args.policy not in ("mlp", "rnn"):  # = seqampc.policies.KINDS, which TrainConfig checks again (with torch)
