@@ -116,6 +116,30 @@ def test_labelled_states_equal_a_direct_expert_solve_and_carry_their_round(kin, 
         label(s, x0[:4], p[:4], out, round=2, chunk_size=2, workers=1, design=d, progress=False)
 
 
+def test_collect_states_keeps_safe_in_box_states_not_at_the_target_once():
+    from seqampc.aggregation import collect_states
+    from seqampc.evaluation.closed_loop import ClosedLoopResult
+
+    s = systems.make("quadcopter")  # no scenario parameters; target = the origin
+    x_lo, x_hi, _, _ = s.operating_box()
+    B, T = 3, 4
+    X = np.full((B, T + 1, s.nx), 0.1)
+    X[:, :, 0] = np.linspace(0.2, 0.9, T + 1)[None, :]  # distinct states along each rollout
+    X[1] = X[0]  # rollout 1 repeats rollout 0: deduplicated
+    X[2, :, 1] = 0.3  # rollout 2: other states
+    X[2, 2, 0] = x_hi[0] + 1.0  # outside the box
+    X[2, 3] = 0.0  # at the target
+    g = np.zeros((B, T))
+    g[0, 2] = 1.0  # rollout 0 violates at step 2 (x_2, u_2): x_3 and x_4 are not kept
+    r = ClosedLoopResult(X=X, U=np.zeros((B, T, s.nu)), g_max=g, tol=1e-6)
+    x, p, visited = collect_states(s, [r], None)
+    assert visited == 2 + 4 + 4 and p.shape == (x.shape[0], 0)
+    want = [X[0, 1], X[0, 2], X[1, 3], X[1, 4], X[2, 1], X[2, 4]]  # rollout 1 adds only x_3, x_4
+    np.testing.assert_array_equal(x, np.array(want))
+    x2, _, _ = collect_states(s, [r], None, stride=2)  # x_1, x_3 of each rollout
+    np.testing.assert_array_equal(x2, np.array([X[0, 1], X[1, 3], X[2, 1]]))
+
+
 # ---- DAgger rounds -------------------------------------------------------------------------------------------
 TINY = {"rounds": 1, "rollouts": 3, "steps": 4, "max_states": 6, "epochs": 2, "chunk_size": 1, "workers": 1,
         "progress": False}
@@ -158,6 +182,8 @@ def test_aggregate_one_round_writes_labelled_data_a_warm_started_run_and_metrics
     for key in ("naive_safe_pct", "wrapped_safe_pct", "intervention_steps_pct", "wrapped_safe_pct_disturbed"):
         assert 0.0 <= m["rollouts"][key] <= 100.0 and 0.0 <= m["rollouts_after"][key] <= 100.0
     assert m["rollouts"]["wrapped_safe_pct"] == 100.0 == m["rollouts"]["wrapped_safe_pct_disturbed"]
+    u = data.open_union([tr, out / "round_1" / "data"])  # merged data keep the round of every row
+    assert u.rounds().tolist() == [0] * 16 + [1] * len(lab)
     with open(out / "rounds.csv") as f:
         rows = list(csv.DictReader(f))
     assert [r["round"] for r in rows] == ["1"] and int(rows[0]["accepted"]) == len(lab)

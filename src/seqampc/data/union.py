@@ -107,7 +107,7 @@ class DatasetUnion:
 
     Has what training reads of a dataset: the sample arrays (:class:`ConcatRows`), ``len``, ``system``,
     ``design``, ``attrs`` (the first part's), ``path`` (the first part's; ``paths`` all of them),
-    :meth:`manifest` and :meth:`check_integrity`.
+    :meth:`manifest`, :meth:`check_integrity` and :meth:`rounds`.
     """
 
     def __init__(self, datasets: list[Dataset]) -> None:
@@ -138,6 +138,11 @@ class DatasetUnion:
     def check_integrity(self) -> None:
         for ds in self.parts:
             ds.check_integrity()
+
+    def rounds(self) -> np.ndarray:
+        """The DAgger round of every row ``[M]`` (int16; :meth:`seqampc.data.Dataset.rounds` of each part, in
+        order: 0 for rows of sampled starts)."""
+        return np.concatenate([ds.rounds() for ds in self.parts])
 
     def manifest(self) -> dict:
         """``{"system", "system_hash", "design_hash", "format_version", "n_samples", "parts", "hash", "path"}``:
