@@ -84,7 +84,7 @@ def summarise(rows):
 def run(label, n, seed, cache_root):
     name, preset, _ = CASES[label]
     s = systems.make(name, preset=preset)
-    d = design.get(s, report=lambda m: print(f"  design: {m}", flush=True))
+    d = design.get(s, log=lambda m: print(f"  design: {m}", flush=True))
     rng = np.random.default_rng(seed)
     P = s.sample_scenarios(rng, n) if s.n_p else [None] * n
     X0 = np.stack([s.sample_initial_states(rng, 1, P[i])[0] for i in range(n)])

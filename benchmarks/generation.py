@@ -126,7 +126,7 @@ def main():
     results = {}
     for name, n in todo.items():
         s = systems.make(name, preset=args.preset)
-        d = design.get(s, report=lambda m: print(f"  design: {m}", flush=True))
+        d = design.get(s, log=lambda m: print(f"  design: {m}", flush=True))
         runs = []
         configs = [("local", 1), ("local", 2)] + ([] if args.no_ray else [("ray", args.ray_cpus)])
         for ex, w in configs:
@@ -171,7 +171,7 @@ def before_after(args) -> None:
     results = {}
     for name, n in todo.items():
         s = systems.make(name, preset=args.preset)
-        d = design.get(s, report=lambda m: print(f"  design: {m}", flush=True))
+        d = design.get(s, log=lambda m: print(f"  design: {m}", flush=True))
         entry = {label: None for label in paths}
         from seqampc.expert import RobustNMPC
 

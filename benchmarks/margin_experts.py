@@ -79,7 +79,7 @@ def main() -> None:
             t_gen = time.perf_counter() - t0
             tc = TrainConfig(policy="mlp", policy_config={"widths": [64, 64], "target": "v"}, epochs=a.epochs,
                              patience=a.epochs, seed=0, device="cpu", progress=False, checkpoint_every=a.epochs)
-            res = train(tc, root / f"train_{tag}", root / f"val_{tag}", root / f"run_{tag}", report=lambda _m: None)
+            res = train(tc, root / f"train_{tag}", root / f"val_{tag}", root / f"run_{tag}")
             pol = policies.load(root / f"run_{tag}")
             ol = open_loop(s, d, pol.decisions, x0, p0, project=True)
             ol.pop("_masks")

@@ -129,7 +129,7 @@ def bench_variant(propose, step_filter, controller, visits, repeats, max_seconds
 
 def run_system(name, args, workdir):
     s = systems.make(name)
-    d = design.get(s, report=lambda m: print(f"  design: {m}", flush=True))
+    d = design.get(s, log=lambda m: print(f"  design: {m}", flush=True))
     t0 = time.time()
     visits, warm_t, cold_t, tries = expert_states(s, d, args.starts, args.steps, args.seed, args.quad_scale)
     print(f"  {name}: {len(visits)} closed-loop states from {len(cold_t)} feasible starts ({tries} tried), "

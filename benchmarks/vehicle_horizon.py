@@ -55,7 +55,7 @@ def closed_loop(mpc, x0, p, steps):
 
 def study(name, preset, n_starts, n_rollouts, sim_time, seed):
     s = systems.make(name, preset=preset)
-    d = design.get(s, report=lambda m: print(f"  design {name}/{preset}: {m}", flush=True))
+    d = design.get(s, log=lambda m: print(f"  design {name}/{preset}: {m}", flush=True))
     mpc = RobustNMPC(s, d, ExpertConfig())
     rng = np.random.default_rng(seed)
     P = s.sample_scenarios(rng, n_starts)

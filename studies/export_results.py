@@ -35,7 +35,7 @@ def render_report(dst: Path, evals: list[Path] | None = None) -> tuple[Path, int
     if evals is None:
         evals = sorted(m.parent for m in dst.glob("eval/*/*/metrics.json"))
     name = json.loads((dst / "study.json").read_text())["config"]["name"]
-    rep = build_report(evals, dst / "REPORT.md", title=f"seqampc study `{name}`")
+    rep = build_report(evals, dst / "REPORT.md", title=f"seqampc study `{name}`").path
     disc = Path(__file__).resolve().parent / f"discussion_{name}.md"
     if disc.exists():  # the hand-written reading of these numbers (studies/discussion_<preset>.md)
         rep.write_text(rep.read_text() + "\n" + disc.read_text())

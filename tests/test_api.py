@@ -1,8 +1,9 @@
 """The public API the README documents: every ``from seqampc... import X`` and every ``module.attr`` use of an
 imported seqampc module in its python code blocks, every dotted ``seqampc.x.y`` name anywhere in it and every
 inline-code ``subpackage.attr`` (``expert.check_sequences``) exists; ``SafeController`` and ``DeployedController``
-take ``(filt, propose)`` and say so when given the other order; ``design.get`` reports through ``report=``; no
-function in src/ is over 80 lines without a ``# long:`` reason."""
+take ``(filt, propose)`` and say so when given the other order; the stage functions share one progress / log
+convention and return one frozen result dataclass each; no function in src/ is over 80 lines without a
+``# long:`` reason."""
 
 from __future__ import annotations
 
@@ -160,21 +161,107 @@ def test_controllers_take_filter_then_proposal(get_design):
         deploy.DeployedController(propose, f)
 
 
-def test_design_reports_messages_through_report(tmp_path):
-    """``design.get(report=)`` (like ``data.generate`` and ``training.train``) sends one-line messages to a
-    callable; a cached design sends none."""
+def test_design_logs_messages_through_log(tmp_path):
+    """``design.get(log=)`` (like every stage function) sends one-line messages to a callable; a cached design
+    sends none."""
     from seqampc import design, systems
 
     s = systems.make("kinematic_vehicle")
     cfg = design.DesignConfig(n_verify=200, n_grid=8)
     msgs: list[str] = []
-    d = design.get(s, cfg, directory=tmp_path, report=msgs.append)
+    d = design.get(s, cfg, directory=tmp_path, log=msgs.append)
     assert msgs and all(isinstance(m, str) and "\n" not in m and "tube LMI" in m for m in msgs)
     # the kinematic vehicle has no contraction (rho >= 1): the messages name the growth rates tried
     assert d.rho >= 1.0 and any("growth rate" in m for m in msgs)
     again: list[str] = []
-    design.get(s, cfg, directory=tmp_path, report=again.append)
+    design.get(s, cfg, directory=tmp_path, log=again.append)
     assert again == []
+    old: list[str] = []  # the keyword it had before still works, with a DeprecationWarning naming log=
+    with pytest.warns(DeprecationWarning, match=r"get\(report=\.\.\.\) is deprecated; pass log="):
+        design.get(s, cfg, directory=tmp_path, recompute=True, report=old.append)
+    assert old == msgs
+
+
+def test_renamed_keywords_maps_old_names_and_refuses_both():
+    from seqampc.utils.log import renamed_keywords
+
+    @renamed_keywords(say="log", report="write_report")
+    def stage(x, *, log=None, write_report=True):
+        return x, log, write_report
+
+    assert stage(1) == (1, None, True)
+    with pytest.warns(DeprecationWarning, match="pass write_report="):
+        assert stage(2, report=False) == (2, None, False)
+    with pytest.warns(DeprecationWarning, match="pass log="):
+        assert stage(3, say=print) == (3, print, True)
+    with pytest.raises(TypeError, match="both say= .deprecated. and log="):
+        stage(4, say=print, log=print)
+
+
+def _stage_functions():
+    from seqampc import data, design, evaluation, study, training
+    from seqampc.evaluation import report
+
+    return {"design.get": design.get, "design.compute_design": design.compute_design, "data.generate": data.generate,
+            "training.train": training.train, "evaluation.evaluate": evaluation.evaluate,
+            "report.build_report": report.build_report, "study.run_study": study.run_study}
+
+
+def test_stage_functions_share_one_progress_and_log_convention():
+    """Every stage's public function that emits messages takes a keyword-only ``log`` (default None: silent),
+    and none keeps another name for it; ``progress`` (a bool) is a keyword where the stage has no config, else
+    the config field (TrainConfig.progress, EvalConfig.progress)."""
+    import inspect
+
+    from seqampc.evaluation import EvalConfig
+    from seqampc.training import TrainConfig
+
+    for name, fn in _stage_functions().items():
+        params = inspect.signature(fn).parameters
+        assert not {"say", "report", "verbose", "quiet", "callback"} & set(params), name
+        if name == "report.build_report":  # writes one file and says nothing
+            assert "log" not in params
+            continue
+        log = params["log"]
+        assert log.kind is inspect.Parameter.KEYWORD_ONLY and log.default is None, name
+        if name in ("data.generate", "study.run_study"):
+            assert params["progress"].kind is inspect.Parameter.KEYWORD_ONLY, name
+            assert params["progress"].default is True, name
+    assert TrainConfig.progress is True and EvalConfig.progress is True
+
+
+def test_every_stage_returns_one_frozen_result_dataclass():
+    """Each stage's entry point is annotated with one frozen dataclass whose fields are documented; assigning
+    a field raises."""
+    import dataclasses
+    import typing
+
+    from seqampc.data import GenerationSummary
+    from seqampc.design import RobustDesign
+    from seqampc.evaluation import EvalResult, ReportResult
+    from seqampc.study import StudyResult
+    from seqampc.training import TrainResult
+
+    want = {"design.get": RobustDesign, "design.compute_design": RobustDesign, "data.generate": GenerationSummary,
+            "training.train": TrainResult, "evaluation.evaluate": EvalResult, "report.build_report": ReportResult,
+            "study.run_study": StudyResult}
+    for name, fn in _stage_functions().items():
+        cls = want[name]
+        assert typing.get_type_hints(fn)["return"] is cls, name
+        assert dataclasses.is_dataclass(cls) and cls.__dataclass_params__.frozen, cls
+        assert cls.__doc__ and "return" in cls.__doc__.lower() or cls is RobustDesign, cls
+    for cls in (GenerationSummary, TrainResult, EvalResult, ReportResult, StudyResult):
+        src = Path(importlib.import_module(cls.__module__).__file__).read_text()
+        body = src[src.index(f"class {cls.__name__}"):]
+        for f in dataclasses.fields(cls):  # a docstring line right after each field
+            assert re.search(rf"\n    {f.name}: [^\n]+\n    \"\"\"", body), (cls.__name__, f.name)
+    r = EvalResult(out_dir="e", metrics={"open_loop": {"n": 3}, "closed_loop": {"n": 2}, "figures": {}})
+    assert r.open_loop == {"n": 3} and r.closed_loop == {"n": 2} and r.closed_loop_disturbed is None
+    assert r.metrics_path == Path("e") / "metrics.json" and r.figures == {}
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.out_dir = "other"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        StudyResult(out_dir=Path("s"), report=None, evaluations=(), stages=()).report = Path("r")
 
 
 LONG = 80

@@ -194,7 +194,7 @@ def test_resume_after_kill_equals_uninterrupted(get_design, tmp_path, capsys):
     assert data.open_dataset(out).attrs["complete"]
 
 
-def test_corrupt_pending_chunks_are_regenerated(kin, tmp_path, capsys):
+def test_corrupt_pending_chunks_are_regenerated(kin, tmp_path):
     out = tmp_path / "corrupt"
     gen("kinematic_vehicle", 1, out, workers=1)  # commits chunk 0 only
     pend = out / "pending"
@@ -206,9 +206,9 @@ def test_corrupt_pending_chunks_are_regenerated(kin, tmp_path, capsys):
     (pend / "chunk_00000003.npz").write_bytes(full.read_bytes()[:300])  # truncated
     full.unlink()
     (pend / ".chunk_00000004.npz.x.tmp").write_bytes(b"half-written")  # an interrupted atomic write
-    summary = gen("kinematic_vehicle", 12, out, workers=1)
-    err = capsys.readouterr().err
-    assert summary.regenerated_corrupt == 3 and err.count("corrupt") == 3, err
+    msgs: list[str] = []
+    summary = gen("kinematic_vehicle", 12, out, workers=1, log=msgs.append)
+    assert summary.regenerated_corrupt == 3 and sum("corrupt" in m for m in msgs) == 3, msgs
     assert_same(kin[0], out)
     assert not pend.exists()
 

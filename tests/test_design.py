@@ -247,3 +247,37 @@ def test_infeasible_design_is_a_clear_error(tmp_path):
     assert msg.startswith("kinematic_vehicle")
     assert "disturbance" in msg and ("lower" in msg or "reduce" in msg)
     assert not list(tmp_path.glob("*.json"))  # nothing cached
+
+
+# The design content hashes (the `design_hash` datasets and runs record) of the default benchmark designs, as
+# computed before the design's own verification moved onto TubeProblem; the kinematic and dynamic vehicle values
+# are the ones the committed results/ record. A change of any stored number of a design changes its hash.
+CONTENT_HASHES = {"quadcopter": "005a24526fda9f11", "kinematic_vehicle": "5565dbfecdd7adf8",
+                  "dynamic_vehicle": "4ec6eb224ba9776b"}
+
+
+def test_design_content_hashes_unchanged(case):
+    """The session's freshly computed designs (verified through TubeProblem on NumPy) store the same numbers as
+    before: the same content hash."""
+    s, d = case
+    assert d.identity()["content_hash"] == CONTENT_HASHES[s.name]
+
+
+def test_terminal_verification_reads_the_tube_problem(designs):
+    """The design's terminal checks evaluate the TubeProblem they are given: an extra stage margin m lowers the
+    quadcopter's sampled terminal constraint margin by exactly m (same samples), and the decrease margin and the
+    stop-set margins, which do not depend on the tightening, stay the same."""
+    from seqampc.design import robust
+    from seqampc.design.tube import TubeProblem
+
+    s, d = systems.make("quadcopter"), designs["quadcopter"]
+    dec0, g0 = robust._verify_terminal(TubeProblem(s, d), d.alpha, np.random.default_rng(1), 500)
+    dec1, g1 = robust._verify_terminal(TubeProblem(s, d, stage_margin=1e-3), d.alpha, np.random.default_rng(1), 500)
+    assert dec1 == dec0 and g1 == pytest.approx(g0 - 1e-3, abs=1e-12) and g0 >= -1e-6
+    k, dk = systems.make("kinematic_vehicle"), designs["kinematic_vehicle"]
+    m0 = robust._verify_stop(TubeProblem(k, dk), np.random.default_rng(2), 200)
+    assert m0 == robust._verify_stop(TubeProblem(k, dk, stage_margin=0.1), np.random.default_rng(2), 200)
+    assert min(m0) >= -robust.STOP_SET_TOL
+    robust._check_stopped_set_point(TubeProblem(k, dk), k.default_params())
+    with pytest.raises(DesignInfeasibleError, match="stopped set point violates"):
+        robust._check_stopped_set_point(TubeProblem(k, dk, stage_margin=1e3), k.default_params())

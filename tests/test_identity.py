@@ -210,7 +210,7 @@ def test_study_skips_exactly_the_current_stages(get_design, tmp_path):
 
     def stages(c):
         logs: list[str] = []
-        run_study(c, tmp_path, device="cpu", progress=False, report=False, say=logs.append)
+        run_study(c, tmp_path, device="cpu", progress=False, write_report=False, log=logs.append)
         return [line.split("kinematic_vehicle: ")[1].split(" (")[0].split(" in ")[0]
                 for line in logs if line.startswith("[stage]")]
 

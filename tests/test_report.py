@@ -98,7 +98,7 @@ def evals(tmp_path_factory):
         _write_eval(root / "quad_rnn_q", quad, "rnn", 0, fraction=0.25, epochs=4920, feas=83.6, succ=83.4,
                     safe=87.5, interv=78.4),
     ]
-    out = build_report(dirs, root / "report" / "report.md")
+    out = build_report(dirs, root / "report" / "report.md").path
     return root, dirs, out, out.read_text()
 
 
@@ -281,7 +281,7 @@ def test_cells_with_their_own_n(tmp_path):
     m["closed_loop"]["expert"]["n"] = 20
     m["closed_loop"]["cost_ratio"]["n"] = 15
     (d / "metrics.json").write_text(json.dumps(m))
-    text = build_report([d], tmp_path / "r.md").read_text()
+    text = build_report([d], tmp_path / "r.md").path.read_text()
     header, rows = _tables(text)["Table 2: closed loop, nominal plant"]
     cell = dict(zip(header, rows[0]))
     assert cell["n rollouts"] == "100"
@@ -309,7 +309,7 @@ def test_disturbed_table_says_which_cells_equal_the_nominal_and_why(evals, tmp_p
     m = json.loads((d / "metrics.json").read_text())
     m["closed_loop_disturbed"] = dict(m["closed_loop"], plant="disturbed", disturbance=0.005)
     (d / "metrics.json").write_text(json.dumps(m))
-    t2b = build_report([d], tmp_path / "r.md").read_text().split("## Table 2b")[1].split("## Table 3")[0]
+    t2b = build_report([d], tmp_path / "r.md").path.read_text().split("## Table 2b")[1].split("## Table 3")[0]
     assert "Identical to the nominal row in every column: ST-Vehicle Kinematic / AMPC (MLP) / 1x" in t2b
     assert "simulated separately" not in t2b
 
@@ -342,7 +342,7 @@ def test_report_on_a_user_system(tmp_path):
           "wrapped_X": wX[None], "wrapped_U": wU[None], "naive_violation_step": np.array([k]),
           "wrapped_accepted": np.ones((1, T), dtype=bool)}
     dirs = [_write_eval(tmp_path / f"di_{p}", di, p, 0, rollouts=ro, disturbed=True) for p in ("mlp", "rnn")]
-    out = build_report(dirs, tmp_path / "report" / "REPORT.md")
+    out = build_report(dirs, tmp_path / "report" / "REPORT.md").path
     text = out.read_text()
     assert "no evaluation given" not in text
     for paper_name in ("Quadcopter", "ST-Vehicle", "quadcopter", "kinematic"):

@@ -44,7 +44,7 @@ def ci_study(tmp_path_factory, design_cache, request):
             terminal.write_line(f"  ci study, {time.perf_counter() - t0:4.0f} s: {msg}")
             terminal.flush()
 
-    rep = run_study(PRESETS["ci"], out, device="cpu", progress=False, say=say)
+    rep = run_study(PRESETS["ci"], out, device="cpu", progress=False, log=say).report
     return out, rep, logs
 
 
@@ -82,7 +82,7 @@ def test_ci_study_resumes_without_redoing_work(ci_study):
 
     out, _, _ = ci_study
     logs: list[str] = []
-    run_study(PRESETS["ci"], out, device="cpu", progress=False, report=False, say=logs.append)
+    run_study(PRESETS["ci"], out, device="cpu", progress=False, write_report=False, log=logs.append)
     redone = [line for line in logs if line.startswith("[stage]") and "design" not in line]
     assert redone == []
 
@@ -153,7 +153,7 @@ def test_a_grown_dataset_extends_and_a_stale_run_is_not_reused(ci_study, tmp_pat
     grown = dataclasses.replace(base, systems=(dataclasses.replace(st, n_train=st.n_train + 20),))
     logs: list[str] = []
     with pytest.raises(SeqampcError, match="other settings") as exc:
-        run_study(grown, study, device="cpu", progress=False, report=False, say=logs.append)
+        run_study(grown, study, device="cpu", progress=False, write_report=False, log=logs.append)
     assert "\n" not in str(exc.value)
     assert any(line.startswith("[stage]") and "generate train" in line for line in logs)
     x0_after = np.asarray(data.open_dataset(study / "data" / "kinematic_vehicle" / "train").x0[:])
@@ -162,7 +162,7 @@ def test_a_grown_dataset_extends_and_a_stale_run_is_not_reused(ci_study, tmp_pat
     shutil.rmtree(study / "runs" / "kinematic_vehicle" / "mlp_s0")
     logs.clear()
     with pytest.raises(SeqampcError, match="other settings"):  # the next stale run, rnn_s0
-        run_study(grown, study, device="cpu", progress=False, report=False, say=logs.append)
+        run_study(grown, study, device="cpu", progress=False, write_report=False, log=logs.append)
     stages = [line for line in logs if line.startswith("[stage]")]
     assert any("train mlp_s0" in line for line in stages) and any("evaluate mlp_s0" in line for line in stages)
 

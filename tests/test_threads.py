@@ -165,18 +165,19 @@ def test_evaluate_and_train_commands_run_with_the_thread_setting(monkeypatch, tm
 
     import seqampc.evaluation
     import seqampc.training.loop
+    from seqampc.evaluation import EvalResult
 
     seen = {}
 
-    def fake_evaluate(run, data, out, cfg):
+    def fake_evaluate(run, data, out, cfg, log=None):
         seen["evaluate"] = torch.get_num_threads()
-        return {"open_loop": {"n": 1, "feasible_pct": 100.0, "successor_feasible_pct": 100.0}}
+        return EvalResult(str(out), {"open_loop": {"n": 1, "feasible_pct": 100.0, "successor_feasible_pct": 100.0}})
 
     class Result:
         def line(self):
             return "trained"
 
-    def fake_train(cfg, data, val, out, report=None):
+    def fake_train(cfg, data, val, out, log=None):
         seen["train"] = torch.get_num_threads()
         return Result()
 

@@ -86,7 +86,7 @@ def _design(system, args, quiet=False):
     cached = path.exists() and not getattr(args, "recompute", False)
     if not quiet:
         print(f"{system.name}: {'loading cached' if cached else 'computing'} robust design ({path})", flush=True)
-    return design.get(system, recompute=getattr(args, "recompute", False), report=say), path
+    return design.get(system, recompute=getattr(args, "recompute", False), log=say), path
 
 
 def _sample_start(system):
@@ -192,7 +192,8 @@ def cmd_generate(args) -> int:
                             chunk_size=_int_arg("--chunk-size", args.chunk_size),
                             workers=None if args.workers is None else _int_arg("--workers", args.workers),
                             executor=args.executor, ray_address=args.ray_address,
-                            expert_config=expert, design=d, progress=not args.quiet)
+                            expert_config=expert, design=d, progress=not args.quiet,
+                            log=lambda m: print(m, file=sys.stderr, flush=True))
     print(summary.line())
     return 0
 

@@ -14,8 +14,8 @@ chunks in any order; the parent
 
 from __future__ import annotations
 
-import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +34,7 @@ from seqampc.data.storage import (
 from seqampc.data.verify import expert_problem, verify_samples
 from seqampc.errors import SeqampcError
 from seqampc.utils.identity import require_same, stable_hash
+from seqampc.utils.log import renamed_keywords
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "GenerationSummary", "dataset_identity", "generate", "is_current"]
 
@@ -41,27 +42,43 @@ DEFAULT_CHUNK_SIZE = 32
 """Attempts per chunk (part of the dataset's identity: changing it changes which samples are drawn)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class GenerationSummary:
+    """What :func:`generate` returns: the dataset's counts after this call (also in its ``counts`` attribute)."""
+
     path: str
+    """The dataset folder."""
     system: str
+    """The system's name."""
     split: str
+    """``train``, ``val`` or ``test``."""
     samples: int
+    """Verified samples the dataset holds."""
     attempts: int
+    """Expert solves attempted for it in all (across resumes)."""
     rejected: dict
+    """``{status name: count}`` of the rejected attempts."""
     surplus: int
+    """Accepted samples of the last chunk dropped beyond ``samples``."""
     new_samples: int
+    """Samples added by this call."""
     wall_time: float
+    """This call's wall time [s]."""
     workers: int
+    """Worker processes (or Ray CPUs) used."""
     executor: str
+    """``local`` or ``ray``."""
     regenerated_corrupt: int = 0
+    """Pending chunks found corrupt and solved again."""
 
     @property
     def acceptance(self) -> float:
+        """Accepted share of the attempts (surplus excluded)."""
         return self.samples / max(1, self.attempts - self.surplus)
 
     @property
     def rate(self) -> float:
+        """New samples per second of this call."""
         return self.new_samples / self.wall_time if self.wall_time > 0 else float("nan")
 
     def line(self) -> str:
@@ -150,10 +167,15 @@ def _describe(system, design, expert_config, seed: int, split: str, chunk_size: 
     return d, identity, meta
 
 
+@renamed_keywords(report="log")
 def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", chunk_size: int = DEFAULT_CHUNK_SIZE,
              workers: int | None = None, executor: str = "local", ray_address: str | None = None,
-             expert_config=None, design=None, progress: bool = True, report=None) -> GenerationSummary:
+             expert_config=None, design=None, progress: bool = True,
+             log: Callable[[str], None] | None = None) -> GenerationSummary:
     """Generate (or continue) the dataset in ``out``; returns a :class:`GenerationSummary`.
+
+    ``progress`` switches the tqdm bar; ``log(message)`` receives one-line messages (a corrupt pending chunk
+    regenerated; None: silent; the CLI prints them to stderr).
 
     Args:
         system: a :class:`seqampc.systems.System`.
@@ -166,7 +188,7 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
         design: the :class:`RobustDesign` (default ``seqampc.design.get(system)``).
     """
     samples, chunk_size, seed, workers = _check_arguments(samples, chunk_size, seed, split, executor, workers)
-    say = report or (lambda m: print(m, file=sys.stderr, flush=True))
+    say = log or (lambda m: None)
     d, identity, meta = _describe(system, design, expert_config, seed, split, chunk_size)
     ddict, modules = meta["design"], meta["system_modules"]
     shapes = trailing_shapes(system.nx, system.nu, system.n_p, system.N)

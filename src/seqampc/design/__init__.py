@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 from seqampc.design.robust import DesignConfig, RobustDesign, compute_design
@@ -26,6 +27,7 @@ from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
 from seqampc.utils.identity import cache_root, design_config_hash, require_same
 from seqampc.utils.io import atomic_write_text
+from seqampc.utils.log import renamed_keywords
 from seqampc.utils.provenance import provenance
 
 __all__ = ["DesignConfig", "RobustDesign", "TubeProblem", "artefact_path", "cache_dir", "compute_design", "get",
@@ -68,11 +70,13 @@ def load(path: str | os.PathLike, system: System | None = None) -> RobustDesign:
     return design
 
 
+@renamed_keywords(report="log")
 def get(system: System, config: DesignConfig | None = None, *, directory: Path | None = None, recompute: bool = False,
-        report=None) -> RobustDesign:
-    """The verified design of ``system``: loaded from the cache, or computed, verified and cached.
+        log: Callable[[str], None] | None = None) -> RobustDesign:
+    """The verified design of ``system`` (its result: a frozen :class:`RobustDesign`): loaded from the cache, or
+    computed, verified and cached.
 
-    ``report(message)`` receives one-line progress messages while a design is computed."""
+    ``log(message)`` receives one-line progress messages while a design is computed (None: silent)."""
     cfg = config or DesignConfig()
     path = artefact_path(system, cfg, directory)
     if path.exists() and not recompute:
@@ -80,7 +84,7 @@ def get(system: System, config: DesignConfig | None = None, *, directory: Path |
             return load(path, system)
         except SeqampcError:
             pass  # corrupt cache entry: recompute and overwrite
-    design = compute_design(system, cfg, report=report)
+    design = compute_design(system, cfg, log=log)
     payload = {"format": "seqampc-design", "format_version": 1, "design": design.to_dict(),
                "provenance": provenance()}
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -39,13 +39,16 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from seqampc.design.tube import TubeProblem
 from seqampc.errors import DesignInfeasibleError, SeqampcError, VerificationError
 from seqampc.systems.base import System
+from seqampc.utils.log import renamed_keywords
 
 if TYPE_CHECKING:  # cvxpy (~1 s to import) is loaded only where a design is computed, not to load a cached one
     import cvxpy as cp
@@ -94,9 +97,10 @@ class DesignConfig:
             raise SeqampcError("design: stop_cost_scale must be > 0")
 
 
-@dataclass
+@dataclass(frozen=True)
 class RobustDesign:
-    """The offline ingredients of one system config (NumPy arrays; JSON via :meth:`to_dict`).
+    """The offline ingredients of one system config (NumPy arrays; JSON via :meth:`to_dict`): the design stage's
+    result (:func:`compute_design`, ``seqampc.design.get``).
 
     Shapes: ``K_delta [nu, nx]``, ``P_delta [nx, nx]``, ``c [n_g]``, ``s [N+1]``, ``P [nx, nx]``,
     ``K_f [nu, nx]`` (zeros for stop sets), scalars ``rho``, ``w_bar``, ``s_inf``, ``alpha``, ``alpha_s``.
@@ -434,42 +438,48 @@ def _sample_ellipsoid(rng, P, alpha, n):
     return (np.sqrt(alpha) * r * z) @ Phi.T
 
 
-def _verify_terminal(system, P, K_f, alpha, tight, rng, n):
-    p0 = None
-    xr, ur = system.reference(None)
-    e = _sample_ellipsoid(rng, P, alpha, n)
-    x = xr + e
-    u = ur + e @ K_f.T
-    xn = system.step(x, u)
-    Vf = np.einsum("ni,ij,nj->n", e, P, e)
-    en = xn - xr
-    Vn = np.einsum("ni,ij,nj->n", en, P, en)
-    ell = system.stage_cost(x, u)
-    dec = -(Vn - Vf + ell)  # >= 0 required
-    g = system.constraints(x, u, p0) + tight
+def _problem(system: System, tube: dict, P: np.ndarray, K_f: np.ndarray) -> TubeProblem:
+    """The :class:`TubeProblem` of the design being computed (its tube and terminal ``P``, ``K_f``; ``alpha`` not
+    yet known): the terminal checks below evaluate the problem's own terminal input, cost, braking rollout and
+    terminal tightening on NumPy, the same formulas the expert, the admissibility check and the filter use."""
+    draft = RobustDesign(system=system.name, system_hash=system.config_hash(), terminal=system.terminal,
+                         K_delta=tube["K"], P_delta=tube["P_delta"], rho=tube["rho"], w_bar=tube["w_bar"],
+                         c=tube["c"], s=tube["s"], s_inf=tube["s_inf"], P=P, K_f=K_f, alpha=0.0, alpha_s=0.0,
+                         constraint_labels=tuple(system.constraint_labels))
+    return TubeProblem(system, draft)
+
+
+def _verify_terminal(problem: TubeProblem, alpha: float, rng, n: int) -> tuple[float, float]:
+    """Worst sampled margins of the ellipsoid ``{V_f(x) <= alpha}`` under the terminal input ``K_f(x)``: decrease
+    ``-(V_f(f(x, K_f(x))) - V_f(x) + l(x, K_f(x))) / alpha`` and constraint ``-(g(x, K_f(x)) + terminal
+    tightening)`` (``V_f = ||x - x_ref||_P^2``), each required ``>= 0``."""
+    la = problem.numpy
+    xr, _ = la.ref(None)
+    x = xr + _sample_ellipsoid(rng, problem.P, alpha, n)
+    u = problem.terminal_input(la, x, None)
+    Vf = problem.terminal_value(la, x, None)
+    Vn = problem.terminal_value(la, la.step(x, u, None), None)
+    dec = -(Vn - Vf + problem.stage_cost(la, x, u, None))  # >= 0 required
+    g = la.g(x, u, None) + problem.terminal_tightening
     return float(dec.min() / max(alpha, 1e-300)), float((-g).min())
 
 
-def _verify_stop(system, design_tight, rng, n):
+def _verify_stop(problem: TubeProblem, rng, n: int) -> tuple[float, float]:
     """Stopped states stay stopped and in place (``System.position_indices``; every state if it is empty) under
-    the hold input, and the hold input brings any state of the operating box to rest."""
+    the terminal (hold) input, and the problem's braking rollout brings any state of the operating box to rest
+    -> ``(equality margin, motion margin)``, each required ``>= -STOP_SET_TOL``."""
+    system, la = problem.system, problem.numpy
     xlo, xhi, _, _ = system.operating_box()
-    x = rng.uniform(xlo, xhi, size=(n, system.nx))
     # project onto the stop set by the system's own rule (default: zero System.stop_states)
-    x = system.project_stopped(x)
+    x = system.project_stopped(rng.uniform(xlo, xhi, size=(n, system.nx)))
     p = np.repeat(system.default_params()[None], n, axis=0)
-    u = system.hold_input(x, p)
-    xn = system.step(x, u, p)
-    h = system.terminal_equalities(xn, p)
+    xn = la.step(x, problem.terminal_input(la, x, p), p)
+    h = la.h(xn, p)
     held = list(system.position_indices) or list(range(system.nx))
     moved = np.abs(xn[:, held] - x[:, held]).max()
-    # the braking controller brings any state of the operating box to rest in terminal_brake_steps steps (the
-    # OCP's braking rollout, seqampc.design.tube.braking_rollout)
-    from seqampc.design.tube import NumpyAlgebra, braking_rollout
-
-    z = braking_rollout(NumpyAlgebra(system), system.terminal_brake_steps, rng.uniform(xlo, xhi, size=(n, system.nx)),
-                        p)[0][-1]
-    h_brake = np.abs(system.terminal_equalities(z, p)).max() if system.terminal_brake_steps else 0.0
+    # the hold input brings any state of the operating box to rest in terminal_brake_steps steps
+    z = problem.braking(la, rng.uniform(xlo, xhi, size=(n, system.nx)), p)[0][-1]
+    h_brake = np.abs(la.h(z, p)).max() if problem.brake_steps else 0.0
     return float(-max(np.abs(h).max(), h_brake)), float(-moved)
 
 
@@ -590,30 +600,32 @@ def _select_tube(system: System, cfg: DesignConfig, lin: _Linearisation, say, no
         f"(currently {float(system.disturbance)})")
 
 
-def _terminal_ingredients(system: System, cfg: DesignConfig, rng: np.random.Generator, tube: dict,
-                          tight_term: np.ndarray, p0, verification: dict):
+def _terminal_ingredients(system: System, cfg: DesignConfig, rng: np.random.Generator, tube: dict, p0,
+                          verification: dict):
     """``(P, K_f, alpha, alpha_s)`` of the terminal set, verified on the nonlinear model (margins added to
     ``verification``): an ellipsoid ``{e' P e <= alpha}`` under ``u = u_r + K_f e`` (``alpha`` shrunk until the
     sampled decrease and constraint margins hold), or the stop set (``P = stop_cost_scale Q``, no ``K_f``)."""
     if system.terminal != "ellipsoid":
         P = cfg.stop_cost_scale * system.Q
         K_f = np.zeros((system.nu, system.nx))
-        hmarg, moved = _verify_stop(system, tight_term, rng, cfg.n_verify)
+        problem = _problem(system, tube, P, K_f)
+        hmarg, moved = _verify_stop(problem, rng, cfg.n_verify)
         verification["stop_set_equality_margin"] = hmarg
         verification["stop_set_motion_margin"] = moved
         if min(hmarg, moved) < -STOP_SET_TOL:
             raise VerificationError(f"{system.name}: the terminal controller does not bring states to rest and "
                                     f"hold them there")
-        _check_stopped_set_point(system, tight_term, p0)
+        _check_stopped_set_point(problem, p0)
         return P, K_f, 0.0, 0.0
     # Jacobians at the set point region: use the grid restricted to a neighbourhood is conservative; the
     # whole operating grid is used (valid for any alpha inside the region).
     xt, ut = _terminal_grid(system)
     At, Bt = _jacobians(system, xt, ut, np.zeros((xt.shape[0], 0)))
     P, K_f = _terminal_lmi(system, At, Bt)
-    alpha = _alpha_from_constraints(system, P, K_f, tight_term, p0)
+    problem = _problem(system, tube, P, K_f)
+    alpha = _alpha_from_constraints(system, P, K_f, problem.terminal_tightening, p0)
     for _ in range(40):
-        dec, gmarg = _verify_terminal(system, P, K_f, alpha, tight_term, rng, cfg.n_verify)
+        dec, gmarg = _verify_terminal(problem, alpha, rng, cfg.n_verify)
         if dec >= -cfg.verify_tol and gmarg >= -cfg.verify_tol:
             break
         alpha *= 0.7
@@ -630,12 +642,14 @@ def _terminal_ingredients(system: System, cfg: DesignConfig, rng: np.random.Gene
     return P, K_f, alpha, alpha_s
 
 
-def compute_design(system: System, config: DesignConfig | None = None, report=None) -> RobustDesign:
+@renamed_keywords(report="log")
+def compute_design(system: System, config: DesignConfig | None = None, *,
+                   log: Callable[[str], None] | None = None) -> RobustDesign:
     """Compute and verify the robust design of ``system``. Raises on infeasibility or failed verification.
 
-    ``report(message)`` receives one-line progress messages (the tube LMI rates tried)."""
+    ``log(message)`` receives one-line progress messages (the tube LMI rates tried; None: silent)."""
     cfg = config or DesignConfig()
-    say = report or (lambda msg: None)
+    say = log or (lambda msg: None)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
     p0 = system.default_params() if system.n_p else None
@@ -660,9 +674,8 @@ def compute_design(system: System, config: DesignConfig | None = None, report=No
     # the disturbance bound is computed on the verification samples of the true map (not the grid)
     verification["disturbance_w_bar"] = best["w_bar"]
 
-    tight_term = best["c"] * (s_inf if np.isfinite(s_inf) else s[-1])
     t1 = time.perf_counter()
-    P, K_f, alpha, alpha_s = _terminal_ingredients(system, cfg, rng, best, tight_term, p0, verification)
+    P, K_f, alpha, alpha_s = _terminal_ingredients(system, cfg, rng, best, p0, verification)
     t_term = time.perf_counter() - t1
 
     return RobustDesign(
@@ -687,13 +700,14 @@ def compute_design(system: System, config: DesignConfig | None = None, report=No
         timings={"tube_s": t_tube, "terminal_s": t_term, "total_s": time.perf_counter() - t0},
     )
 
-def _check_stopped_set_point(system: System, tight: np.ndarray, p0) -> None:
-    """Refuse a stop-set design whose stopped set point (``project_stopped(x_ref)`` under the hold input) violates
-    the terminally tightened constraints ``g + tight <= 0``: no terminal state near the target is then admissible
-    (e.g. a lower speed bound tightened above 0)."""
-    xr, _ = system.reference(p0)
+def _check_stopped_set_point(problem: TubeProblem, p0) -> None:
+    """Refuse a stop-set design whose stopped set point (``project_stopped(x_ref)`` under the terminal (hold)
+    input) violates the terminally tightened constraints ``g + terminal tightening <= 0``: no terminal state near
+    the target is then admissible (e.g. a lower speed bound tightened above 0)."""
+    system, la = problem.system, problem.numpy
+    xr, _ = la.ref(p0)
     xs = system.project_stopped(xr)
-    g = system.constraints(xs, system.hold_input(xs, p0), p0) + tight
+    g = la.g(xs, problem.terminal_input(la, xs, p0), p0) + problem.terminal_tightening
     bad = [f"{lab} ({v:.3e} > 0)" for lab, v in zip(system.constraint_labels, g) if v > 0]
     if bad:
         raise DesignInfeasibleError(

@@ -1,6 +1,7 @@
 """Evaluation: open-loop feasibility, lock-step closed loops (naive, wrapped, expert), metrics, figures, report.
 
-* :func:`evaluate` (``seqampc evaluate``) -- one trained run on a test dataset -> ``EVAL/metrics.json`` + figures.
+* :func:`evaluate` (``seqampc evaluate``) -- one trained run on a test dataset -> ``EVAL/metrics.json`` + figures
+  (returns an :class:`EvalResult`).
 * :func:`simulate` -- batched closed loop of any proposal function under the safety filter.
 * :func:`open_loop` -- the paper's open-loop feasibility protocol.
 * ``report.build_report`` (``seqampc report``) -- the paper's tables side by side with its numbers.
@@ -13,11 +14,11 @@ import sys
 import types
 
 _WHERE = {"ClosedLoopResult": "closed_loop", "ExpertProposer": "closed_loop", "simulate": "closed_loop",
-          "EvalConfig": "evaluate", "evaluate": "evaluate", "evaluation_identity": "evaluate",
-          "open_loop": "open_loop"}
+          "EvalConfig": "evaluate", "EvalResult": "evaluate", "evaluate": "evaluate",
+          "evaluation_identity": "evaluate", "open_loop": "open_loop", "ReportResult": "report"}
 
-__all__ = ["ClosedLoopResult", "EvalConfig", "ExpertProposer", "evaluate", "evaluation_identity", "open_loop",
-           "simulate"]
+__all__ = ["ClosedLoopResult", "EvalConfig", "EvalResult", "ExpertProposer", "ReportResult", "evaluate",
+           "evaluation_identity", "open_loop", "simulate"]
 
 
 def __getattr__(name: str):

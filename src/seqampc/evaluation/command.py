@@ -30,11 +30,11 @@ def cmd_evaluate(args) -> int:
     check_writable(args.out, "--out")  # a file or an unwritable place: one line now, not after the work
     cfg = config_from_args(args)
     with limit_threads(threads):
-        m = evaluate(args.run, args.data, args.out, cfg)
-    ol = m["open_loop"]
+        res = evaluate(args.run, args.data, args.out, cfg, log=print)
+    ol = res.open_loop
     print(f"open loop ({ol['n']} points): feasible {ol['feasible_pct']:.1f}% at the test state, "
           f"{ol['successor_feasible_pct']:.1f}% at the successor")
-    print(f"wrote {args.out}/metrics.json" + "".join(f", {args.out}/{f}" for f in m.get("figures", {}).values()))
+    print(f"wrote {args.out}/metrics.json" + "".join(f", {args.out}/{f}" for f in res.figures.values()))
     return 0
 
 
@@ -56,8 +56,7 @@ def cmd_report(args) -> int:
     from seqampc.utils.io import check_writable
 
     check_writable(args.out, "--out", kind="file")
-    path = build_report(args.evals, args.out)
-    print(f"wrote {path}")
+    print(f"wrote {build_report(args.evals, args.out).path}")
     return 0
 
 

@@ -42,9 +42,10 @@ from seqampc.evaluation.stats import mean_ci, pct, put_pct
 from seqampc.safety import SafetyFilter, initial_candidate
 from seqampc.safety.wrapper import check_gate
 from seqampc.utils.io import atomic_write_text
+from seqampc.utils.log import renamed_keywords
 from seqampc.utils.provenance import provenance
 
-__all__ = ["POLICY_LABELS", "EvalConfig", "default_duration", "default_target_tolerance", "evaluate",
+__all__ = ["POLICY_LABELS", "EvalConfig", "EvalResult", "default_duration", "default_target_tolerance", "evaluate",
            "evaluation_identity"]
 
 POLICY_LABELS = {"mlp": "AMPC", "rnn": "Seq-AMPC"}
@@ -237,15 +238,53 @@ def _examples(s, res: dict, p, k: int, tol: float) -> dict:
     return ex
 
 
-def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None,
-             say: Callable[[str], None] = print) -> dict:
+@dataclass(frozen=True)
+class EvalResult:
+    """What :func:`evaluate` returns: the folder it wrote and the metrics it wrote there."""
+
+    out_dir: str
+    """The EVAL folder (``metrics.json``, ``curves.json``, ``rollouts.npz``, figures)."""
+    metrics: dict = dataclasses.field(repr=False)
+    """The content of ``out_dir/metrics.json`` (keys: the module docstring)."""
+
+    @property
+    def metrics_path(self) -> Path:
+        """``out_dir/metrics.json``."""
+        return Path(self.out_dir) / "metrics.json"
+
+    @property
+    def open_loop(self) -> dict:
+        """``metrics["open_loop"]``: the open-loop feasibility shares (Table 1)."""
+        return self.metrics["open_loop"]
+
+    @property
+    def closed_loop(self) -> dict:
+        """``metrics["closed_loop"]``: the nominal closed-loop study (Table 2)."""
+        return self.metrics["closed_loop"]
+
+    @property
+    def closed_loop_disturbed(self) -> dict | None:
+        """``metrics["closed_loop_disturbed"]`` (with ``EvalConfig.disturbance``), else None."""
+        return self.metrics.get("closed_loop_disturbed")
+
+    @property
+    def figures(self) -> dict:
+        """``{figure name: file name in out_dir}`` of the figures written."""
+        return self.metrics.get("figures", {})
+
+
+@renamed_keywords(say="log")
+def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
+             log: Callable[[str], None] | None = None) -> EvalResult:
     """Evaluate the policy in ``run_dir`` on the test data ``data_dir``; write ``out_dir`` (see module doc).
 
-    Returns the metrics dict (also written to ``out_dir/metrics.json``).
+    ``log(message)`` receives one-line messages (a summary per closed loop; None: silent); ``cfg.progress``
+    switches the tqdm bars. Returns an :class:`EvalResult` (``.metrics`` is what ``metrics.json`` holds).
     """
     from seqampc.utils.io import check_writable
 
     cfg = cfg or EvalConfig()
+    say = log or (lambda m: None)
     check_writable(out_dir, "out_dir")  # before the policy and the data are loaded
     t0 = time.perf_counter()
     timings: dict = {}
@@ -303,7 +342,7 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None,
     timings["total_s"] = time.perf_counter() - t0
     metrics["timings_s"] = timings
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1, default=_json_default))
-    return metrics
+    return EvalResult(out_dir=str(out), metrics=metrics)
 
 
 def _closed_loops(cfg: EvalConfig, filt: SafetyFilter, propose, x1, V1, p, steps: int, tol: float, eps: float,

@@ -36,7 +36,8 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["PAPER", "PAPER_ROW_NAMES", "POLICY_LABELS", "EvalEntry", "build_report", "load_eval", "summary_table"]
+__all__ = ["PAPER", "PAPER_ROW_NAMES", "POLICY_LABELS", "EvalEntry", "ReportResult", "build_report", "load_eval",
+           "summary_table"]
 
 # ----------------------------------------------------------------------------------------------------------------
 # The paper's published numbers (LaTeX source: Tables tab:open_loop, tab:closed_loop, tab:quad_scaling_closedloop,
@@ -894,9 +895,21 @@ def _coverage_notes(groups, entries: list[EvalEntry]) -> list[str]:
     return notes
 
 
-def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: evaluation report") -> Path:
+@dataclass(frozen=True)
+class ReportResult:
+    """What :func:`build_report` returns."""
+
+    path: Path
+    """The Markdown report written (its figures are in ``figures/`` beside it)."""
+    metrics_files: tuple[Path, ...]
+    """The metrics files the report used, in report order (its ids ``M1``, ``M2``, ...)."""
+    notes: tuple[str, ...]
+    """The report's notes (what the evaluations cover, figures left out)."""
+
+
+def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: evaluation report") -> ReportResult:
     """Write a Markdown report of the EVAL directories ``eval_dirs`` to ``out_md`` (figures in ``figures/`` next
-    to it) and return its path.
+    to it); returns a :class:`ReportResult` (``.path``: the report).
 
     Args:
         eval_dirs: EVAL directories written by ``seqampc evaluate`` (each with a ``metrics.json``; the metrics
@@ -949,4 +962,4 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
         lines += ["**Notes**", ""] + [f"- {n}" for n in notes] + [""]
     lines += t1 + t2 + t2b + t3 + t4 + t5 + figs + _sources(entries, report_dir)
     atomic_write_text(out_md, "\n".join(lines).rstrip() + "\n")
-    return out_md
+    return ReportResult(path=out_md, metrics_files=tuple(e.metrics_path for e in entries), notes=tuple(notes))

@@ -8,9 +8,10 @@ The names are loaded on first use: the presets validate their stage configs on c
 torch and CasADi), and importing ``seqampc.study.command`` (the CLI's parser) must not.
 """
 
-_WHERE = {"PRESETS": "presets", "StudyConfig": "presets", "SystemStudy": "presets", "run_study": "runner"}
+_WHERE = {"PRESETS": "presets", "StudyConfig": "presets", "StudyResult": "runner", "SystemStudy": "presets",
+          "run_study": "runner"}
 
-__all__ = ["PRESETS", "StudyConfig", "SystemStudy", "run_study"]
+__all__ = ["PRESETS", "StudyConfig", "StudyResult", "SystemStudy", "run_study"]
 
 
 def __getattr__(name: str):

@@ -39,7 +39,7 @@ def _run(cfg, out, device, quiet, threads=None) -> int:
     check_writable(out, "--out")
     threads = resolve_threads(threads)
     t0 = time.perf_counter()
-    rep = run_study(cfg, out, device=device, progress=not quiet, threads=threads)
+    rep = run_study(cfg, out, device=device, progress=not quiet, log=print, threads=threads).report
     dt = time.perf_counter() - t0
     out = Path(out)
     print(f"\nstudy {cfg.name!r} finished in {dt / 60:.1f} min")

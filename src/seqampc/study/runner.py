@@ -16,13 +16,15 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from seqampc.study.presets import StudyConfig, SystemStudy
 from seqampc.utils.io import atomic_write_text
+from seqampc.utils.log import renamed_keywords
 from seqampc.utils.provenance import machine, provenance
 
-__all__ = ["run_name", "run_study"]
+__all__ = ["StudyResult", "run_name", "run_study"]
 
 _SPLIT_SEEDS = {"train": 1, "val": 2, "test": 3}
 
@@ -76,25 +78,44 @@ class _Stages:
         atomic_write_text(self.path, json.dumps(self.rows, indent=1))
 
 
+@dataclass(frozen=True)
+class StudyResult:
+    """What :func:`run_study` returns: where the study's artefacts are (layout: the module docstring)."""
+
+    out_dir: Path
+    """The study folder ``OUT``."""
+    report: Path | None
+    """``OUT/REPORT.md`` (None when the report was not written: ``write_report=False``)."""
+    evaluations: tuple[Path, ...]
+    """The EVAL folders of every (system, policy, fraction, seed), in the order run."""
+    stages: tuple[dict, ...]
+    """The rows of ``OUT/stages.json`` (stage, wall time, status, machine, start date)."""
+
+
 def _system(st: SystemStudy):
     from seqampc import systems
 
     return systems.make(st.system, preset=st.preset, **st.overrides)
 
 
-def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = True, report: bool = True,
-              say: Callable[[str], None] = print, threads: int | None = None) -> Path:
-    """Run (or continue) the study ``cfg`` in ``out``; returns the path of ``REPORT.md``.
+@renamed_keywords(say="log", report="write_report")
+def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = True, write_report: bool = True,
+              log: Callable[[str], None] | None = None, threads: int | None = None) -> StudyResult:
+    """Run (or continue) the study ``cfg`` in ``out``; returns a :class:`StudyResult`.
 
-    ``threads``: PyTorch threads of this process while it trains and evaluates (``None``: ``$SEQAMPC_THREADS``,
-    else 1; :mod:`seqampc.utils.threads`), restored afterwards. Generation workers set their own."""
+    ``progress`` switches the stages' tqdm bars; ``log(message)`` receives one line per stage started, skipped
+    and done and the stages' own messages (None: silent; ``seqampc study`` prints them); ``write_report``: write
+    ``OUT/REPORT.md`` at the end. ``threads``: PyTorch threads of this process while it trains and evaluates
+    (``None``: ``$SEQAMPC_THREADS``, else 1; :mod:`seqampc.utils.threads`), restored afterwards. Generation
+    workers set their own."""
     from seqampc.utils.threads import limit_threads, resolve_threads
 
     with limit_threads(resolve_threads(threads)):
-        return _run_study(cfg, out, device=device, progress=progress, report=report, say=say)
+        return _run_study(cfg, out, device=device, progress=progress, write_report=write_report,
+                          say=log or (lambda m: None))
 
 
-def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bool, say) -> Path:
+def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, write_report: bool, say) -> StudyResult:
     from seqampc import data, design
     from seqampc.evaluation import evaluate, evaluation_identity
     from seqampc.evaluation.report import build_report
@@ -131,7 +152,7 @@ def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bo
             stages.run(f"{name}: generate {split} ({n})",
                        lambda path=path, split=split, n=n, system=system, expert=expert, dsg=dsg: data.generate(
                            system, n, path, seed=_SPLIT_SEEDS[split], split=split, workers=cfg.workers,
-                           expert_config=expert, design=dsg, progress=progress, report=say),
+                           expert_config=expert, design=dsg, progress=progress, log=say),
                        skip=is_current("dataset", path, identity, samples=n))
         jobs = [(pol, 1.0) for pol in ("mlp", "rnn")] + [("rnn", f) for f in st.fractions if f != 1.0]
         for seed in (st.seeds or cfg.seeds):
@@ -147,12 +168,13 @@ def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, report: bo
                 ecfg = st.eval_config(seed, progress=progress)
                 stages.run(f"{name}: evaluate {rn}",
                            lambda ecfg=ecfg, run=run, edir=edir, ddir=ddir: evaluate(run, ddir / "test", edir, ecfg,
-                                                                                     say=say),
+                                                                                     log=say),
                            skip=is_current("evaluation", edir, evaluation_identity(ecfg, run)))
                 evals.append(edir)
         stages.prune(f"{name}: ")
     rep = out / "REPORT.md"
-    if report:
+    if write_report:
         stages.run("report", lambda: build_report(evals, rep, title=f"seqampc study `{cfg.name}`"))
-    return rep
+    return StudyResult(out_dir=out, report=rep if write_report else None, evaluations=tuple(evals),
+                       stages=tuple(stages.rows))
 

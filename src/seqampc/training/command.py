@@ -118,6 +118,6 @@ def cmd_train(args) -> int:
     resolve_device(cfg.device)  # --device cuda without CUDA: one line, before the data are read
     check_paths(args)
     with limit_threads(threads):
-        result = train(cfg, args.data, args.val, args.out, report=lambda m: print(m, file=sys.stderr, flush=True))
+        result = train(cfg, args.data, args.val, args.out, log=lambda m: print(m, file=sys.stderr, flush=True))
     print(result.line())
     return 0

@@ -38,6 +38,7 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 from seqampc.utils.identity import require_same
+from seqampc.utils.log import renamed_keywords
 
 __all__ = ["LOSSES", "LR_SCHEDULES", "TrainConfig", "TrainResult", "dataset_manifest", "resolve_device",
            "run_identity", "train"]
@@ -168,23 +169,36 @@ class TrainConfig:
         return out
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainResult:
+    """What :func:`train` returns: the finished run (also in ``run_dir/run.json`` and ``curves.json``)."""
+
     run_dir: str
+    """The run folder (``policy.safetensors``, ``policy.json``, ``run.json``, ``curves.*``, ``last.pt``)."""
     policy: str
+    """The policy kind, ``"mlp"`` or ``"rnn"``."""
     n_parameters: int
+    """Trainable parameters of the network."""
     best_epoch: int
+    """The epoch of the lowest validation loss, whose weights the run keeps."""
     best_val_loss: float
+    """That validation loss (normalised units)."""
     epochs_run: int
+    """Epochs trained in all (across resumes)."""
     stopped: str
     """"early_stopping" or "max_epochs"."""
     n_train: int
+    """Training samples used (after ``fraction``)."""
     n_val: int
+    """Validation samples."""
     wall_time: float
+    """Training wall time [s] (across resumes)."""
     curve: list = field(repr=False, default_factory=list)
+    """One row per epoch (``epoch``, ``train_loss``, ``val_loss``, ``lr``, ``wall_time``, ...; row 0: untrained)."""
 
     @property
     def initial_train_loss(self) -> float:
+        """The untrained network's training loss (row 0 of :attr:`curve`)."""
         return self.curve[0]["train_loss"]
 
     def line(self) -> str:
@@ -640,24 +654,25 @@ def _save_best(cfg: TrainConfig, run: Path, net, prog: _Progress, tr_ds, manifes
                                                     f"{prog.best['epoch']}", loss=cfg.loss)
 
 
+@renamed_keywords(report="log")
 def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[dict], None] | None = None,
-          report: Callable[[str], None] | None = None) -> TrainResult:
+          log: Callable[[str], None] | None = None) -> TrainResult:
     """Train (or resume training) a policy on ``data_dir``, early-stopping on ``val_dir``; writes ``out``.
 
     ``data_dir`` and ``val_dir`` are each a path or a sequence of paths of compatible datasets (same system
     config and design) read as one, rows concatenated in the order given (:func:`seqampc.data.open_union`); the
     run identity then also lists every part's manifest hash (``train_parts``/``val_parts``).
 
-    ``report(message)`` receives one-line progress messages (the CLI prints them); ``cfg.progress`` switches the
-    per-epoch tqdm bar. ``on_epoch_end(row)`` is called after each epoch's row is recorded (an exception there
-    aborts the run as a crash would; the run resumes from its last checkpoint).
+    ``log(message)`` receives one-line progress messages (the CLI prints them; None: silent); ``cfg.progress``
+    switches the per-epoch tqdm bar. ``on_epoch_end(row)`` is called after each epoch's row is recorded (an
+    exception there aborts the run as a crash would; the run resumes from its last checkpoint).
     """
     from tqdm import tqdm
 
     from seqampc.utils.io import atomic_write_text
     from seqampc.utils.provenance import provenance
 
-    say = report or (lambda m: None)
+    say = log or (lambda m: None)
     device = resolve_device(cfg.device)
     tr_ds, va_ds, manifests, identity = _identity(cfg, data_dir, val_dir)
     system, design = tr_ds.system, tr_ds.design
