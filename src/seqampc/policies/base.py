@@ -1,7 +1,7 @@
 """What both policy networks share: the policy input, normalisation buffers, ``K_delta``, the target.
 
 A network maps the policy input ``z = [x, p]`` (state, plus the scenario parameters for the vehicles) to a
-sequence ``[B, N, nu]``. ``forward`` works in *normalised* target units (the training loss is the MSE there);
+sequence ``[B, N, nu]``. ``forward`` works in *normalised* target units (the imitation loss is measured there);
 :meth:`PolicyNet.target` returns physical units.
 
 **Target** (config field ``target``): ``"v"`` (default) predicts the decision inputs ``v = u - K_delta x`` stored

@@ -2,8 +2,12 @@
 state, epoch, record, checkpoint, best policy).
 
 Per epoch: shuffle (a generator seeded by ``(seed, epoch)``, so a resumed run draws the same batches), Adam steps
-on the MSE in normalised target units, a validation pass, the learning-rate schedule, one curve row
-``(epoch, train_loss, val_loss, lr, wall_time)`` written to ``curves.csv``/``curves.json``, a resume checkpoint
+on the imitation loss in normalised target units (``loss``: MSE by default, or MAE) plus, when a weight is set,
+the feasibility-aware penalty of :mod:`seqampc.training.feasibility`, a validation pass (the same imitation loss:
+early stopping and the best weights follow it, not the penalty), the learning-rate schedule, one curve row
+``(epoch, train_loss, val_loss, lr, wall_time)`` written to ``curves.csv``/``curves.json`` (with a penalty on, also
+the components per split, ``train_total`` and the validation share of feasible nominal rollouts
+``val_feasible``; ``train_loss`` stays the imitation loss), a resume checkpoint
 ``last.pt`` every ``checkpoint_every`` epochs, and early stopping when the validation loss has not improved for
 ``patience`` epochs. At the end the best weights are restored and written as ``policy.safetensors`` +
 ``policy.json`` (:mod:`seqampc.policies.checkpoint`), and the curves are plotted to ``curves.png``.
