@@ -297,3 +297,61 @@ def test_no_long_function_without_a_reason(tmp_path):
     (pkg / "m.py").write_text(f"def long_one():\n{body}\n\n# long: one table\ndef kept():\n{body}\n\n"
                               f"def short():\n    return 1\n")
     assert long_functions(pkg) == [f"pkg/m.py:1 long_one ({LONG + 1} lines)"]
+
+
+def _import_edges(src: Path) -> dict[str, set[str]]:
+    """``module -> seqampc modules it imports when it is imported`` (module level, ``if TYPE_CHECKING:`` blocks
+    and function bodies left out; a package's imports of its own submodules left out)."""
+    files = {".".join(f.relative_to(src).with_suffix("").parts).removesuffix(".__init__"): f
+             for f in src.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for mod, f in files.items():
+        pkg = mod if f.name == "__init__.py" else mod.rpartition(".")[0]
+        out: set[str] = set()
+        todo = list(ast.parse(f.read_text()).body)
+        while todo:
+            node = todo.pop()
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) or (
+                    isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)):
+                continue
+            if isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    base = ".".join(pkg.split(".")[: len(pkg.split(".")) - node.level + 1] + ([base] if base else []))
+                names = [f"{base}.{a.name}" if f"{base}.{a.name}" in files else base for a in node.names]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            else:
+                todo += [c for c in ast.iter_child_nodes(node) if isinstance(c, ast.stmt)]
+                continue
+            for n in names:
+                while n and n not in files:
+                    n = n.rpartition(".")[0]
+                if n and n != mod and not n.startswith(mod + "."):
+                    out.add(n)
+        graph[mod] = out
+    return graph
+
+
+def test_import_graph_has_no_circle():
+    """No module of seqampc imports, when it is imported, a module that imports it back (directly or through
+    others): the module-level import graph is acyclic (imports inside functions are the lazy, on-first-use kind
+    and are not edges)."""
+    graph = _import_edges(Path(__file__).resolve().parents[1] / "src")
+    assert "seqampc.design.tube" in graph["seqampc.design.robust"]  # the scan sees real edges
+    state: dict[str, int] = {}
+    path: list[str] = []
+
+    def visit(u: str) -> None:
+        state[u] = 1
+        path.append(u)
+        for v in sorted(graph.get(u, ())):
+            assert state.get(v) != 1, "import circle: " + " -> ".join(path[path.index(v):] + [v])
+            if v not in state:
+                visit(v)
+        path.pop()
+        state[u] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)
