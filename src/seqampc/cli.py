@@ -7,7 +7,8 @@
     seqampc run                             the main job on a small default: design + closed loop for every system
     seqampc generate --system NAME --samples M --out DIR   a verified, resumable dataset of expert solutions
     seqampc inspect DIR                     size, config, acceptance, solve times; re-verifies samples
-    seqampc train --data DIR --val DIR --policy mlp|rnn --out RUN   train AMPC / Seq-AMPC
+    seqampc augment --data DIR --out DIR2 [--copies K --tube-scale S --stages 0|all]   tube-guided augmentation
+    seqampc train --data DIR [--data DIR2] --val DIR --policy mlp|rnn --out RUN   train AMPC / Seq-AMPC
     seqampc aggregate --run RUN --data D --val V --out DIR [--rounds K]   DAgger: label visited states, retrain
     seqampc evaluate --run RUN --data TEST --out EVAL   open/closed-loop studies -> metrics.json + figures
     seqampc report EVAL... --out REPORT.md   the paper's tables side by side with its numbers
@@ -217,6 +218,42 @@ def _pct(a, q):
     return float(np.percentile(a, q)) if len(a) else float("nan")
 
 
+AUGMENT_FIELDS = ("copies", "tube_scale", "seed", "stages", "check", "chunk_rows")
+"""The :class:`seqampc.data.augment.AugmentConfig` fields ``seqampc augment`` takes as options."""
+
+
+def cmd_augment(args) -> int:
+    from seqampc.utils.cli_fields import field_values, option_errors
+    from seqampc.utils.io import check_writable
+
+    fields = field_values(args, "seqampc.data.augment:AugmentConfig", AUGMENT_FIELDS)
+    check_writable(args.out, "--out")
+    from seqampc.data.augment import AugmentConfig, augment
+
+    with option_errors(AUGMENT_FIELDS):
+        cfg = AugmentConfig(**fields)
+    res = augment(args.data, args.out, cfg, progress=not args.quiet,
+                  log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(res.line())
+    return 0
+
+
+def _add_augment_parser(sub) -> None:
+    """Register ``augment`` (options from :class:`seqampc.data.augment.AugmentConfig`, read without importing it)."""
+    from seqampc.utils.cli_fields import add_field_options
+
+    p = sub.add_parser("augment", help="tube-guided augmentation: perturbed states inside the tube around a "
+                                       "dataset's trajectories, labelled with the same decisions and verified")
+    p.add_argument("--data", required=True, metavar="DIR", help="source dataset (seqampc generate)")
+    p.add_argument("--out", required=True, metavar="DIR", help="augmented dataset (new samples only; rerun to "
+                                                               "continue; train with --data DIR --data OUT)")
+    add_field_options(p, "seqampc.data.augment:AugmentConfig", AUGMENT_FIELDS,
+                      metavars={"copies": "K", "tube_scale": "S", "seed": "N", "stages": "0|all",
+                                "check": "expert|design", "chunk_rows": "C"})
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_augment)
+
+
 def cmd_inspect(args) -> int:
     from seqampc import data
 
@@ -330,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
                                          "solves need (see `seqampc inspect`) cuts their cost"})
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_generate)
+    _add_augment_parser(sub)
 
     from seqampc.aggregation.command import add_parser as add_aggregate_parser
     from seqampc.training.command import add_parser as add_train_parser

@@ -12,6 +12,7 @@ Format: :mod:`seqampc.data.storage`; determinism: :mod:`seqampc.data.sampling`; 
 :mod:`seqampc.data.executors`; the generation loop: :mod:`seqampc.data.generate`.
 """
 
+from seqampc.data.augment import AugmentConfig, AugmentSummary, augment
 from seqampc.data.executors import STATUS_NAMES, make_executor, solve_chunk
 from seqampc.data.generate import DEFAULT_CHUNK_SIZE, GenerationSummary, dataset_identity, generate, is_current
 from seqampc.data.sampling import SPLITS, chunk_rng, sample_chunk
@@ -20,6 +21,8 @@ from seqampc.data.union import DatasetUnion, open_union
 from seqampc.data.verify import verify_samples
 
 __all__ = [
+           "AugmentConfig",
+           "AugmentSummary",
            "DEFAULT_CHUNK_SIZE",
            "FORMAT",
            "FORMAT_VERSION",
@@ -28,6 +31,7 @@ __all__ = [
            "Dataset",
            "DatasetUnion",
            "GenerationSummary",
+           "augment",
            "check_compatible",
            "chunk_rng",
            "dataset_identity",

@@ -19,6 +19,10 @@ Layout of ``DIR`` (``M`` = committed samples, ``R`` = rejected attempts kept)::
 ``round`` exists only in datasets of labelled states (:func:`seqampc.data.label.label`, ``seqampc aggregate``; listed
 in ``attrs["optional_arrays"]``, with ``attrs["labels"]`` = ``{"states_hash", "n_states", "round"}`` in their
 identity and manifest); a dataset without it is round 0 (expert data from sampled starts): :meth:`Dataset.rounds`.
+``origin`` and ``stage`` (int32, int16) exist only in tube-augmented datasets (:func:`seqampc.data.augment.augment`,
+``seqampc augment``): the source row and the stage ``k`` of its nominal trajectory each row was perturbed from,
+with ``attrs["augment"]`` = ``{"source", "copies", "tube_scale", "stages", "check", "source_expert"}`` in the
+identity and manifest.
 
 Visibility rule: only rows ``< attrs["n_samples"]`` (``< attrs["n_rejected"]`` in ``rejected/``) exist; the writer
 appends whole chunks in chunk order and updates the attrs after the arrays (Zarr's local store writes every
@@ -61,16 +65,18 @@ FORMAT = "seqampc-dataset"
 FORMAT_VERSION = 1
 SAMPLE_ARRAYS = ("x0", "p", "U", "V", "X", "cost", "status", "iterations", "solve_time")
 REJECTED_ARRAYS = ("x0", "p", "status", "iterations", "solve_time")
-OPTIONAL_ARRAYS = ("round",)
-"""Per-sample arrays a dataset may have (named in ``attrs["optional_arrays"]``): ``round`` [M] int16."""
-_DTYPES = {"status": "int8", "iterations": "int32", "round": "int16"}
+OPTIONAL_ARRAYS = ("round", "origin", "stage")
+"""Per-sample arrays a dataset may have (named in ``attrs["optional_arrays"]``): ``round`` [M] int16; ``origin`` [M]
+int32 and ``stage`` [M] int16 (augmented datasets)."""
+_DTYPES = {"status": "int8", "iterations": "int32", "round": "int16", "origin": "int32", "stage": "int16"}
 IDENTITY_KEYS = ("format_version", "system_config", "system_hash", "design_hash", "expert", "seed", "split",
                  "chunk_size")
 """Attributes that define a dataset's content: a rerun must match all of them to continue it."""
 MANIFEST_KEYS = ("system", "system_hash", "design_hash", "expert", "seed", "split", "chunk_size", "format_version")
 """Attributes a dataset's manifest (:meth:`Dataset.manifest`) copies, with ``n_samples``, into its hash."""
-OPTIONAL_IDENTITY_KEYS = ("labels",)
-"""Identity attributes only some datasets have (``labels``: datasets of given states); a dataset without one is
+OPTIONAL_IDENTITY_KEYS = ("labels", "augment")
+"""Identity attributes only some datasets have (``labels``: datasets of given states; ``augment``: tube-augmented
+datasets); a dataset without one is
 compared as None, and its manifest (and so its hash) leaves the key out."""
 
 
@@ -82,7 +88,7 @@ of a dataset (:func:`seqampc.utils.identity.design_content_hash`)."""
 def trailing_shapes(nx: int, nu: int, n_p: int, N: int) -> dict[str, tuple[int, ...]]:
     """Per-sample shape of every sample array."""
     return {"x0": (nx,), "p": (n_p,), "U": (N, nu), "V": (N, nu), "X": (N + 1, nx), "cost": (), "status": (),
-            "iterations": (), "solve_time": (), "round": ()}
+            "iterations": (), "solve_time": (), "round": (), "origin": (), "stage": ()}
 
 
 def _rows_per_chunk(shapes: dict) -> int:
@@ -159,7 +165,7 @@ _REQUIRED_ATTRS: dict[str, type | tuple[type, ...]] = {
     "status_names": list, "n_samples": int, "n_rejected": int, "committed_chunks": int, "counts": dict}
 """Group attributes every reader relies on, with their JSON types (``bool`` does not count as ``int``)."""
 
-_MAY_LACK_CHUNKS = frozenset({"status", "iterations", "rejected/iterations", "rejected/solve_time"})
+_MAY_LACK_CHUNKS = frozenset({"status", "iterations", "rejected/iterations", "rejected/solve_time", "origin", "stage"})
 """Arrays whose chunks may legitimately be absent below ``n_samples``: Zarr does not store a chunk that holds only
 the fill value 0, and 0 is real content there (status ``success``, 0 iterations, 0 s for a refusal without a
 solve). Every other array holds continuous data that is never all zero over a whole chunk: a missing chunk is lost
