@@ -15,7 +15,7 @@ Round ``k = 1 .. K`` of :func:`aggregate` on ``DIR``:
    ``DIR/round_<k>/states.npz`` (with the scenario ``p`` of each state's rollout) before labelling starts.
 3. **label**: :func:`seqampc.data.label.label` into ``DIR/round_<k>/data`` (rows marked ``round = k``; states the
    expert cannot solve are its ``rejected/`` rows).
-4. **train**: the source run's training config, ``epochs`` epochs, warm-started from the previous policy
+4. **train**: the source run's training config (``lr`` if given), ``epochs`` epochs, warm-started from the previous policy
    (``TrainConfig.init_from``), on ``D + round_1/data + ... + round_k/data`` (multi-dataset training), early
    stopping on ``--val``, into ``DIR/round_<k>/run``.
 5. **metrics**: ``DIR/round_<k>/metrics.json`` (rollout statistics of the policy rolled out, counts of states
@@ -73,6 +73,8 @@ class AggregateConfig:
     """Deduplication grid, as a fraction of the operating box (states in one cell count once)."""
     epochs: int = 50
     """Training epochs per round (warm-started from the previous round's policy)."""
+    lr: float = 0.0
+    """Initial learning rate of each round's training (0: the source run's); a warm start usually wants less."""
     evaluate: bool = True
     """Also roll out the retrained policy from the same starts (the round's after-statistics)."""
     chunk_size: int = 32
@@ -98,6 +100,8 @@ class AggregateConfig:
             raise SeqampcError(f"workers must be an integer >= 1; got {self.workers!r}")
         if not 0 <= self.beta < 1:
             raise SeqampcError(f"beta must be in [0, 1); got {self.beta!r}")
+        if self.lr < 0:
+            raise SeqampcError(f"lr must be >= 0; got {self.lr!r}")
         if not 0 < self.dedup < 1:
             raise SeqampcError(f"dedup must be in (0, 1); got {self.dedup!r}")
 
@@ -293,7 +297,8 @@ def _round(cfg: AggregateConfig, k: int, out: Path, data_dir, val_dir, ds, train
     label_s = time.perf_counter() - t0
     parts = [Path(data_dir)] + [out / f"round_{j}" / "data" for j in range(1, k + 1)
                                 if _nonempty(out / f"round_{j}" / "data")]
-    tcfg = dataclasses.replace(train_cfg, init_from=str(prev), epochs=cfg.epochs, progress=cfg.progress)
+    tcfg = dataclasses.replace(train_cfg, init_from=str(prev), epochs=cfg.epochs, progress=cfg.progress,
+                               lr=cfg.lr or train_cfg.lr)
     tres = train(tcfg, [str(q) for q in parts] if len(parts) > 1 else str(parts[0]), val_dir, rd / "run",
                  log=say)
     metrics = {"round": k, "rollouts": info["rollouts"], "states": {**info["states"], "accepted": n_acc},
