@@ -1,18 +1,21 @@
 """Expert speed: the landed path against the current default, side by side on the same states (single thread).
 
-    python benchmarks/expert_speed.py [--n quadcopter=100 kinematic_vehicle=100 dynamic_vehicle=20] [--seed 0]
+    python benchmarks/expert_speed.py [--n quadcopter=100 kinematic_vehicle=100 dynamic_vehicle=80] [--seed 0]
 
 "landed": ``ExpertConfig(max_iter=300, hessian="exact", tol=1e-8)`` on CasADi's SX virtual machine with IPOPT's
 default MUMPS settings (the expert before issue #14). "new": ``ExpertConfig()`` (iteration cap 60 as the cheap
 rejection, the dynamic vehicle's Gauss-Newton Hessian and tolerance 1e-6, ``nmpc.IPOPT_MUMPS``) with NLP functions
-compiled through :mod:`seqampc.expert.codegen`. Both solve every state
-in turn (interleaved, so machine load hits both alike); every solve is a cold start. Initial states: the
-quadcopter's ``compact`` box (the study's sampling box) and Hose et al.'s box, the vehicles' arena with
+compiled through :mod:`seqampc.expert.codegen` (the dynamic vehicle: the lifted step of
+``RobustNMPC._build_lifted``). Both solve every state in turn, interleaved and in alternating order (landed first
+on even states, new first on odd ones), so machine load hits both alike; every solve is a cold start. Initial
+states: the quadcopter's ``compact`` box (the study's sampling box) and Hose et al.'s box, the vehicles' arena with
 random obstacle scenarios, each system with today's terminal set. Reported per system: verified-feasible
 shares, states only one path accepts (``lost``: landed verified, new not -- the cost of the cheap rejection),
 the largest relative optimum difference on states both accept, median time of accepted and rejected attempts,
-mean time per attempt, and the build time of the new path (first build compiles into an empty cache; the
-second loads the cached objects). Writes benchmarks/results/expert_speed.{md,json}.
+median and mean time per attempt, the speed-up of the mean with a 95% bootstrap interval (states resampled,
+paired), and the build time of the new path (first build compiles into an empty cache; the second loads the
+cached objects). The load average (``os.getloadavg``) before and after each case goes into the results. Writes
+benchmarks/results/expert_speed.{md,json}.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ CASES = {  # label -> (system, preset, default n)
     "quadcopter (compact box)": ("quadcopter", "compact", 100),
     "quadcopter (Hose et al.'s box)": ("quadcopter", None, 40),
     "kinematic_vehicle": ("kinematic_vehicle", None, 100),
-    "dynamic_vehicle": ("dynamic_vehicle", None, 20),
+    "dynamic_vehicle": ("dynamic_vehicle", None, 80),
 }
 
 
@@ -74,6 +77,7 @@ def summarise(rows):
         "accepted_median_ms": float(np.median(t[f]) * 1e3) if f.any() else None,
         "rejected_median_ms": float(np.median(t[~f]) * 1e3) if (~f).any() else None,
         "mean_ms": float(t.mean() * 1e3),
+        "median_ms": float(np.median(t) * 1e3),
         "accepted_max_iter": int(it[f].max()) if f.any() else None,
         "accepted_p90_iter": float(np.percentile(it[f], 90)) if f.any() else None,
         "rejected_median_iter": float(np.median(it[~f])) if (~f).any() else None,
@@ -92,11 +96,15 @@ def run(label, n, seed, cache_root):
         landed = RobustNMPC(s, d, LANDED, codegen=False)
     new, t_compile, t_load = build_new(s, d, cache_root / label.split()[0])
     rows = {"landed": [], "new": []}
+    load_before = os.getloadavg()
     for i in tqdm(range(n), desc=label, unit="state"):
-        for key, mpc in (("landed", landed), ("new", new)):
+        pair = (("landed", landed), ("new", new))
+        for key, mpc in pair if i % 2 == 0 else pair[::-1]:
             r = mpc.solve(X0[i], P[i])
             rows[key].append((r.solve_time, bool(r.feasible), float(r.cost), int(r.iterations)))
     out = {k: summarise(v) for k, v in rows.items()}
+    out["load_average"] = {"before": list(load_before), "after": list(os.getloadavg())}
+    out["speedup_mean_ci95"] = bootstrap_ratio(out["landed"]["times"], out["new"]["times"], seed)
     fl, fn = np.array(out["landed"]["feasible"]), np.array(out["new"]["feasible"])
     both = fl & fn
     cl, cn = np.array(out["landed"]["cost"]), np.array(out["new"]["cost"])
@@ -107,6 +115,15 @@ def run(label, n, seed, cache_root):
                max_rel_cost_diff=float(rel.max()) if both.any() else None,
                speedup_mean=out["landed"]["mean_ms"] / out["new"]["mean_ms"])
     return out
+
+
+def bootstrap_ratio(landed, new, seed, draws=2000):
+    """95% percentile interval of ``mean(landed) / mean(new)`` over states resampled with replacement (pairs
+    kept together)."""
+    a, b = np.asarray(landed), np.asarray(new)
+    idx = np.random.default_rng(seed).integers(0, len(a), size=(draws, len(a)))
+    ratios = a[idx].mean(axis=1) / b[idx].mean(axis=1)
+    return [float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))]
 
 
 def fmt(v, spec=".1f"):
@@ -129,25 +146,29 @@ def main():
             results[label] = run(label, int(counts.get(name, n_default)), args.seed, Path(cache))
     lines = ["| system | n | verified landed / new [%] | lost / gained | max rel. optimum diff | "
              "accepted median landed / new [ms] | rejected median landed / new [ms] | "
-             "mean per attempt landed / new [ms] | speed-up (mean) | iterations of accepted: max landed (p90) | "
-             "rejected median iterations landed / new | compile / cached build [s] |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "median / mean per attempt landed [ms] | median / mean per attempt new [ms] | "
+             "speed-up of the mean (95% bootstrap) | iterations of accepted: max landed (p90) | "
+             "rejected median iterations landed / new | compile / cached build [s] | load average before / after |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, r in results.items():
         a, b = r["landed"], r["new"]
         lines.append(
             f"| {label} | {r['n']} | {a['verified_pct']:.1f} / {b['verified_pct']:.1f} | {r['lost']} / {r['gained']} | "
             f"{fmt(r['max_rel_cost_diff'], '.1e')} | {fmt(a['accepted_median_ms'])} / {fmt(b['accepted_median_ms'])} | "
             f"{fmt(a['rejected_median_ms'])} / {fmt(b['rejected_median_ms'])} | "
-            f"{a['mean_ms']:.1f} / {b['mean_ms']:.1f} | "
-            f"{r['speedup_mean']:.2f}x | {fmt(a['accepted_max_iter'], 'd')} ({fmt(a['accepted_p90_iter'], '.0f')}) | "
+            f"{a['median_ms']:.1f} / {a['mean_ms']:.1f} | {b['median_ms']:.1f} / {b['mean_ms']:.1f} | "
+            f"{r['speedup_mean']:.2f}x ({r['speedup_mean_ci95'][0]:.1f}-{r['speedup_mean_ci95'][1]:.1f}) | "
+            f"{fmt(a['accepted_max_iter'], 'd')} ({fmt(a['accepted_p90_iter'], '.0f')}) | "
             f"{fmt(a['rejected_median_iter'], '.0f')} / {fmt(b['rejected_median_iter'], '.0f')} | "
-            f"{r['compile_s']:.1f} / {r['load_s']:.2f} |")
+            f"{r['compile_s']:.1f} / {r['load_s']:.2f} | "
+            f"{r['load_average']['before'][0]:.1f} / {r['load_average']['after'][0]:.1f} |")
     table = "\n".join(lines) + (
         f"\n\nlanded = `{LANDED!r}` on the SX VM with IPOPT's default MUMPS settings; new = `ExpertConfig()` "
-        f"resolved per system (see the JSON's `config`), compiled (`-O1`, cached). Interleaved per state, cold "
-        f"starts, one thread, seed {args.seed}; "
-        f"wall time {time.time() - t0:.0f} s. The machine was shared with other jobs: compare the two columns of "
-        f"one row, not rows across runs.\n")
+        f"resolved per system (see the JSON's `config`), compiled (`-O1`, cached). Interleaved per state in "
+        f"alternating order, cold starts, one thread, seed {args.seed}; wall time {time.time() - t0:.0f} s. "
+        f"Load average: 1-minute `os.getloadavg()` before / after each case on this machine's "
+        f"{os.cpu_count()} cores (other jobs shared it): compare the two columns of one row, not rows across "
+        f"runs.\n")
     print(table)
     md, js = write_results("expert_speed", table, {"results": results, "seed": args.seed})
     print(f"wrote {md} and {js}")

@@ -169,7 +169,7 @@ def compiled_step(system, compiler: str, directory: Path | None = None):
     into one shared library (cached by the SHA-256 of the generated source, flags and compiler under
     ``$SEQAMPC_CACHE/expert/<system>-<system hash>-step/``) and loaded as ``casadi.external``: the expert of a
     problem too large to compile as a whole (:data:`seqampc.expert.nmpc.CODEGEN_MAX_INSTRUCTIONS`) calls it once
-    per stage instead of flattening the RK4 of every stage into one expression."""
+    per stage (``RobustNMPC._build_lifted``) instead of flattening the RK4 of every stage into one expression."""
     import casadi as ca
 
     from seqampc.utils.ccompile import compile_library

@@ -10,7 +10,8 @@ The problem is written stage by stage (per stage: dynamics first, then the path 
 structure detection finds the OCP structure. The *description* (:class:`ExpertConfig`) is separate from the
 built solver (:class:`RobustNMPC`), which is built once and reused for every solve. The solver's NLP functions
 are JIT-compiled and cached on disk (:mod:`seqampc.expert.codegen`); a problem too large to compile whole (the
-dynamic vehicle) calls the compiled model step per stage and uses IPOPT with a Gauss-Newton Hessian.
+dynamic vehicle) lifts the compiled model step out of the problem (:meth:`RobustNMPC._build_lifted`: the rest is
+compiled as small functions of the decisions and the step results) and uses IPOPT with a Gauss-Newton Hessian.
 
 A solution counts as feasible only after the independent NumPy check of
 :func:`seqampc.expert.feasibility.check_sequences` passes; a solver failure is a status, never an exception.
@@ -28,9 +29,11 @@ import numpy as np
 from seqampc.design.robust import RobustDesign
 from seqampc.design.tube import CasadiAlgebra, TubeProblem
 from seqampc.errors import SeqampcError
-from seqampc.expert.codegen import building, codegen_enabled, compiled_step, jit_options
+from seqampc.expert.codegen import (CFLAGS, building, codegen_enabled, compiled_step, expert_cache_dir, jit_options,
+                                    problem_key)
 from seqampc.expert.feasibility import check_sequences
 from seqampc.systems.base import System
+from seqampc.utils.log import renamed_keywords
 
 __all__ = ["BACKENDS", "HESSIANS", "IPOPT_MUMPS", "STATUSES", "ExpertConfig", "ExpertResult", "RobustNMPC"]
 
@@ -174,6 +177,25 @@ class ExpertResult:
         return self.feasible
 
 
+class _LiftedStep:
+    """A stand-in for the model step while :meth:`RobustNMPC._build_lifted` writes the OCP: call ``k`` returns
+    column ``k`` of the symbolic step results ``S`` and records its arguments (``x``, ``u``). With Jacobians
+    ``JX[k]``, ``JU[k]`` and argument values ``XA``, ``UA`` it returns the linearisation ``S_k + JX_k (x -
+    XA_k) + JU_k (u - UA_k)`` instead, whose derivative in the decisions is the chain rule through the step."""
+
+    def __init__(self, S, JX=None, JU=None, XA=None, UA=None) -> None:
+        self.S, self.lin, self.x, self.u = S, (JX, JU, XA, UA), [], []
+
+    def __call__(self, x, u, p):
+        k = len(self.x)
+        self.x.append(x)
+        self.u.append(u)
+        JX, JU, XA, UA = self.lin
+        if JX is None:
+            return self.S[:, k]
+        return self.S[:, k] + JX[k] @ (x - XA[:, k]) + JU[k] @ (u - UA[:, k])
+
+
 class RobustNMPC:
     """The robust NMPC expert of one system and design; build once, call :meth:`solve` many times."""
 
@@ -240,17 +262,18 @@ class RobustNMPC:
         p = opti.parameter(n_p) if n_p else ca.DM.zeros(0, 1)
         tp = self.problem
         cost = 0
-        step, self._split = cm.step, False
+        step, self._lifted = cm.step, None
         if self.compiler:
             M = s.terminal_brake_steps if s.terminal == "stop" else 0
             size = ((N + M) * cm.step.n_instructions() + (N + M + 1) * cm.g.n_instructions()
                     + N * cm.cost.n_instructions())
             if size > CODEGEN_MAX_INSTRUCTIONS:
                 if cfg.backend == "ipopt" and cfg.hessian == "gauss_newton":
-                    step, self._split = compiled_step(s, self.compiler), True  # IPOPT needs only its Jacobian
-                    self.codegen_skipped = f"~{size} SX instructions > {CODEGEN_MAX_INSTRUCTIONS}: compiled step only"
-                else:
-                    self.codegen_skipped = f"~{size} SX instructions > {CODEGEN_MAX_INSTRUCTIONS}"
+                    self.codegen_skipped = f"~{size} SX instructions > {CODEGEN_MAX_INSTRUCTIONS}: lifted step"
+                    self._build_lifted(compiled_step(s, self.compiler))  # IPOPT needs only the step's Jacobian
+                    self._guess = self._guess_function()
+                    return
+                self.codegen_skipped = f"~{size} SX instructions > {CODEGEN_MAX_INSTRUCTIONS}"
                 self.compiler = None  # gcc would take many minutes and gigabytes on one flat function
         la = CasadiAlgebra(s, step)  # the TubeProblem's formulas on CasADi vectors, with the (compiled) step
         step_rows: list[int] = []  # rows that contain the model step (their curvature is left out by "gauss_newton")
@@ -294,7 +317,7 @@ class RobustNMPC:
         jit = jit_options(s, d, cfg, self.compiler, tp) if self.compiler else {}
         hess = self._gauss_newton_hessian(opti, step_rows) if cfg.hessian == "gauss_newton" else None
         with building(jit):
-            self._build_solver(opti, cfg, jit, hess, expand=not self._split)
+            self._build_solver(opti, cfg, jit, hess)
             self._fn = opti.to_function("robust_nmpc", [x0, p_in, z], [z], ["x0", "p", "z_init"], ["z"])
         self._guess = self._guess_function()
 
@@ -329,6 +352,134 @@ class RobustNMPC:
             opti.solver("ipopt", {"expand": expand, "print_time": False, **jit, **extra},
                         {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "sb": "yes",
                          "constr_viol_tol": 1e-9, "mu_strategy": "adaptive", **IPOPT_MUMPS})
+
+    # ----------------------------------------------------------------------------------------------------
+    def _lifted_ocp(self, X, V, x0, p, step) -> tuple:
+        """The OCP of :meth:`_build` (same rows in the same order, same cost) on SX decision vectors, with the
+        model step replaced by ``step`` (a :class:`_LiftedStep`) -> ``(cost, g, lbg, ubg)``."""
+        s, tp, cfg = self.system, self.problem, self.config
+        la = CasadiAlgebra(s, step)
+        rows, lo, hi = [], [], []
+
+        def add(expr, lower, upper):
+            rows.append(expr)
+            lo.append(np.broadcast_to(lower, (expr.numel(),)))
+            hi.append(np.broadcast_to(upper, (expr.numel(),)))
+
+        stage_costs = []
+        for k in range(s.N):
+            uk = tp.applied_input(la, X[k], V[k])
+            add(X[k + 1] - la.step(X[k], uk, p), 0.0, 0.0)
+            if k == 0:
+                add(X[0] - x0, 0.0, 0.0)
+            add(la.g(X[k], uk, p), -np.inf, -(tp.stage_tightening[k] + cfg.backoff))
+            stage_costs.append(tp.stage_cost(la, X[k], uk, p))
+        eN = tp.terminal_error(la, X[s.N], p)
+        cost = tp.cost(stage_costs, tp.terminal_value(la, X[s.N], p, eN))
+        if s.terminal == "ellipsoid":
+            if tp.terminal_level <= 0:
+                raise SeqampcError(f"{s.name}: the tightened terminal set is empty; reduce the disturbance bound")
+            add(tp.terminal_value(la, X[s.N], p, eN), -np.inf, tp.terminal_level * (1 - 1e-6) - cfg.backoff)
+        else:
+            zs, uzs = tp.braking(la, X[s.N], p)
+            for j, (z, uz) in enumerate(zip(zs, uzs)):
+                if j == tp.brake_steps == 0:
+                    add(la.h(z, p), 0.0, 0.0)
+                add(la.g(z, uz, p), -np.inf, -(tp.terminal_tightening + cfg.backoff))
+        return cost, ca.vertcat(*rows), np.concatenate(lo), np.concatenate(hi)
+
+    @staticmethod
+    def _simple_bounds(z, g, lbg, ubg, others) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Inequality rows ``lbg <= a z_j + c <= ubg`` (one decision variable, constant ``a``, ``c``; e.g. the
+        state and arena bounds) as variable bounds -> ``(keep [ng] bool: the rows that stay, lbx, ubx)``. The
+        feasible set is the same; IPOPT needs no slack for a variable bound, so its KKT system is smaller."""
+        keep = np.ones(g.numel(), dtype=bool)
+        lbx, ubx = np.full(z.numel(), -np.inf), np.full(z.numel(), np.inf)
+        zero = ca.DM.zeros(z.numel())
+        for i in range(g.numel()):
+            if lbg[i] == ubg[i] or ca.depends_on(g[i], others):
+                continue
+            J = ca.jacobian(g[i], z)
+            if J.nnz() != 1 or not J.is_constant():
+                continue
+            a, j = float(ca.DM(J).nz[0]), J.sparsity().get_col()[0]
+            c = float(ca.substitute(g[i], z, zero))
+            lo, hi = sorted(((lbg[i] - c) / a, (ubg[i] - c) / a))
+            lbx[j], ubx[j], keep[i] = max(lbx[j], lo), min(ubx[j], hi), False
+        return keep, lbx, ubx
+
+    def _build_lifted(self, step: ca.Function) -> None:
+        """The expert of a problem too large to compile whole (the dynamic vehicle: 42 calls of the 8-substep
+        RK4), IPOPT with the Gauss-Newton Hessian. The step outputs are lifted out of the problem's expressions:
+        with ``S`` the ``nx x (N + M)`` matrix of step results, the cost, the constraints (state and arena bounds
+        as variable bounds, :meth:`_simple_bounds`), the constraint Jacobian (``dg/dz + dg/dS dS/dz``, with the
+        step's Jacobians as inputs) and the Hessian (``S`` held fixed: exactly the Gauss-Newton Hessian of
+        :meth:`_gauss_newton_hessian`) are small SX functions of ``(z, x0, p, S)``, compiled into one cached
+        library per problem; a solve evaluates the compiled step and its Jacobian once per stage and call (a
+        map over the horizon, then the braking rollout) and these functions, without symbolic differentiation
+        through the step at run time. Same iterates as the Opti formulation up to the variable bounds
+        (``benchmarks/results/expert_speed.md``)."""
+        s, cfg = self.system, self.config
+        N, nx, nu, n_p = s.N, s.nx, s.nu, s.n_p
+        M = self.problem.brake_steps if s.terminal == "stop" else 0
+        X = [ca.SX.sym(f"x{k}", nx) for k in range(N + 1)]
+        V = [ca.SX.sym(f"v{k}", nu) for k in range(N)]
+        z = ca.vertcat(*[ca.vertcat(X[k], V[k]) for k in range(N)], X[N])
+        x0, p, S = ca.SX.sym("x0", nx), ca.SX.sym("p", n_p), ca.SX.sym("S", nx, N + M)
+        xp = ca.vertcat(x0, p)
+        lifted = _LiftedStep(S)
+        f, g, lbg, ubg = self._lifted_ocp(X, V, x0, p, lifted)
+        keep, lbx, ubx = self._simple_bounds(z, g, lbg, ubg, ca.vertcat(xp, ca.vec(S)))
+        rows = np.flatnonzero(keep).tolist()
+        g, lbg, ubg = g[rows], lbg[keep], ubg[keep]
+        jstep = step.jacobian()
+        JX = [ca.SX.sym(f"jx{k}", jstep.sparsity_out(0)) for k in range(N + M)]
+        JU = [ca.SX.sym(f"ju{k}", jstep.sparsity_out(1)) for k in range(N + M)]
+        XA, UA = ca.SX.sym("xa", nx, N + M), ca.SX.sym("ua", nu, N + M)
+        g_lin = self._lifted_ocp(X, V, x0, p, _LiftedStep(S, JX, JU, XA, UA))[1][rows]
+        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.numel())
+        fns = [ca.Function("nmpc_args", [z, xp, S], [ca.horzcat(*lifted.x), ca.horzcat(*lifted.u)]),
+               ca.Function("nmpc_f", [z, xp], [f, ca.gradient(f, z)]),
+               ca.Function("nmpc_g", [z, xp, S], [g]),
+               ca.Function("nmpc_jac_g", [z, xp, S, ca.horzcat(*JX), ca.horzcat(*JU), XA, UA],
+                           [ca.jacobian(g_lin, z)]),
+               ca.Function("nmpc_hess", [z, xp, S, lam_f, lam_g],
+                           [ca.triu(ca.hessian(lam_f * f + ca.dot(lam_g, g), z)[0])])]
+        from seqampc.utils.ccompile import compile_library
+
+        so = compile_library(fns, expert_cache_dir() / problem_key(s, self.design, cfg, self.problem), "nlp",
+                             self.compiler, [*CFLAGS, "-fPIC", "-shared"],
+                             "set SEQAMPC_EXPERT_CODEGEN=0 to use the SX VM")
+        args, fc, gc, jac, hess = (ca.external(fn.name(), str(so)) for fn in fns)
+        self._lifted = (self._lifted_solver(step, args, fc, gc, jac, hess, M), lbg, ubg, lbx, ubx)
+
+    def _lifted_solver(self, step, args, fc, gc, jac, hess, M: int) -> ca.Function:
+        """IPOPT on the compiled functions of :meth:`_build_lifted`, glued in MX: ``S`` from the mapped step
+        over the horizon, then the ``M`` braking steps (their arguments depend on the previous results)."""
+        s, cfg = self.system, self.config
+        N, nx = s.N, s.nx
+        z, xp = ca.MX.sym("z", gc.size1_in(0)), ca.MX.sym("xp", gc.size1_in(1))
+        p = xp[nx:]
+        XA, UA = args(z, xp, ca.MX.zeros(nx, N + M))
+        cols = [step.map(N)(XA[:, :N], UA[:, :N], p)]
+        for j in range(M):
+            XA, UA = args(z, xp, ca.horzcat(*cols, ca.MX.zeros(nx, M - j)))
+            cols.append(step(XA[:, N + j], UA[:, N + j], p))
+        S = ca.horzcat(*cols)
+        XA, UA = args(z, xp, S)
+        JX, JU, _ = step.jacobian().map(N + M)(XA, UA, p, S)
+        f, grad = fc(z, xp)
+        g = gc(z, xp, S)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.numel())
+        opts = {"expand": False, "print_time": False, "no_nlp_grad": True, "calc_lam_p": False,
+                "grad_f": ca.Function("nlp_grad_f", [z, xp], [f, grad], ["x", "p"], ["f", "grad_f_x"]),
+                "jac_g": ca.Function("nlp_jac_g", [z, xp], [g, jac(z, xp, S, JX, JU, XA, UA)], ["x", "p"],
+                                     ["g", "jac_g_x"]),
+                "hess_lag": ca.Function("nlp_hess_l", [z, xp, lam_f, lam_g], [hess(z, xp, S, lam_f, lam_g)],
+                                        ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"]),
+                "ipopt": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "sb": "yes",
+                          "constr_viol_tol": 1e-9, "mu_strategy": "adaptive", **IPOPT_MUMPS}}
+        return ca.nlpsol("robust_nmpc", "ipopt", {"x": z, "p": xp, "f": f, "g": g}, opts)
 
     # ----------------------------------------------------------------------------------------------------
     def _guess_function(self) -> ca.Function:
@@ -420,11 +571,17 @@ class RobustNMPC:
             z_init = np.concatenate([np.hstack([Xg[:-1], Vg]).ravel(), Xg[-1]])
         t0 = time.perf_counter()
         try:
-            z = np.asarray(self._fn(x0, p, z_init)).reshape(-1)
+            if self._lifted is None:
+                z = np.asarray(self._fn(x0, p, z_init)).reshape(-1)
+                stats = self._fn.stats()
+            else:
+                solver, lbg, ubg, lbx, ubx = self._lifted
+                z = np.asarray(solver(x0=z_init, p=np.concatenate([x0, p]), lbg=lbg, ubg=ubg, lbx=lbx,
+                                      ubx=ubx)["x"]).reshape(-1)
+                stats = solver.stats()
         except RuntimeError as exc:  # the solver itself crashed (e.g. NaN in an evaluation)
             return self._failed(x0, p, "failed", str(exc).splitlines()[0][:200], 0, time.perf_counter() - t0)
         solve_time = time.perf_counter() - t0
-        stats = self._fn.stats()
         raw = str(stats.get("return_status", ""))
         unified = str(stats.get("unified_return_status", ""))
         iters = int(stats.get("iter_count", -1))
@@ -485,16 +642,18 @@ class RobustNMPC:
         xN1 = s.step(xN, uN, pp)
         return np.vstack([X[1:], xN1[None]]), np.vstack([V[1:], tp.decision(tp.numpy, xN, uN)[None]])
 
-    def closed_loop(self, x0, p=None, steps: int = 10, progress=None) -> list[ExpertResult]:
-        """Receding-horizon simulation on the nominal model with warm starts; stops early on failure."""
+    @renamed_keywords(progress="on_step")
+    def closed_loop(self, x0, p=None, steps: int = 10, *, on_step=None) -> list[ExpertResult]:
+        """Receding-horizon simulation on the nominal model with warm starts; stops early on failure.
+        ``on_step(t, result)`` is called after each solve (e.g. to advance a progress bar)."""
         x0, p = self._validate(x0, p)
         out: list[ExpertResult] = []
         x, warm = x0, None
         for t in range(steps):
             r = self.solve(x, p if self.system.n_p else None, warm_start=warm)
             out.append(r)
-            if progress:
-                progress(t, r)
+            if on_step:
+                on_step(t, r)
             if not r.feasible:
                 break
             x = r.X[1]
