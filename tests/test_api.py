@@ -228,6 +228,13 @@ def test_stage_functions_share_one_progress_and_log_convention():
             assert params["progress"].kind is inspect.Parameter.KEYWORD_ONLY, name
             assert params["progress"].default is True, name
     assert TrainConfig.progress is True and EvalConfig.progress is True
+    # ``progress`` is never a callback: per-step callbacks are on_step (like training's on_epoch_end)
+    from seqampc.evaluation import simulate
+    from seqampc.expert import RobustNMPC
+
+    for fn in (simulate, RobustNMPC.closed_loop):
+        params = inspect.signature(fn).parameters
+        assert "progress" not in params and params["on_step"].kind is inspect.Parameter.KEYWORD_ONLY, fn
 
 
 def test_every_stage_returns_one_frozen_result_dataclass():

@@ -126,7 +126,7 @@ def _closed_loop(s, d, backend, steps, quiet=False):
     mpc = RobustNMPC(s, d, ExpertConfig(backend=backend))
     x0, p = _sample_start(s)
     bar = tqdm(total=steps, desc=f"{s.name} ({backend})", unit="step", disable=quiet, leave=False)
-    results = mpc.closed_loop(x0, p, steps=steps, progress=lambda t, r: bar.update(1))
+    results = mpc.closed_loop(x0, p, steps=steps, on_step=lambda t, r: bar.update(1))
     bar.close()
     return x0, p, results
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from seqampc.safety import SafetyFilter
 from seqampc.systems.base import System
+from seqampc.utils.log import renamed_keywords
 
 __all__ = ["ClosedLoopResult", "constraint_max", "disturbance_sequence", "plant_step", "simulate"]
 
@@ -93,9 +94,10 @@ class ClosedLoopResult:
         return np.where(np.isfinite(J), J, np.inf)
 
 
+@renamed_keywords(progress="on_step")
 def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: np.ndarray, p, steps: int, *,
              disturbance: np.ndarray | None = None, naive: bool = True, wrapped: bool = True,
-             saturate: bool = True, progress: Callable[[int], None] | None = None) -> dict[str, ClosedLoopResult]:
+             saturate: bool = True, on_step: Callable[[int], None] | None = None) -> dict[str, ClosedLoopResult]:
     """Simulate ``B`` rollouts in lock-step for ``steps`` periods.
 
     Args:
@@ -106,7 +108,7 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
         disturbance: ``D [steps, B, nu]`` added to the applied inputs in the plant (``None``: nominal plant).
         naive, wrapped: which closed loops to run.
         saturate: clip the naive policy's input to the actuator limits.
-        progress: called with the step index after each step.
+        on_step: called with the step index after each step (e.g. to advance a progress bar).
 
     Returns ``{"naive": ClosedLoopResult, "wrapped": ClosedLoopResult}`` (those requested).
     """
@@ -152,8 +154,8 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
             U[m][:, t] = u
             G[m][:, t] = constraint_max(s, x, u, pb)
             X[m][:, t + 1] = plant_step(s, x, u + D[t], pb)
-        if progress:
-            progress(t)
+        if on_step:
+            on_step(t)
     out = {}
     for m in modes:
         out[m] = ClosedLoopResult(X=X[m], U=U[m], g_max=G[m], tol=filt.tol, flags=flags if m == "wrapped" else {})

@@ -367,7 +367,7 @@ def _closed_loops(cfg: EvalConfig, filt: SafetyFilter, propose, x1, V1, p, steps
         with tqdm(total=steps, desc=f"closed loop ({label}, {cfg.rollouts} rollouts)", unit="step",
                   disable=not cfg.progress, leave=False) as bar:
             res = simulate(filt, propose, x1, V1, p, steps, disturbance=D, saturate=cfg.naive_saturation,
-                           progress=lambda t: bar.update(1))
+                           on_step=lambda t: bar.update(1))
         ex_res = None
         if mpc is not None:
             ne = cfg.expert_rollouts
