@@ -250,3 +250,16 @@ def test_aggregate_resumes_after_a_kill_without_recomputing_finished_work(kin, s
     # finished rounds are not redone: a rerun only reads them
     mtime = (out / "round_1" / "metrics.json").stat().st_mtime_ns
     assert main(argv) == 0 and (out / "round_1" / "metrics.json").stat().st_mtime_ns == mtime
+    # a larger --rounds adds a round, warm-started from round 1's policy, on D + both rounds' data
+    from seqampc.training.warm import source_identity
+
+    argv[argv.index("--rounds") + 1] = "2"
+    assert main(argv) == 0 and (out / "round_1" / "metrics.json").stat().st_mtime_ns == mtime
+    m2 = json.loads((out / "round_2" / "metrics.json").read_text())
+    run2 = json.loads((out / "round_2" / "run" / "run.json").read_text())
+    assert run2["identity"]["config"]["init_from"] == source_identity(out / "round_1" / "run")
+    n2 = len(data.open_dataset(out / "round_2" / "data")) if (out / "round_2" / "data").exists() else 0
+    assert m2["train"]["n_train"] == 16 + len(after) + n2 and m2["states"]["accepted"] == n2
+    assert len(m2["train"]["datasets"]) == 2 + (n2 > 0)
+    with open(out / "rounds.csv") as f:
+        assert [line.split(",")[0] for line in f.read().splitlines()] == ["round", "1", "2"]
