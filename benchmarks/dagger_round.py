@@ -92,7 +92,8 @@ def main() -> int:
                               epochs=a.round_epochs, lr=a.round_lr, workers=a.workers, seed=a.seed,
                               progress=False)
         t0 = time.perf_counter()
-        (r1,) = aggregate(run, tr, va, work / "dagger", cfg, log=lambda m: print(m, file=sys.stderr, flush=True))
+        (r1,) = aggregate(run, tr, va, work / "dagger", cfg,
+                          log=lambda m: print(m, file=sys.stderr, flush=True)).rounds
         wall = time.perf_counter() - t0
     table = _table(r1.metrics, setup, wall)
     md, _ = write_results("dagger_round", table, {"system": a.system, "config": vars(a), "setup_s": setup,

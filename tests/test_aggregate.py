@@ -152,7 +152,9 @@ def dagger_once(kin, source_run, tmp_path_factory):
 
     tr, va = kin
     out = tmp_path_factory.mktemp("dagger_once") / "dagger"
-    (r1,) = aggregate(source_run[1].run_dir, tr, va, out, AggregateConfig(**TINY))
+    res = aggregate(source_run[1].run_dir, tr, va, out, AggregateConfig(**TINY))
+    assert res.out_dir == str(out) and res.run_dir == str(out / "round_1" / "run")
+    (r1,) = res.rounds
     return out, r1
 
 
@@ -263,3 +265,33 @@ def test_aggregate_resumes_after_a_kill_without_recomputing_finished_work(kin, s
     assert len(m2["train"]["datasets"]) == 2 + (n2 > 0)
     with open(out / "rounds.csv") as f:
         assert [line.split(",")[0] for line in f.read().splitlines()] == ["round", "1", "2"]
+
+
+def test_train_refuses_a_missing_init_from_run_in_one_line_before_reading_data(kin, tmp_path, capsys):
+    from seqampc.cli import main
+
+    tr, va = kin
+    rc = main(["train", "--data", str(tr), "--val", str(va), "--policy", "mlp", "--out", str(tmp_path / "r"),
+               "--init-from", str(tmp_path / "nowhere"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.count("\n") == 0 and "--init-from" in err and "does not exist" in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_beta_mixes_the_naive_decisions_with_the_expert_and_falls_back_where_it_fails():
+    from seqampc.aggregation.loop import _proposer
+
+    class Pol:
+        @staticmethod
+        def decisions(x, p):
+            return np.ones((x.shape[0], 3, 2))
+
+    def expert(x, p):
+        V = np.full((x.shape[0], 3, 2), 3.0)
+        V[1] = np.nan  # a failed solve
+        return V
+
+    assert _proposer(Pol, 0.0, None) is Pol.decisions
+    V = _proposer(Pol, 0.25, expert)(np.zeros((2, 4)), None)
+    np.testing.assert_allclose(V[0], 0.75 * 1 + 0.25 * 3)
+    np.testing.assert_array_equal(V[1], 1.0)

@@ -1,6 +1,7 @@
 """seqampc: safe learning-based nonlinear MPC.
 
-Pipeline: ``systems`` -> ``design`` -> ``expert`` -> data -> policies -> training -> safety -> evaluation.
+Pipeline: ``systems`` -> ``design`` -> ``expert`` -> data -> policies -> training (-> ``aggregation``: DAgger
+rounds) -> safety -> evaluation.
 
 The subpackages are imported on first use (``seqampc.systems`` works after ``import seqampc``), so that
 ``seqampc --help`` and argument errors do not pay for CasADi, cvxpy or PyTorch.
@@ -10,8 +11,8 @@ __version__ = "0.1.0"
 
 from seqampc.errors import SeqampcError  # noqa: F401
 
-_SUBPACKAGES = ("systems", "design", "expert", "data", "policies", "training", "safety", "evaluation", "study",
-                "deploy", "utils")
+_SUBPACKAGES = ("systems", "design", "expert", "data", "policies", "training", "aggregation", "safety", "evaluation",
+                "study", "deploy", "utils")
 
 
 def __getattr__(name: str):

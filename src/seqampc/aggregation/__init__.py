@@ -1,14 +1,14 @@
 """On-policy data aggregation (DAgger): :func:`aggregate` with an :class:`AggregateConfig`.
 
 >>> from seqampc.aggregation import AggregateConfig, aggregate
->>> rounds = aggregate("runs/kin-mlp", "data/kin-train", "data/kin-val", "runs/kin-dagger",
+>>> res = aggregate("runs/kin-mlp", "data/kin-train", "data/kin-val", "runs/kin-dagger",
 ...                    AggregateConfig(rounds=2, rollouts=64, max_states=500))   # doctest: +SKIP
->>> rounds[-1].metrics["rollouts_after"]["intervention_steps_pct"]                # doctest: +SKIP
+>>> res.rounds[-1].metrics["rollouts_after"]["intervention_steps_pct"]            # doctest: +SKIP
 
 The rounds: :mod:`seqampc.aggregation.loop`; labelling given states: :mod:`seqampc.data.label`; the warm start:
 :mod:`seqampc.training.warm`; the ``seqampc aggregate`` command: :mod:`seqampc.aggregation.command`.
 """
 
-from seqampc.aggregation.loop import AggregateConfig, RoundResult, aggregate, collect_states
+from seqampc.aggregation.loop import AggregateConfig, AggregateResult, RoundResult, aggregate, collect_states
 
-__all__ = ["AggregateConfig", "RoundResult", "aggregate", "collect_states"]
+__all__ = ["AggregateConfig", "AggregateResult", "RoundResult", "aggregate", "collect_states"]

@@ -61,8 +61,7 @@ def cmd_aggregate(args) -> int:
     threads = resolve_threads(args.threads)
     check_writable(args.out, "--out")
     with limit_threads(threads):
-        results = aggregate(args.run, args.data, args.val, args.out, cfg,
-                            log=lambda m: print(m, file=sys.stderr, flush=True))
-    for r in results:
-        print(r.line())
+        result = aggregate(args.run, args.data, args.val, args.out, cfg,
+                           log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(result.line())
     return 0

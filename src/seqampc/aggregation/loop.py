@@ -44,7 +44,7 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.utils.io import atomic_open, atomic_write_text
 
-__all__ = ["AggregateConfig", "RoundResult", "aggregate", "collect_states"]
+__all__ = ["AggregateConfig", "AggregateResult", "RoundResult", "aggregate", "collect_states"]
 
 _NOT_IDENTITY = ("rounds", "workers", "progress")
 """AggregateConfig fields that may change when ``DIR`` is resumed."""
@@ -109,13 +109,16 @@ class AggregateConfig:
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in _NOT_IDENTITY}
 
 
-@dataclass
+@dataclass(frozen=True)
 class RoundResult:
     """One finished round: its folder and ``metrics.json`` content."""
 
     round: int
+    """The round ``k`` (1-based)."""
     path: str
+    """``DIR/round_<k>``."""
     metrics: dict
+    """What ``metrics.json`` holds (module docstring, step 5)."""
 
     def line(self) -> str:
         m, r = self.metrics, self.metrics["rollouts"]
@@ -123,6 +126,24 @@ class RoundResult:
                 f"from {m['states']['visited']} visited; rolled-out policy: wrapped safe {r['wrapped_safe_pct']:.1f}%, "
                 f"interventions {r['intervention_steps_pct']:.1f}% of steps; best val loss "
                 f"{m['train']['best_val_loss']:.4g} -> {self.path}/run")
+
+
+@dataclass(frozen=True)
+class AggregateResult:
+    """What :func:`aggregate` returns: every round of ``DIR`` up to ``rounds``, finished earlier or now."""
+
+    out_dir: str
+    """The rounds folder ``DIR``."""
+    rounds: tuple
+    """One :class:`RoundResult` per round, in order."""
+
+    @property
+    def run_dir(self) -> str:
+        """The last round's training run (the policy to evaluate or deploy)."""
+        return str(Path(self.rounds[-1].path) / "run")
+
+    def line(self) -> str:
+        return "\n".join(r.line() for r in self.rounds)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -344,11 +365,11 @@ def _write_csv(out: Path, results: list[RoundResult]) -> None:
 
 
 def aggregate(run_dir, data_dir, val_dir, out, cfg: AggregateConfig | None = None, *,
-              log: Callable[[str], None] | None = None) -> list[RoundResult]:
+              log: Callable[[str], None] | None = None) -> AggregateResult:
     """Run (or resume) ``cfg.rounds`` DAgger rounds from the trained policy ``run_dir`` on the training dataset
     ``data_dir`` (its rows give the rollout starts; its expert labels) with validation data ``val_dir``; writes
-    ``out`` (module docstring); ``log(message)`` receives one-line progress messages (None: silent). Returns one
-    :class:`RoundResult` per round, finished earlier or now."""
+    ``out`` (module docstring); ``log(message)`` receives one-line progress messages (None: silent). Returns an
+    :class:`AggregateResult` (one :class:`RoundResult` per round, finished earlier or now)."""
     from seqampc import data
     from seqampc.expert import RobustNMPC
     from seqampc.policies.checkpoint import read_meta
@@ -379,7 +400,7 @@ def aggregate(run_dir, data_dir, val_dir, out, cfg: AggregateConfig | None = Non
             say(results[-1].line())
         _write_csv(out, results)
         prev = rd / "run"
-    return results
+    return AggregateResult(out_dir=str(out), rounds=tuple(results))
 
 
 def _expert_proposer(cls, ds):

@@ -96,7 +96,7 @@ def config_from_args(args):
 
 
 def check_paths(args) -> None:
-    """Cheap checks of ``--out``, ``--data`` and ``--val`` before any dataset is opened."""
+    """Cheap checks of ``--out``, ``--data``, ``--val`` and ``--init-from`` before any dataset is opened."""
     from pathlib import Path
 
     from seqampc.utils.io import check_writable
@@ -106,6 +106,10 @@ def check_paths(args) -> None:
         for path in [paths] if isinstance(paths, str) else paths:
             if not Path(path).exists():
                 raise SeqampcError(f"{opt} {path} does not exist; create it with `seqampc generate`")
+    if getattr(args, "init_from", None):
+        from seqampc.training.warm import source_dir
+
+        source_dir(args.init_from)
 
 
 def cmd_train(args) -> int:
