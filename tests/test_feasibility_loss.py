@@ -78,10 +78,11 @@ def test_torch_algebra_agrees_with_numpy(name, get_design):
         for a, t in zip(zs + uzs, zt + uzt):
             close(t, a)
         close(la_t.h(zt[-1], _t(p)), tp.numpy.h(zs[-1], p))
-    # the penalty's proxy is the admissibility check's verdict (no input box: project=False)
-    pen = FeasibilityPenalty(s, d, "v", (1.0, 1.0, 0.0))
-    ok = pen.parts(_t(x0), _t(V), _t(p) if s.n_p else None)["feasible"].numpy()
-    assert np.array_equal(ok, check_decisions(s, d, x0, V, p, project=False).feasible)
+    # the penalty's proxy is the admissibility check's verdict (with and without the input box)
+    for project in (True, False):
+        pen = FeasibilityPenalty(s, d, "v", (1.0, 1.0, 0.0), project=project)
+        ok = pen.parts(_t(x0), _t(V), _t(p) if s.n_p else None)["feasible"].numpy()
+        assert np.array_equal(ok, check_decisions(s, d, x0, V, p, project=project).feasible)
 
 
 @pytest.fixture(scope="module")
@@ -115,6 +116,14 @@ def test_penalty_zero_on_expert_labels_positive_with_gradient_when_violated(kin,
     loss = pen.loss(parts)
     loss.backward()
     assert torch.isfinite(T.grad).all() and float(T.grad.abs().max()) > 0
+    if target == "v":  # labels with growing perturbations: the proxy is the check's verdict, feasible or not
+        rng = np.random.default_rng(1)
+        eps = np.linspace(0, 0.3, len(Y))[:, None, None] * rng.normal(size=tuple(Y.shape)) * (uhi - ulo)
+        V = Y.numpy() + eps
+        for project in (True, False):
+            ok = FeasibilityPenalty(s, d, "v", (1.0, 0.0, 0.0), project=project).parts(x0, _t(V), p)["feasible"]
+            want = check_decisions(s, d, x0.numpy(), V, p.numpy(), project=project).feasible
+            assert np.array_equal(ok.numpy(), want) and want.any() and not want.all()
     # the weights scale the components: twice the stage weight, twice its share of the loss
     pen2 = FeasibilityPenalty(s, d, target, (2.0, 1.0, 1.0))
     want = float(loss.detach()) + float(parts["stage"].detach())

@@ -22,7 +22,10 @@ check value): keep the learning rate small enough for the network's proposals to
 
 :meth:`FeasibilityPenalty.parts` also returns, without gradient, which proposals' nominal rollouts satisfy the
 tightened stage constraints and the terminal set within :data:`~seqampc.expert.feasibility.CONSTRAINT_TOL`
-(margin 0, no input clipping): a cheap proxy of open-loop feasibility, reported per epoch on the validation split.
+(margin 0; with ``project``, the default, after clipping the inputs to the tightened input box as the safety
+wrapper and the open-loop evaluation do): the admissibility check's verdict in the training dtype, reported per
+epoch on the validation split. (The penalties themselves use the unclipped rollout, so that an input beyond
+its bound has a gradient.)
 """
 
 from __future__ import annotations
@@ -45,10 +48,11 @@ class FeasibilityPenalty:
         weights: ``(feasibility_weight, terminal_weight, cost_weight)``, each ``>= 0``.
         margin: ``feasibility_margin`` in ``[0, 1)``.
         problem: the :class:`TubeProblem` (default: the design's own, :meth:`TubeProblem.default`).
+        project: judge the ``"feasible"`` proxy on the rollout with inputs clipped to the tightened box.
     """
 
     def __init__(self, system, design, target: str, weights, margin: float = 0.0,
-                 problem: TubeProblem | None = None) -> None:
+                 problem: TubeProblem | None = None, project: bool = True) -> None:
         from seqampc.expert.feasibility import CONSTRAINT_TOL
 
         self.tp = problem if problem is not None else TubeProblem.default(system, design)
@@ -58,6 +62,7 @@ class FeasibilityPenalty:
         self.la = TorchAlgebra(system)
         self.scales = np.asarray(system.constraint_scales(), dtype=float)
         self.tol = CONSTRAINT_TOL
+        self.bounds = self.tp.input_bounds() if project else None
         self._cache: dict = {}
 
     def _consts(self, like):
@@ -73,15 +78,16 @@ class FeasibilityPenalty:
     def _p(self, x0, p):
         return p if self.system.n_p else x0.new_zeros(x0.shape[:-1] + (0,))
 
-    def rollout(self, x0, T, p):
+    def rollout(self, x0, T, p, bounds=None):
         """Nominal rollout of the predictions ``T [B, N, nu]`` (physical units) from ``x0 [B, nx]`` -> ``(xs
-        [N+1], us [N])`` lists of ``[B, nx]`` / ``[B, nu]`` tensors (:meth:`TubeProblem.applied_input`)."""
+        [N+1], us [N])`` lists of ``[B, nx]`` / ``[B, nu]`` tensors (:meth:`TubeProblem.applied_input`; with
+        ``bounds``, the inputs clipped to them stage by stage)."""
         la, tp = self.la, self.tp
         p = self._p(x0, p)
         xs, us = [x0], []
         for k in range(tp.N):
             v = T[..., k, :] if self.target == "v" else tp.decision(la, xs[-1], T[..., k, :])
-            us.append(tp.applied_input(la, xs[-1], v))
+            us.append(tp.applied_input(la, xs[-1], v, k, bounds))
             xs.append(la.step(xs[-1], us[-1], p))
         return xs, us
 
@@ -116,7 +122,7 @@ class FeasibilityPenalty:
         tight, term, scales = self._consts(x0)
         p = self._p(x0, p)
         xs, us = self.rollout(x0, T, p)
-        g = torch.stack([self.la.g(x, u, p) for x, u in zip(xs[:-1], us)], dim=-2) + tight  # [B, N, n_g]
+        g = self._stage(xs, us, p, tight)
         t_hinge, t_viol = self._terminal(xs[-1], p, term, scales)
         out = {"stage": torch.relu(g / scales + self.margin).mean(), "terminal": t_hinge.mean()}
         if label is not None:
@@ -124,9 +130,19 @@ class FeasibilityPenalty:
                 J_label = self._cost(*self.rollout(x0, label, p), p)
             out["cost"] = ((self._cost(xs, us, p) - J_label) / J_label.clamp_min(1e-12)).mean()
         with torch.no_grad():
+            if self.bounds is not None:
+                xs, us = self.rollout(x0, T, p, self.bounds)
+                g, t_viol = self._stage(xs, us, p, tight), self._terminal(xs[-1], p, term, scales)[1]
+            g = torch.where(torch.isnan(g), torch.full_like(g, float("inf")), g)
             ok = (g.flatten(1).amax(dim=-1) <= self.tol) & (t_viol <= 0)
             out["feasible"] = ok & torch.isfinite(xs[-1]).all(dim=-1)
         return out
+
+    def _stage(self, xs, us, p, tight):
+        """Tightened stage constraint values ``g(x_k, u_k, p) + t_k`` ``[B, N, n_g]``."""
+        import torch
+
+        return torch.stack([self.la.g(x, u, p) for x, u in zip(xs[:-1], us)], dim=-2) + tight
 
     def loss(self, parts: dict):
         """``sum_c weight_c * parts[c]`` over the components with a positive weight."""
