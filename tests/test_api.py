@@ -307,8 +307,8 @@ def test_no_long_function_without_a_reason(tmp_path):
 
 
 def _import_edges(src: Path) -> dict[str, set[str]]:
-    """``module -> seqampc modules it imports when it is imported`` (module level, ``if TYPE_CHECKING:`` blocks
-    and function bodies left out; a package's imports of its own submodules left out)."""
+    """``module -> seqampc modules it imports`` (anywhere in it: at module level and inside functions, the lazy
+    on-first-use kind; ``if TYPE_CHECKING:`` blocks and a package's imports of its own submodules left out)."""
     files = {".".join(f.relative_to(src).with_suffix("").parts).removesuffix(".__init__"): f
              for f in src.rglob("*.py")}
     graph: dict[str, set[str]] = {}
@@ -318,8 +318,7 @@ def _import_edges(src: Path) -> dict[str, set[str]]:
         todo = list(ast.parse(f.read_text()).body)
         while todo:
             node = todo.pop()
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) or (
-                    isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)):
+            if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
                 continue
             if isinstance(node, ast.ImportFrom):
                 base = node.module or ""
@@ -341,9 +340,8 @@ def _import_edges(src: Path) -> dict[str, set[str]]:
 
 
 def test_import_graph_has_no_circle():
-    """No module of seqampc imports, when it is imported, a module that imports it back (directly or through
-    others): the module-level import graph is acyclic (imports inside functions are the lazy, on-first-use kind
-    and are not edges)."""
+    """No module of seqampc imports a module that imports it back, directly or through others, not even lazily
+    inside a function: the import graph is acyclic (stages import only earlier stages and utils)."""
     graph = _import_edges(Path(__file__).resolve().parents[1] / "src")
     assert "seqampc.design.tube" in graph["seqampc.design.robust"]  # the scan sees real edges
     state: dict[str, int] = {}

@@ -33,6 +33,7 @@ from seqampc.data.storage import (
 )
 from seqampc.data.verify import expert_problem, verify_samples
 from seqampc.errors import SeqampcError
+from seqampc.utils.identity import is_current as stage_is_current
 from seqampc.utils.identity import require_same, stable_hash
 from seqampc.utils.log import renamed_keywords
 
@@ -113,12 +114,8 @@ def is_current(path, samples: int, identity: dict) -> bool:
     """True iff ``path`` holds a complete dataset of ``identity`` (:func:`dataset_identity`) with at least
     ``samples`` samples: :func:`generate` with those arguments would have nothing to add. Never raises: a missing,
     unreadable or foreign folder, or a dataset of another identity, is simply not current (``generate`` then
-    says in one line what is wrong)."""
-    try:
-        attrs = DatasetWriter.existing(path, identity)
-    except Exception:  # noqa: BLE001 -- not current; generate() reports the reason
-        return False
-    return attrs is not None and bool(attrs.get("complete")) and int(attrs.get("n_samples", 0)) >= samples
+    says in one line what is wrong). The same test as ``seqampc.utils.identity.is_current("dataset", ...)``."""
+    return stage_is_current("dataset", path, identity, samples=samples)
 
 
 def _check_arguments(samples, chunk_size, seed, split, executor, workers):

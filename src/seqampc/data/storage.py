@@ -46,7 +46,15 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
-from seqampc.utils.identity import dataset_manifest_hash, design_content_hash, require_same, stable_hash
+from seqampc.utils.identity import (
+    DATASET_FORMAT,
+    DATASET_IDENTITY_KEYS,
+    DATASET_OPTIONAL_IDENTITY_KEYS,
+    dataset_manifest_hash,
+    design_content_hash,
+    require_same,
+    stable_hash,
+)
 from seqampc.utils.io import atomic_open
 
 __all__ = [
@@ -61,7 +69,7 @@ __all__ = [
     "open_dataset",
 ]
 
-FORMAT = "seqampc-dataset"
+FORMAT = DATASET_FORMAT
 FORMAT_VERSION = 1
 SAMPLE_ARRAYS = ("x0", "p", "U", "V", "X", "cost", "status", "iterations", "solve_time")
 REJECTED_ARRAYS = ("x0", "p", "status", "iterations", "solve_time")
@@ -69,15 +77,15 @@ OPTIONAL_ARRAYS = ("round", "origin", "stage")
 """Per-sample arrays a dataset may have (named in ``attrs["optional_arrays"]``): ``round`` [M] int16; ``origin`` [M]
 int32 and ``stage`` [M] int16 (augmented datasets)."""
 _DTYPES = {"status": "int8", "iterations": "int32", "round": "int16", "origin": "int32", "stage": "int16"}
-IDENTITY_KEYS = ("format_version", "system_config", "system_hash", "design_hash", "expert", "seed", "split",
-                 "chunk_size")
-"""Attributes that define a dataset's content: a rerun must match all of them to continue it."""
+IDENTITY_KEYS = DATASET_IDENTITY_KEYS
+"""Attributes that define a dataset's content: a rerun must match all of them to continue it
+(:data:`seqampc.utils.identity.DATASET_IDENTITY_KEYS`)."""
 MANIFEST_KEYS = ("system", "system_hash", "design_hash", "expert", "seed", "split", "chunk_size", "format_version")
 """Attributes a dataset's manifest (:meth:`Dataset.manifest`) copies, with ``n_samples``, into its hash."""
-OPTIONAL_IDENTITY_KEYS = ("labels", "augment")
+OPTIONAL_IDENTITY_KEYS = DATASET_OPTIONAL_IDENTITY_KEYS
 """Identity attributes only some datasets have (``labels``: datasets of given states; ``augment``: tube-augmented
-datasets); a dataset without one is
-compared as None, and its manifest (and so its hash) leaves the key out."""
+datasets); a dataset without one is compared as None, and its manifest (and so its hash) leaves the key out
+(:data:`seqampc.utils.identity.DATASET_OPTIONAL_IDENTITY_KEYS`)."""
 
 
 design_hash = design_content_hash

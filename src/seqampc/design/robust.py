@@ -168,12 +168,9 @@ class RobustDesign:
         """``{"system", "system_hash", "config_hash", "content_hash"}`` (:mod:`seqampc.utils.identity`): the
         config hash names the cached artefact file (None for a design without its recorded config); the content
         hash (no timings) is the ``design_hash`` that datasets and policies store."""
-        from seqampc.utils.identity import design_config_hash, design_content_hash
+        from seqampc.utils.identity import design_identity
 
-        cfg = self.config.get("design") if isinstance(self.config, dict) else None
-        return {"system": self.system, "system_hash": self.system_hash,
-                "config_hash": design_config_hash(cfg) if isinstance(cfg, dict) else None,
-                "content_hash": design_content_hash(self.to_dict())}
+        return design_identity(self.to_dict())
 
     def margin_tolerances(self) -> dict[str, float]:
         """``{margin name: tol}``: the design was accepted because each ``verification[name] >= -tol``.

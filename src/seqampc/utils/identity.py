@@ -33,8 +33,9 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["CACHE_KINDS", "STAGES", "canonical", "cache_root", "dataset_manifest_hash", "design_artefact_hash",
-           "design_config_hash", "design_content_hash", "differing_fields", "is_current", "require_same",
+__all__ = ["CACHE_KINDS", "DATASET_FORMAT", "DATASET_IDENTITY_KEYS", "DATASET_OPTIONAL_IDENTITY_KEYS", "STAGES",
+           "canonical", "cache_root", "dataset_manifest_hash", "design_artefact_hash", "design_config_hash",
+           "design_content_hash", "design_identity", "differing_fields", "is_current", "require_same",
            "stable_hash"]
 
 CACHE_KINDS = ("designs", "deploy", "expert", "expert_closed_loop")
@@ -43,6 +44,15 @@ closed-loop rollouts of the evaluation."""
 
 STAGES = ("design", "dataset", "run", "evaluation")
 """The stages :func:`is_current` knows (one artefact kind each)."""
+
+DATASET_FORMAT = "seqampc-dataset"
+"""The ``format`` attribute of a dataset's Zarr group (``seqampc.data.FORMAT``)."""
+DATASET_IDENTITY_KEYS = ("format_version", "system_config", "system_hash", "design_hash", "expert", "seed", "split",
+                         "chunk_size")
+"""Attributes that define a dataset's content: a rerun must match all of them to continue it."""
+DATASET_OPTIONAL_IDENTITY_KEYS = ("labels", "augment")
+"""Identity attributes only some datasets have (``labels``: datasets of given states; ``augment``: tube-augmented
+datasets); a dataset without one is compared as None, and its manifest (and so its hash) leaves the key out."""
 
 
 def _default(o):
@@ -96,6 +106,16 @@ def design_artefact_hash(design) -> str:
     """10 hex digits of the whole ``RobustDesign.to_dict()`` (timings included): names compiled libraries."""
     d = design if isinstance(design, dict) else design.to_dict()
     return stable_hash(d, 10, default=str)
+
+
+def design_identity(design: dict) -> dict:
+    """``{"system", "system_hash", "config_hash", "content_hash"}`` of a design artefact dict
+    (``RobustDesign.to_dict()``, what the design file holds under ``"design"``): ``config_hash`` of its recorded
+    design config (None without one), ``content_hash`` :func:`design_content_hash`."""
+    cfg = design["config"].get("design") if isinstance(design.get("config"), dict) else None
+    return {"system": design["system"], "system_hash": design["system_hash"],
+            "config_hash": design_config_hash(cfg) if isinstance(cfg, dict) else None,
+            "content_hash": design_content_hash(design)}
 
 
 def dataset_manifest_hash(manifest: dict) -> str:
@@ -175,14 +195,12 @@ def is_current(stage: str, path, identity: dict, *, samples: int | None = None) 
     path = Path(path)
     try:
         if stage == "design":
-            from seqampc.design.robust import RobustDesign
-
-            found = RobustDesign.from_dict(json.loads(path.read_text())["design"]).identity()
-            return not differing_fields(identity, found)
-        if stage == "dataset":
-            from seqampc.data.generate import is_current as dataset_current
-
-            return dataset_current(path, samples, identity)
+            return not differing_fields(identity, design_identity(json.loads(path.read_text())["design"]))
+        if stage == "dataset":  # the Zarr group's attributes (zarr.json), as the dataset writer checks them
+            attrs = json.loads((path / "zarr.json").read_text())["attributes"]
+            want = {k: identity.get(k) for k in DATASET_IDENTITY_KEYS + DATASET_OPTIONAL_IDENTITY_KEYS}
+            return (attrs.get("format") == DATASET_FORMAT and not differing_fields(want, attrs)
+                    and bool(attrs.get("complete")) and int(attrs.get("n_samples", 0)) >= samples)
         if stage == "run":
             info = json.loads((path / "run.json").read_text())
             return info.get("status") == "done" and not differing_fields(identity, info.get("identity") or {})
