@@ -183,15 +183,22 @@ def test_status_contract(get_design):
 
 
 @needs_cc
+@pytest.mark.slow  # compiles the lifted problem's functions (~20-40 s)
 def test_dynamic_vehicle_compiled_step_reaches_the_landed_optimum(get_design, monkeypatch, tmp_path):
-    """Too large to compile whole: the default expert calls the compiled RK4 step (Gauss-Newton Hessian)."""
+    """Too large to compile whole: the default expert lifts the compiled RK4 step out of the problem (Gauss-Newton
+    Hessian, state and arena bounds as variable bounds) and reaches the landed optimum; the SX VM's Opti
+    formulation and the lifted one agree."""
     s = systems.make("dynamic_vehicle")
     d = get_design("dynamic_vehicle")
     monkeypatch.setenv("SEQAMPC_CACHE", str(tmp_path))
     new = RobustNMPC(s, d, codegen=True)
     assert new.config.hessian == "gauss_newton" and new.config.backend == "ipopt"
-    assert new.compiler is None and "compiled step" in new.codegen_skipped
+    assert new.compiler is not None and "lifted step" in new.codegen_skipped
     assert len(list(tmp_path.glob("expert/dynamic_vehicle-*-step/step-*.so"))) == 1
+    assert len(list(tmp_path.glob("expert/dynamic_vehicle-*-*-*/nlp-*.so"))) == 1
+    solver, lbg, ubg, lbx, ubx = new._lifted
+    assert np.isfinite(lbx).sum() == np.isfinite(ubx).sum() == 4 * (s.N + 1)  # v, delta, p_x, p_y of x_0..x_N
+    vm = RobustNMPC(s, d, codegen=False)  # the Opti formulation, same Gauss-Newton Hessian
     landed = RobustNMPC(s, d, ExpertConfig(max_iter=300, hessian="exact", tol=1e-8), codegen=False)
     x0 = np.zeros(s.nx)
     x0[:4] = s.start
@@ -199,3 +206,28 @@ def test_dynamic_vehicle_compiled_step_reaches_the_landed_optimum(get_design, mo
     assert a.feasible and b.feasible
     assert b.cost == pytest.approx(a.cost, rel=1e-7)
     np.testing.assert_allclose(b.U, a.U, atol=1e-5)
+    c = vm.solve(x0, s.default_params())
+    assert c.feasible and b.cost == pytest.approx(c.cost, rel=1e-9) and abs(b.iterations - c.iterations) <= 1
+    rng = np.random.default_rng(3)
+    p = s.sample_scenarios(rng, 1)[0]
+    far = s.sample_initial_states(rng, 1, p)[0]
+    r1, r2 = new.solve(far, p), vm.solve(far, p)
+    assert r1.feasible == r2.feasible
+    if r1.feasible:
+        assert r1.cost == pytest.approx(r2.cost, rel=1e-7)
+    assert new.solve(np.full(s.nx, np.nan), s.default_params()).status == "invalid_input"
+
+
+def test_simple_bounds_turn_one_variable_rows_into_variable_bounds():
+    """Rows ``lbg <= a z_j + c <= ubg`` become bounds on ``z_j`` (intersected per variable); equalities, nonlinear
+    rows, rows of several variables and rows that depend on parameters stay constraints."""
+    import casadi as ca
+
+    z, p = ca.SX.sym("z", 3), ca.SX.sym("p")
+    g = ca.vertcat(2 * z[0] - 1, -z[1], z[0] * z[1], z[2] - p, z[0], z[0] + z[1], 4 - z[1])
+    lbg = np.array([-np.inf, -np.inf, -np.inf, -np.inf, 0.0, -np.inf, -np.inf])
+    ubg = np.array([0.0, 3.0, 1.0, 0.0, 0.0, 2.0, 0.0])
+    keep, lbx, ubx = RobustNMPC._simple_bounds(z, g, lbg, ubg, p)
+    assert keep.tolist() == [False, False, True, True, True, True, False]
+    np.testing.assert_allclose(lbx, [-np.inf, 4.0, -np.inf])  # -z1 <= 3 and 4 - z1 <= 0: z1 >= max(-3, 4)
+    np.testing.assert_allclose(ubx, [0.5, np.inf, np.inf])
