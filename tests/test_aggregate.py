@@ -81,7 +81,7 @@ def test_warm_start_refuses_another_policy_config_or_a_missing_run(kin, source_r
 
 
 # ---- labelling given states ----------------------------------------------------------------------------------
-def test_labelled_states_equal_a_direct_expert_solve_and_carry_their_round(kin, tmp_path):
+def test_labelled_states_equal_a_direct_expert_solve_and_carry_their_round(kin, tmp_path, capsys):
     from seqampc.data.label import label
     from seqampc.expert import ExpertConfig, RobustNMPC
 
@@ -109,6 +109,11 @@ def test_labelled_states_equal_a_direct_expert_solve_and_carry_their_round(kin, 
     lab.check_integrity()
     assert lab.manifest()["labels"]["round"] == 2 and "labels" not in ds.manifest()
     data.check_compatible(ds, lab)
+    from seqampc.cli import main
+
+    assert main(["inspect", str(out), "--n", "2"]) == 0
+    assert f"labelled states: round 2, 5 given (states hash {lab.attrs['labels']['states_hash']})" in \
+        capsys.readouterr().out
     # rerun: nothing to do; other states: refused in one line
     again = label(s, x0, p, out, round=2, chunk_size=2, workers=1, design=d, progress=False)
     assert again.new_samples == 0 and again.workers == 0

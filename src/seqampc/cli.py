@@ -273,6 +273,9 @@ def cmd_inspect(args) -> int:
     sizes = a["sizes"]
     print(f"  arrays: x0 {ds.x0.shape}, p {ds.p.shape}, U {ds.U.shape}, V {ds.V.shape}, X {ds.X.shape} "
           f"(nx={sizes['nx']}, nu={sizes['nu']}, n_p={sizes['n_p']}, N={sizes['N']})")
+    if "labels" in a:  # labelled states (seqampc.data.label, seqampc aggregate): rows carry their round
+        lab = a["labels"]
+        print(f"  labelled states: round {lab['round']}, {lab['n_states']} given (states hash {lab['states_hash']})")
     cfg = {k: v for k, v in a["system_config"].items()}
     print(f"  system config: {json.dumps(cfg, separators=(',', ':'))}")
     dz = a["design"]
