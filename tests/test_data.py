@@ -227,7 +227,7 @@ def test_pending_chunk_roundtrip_and_checks(get_design, tmp_path):
            "cost": np.zeros(C), "status": np.zeros(C, np.int8), "feasible": np.ones(C, bool),
            "iterations": np.zeros(C, np.int32), "solve_time": np.zeros(C), "wall": np.float64(1.0)}
     w.save_pending(res)
-    got = w.load_pending(C, report=lambda m: None)
+    got = w.load_pending(C)
     assert list(got) == [7] and all(np.array_equal(got[7][k], res[k]) for k in res)
     # a pending chunk of another dataset configuration is refused
     w2 = DatasetWriter.__new__(DatasetWriter)
@@ -235,7 +235,7 @@ def test_pending_chunk_roundtrip_and_checks(get_design, tmp_path):
     w2.__dict__.pop("fingerprint", None)
     w2.identity = {**ident, "seed": 1}
     msgs = []
-    assert w2.load_pending(C, report=msgs.append) == {} and "another dataset configuration" in msgs[0]
+    assert w2.load_pending(C, log=msgs.append) == {} and "another dataset configuration" in msgs[0]
 
 
 def test_dynamic_vehicle_dataset(get_design, tmp_path, capsys):

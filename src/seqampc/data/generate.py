@@ -204,7 +204,7 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
         start_n = writer.n_samples
         if writer.n_samples < samples and writer.counts["surplus"] > 0:
             writer.rollback_last_chunk()  # its dropped surplus belongs to the larger dataset: redo that chunk
-        pending = writer.load_pending(chunk_size, report=say) if writer.n_samples < samples else {}
+        pending = writer.load_pending(chunk_size, log=say) if writer.n_samples < samples else {}
         corrupt = writer.n_corrupt
 
         def check_result(res: dict, from_disk: bool) -> bool:

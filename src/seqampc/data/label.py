@@ -132,7 +132,7 @@ def _run(writer, ex, x0, p, identity, meta, design, system, rnd: int, n_chunks: 
         s = rows(int(res["index"]))
         return np.array_equal(res["x0"], x0[s]) and np.array_equal(res["p"], p[s])
 
-    pending = {i: r for i, r in writer.load_pending(size, report=say).items() if i < n_chunks}
+    pending = {i: r for i, r in writer.load_pending(size, log=say).items() if i < n_chunks}
     for i in [i for i, r in pending.items() if not matches(r)]:
         say(f"pending chunk {i} holds other states than chunk {i} of the given ones (corrupt); labelling it again")
         writer.delete_pending(i)

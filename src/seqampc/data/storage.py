@@ -589,10 +589,11 @@ class DatasetWriter:
     def fingerprint(self) -> str:
         return stable_hash(_jsonable(self.identity), 16)
 
-    def load_pending(self, chunk_size, report=print) -> dict[int, dict]:
-        """Valid pending chunks ``index -> result`` at or after the commit point; corrupt ones are reported and
-        deleted (they are regenerated), stale ones (already committed) deleted. ``chunk_size``: the attempts per
-        chunk, or a function ``index -> attempts`` (labelled states: the last chunk may be shorter)."""
+    def load_pending(self, chunk_size, log=None) -> dict[int, dict]:
+        """Valid pending chunks ``index -> result`` at or after the commit point; corrupt ones are reported (one
+        line to ``log``) and deleted (they are regenerated), stale ones (already committed) deleted.
+        ``chunk_size``: the attempts per chunk, or a function ``index -> attempts`` (labelled states: the last
+        chunk may be shorter)."""
         out: dict[int, dict] = {}
         self.n_corrupt = 0
         if not self.pending_dir.is_dir():
@@ -613,7 +614,9 @@ class DatasetWriter:
             try:
                 res = self._read_chunk(f, index, chunk_size(index) if callable(chunk_size) else chunk_size)
             except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-                report(f"pending chunk {f.name} is corrupt or truncated ({type(exc).__name__}: {exc}); regenerating it")
+                if log is not None:
+                    log(f"pending chunk {f.name} is corrupt or truncated ({type(exc).__name__}: {exc}); "
+                        f"regenerating it")
                 f.unlink(missing_ok=True)
                 self.n_corrupt += 1
                 continue
