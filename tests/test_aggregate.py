@@ -300,3 +300,22 @@ def test_beta_mixes_the_naive_decisions_with_the_expert_and_falls_back_where_it_
     V = _proposer(Pol, 0.25, expert)(np.zeros((2, 4)), None)
     np.testing.assert_allclose(V[0], 0.75 * 1 + 0.25 * 3)
     np.testing.assert_array_equal(V[1], 1.0)
+
+
+def test_aggregate_on_several_datasets_starts_from_and_retrains_on_all_of_them(kin, source_run, dagger_once,
+                                                                                tmp_path):
+    from seqampc.aggregation import AggregateConfig, aggregate
+
+    tr, va = kin
+    ref_out, _ = dagger_once
+    prior = ref_out / "round_1" / "data"  # a labelled dataset as a second training dataset
+    n_prior = len(data.open_dataset(prior))
+    res = aggregate(source_run[1].run_dir, [tr, prior], va, tmp_path / "d", AggregateConfig(**TINY))
+    m = res.rounds[0].metrics
+    n_new = m["states"]["accepted"]
+    assert m["train"]["datasets"] == [str(tr), str(prior), str(tmp_path / "d" / "round_1" / "data")]
+    assert m["train"]["n_train"] == 16 + n_prior + n_new
+    ident = json.loads((tmp_path / "d" / "aggregate.json").read_text())["identity"]
+    assert ident["data"] == data.open_union([tr, prior]).manifest()["hash"]
+    with pytest.raises(SeqampcError, match="--data dataset .*nowhere does not exist"):
+        aggregate(source_run[1].run_dir, [tr, tmp_path / "nowhere"], va, tmp_path / "e", AggregateConfig(**TINY))

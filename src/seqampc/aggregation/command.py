@@ -1,8 +1,8 @@
 """The ``seqampc aggregate`` command (DAgger rounds): ``add_parser(subparsers)`` registers it.
 
-    seqampc aggregate --run RUN --data D --val V --out DIR [--rounds K] [--rollouts R] [--steps S] [--beta B]
-                      [--seed N] [--workers W] [--max-states M] [--epochs E] [--stride K] [--dedup F]
-                      [--chunk-size C] [--lr LR] [--no-disturbed] [--no-evaluate] [--threads N] [--quiet]
+    seqampc aggregate --run RUN --data D [--data D2 ...] --val V --out DIR [--rounds K] [--rollouts R]
+                      [--steps S] [--beta B] [--seed N] [--workers W] [--max-states M] [--epochs E] [--stride K]
+                      [--dedup F] [--chunk-size C] [--lr LR] [--no-disturbed] [--no-evaluate] [--threads N] [--quiet]
 
 Rerunning the same command on ``DIR`` resumes it (a larger ``--rounds`` adds rounds); see
 :mod:`seqampc.aggregation.loop`. Mistakes raise :class:`SeqampcError` (one line ``error: ...``, exit status 2).
@@ -29,8 +29,10 @@ def add_parser(subparsers):
     p = subparsers.add_parser("aggregate", help="DAgger rounds: label the states the policy visits, retrain "
                                                 "warm-started (resumable)")
     p.add_argument("--run", required=True, metavar="RUN", help="trained policy to start from (seqampc train --out)")
-    p.add_argument("--data", required=True, metavar="D", help="its training dataset (rollout starts; retrained on)")
-    p.add_argument("--val", required=True, metavar="V", help="validation dataset (early stopping)")
+    p.add_argument("--data", required=True, action="append", metavar="D",
+                   help="its training dataset (rollout starts; retrained on); repeatable: several read as one")
+    p.add_argument("--val", required=True, action="append", metavar="V",
+                   help="validation dataset (early stopping); repeatable")
     p.add_argument("--out", required=True, metavar="DIR", help="rounds folder (rerun to resume)")
     add_field_options(p, AGGREGATE_CONFIG, AGGREGATE_FIELDS, flags=_FLAGS,
                       metavars={"rounds": "K", "rollouts": "R", "steps": "S", "beta": "B", "seed": "N",
@@ -61,7 +63,8 @@ def cmd_aggregate(args) -> int:
     threads = resolve_threads(args.threads)
     check_writable(args.out, "--out")
     with limit_threads(threads):
-        result = aggregate(args.run, args.data, args.val, args.out, cfg,
+        one = lambda paths: paths[0] if len(paths) == 1 else paths  # noqa: E731
+        result = aggregate(args.run, one(args.data), one(args.val), args.out, cfg,
                            log=lambda m: print(m, file=sys.stderr, flush=True))
     print(result.line())
     return 0

@@ -2,22 +2,23 @@
 
 Round ``k = 1 .. K`` of :func:`aggregate` on ``DIR``:
 
-1. **rollouts**: ``rollouts`` starts drawn from the training data (rows seeded by ``(seed, k)``; each starts, as in
-   ``seqampc evaluate``, from the post-action state of its stored expert solution with the shifted plan as the safe
-   candidate) are simulated with the current policy (round 0: ``--run``; round ``k``: ``DIR/round_<k-1>/run``),
-   naive and wrapped (:class:`seqampc.safety.SafetyFilter`, default gate), on the nominal plant and with the
-   bounded input disturbance (:func:`seqampc.evaluation.closed_loop.simulate`). With ``beta > 0`` the naive loop
-   applies ``(1 - beta) * policy + beta * expert`` decisions (Hose's mixture; one expert solve per rollout and
-   step), the wrapped loop the policy alone.
+1. **rollouts**: ``rollouts`` starts drawn from the training data ``D`` (several datasets are read as one; rows
+   seeded by ``(seed, k)``; each starts, as in ``seqampc evaluate``, from the post-action state of its stored
+   expert solution with the shifted plan as the safe candidate) are simulated with the current policy (round 1:
+   ``--run``; round ``k``: ``DIR/round_<k-1>/run``), naive and wrapped (:class:`seqampc.safety.SafetyFilter`,
+   default gate), on the nominal plant and with the bounded input disturbance
+   (:func:`seqampc.evaluation.closed_loop.simulate`). With ``beta > 0`` the naive loop applies
+   ``(1 - beta) * policy + beta * expert`` decisions (Hose's mixture; one expert solve per rollout and step), the
+   wrapped loop the policy alone.
 2. **collect**: the visited states ``x_t`` (``t >= 1``, every ``stride``-th step) of every loop, up to the first
    step that violates a constraint, finite, inside the operating box and not yet at the target; deduplicated on a
    grid of ``dedup`` times the box size; at most ``max_states`` of them (seeded subset). Written to
    ``DIR/round_<k>/states.npz`` (with the scenario ``p`` of each state's rollout) before labelling starts.
-3. **label**: :func:`seqampc.data.label.label` into ``DIR/round_<k>/data`` (rows marked ``round = k``; states the
-   expert cannot solve are its ``rejected/`` rows).
-4. **train**: the source run's training config (``lr`` if given), ``epochs`` epochs, warm-started from the previous policy
-   (``TrainConfig.init_from``), on ``D + round_1/data + ... + round_k/data`` (multi-dataset training), early
-   stopping on ``--val``, into ``DIR/round_<k>/run``.
+3. **label**: :func:`seqampc.data.label.label` with the expert config of ``D`` (its first dataset) into
+   ``DIR/round_<k>/data`` (rows marked ``round = k``; states the expert cannot solve are its ``rejected/`` rows).
+4. **train**: the source run's training config (``lr`` if given), ``epochs`` epochs, warm-started from the
+   previous policy (``TrainConfig.init_from``), on ``D + round_1/data + ... + round_k/data`` (multi-dataset
+   training), early stopping on ``--val``, into ``DIR/round_<k>/run``.
 5. **metrics**: ``DIR/round_<k>/metrics.json`` (rollout statistics of the policy rolled out, counts of states
    visited / collected / labelled / accepted, the training result and, with ``evaluate``, the same rollouts with
    the new policy); ``DIR/rounds.csv`` one row per finished round.
@@ -316,8 +317,10 @@ def _round(cfg: AggregateConfig, k: int, out: Path, data_dir, val_dir, ds, train
         n_acc, lab_line = summ.samples, summ.line()
     say(f"round {k}: {lab_line}")
     label_s = time.perf_counter() - t0
-    parts = [Path(data_dir)] + [out / f"round_{j}" / "data" for j in range(1, k + 1)
-                                if _nonempty(out / f"round_{j}" / "data")]
+    from seqampc.data.union import as_paths
+
+    parts = [Path(q) for q in as_paths(data_dir)] + [out / f"round_{j}" / "data" for j in range(1, k + 1)
+                                                      if _nonempty(out / f"round_{j}" / "data")]
     tcfg = dataclasses.replace(train_cfg, init_from=str(prev), epochs=cfg.epochs, progress=cfg.progress,
                                lr=cfg.lr or train_cfg.lr)
     tres = train(tcfg, [str(q) for q in parts] if len(parts) > 1 else str(parts[0]), val_dir, rd / "run",
@@ -367,7 +370,8 @@ def _write_csv(out: Path, results: list[RoundResult]) -> None:
 def aggregate(run_dir, data_dir, val_dir, out, cfg: AggregateConfig | None = None, *,
               log: Callable[[str], None] | None = None) -> AggregateResult:
     """Run (or resume) ``cfg.rounds`` DAgger rounds from the trained policy ``run_dir`` on the training dataset
-    ``data_dir`` (its rows give the rollout starts; its expert labels) with validation data ``val_dir``; writes
+    ``data_dir`` (a path, or several compatible ones read as one: their rows give the rollout starts, the first
+    one's expert config labels) with validation data ``val_dir`` (a path or several); writes
     ``out`` (module docstring); ``log(message)`` receives one-line progress messages (None: silent). Returns an
     :class:`AggregateResult` (one :class:`RoundResult` per round, finished earlier or now)."""
     from seqampc import data
@@ -379,10 +383,7 @@ def aggregate(run_dir, data_dir, val_dir, out, cfg: AggregateConfig | None = Non
     cfg = cfg or AggregateConfig()
     say = log or (lambda m: None)
     run = source_dir(run_dir)
-    for opt, path in (("--data", data_dir), ("--val", val_dir)):
-        if not Path(path).exists():
-            raise SeqampcError(f"{opt} {path} does not exist; create it with `seqampc generate`")
-    ds, val = data.open_dataset(data_dir), data.open_dataset(val_dir)
+    ds, val = data.open_union(data_dir, "--data"), data.open_union(val_dir, "--val")  # one line if missing
     data.check_compatible(ds, val)
     tc = read_meta(run).get("train_config") or {}
     train_cfg = TrainConfig(**{k: v for k, v in tc.items() if k in {f.name for f in dataclasses.fields(TrainConfig)}})
