@@ -1,7 +1,8 @@
 """Tube-guided augmentation (``seqampc augment``, ``data.augment``): every kept sample passes the dataset check and
 lies in the scaled tube around its source trajectory with the source's (shifted) decisions; scale 0 reproduces the
 source samples; a killed run continues to the same dataset; bad input is one line; the result trains beside its
-source. Datasets: the real generator, kinematic vehicle (safe-stop terminal set) and the double integrator example (ellipsoid)."""
+source. Datasets: the real generator, kinematic vehicle (safe-stop terminal set) and the double integrator example
+(ellipsoid terminal set)."""
 
 from __future__ import annotations
 
@@ -77,9 +78,7 @@ def test_kept_samples_pass_the_check_and_lie_in_the_scaled_tube(kin_src, tmp_pat
     assert res.kept == len(aug) > 0 and res.tried == 64
     if stages == "all":
         assert len(set(np.asarray(aug.stage).tolist())) > 5
-        # a perturbed state's rejection is real: the same decisions from it fail the check
-        rej = data.open_dataset(tmp_path / "aug").rejected
-        assert len(rej.x0) == res.tried - res.kept
+        assert len(aug.rejected.x0) == res.tried - res.kept  # every refused perturbation is kept in rejected/
 
 
 def test_ellipsoid_terminal_continuation(ell_src, tmp_path):

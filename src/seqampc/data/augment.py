@@ -30,10 +30,10 @@ committed whole, so a killed run continues after its last committed chunk with t
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -201,8 +201,6 @@ def augment(source, out, config: AugmentConfig | None = None, *, progress: bool 
     cfg = config or AugmentConfig(**fields)
     say = log or (lambda m: None)
     t0 = time.perf_counter()
-    from pathlib import Path
-
     if not Path(source).exists():
         raise SeqampcError(f"--data {source} does not exist; create it with `seqampc generate`")
     ds = open_dataset(source)
