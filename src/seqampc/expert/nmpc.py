@@ -438,13 +438,14 @@ class RobustNMPC:
         XA, UA = ca.SX.sym("xa", nx, N + M), ca.SX.sym("ua", nu, N + M)
         g_lin = self._lifted_ocp(X, V, x0, p, _LiftedStep(S, JX, JU, XA, UA))[1][rows]
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.numel())
+        H = ca.triu(ca.hessian(lam_f * f + ca.dot(lam_g, g), z)[0])
+        hess_in = [z, xp, S] if ca.depends_on(H, ca.vec(S)) else [z, xp]  # no step evaluation when possible
         fns = [ca.Function("nmpc_args", [z, xp, S], [ca.horzcat(*lifted.x), ca.horzcat(*lifted.u)]),
                ca.Function("nmpc_f", [z, xp], [f, ca.gradient(f, z)]),
                ca.Function("nmpc_g", [z, xp, S], [g]),
                ca.Function("nmpc_jac_g", [z, xp, S, ca.horzcat(*JX), ca.horzcat(*JU), XA, UA],
                            [ca.jacobian(g_lin, z)]),
-               ca.Function("nmpc_hess", [z, xp, S, lam_f, lam_g],
-                           [ca.triu(ca.hessian(lam_f * f + ca.dot(lam_g, g), z)[0])])]
+               ca.Function("nmpc_hess", [*hess_in, lam_f, lam_g], [H])]
         from seqampc.utils.ccompile import compile_library
 
         so = compile_library(fns, expert_cache_dir() / problem_key(s, self.design, cfg, self.problem), "nlp",
@@ -475,7 +476,8 @@ class RobustNMPC:
                 "grad_f": ca.Function("nlp_grad_f", [z, xp], [f, grad], ["x", "p"], ["f", "grad_f_x"]),
                 "jac_g": ca.Function("nlp_jac_g", [z, xp], [g, jac(z, xp, S, JX, JU, XA, UA)], ["x", "p"],
                                      ["g", "jac_g_x"]),
-                "hess_lag": ca.Function("nlp_hess_l", [z, xp, lam_f, lam_g], [hess(z, xp, S, lam_f, lam_g)],
+                "hess_lag": ca.Function("nlp_hess_l", [z, xp, lam_f, lam_g],
+                                        [hess(*([z, xp, S] if hess.n_in() == 5 else [z, xp]), lam_f, lam_g)],
                                         ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"]),
                 "ipopt": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "sb": "yes",
                           "constr_viol_tol": 1e-9, "mu_strategy": "adaptive", **IPOPT_MUMPS}}
