@@ -3,9 +3,10 @@
     python benchmarks/feasibility_loss.py --data ROOT [--systems quadcopter kinematic_vehicle] [--epochs 5]
         [--train 0] [--policy rnn] [--seed 0] [--variants mse mae mse+penalty] [--results NAME]
 
-``ROOT/<system>/{train,val}`` are datasets of ``seqampc generate`` (made beforehand, e.g.
-``seqampc generate --system kinematic_vehicle --samples 3000 --split train --seed 0 --out ROOT/kinematic_vehicle/train``
-and 600 with ``--split val --seed 1``); ``--train N`` uses the first N training rows' worth (``fraction``), 0 all.
+``ROOT/<system>/{train,val}`` are datasets of ``seqampc generate`` (several training datasets
+``ROOT/<system>/train*`` are read as one concatenation; made beforehand, e.g. ``seqampc generate --system
+kinematic_vehicle --samples 3000 --split train --seed 0 --out ROOT/kinematic_vehicle/train`` and 600 with ``--split
+val --seed 1``); ``--train N`` trains on a seeded, nested subset of N rows (``fraction = N / rows``), 0 on all.
 For each system the same policy is trained once per loss variant with the same budget (epochs, batch size,
 learning rate, seed; early stopping off: ``patience = epochs``), and the best weights are judged on the validation
 states with the project's check (:func:`seqampc.evaluation.open_loop.open_loop`: the proposal admissible at the
@@ -17,6 +18,7 @@ benchmarks/results/NAME.{md,json} (``--results NAME``, default ``feasibility_los
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -55,15 +57,15 @@ def _imitation(pol, ds) -> tuple[float, float]:
 
 
 def _one(args, name: str, variant: str, root: Path, out: Path) -> dict:
-    tr, va = root / name / "train", root / name / "val"
-    n_all = len(data.open_dataset(tr))
+    tr, va = sorted((root / name).glob("train*")), root / name / "val"  # train, train2, ...: read as one
+    n_all = sum(len(data.open_dataset(t)) for t in tr)
     fraction = 1.0 if not args.train or args.train >= n_all else args.train / n_all
     cfg = TrainConfig(policy=args.policy, epochs=args.epochs, patience=args.epochs, batch_size=args.batch_size,
                       lr=args.lr, seed=args.seed, fraction=fraction, progress=False, checkpoint_every=10_000,
                       **VARIANTS[variant])
-    t = time.time()
-    r = train(cfg, tr, va, out / f"{name}-{variant}")
-    wall = time.time() - t
+    run = out / f"{name}-{variant}"
+    shutil.rmtree(run, ignore_errors=True)  # a fresh run (an old one would be resumed as finished)
+    r = train(cfg, tr, va, run)
     pol = policies.load(out / f"{name}-{variant}")
     ds = data.open_dataset(va)
     x0, p = np.asarray(ds.x0[:]), np.asarray(ds.p[:]) if ds.system.n_p else None
@@ -73,7 +75,7 @@ def _one(args, name: str, variant: str, root: Path, out: Path) -> dict:
     return {"system": name, "variant": variant, "n_train": r.n_train, "n_val": r.n_val, "best_epoch": r.best_epoch,
             "val_mse": mse, "val_mae": mae, "feasible_pct": ol["feasible_pct"],
             "successor_feasible_pct": ol["successor_feasible_pct"], "state_fail_pct": ol["state_fail_pct"],
-            "terminal_fail_pct": ol["terminal_fail_pct"], "train_wall_s": wall,
+            "terminal_fail_pct": ol["terminal_fail_pct"], "train_wall_s": r.wall_time,
             "proxy_val_feasible_last": last.get("val_feasible"),
             **{k: v for k, v in ol.items() if k.endswith("_ci95")}}
 
