@@ -150,7 +150,8 @@ def test_command_and_bad_input(kin_src, tmp_path, capsys):
                 "--quiet") == 0
     assert "augmented samples kept of 32 perturbed states" in capsys.readouterr().out
     assert _cli("inspect", out, "--all") == 0
-    assert "re-verified" in capsys.readouterr().out
+    shown = capsys.readouterr().out
+    assert "re-verified" in shown and "2 copies, tube scale 0.25, stages all" in shown
     for argv, words in ((["--copies", "0"], "--copies must be an integer >= 1"),
                         (["--tube-scale", "1.5"], "--tube-scale must be in [0, 1]"),
                         (["--stages", "3"], "--stages must be one of 0, all"),

@@ -18,7 +18,8 @@ from seqampc.errors import SeqampcError
 from seqampc.training import TrainConfig, run_identity, train
 from seqampc.training import command as train_command
 
-FAST = {"progress": False, "batch_size": 8, "lr_schedule": "constant", "checkpoint_every": 1000}
+FAST = {"progress": False, "batch_size": 8, "lr_schedule": "constant", "checkpoint_every": 1000,
+        "policy_config": {"widths": (32, 32)}}  # the loop's data handling, not the network's size
 
 
 @pytest.fixture(scope="module")

@@ -276,6 +276,10 @@ def cmd_inspect(args) -> int:
     if "labels" in a:  # labelled states (seqampc.data.label, seqampc aggregate): rows carry their round
         lab = a["labels"]
         print(f"  labelled states: round {lab['round']}, {lab['n_states']} given (states hash {lab['states_hash']})")
+    if "augment" in a:  # tube-guided augmentation (seqampc augment): rows carry origin and stage
+        g = a["augment"]
+        print(f"  augmented from dataset {g['source']}: {g['copies']} copies, tube scale {g['tube_scale']:g}, stages "
+              f"{g['stages']}, checked against the {g['check']}'s problem")
     cfg = {k: v for k, v in a["system_config"].items()}
     print(f"  system config: {json.dumps(cfg, separators=(',', ':'))}")
     dz = a["design"]
