@@ -88,9 +88,21 @@ def test_single_path_identity_is_todays(kin2):
     cfg = TrainConfig(policy="mlp", epochs=2, **FAST)
     one = run_identity(cfg, a, va)
     assert one == run_identity(cfg, [a], [str(va)])
-    assert set(one) == {"config", "system_hash", "train", "val"}
-    assert one["train"] == data.open_dataset(a).manifest()["hash"]
-    assert one["val"] == data.open_dataset(va).manifest()["hash"]
+    da = data.open_dataset(a)
+    assert one == json.loads(json.dumps({"config": cfg.identity(), "system_hash": da.system.config_hash(),
+                                         "train": da.manifest()["hash"],
+                                         "val": data.open_dataset(va).manifest()["hash"]}))
+
+
+def test_fraction_subsets_the_union(kin2, tmp_path):
+    """``fraction`` is a nested subset of the union's 24 rows (not per dataset): ceil(0.5 * 24) = 12 rows."""
+    from seqampc.training.loop import subset_indices
+
+    a, b, va = kin2
+    r = train(TrainConfig(policy="mlp", epochs=1, fraction=0.5, **FAST), [a, b], va, tmp_path / "half")
+    assert r.n_train == 12
+    half, most = subset_indices(24, 0.5, 0), subset_indices(24, 0.9, 0)
+    assert set(half) <= set(most) and (half >= 16).any() and (half < 16).any()  # rows of both parts
 
 
 def test_incompatible_or_repeated_datasets_are_one_line(kin2, tmp_path):
