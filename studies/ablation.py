@@ -61,13 +61,15 @@ class SystemBudget:
     feasibility: dict = field(default_factory=dict)
     """TrainConfig fields of the feasibility-aware loss configuration."""
     cost: dict = field(default_factory=dict)
-    """TrainConfig fields of the value-aware (MPC cost) loss configuration."""
+    """TrainConfig fields of the value-aware (MPC cost) loss configuration (empty: not part of the budget)."""
     augment: dict = field(default_factory=dict)
     """``seqampc augment`` options (``copies``, ``tube_scale``)."""
     dagger: dict = field(default_factory=dict)
     """``seqampc aggregate`` options."""
     gamma: float = 0.5
     """gamma of the decrease gate."""
+    gate_expert_rollouts: int = 20
+    """Expert rollouts of the evaluations with another gate (the expert's cost ratio there is over these)."""
     decrease_valid: bool = False
     """Whether the shifted candidate meets the decrease bound on this system (benchmarks/results/gate_decrease.md:
     quadcopter yes, vehicles no); only then may the decrease gate enter the best combination."""
@@ -78,26 +80,24 @@ class SystemBudget:
 BUDGET: dict[str, SystemBudget] = {
     "kinematic_vehicle": SystemBudget(
         "kinematic_vehicle", seeds=(0, 1, 2), n_train=3000, n_val=400, n_test=500,
-        train={"policy": "rnn", "epochs": 50, "patience": 20, "checkpoint_every": 5},
+        train={"policy": "rnn", "epochs": 30, "patience": 20, "checkpoint_every": 5},
         evaluate={"rollouts": 200, "open_loop_points": 500, "expert_rollouts": 100, "disturbance": True},
         primary=("intervention_steps", "min"),
         margin={"stage_margin": 0.05},
         feasibility={"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibility_margin": 0.05},
-        cost={"cost_weight": 0.1},
-        augment={"copies": 1, "tube_scale": 1.0},
-        dagger={"rounds": 2},
+        augment={"copies": 1, "tube_scale": 0.5, "stages": "all"},
+        dagger={"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10},
         decrease_valid=False),
     "quadcopter": SystemBudget(
         "quadcopter", seeds=(0, 1), n_train=5000, n_val=500, n_test=500, preset="compact",
         expert={"max_iter": 36},
-        train={"policy": "rnn", "epochs": 60, "patience": 20, "checkpoint_every": 5},
+        train={"policy": "rnn", "epochs": 40, "patience": 20, "checkpoint_every": 5},
         evaluate={"rollouts": 200, "open_loop_points": 500, "expert_rollouts": 50, "disturbance": True},
         primary=("successor_feasible", "max"),
         margin={"stage_margin": 0.05, "terminal_eta": 0.1},
         feasibility={"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibility_margin": 0.05},
-        cost={"cost_weight": 0.1},
-        augment={"copies": 1, "tube_scale": 1.0},
-        dagger={"rounds": 2},
+        augment={"copies": 1, "tube_scale": 0.5, "stages": "all"},
+        dagger={"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10},
         decrease_valid=True),
 }
 """The stated budget (2-core CPU machine shared with other jobs; everything in about two hours)."""
@@ -121,6 +121,9 @@ class Config:
     gamma: float = 1.0
     runs_of: str | None = None
     """Evaluate the runs of this configuration (gate variants need no retraining)."""
+    expert_rollouts: int | None = None
+    """Expert rollouts of its evaluations (None: the budget's). The gate variants run fewer: the wrapped expert's
+    closed loop is cached per gate, and the acceptance check takes the expert's target rate from the baseline."""
 
     def signature(self) -> tuple:
         return (self.margin, self.augment, self.dagger, tuple(sorted(self.train.items())), self.gate, self.gamma)
@@ -142,12 +145,12 @@ def single_levers(b: SystemBudget) -> list[Config]:
         Config("margin", ("margin data",), margin=True),
         Config("mae", ("MAE loss",), train={"loss": "mae"}),
         Config("feasibility", ("feasibility loss",), train=dict(b.feasibility)),
-        Config("cost", ("cost loss",), train=dict(b.cost)),
+        *([Config("cost", ("cost loss",), train=dict(b.cost))] if b.cost else []),
         Config("augment", ("augmentation",), augment=True),
         Config("dagger", ("DAgger",), dagger=True),
-        Config("gate_leq", ("gate leq",), gate="leq", runs_of="baseline"),
+        Config("gate_leq", ("gate leq",), gate="leq", runs_of="baseline", expert_rollouts=b.gate_expert_rollouts),
         Config("gate_decrease", (f"gate decrease (gamma {b.gamma:g})",), gate="decrease", gamma=b.gamma,
-               runs_of="baseline"),
+               runs_of="baseline", expert_rollouts=b.gate_expert_rollouts),
     ]
 
 
@@ -204,7 +207,8 @@ def choose_best(b: SystemBudget, results: dict[str, list[dict]]) -> tuple[Config
     levers = tuple(lv for n, (_g, c) in chosen.items() if c.runs_of is None for lv in c.levers)
     best = Config("best", levers + (gate.levers if gate else ()),
                   margin="margin" in chosen, augment="augment" in chosen, dagger="dagger" in chosen, train=train,
-                  gate=gate.gate if gate else "strict", gamma=gate.gamma if gate else 1.0)
+                  gate=gate.gate if gate else "strict", gamma=gate.gamma if gate else 1.0,
+                  expert_rollouts=gate.expert_rollouts if gate else None)
     return best, rows
 
 
@@ -260,14 +264,16 @@ def record(system: str, cfg: Config, seed: int, metrics: dict, budget: SystemBud
 class Ablation:
     """The stages of one system in ``out`` (datasets, runs, evaluations), each skipped when current."""
 
-    def __init__(self, b: SystemBudget, out: Path, results: Path, say=print, progress: bool = False) -> None:
+    def __init__(self, b: SystemBudget, out: Path, results: Path, say=print, progress: bool = False,
+                 tag: str = "") -> None:
         from seqampc import design, systems
         from seqampc.study.runner import _Stages
         from seqampc.utils.identity import is_current
 
         self.b, self.out, self.results, self.say, self.progress = b, Path(out), Path(results), say, progress
         self.system = systems.make(b.system, preset=b.preset)
-        self.stages = _Stages(self.out / f"stages_{b.system}.json", say)
+        # one stage log per process (--configs splits a system over processes): stages_<system>[_<configs>].json
+        self.stages = _Stages(self.out / f"stages_{b.system}{'_' + tag if tag else ''}.json", say)
         done = is_current("design", design.artefact_path(self.system), design.identity(self.system))
         self.design = self.stages.run(f"{b.system}: design", lambda: design.get(self.system), skip=done) \
             or design.get(self.system)
@@ -300,17 +306,16 @@ class Ablation:
         ident = data.dataset_identity(self.system, self.design, expert, seed=0, split=split)
         self.stages.run(f"{self.b.system}: generate {name} ({n})",
                         lambda: data.generate(self.system, n, path, seed=0, split=split, workers=self.b.workers,
-                                              expert_config=expert, design=self.design, progress=self.progress,
-                                              report=self.say),
+                                              expert_config=expert, design=self.design, progress=self.progress),
                         skip=is_current("dataset", path, ident, samples=n))
         return path
 
     def augmented(self, base: Path, seed: int) -> Path:
         """``seqampc augment`` of ``base`` (one augmented set per base dataset; seed 0)."""
         a = self.b.augment
-        out = base.with_name(base.name + "_aug")
+        out = base.with_name(f"{base.name}_aug_c{a['copies']}_s{a['tube_scale']:g}_{a['stages']}")
         cmd = ["augment", "--data", str(base), "--out", str(out), "--copies", str(a["copies"]),
-               "--tube-scale", str(a["tube_scale"]), "--seed", "0"]
+               "--tube-scale", str(a["tube_scale"]), "--stages", a["stages"], "--seed", "0"]
         self.stages.run(f"{self.b.system}: augment {base.name}", lambda: _seqampc(cmd),
                         skip=_complete_dataset(out))
         return out
@@ -323,7 +328,6 @@ class Ablation:
     def run(self, cfg: Config, seed: int) -> Path:
         """Train (or find current) the run of ``cfg`` and ``seed``; returns the run folder."""
         from seqampc.training import run_identity, train
-        from seqampc.utils.identity import is_current
 
         b = self.b
         tr = self.dataset("train", b.n_train, cfg.margin)
@@ -333,7 +337,7 @@ class Ablation:
         tcfg = self.train_config(cfg, seed)
         if cfg.dagger:
             return self.dagger(cfg, seed, data, va, run, tcfg)
-        current = (run / "run.json").exists() and is_current("run", run, run_identity(tcfg, data, va))
+        current = _run_current(run, run_identity(tcfg, data, va))
         self.stages.run(f"{b.system}: train {cfg.folder()} s{seed}", lambda: train(tcfg, data, va, run),
                         skip=current)
         return run
@@ -344,12 +348,14 @@ class Ablation:
         same = next((c for c in single_levers(self.b) if c.signature() == base.signature()), None)
         start = self.run(dataclasses.replace(base, name=same.name) if same else base, seed)
         d = self.b.dagger
-        cmd = ["aggregate", "--run", str(start), "--out", str(run), "--val", str(va), "--rounds", str(d["rounds"]),
-               "--seed", str(seed)]
+        first = data[0] if isinstance(data, list) else data  # aggregate retrains on one dataset + its rounds
+        cmd = ["aggregate", "--run", str(start), "--data", str(first), "--val", str(va),
+               "--out", str(run), "--seed", str(seed), "--workers", str(self.b.workers),
+               *[a for k, v in d.items() for a in (f"--{k.replace('_', '-')}", str(v))]]
+        final = run / f"round_{d['rounds']}"
         self.stages.run(f"{self.b.system}: dagger {cfg.folder()} s{seed}", lambda: _seqampc(cmd),
-                        skip=(run / "run.json").exists() and json.loads((run / "run.json").read_text())
-                        .get("status") == "done")
-        return run
+                        skip=(final / "metrics.json").exists() and _run_done(final / "run"))
+        return final / "run"
 
     def evaluate(self, cfg: Config, seed: int, run: Path) -> dict:
         from seqampc.evaluation import EvalConfig, evaluate, evaluation_identity
@@ -357,11 +363,11 @@ class Ablation:
 
         b = self.b
         test = self.dataset("test", b.n_test, False)
-        ecfg = EvalConfig(**b.evaluate, gate=cfg.gate, gamma=cfg.gamma, seed=0, figures=False,
-                          progress=self.progress)
+        ev = dict(b.evaluate, **({} if cfg.expert_rollouts is None else {"expert_rollouts": cfg.expert_rollouts}))
+        ecfg = EvalConfig(**ev, gate=cfg.gate, gamma=cfg.gamma, seed=0, figures=False, progress=self.progress)
         edir = self.out / "eval" / b.system / cfg.folder() / f"s{seed}"
         self.stages.run(f"{b.system}: evaluate {cfg.folder()} s{seed}",
-                        lambda: evaluate(run, test, edir, ecfg, say=self.say),
+                        lambda: evaluate(run, test, edir, ecfg),
                         skip=is_current("evaluation", edir, evaluation_identity(ecfg, run)))
         return json.loads((edir / "metrics.json").read_text())
 
@@ -387,7 +393,8 @@ class Ablation:
                          self.command)
             _write(dst / f"seed{seed}.json", rec)
             recs.append(rec)
-        _write(self.results / "ablation" / self.b.system / "stages.json", self.stages.rows)
+        rows = [r for f in sorted(self.out.glob(f"stages_{self.b.system}*.json")) for r in json.loads(f.read_text())]
+        _write(self.results / "ablation" / self.b.system / "stages.json", rows)
         return recs
 
     def all(self, only: list[str] | None = None) -> None:
@@ -413,6 +420,30 @@ class Ablation:
         for rec in results[same.name]:
             _write(dst / f"seed{rec['seed']}.json", rec | {"config": "best", "levers": list(best.levers),
                                                            "same_as": same.name})
+
+
+def _run_current(run: Path, identity: dict) -> bool:
+    """``identity.is_current("run", ...)``, where a TrainConfig field that the run's recorded config lacks counts as
+    equal if ``identity`` has it at its default (a run trained before the field existed trained with the default:
+    fields added while the ablation ran, e.g. ``loss="mse"``, do not invalidate the finished runs)."""
+    from seqampc.training import TrainConfig
+    from seqampc.utils.identity import is_current
+
+    try:
+        found = json.loads((run / "run.json").read_text()).get("identity") or {}
+    except (OSError, ValueError):
+        return False
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+    have = found.get("config", {})
+    cfg = {k: v for k, v in identity["config"].items() if k in have or defaults.get(k, object()) != v}
+    return is_current("run", run, dict(identity, config=cfg))
+
+
+def _run_done(run: Path) -> bool:
+    try:
+        return json.loads((run / "run.json").read_text()).get("status") == "done"
+    except (OSError, ValueError):
+        return False
 
 
 def _has_command(name: str) -> bool:
@@ -523,9 +554,10 @@ def _disturbed_table(entry: dict) -> list[str]:
     return lines
 
 
-def acceptance(system: str, recs: list[dict]) -> list[dict]:
+def acceptance(system: str, recs: list[dict], expert_recs: list[dict] | None = None) -> list[dict]:
     """The #12 acceptance targets for ``system`` checked on the seed records ``recs``: one row per target with
-    ``target``, ``value`` (text), ``met`` and ``gap`` (how far, in the target's units; 0 when met)."""
+    ``target``, ``value`` (text), ``met`` and ``gap`` (how far, in the target's units; 0 when met). The expert's
+    target rate comes from ``expert_recs`` (the baseline's, over the most expert rollouts) when given."""
     def per_seed(k):
         return [metric_of(r, k) for r in recs]
 
@@ -551,7 +583,7 @@ def acceptance(system: str, recs: list[dict]) -> list[dict]:
                      "gap": max(0.0, 80.0 - lo)})
     else:
         tw, _, _ = _mean_std(per_seed("target_wrapped"))
-        te, _, _ = _mean_std(per_seed("target_expert"))
+        te, _, _ = _mean_std([metric_of(r, "target_expert") for r in (expert_recs or recs)])
         ratio = tw / te if te and te > 0 else math.nan
         rows.append({"target": "wrapped target reached >= 80% of the expert's rate (nominal)",
                      "value": f"{tw:.1f}% vs expert {te:.1f}% = {100 * ratio:.0f}% of it", "met": ratio >= 0.8,
@@ -560,8 +592,7 @@ def acceptance(system: str, recs: list[dict]) -> list[dict]:
 
 
 def _budget_lines(entry: dict) -> list[str]:
-    recs = next(iter(entry["configs"].values()))
-    b = recs[0]["budget"]
+    b = max((r for rs in entry["configs"].values() for r in rs), key=lambda r: r["provenance"]["date"])["budget"]
     t = b["train"]
     e = b["evaluate"]
     return [f"- data: {b['n_train']} train / {b['n_val']} val / {b['n_test']} test expert samples"
@@ -639,10 +670,14 @@ def render(results: Path) -> str:
     for system, entry in res.items():
         if not entry["configs"]:
             continue
-        first = next(iter(entry["configs"].values()))[0]
-        prov = first["provenance"]
-        lines += [f"## {system}", "", f"Command: `{first['command']}`; machine {prov['machine']}; commit "
-                  f"{prov['git_commit']}; first record {prov['date']}.", "", "Budget:", *_budget_lines(entry), "",
+        recs = [r for rs in entry["configs"].values() for r in rs]
+        dates = sorted(r["provenance"]["date"] for r in recs)
+        seen = lambda key: ", ".join(f"`{v}`" for v in sorted({key(r) for r in recs}))  # noqa: E731
+        lines += [f"## {system}", "", f"Measured {dates[0]} to {dates[-1]} on "
+                  f"{seen(lambda r: r['provenance']['machine'])} at commit(s) "
+                  f"{seen(lambda r: r['provenance']['git_commit'])}, by {seen(lambda r: r['command'])} "
+                  "(the work of one `python studies/ablation.py` split over processes).", "",
+                  "Budget:", *_budget_lines(entry), "",
                   *_system_table(entry), "", "Disturbed plant:", "", *_disturbed_table(entry), ""]
         if entry["unavailable"]:
             lines += ["Not run at this commit:", *[f"- `{k}`: {v}" for k, v in sorted(entry["unavailable"].items())],
@@ -656,7 +691,7 @@ def render(results: Path) -> str:
         if best:
             lines += ["### Acceptance targets (#12) with the best combination", "",
                       "| target | measured | met | missed by |", "|---|---|---|---|"]
-            for a in acceptance(system, best):
+            for a in acceptance(system, best, entry["configs"].get("baseline")):
                 gap = "" if a["met"] else f"{a['gap']:.1f} points"
                 lines.append(f"| {a['target']} | {a['value']} | {'yes' if a['met'] else 'no'} | {gap} |")
             lines += ["", "Why, measured (best combination):", *_why_lines(best), ""]
@@ -723,7 +758,9 @@ def main(argv: list[str] | None = None) -> int:
 
     with limit_threads(1):
         for name in args.systems or list(BUDGET):
-            Ablation(BUDGET[name], Path(args.out), Path(args.results), progress=args.progress).all(args.configs)
+            tag = "-".join(args.configs) if args.configs else ""
+            Ablation(BUDGET[name], Path(args.out), Path(args.results), progress=args.progress,
+                     tag=tag).all(args.configs)
     res = Path(args.results)
     (res / "ABLATION.md").write_text(render(res))
     print(f"wrote {res / 'ABLATION.md'}")
