@@ -217,7 +217,8 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
                 corrupt += 1
                 del pending[i]
 
-        key = stable_hash(identity["expert"], 8)
+        # the worker's expert cache key: the system config too (sampling fields are not in the system hash)
+        key = f"{stable_hash(identity['expert'], 8)}-{stable_hash(identity['system_config'], 8)}"
         task_base = {"key": f"{identity['system_hash']}-{identity['design_hash']}-{key}",
                      "system_config": identity["system_config"], "design": ddict, "expert": identity["expert"],
                      "seed": seed, "split": split, "size": chunk_size,

@@ -137,7 +137,7 @@ def _run(writer, ex, x0, p, identity, meta, design, system, rnd: int, n_chunks: 
         say(f"pending chunk {i} holds other states than chunk {i} of the given ones (corrupt); labelling it again")
         writer.delete_pending(i)
         del pending[i]
-    key = stable_hash(identity["expert"], 8)
+    key = f"{stable_hash(identity['expert'], 8)}-{stable_hash(identity['system_config'], 8)}"  # as in generate
     base = {"key": f"{identity['system_hash']}-{identity['design_hash']}-{key}", "system_config": identity[
         "system_config"], "design": meta["design"], "expert": identity["expert"], "seed": identity["seed"],
             "split": "train", "system_modules": meta["system_modules"]}

@@ -244,7 +244,7 @@ def _stage_function(tp: TubeProblem, tol: float, project: bool) -> ca.Function:
     u = tp.applied_input(la, xs, vs, 0, ([ca.vertsplit(lo)], [ca.vertsplit(hi)]) if project else None)
     v_applied = tp.decision(la, xs, u) if project else vs
     g = la.g(xs, u, ps)
-    ok = _all([g[j] + cs[j] <= tol for j in range(len(g))])
+    ok = _all([g[j] + cs[j] <= tol for j in tp.check_rows])  # the rows the problem checks (default: all)
     cost = tp.stage_cost(la, xs, u, ps)
     finite = _all([_finite(a) for a in xs + u])
     return ca.Function("stage", [x, v, p, cs, lo, hi],
@@ -268,7 +268,7 @@ def _terminal_function(tp: TubeProblem, tol: float) -> ca.Function:
         flags = []
         for z, uz in zip(zs, uzs):
             gz = la.g(z, uz, ps)
-            flags += [gz[j] + float(tt[j]) <= tol for j in range(len(gz))]
+            flags += [gz[j] + float(tt[j]) <= tol for j in tp.check_rows]
         flags += [ca.fabs(hj) <= tol for hj in la.h(zs[-1], ps)]
         term = _all(flags)
     vf = tp.terminal_value(la, xs, ps)

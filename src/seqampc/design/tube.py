@@ -264,14 +264,22 @@ class TubeProblem:
             tightening, ``>= 0``; a scalar or ``[n_g]`` (same units as ``g``). 0 is the paper's problem.
         terminal_scale: factor in ``(0, 1]`` on the tightened terminal level (ellipsoid systems). 1 is the
             paper's problem.
+        tightened: False gives the *untightened* problem: no stage or terminal tightening (``c s_k`` and the
+            stop set's ``c s_inf`` are 0) and the full terminal level ``alpha`` (ellipsoid) instead of
+            ``(sqrt(alpha) - alpha_s s_N)^2``; margins must then be the defaults. A check against it, not a
+            problem for the expert (the anchor implementation's check, :meth:`anchor`).
+        check_kinds: which constraint rows the checks test, by :attr:`System.constraint_kinds` (None: all); the
+            rows of other kinds are left out of the stage check and of the stop set's braking rollout. The
+            expert always imposes every row.
 
     Attributes (arrays, read only): ``K_delta [nu, nx]``, ``K_f [nu, nx]``, ``P [nx, nx]``,
     ``stage_tightening [N, n_g]`` (``c s_k + stage_margin``), ``terminal_tightening [n_g]`` (``c s_inf +
     stage_margin``), ``terminal_level`` (float), ``N``, ``terminal`` ("ellipsoid" or "stop"),
-    ``brake_steps`` (``M``).
+    ``brake_steps`` (``M``), ``tightened`` (bool), ``check_rows`` (indices of the rows the checks test).
     """
 
-    def __init__(self, system: System, design: RobustDesign, *, stage_margin=0.0, terminal_scale: float = 1.0) -> None:
+    def __init__(self, system: System, design: RobustDesign, *, stage_margin=0.0, terminal_scale: float = 1.0,
+                 tightened: bool = True, check_kinds: tuple[str, ...] | None = None) -> None:
         N = len(design.s) - 1
         if N != system.N:
             raise SeqampcError(f"design horizon {N} != system horizon {system.N}; recompute the design")
@@ -281,6 +289,11 @@ class TubeProblem:
                                f"got {stage_margin!r}")
         if not (isinstance(terminal_scale, (int, float)) and 0 < terminal_scale <= 1):
             raise SeqampcError(f"terminal_scale must be in (0, 1]; got {terminal_scale!r}")
+        if not isinstance(tightened, bool) or (not tightened and (np.any(margin) or terminal_scale != 1)):
+            raise SeqampcError(f"tightened must be True or False, and False (the untightened check) takes no "
+                               f"stage_margin or terminal_scale; got tightened={tightened!r}")
+        self.check_rows = self._check_rows(system, check_kinds)
+        self.tightened = tightened
         self.system, self.design = system, design
         self.N, self.terminal = N, system.terminal
         self.brake_steps = system.terminal_brake_steps if system.terminal == "stop" else 0
@@ -292,15 +305,36 @@ class TubeProblem:
         term = design.terminal_tightening
         if np.any(margin):
             tight, term = tight + margin, term + margin
+        level = design.terminal_level
+        if not tightened:
+            tight, term, level = np.zeros_like(tight), np.zeros_like(term), float(design.alpha)
         self.stage_tightening = tight
         self.terminal_tightening = term
-        level = design.terminal_level
         self.terminal_level = float(level * terminal_scale) if terminal_scale != 1 else level
         for a in (self.stage_tightening, self.terminal_tightening, self.K_delta, self.P):
             a.setflags(write=False)
         self._bounds = None
         self.numpy = NumpyAlgebra(system)
         """The NumPy algebra of this problem's system (batched, NaN-faithful)."""
+
+    @staticmethod
+    def _check_rows(system: System, check_kinds) -> tuple[int, ...]:
+        from seqampc.systems.base import CONSTRAINT_KINDS
+
+        if check_kinds is None:
+            return tuple(range(system.n_g))
+        if isinstance(check_kinds, str) or not all(k in CONSTRAINT_KINDS for k in check_kinds):
+            raise SeqampcError(f"check_kinds must be a tuple of constraint kinds ({', '.join(CONSTRAINT_KINDS)}); "
+                               f"got {check_kinds!r}")
+        return tuple(j for j, k in enumerate(system.constraint_kinds) if k in check_kinds)
+
+    @classmethod
+    def anchor(cls, system: System, design: RobustDesign) -> TubeProblem:
+        """The anchor implementation's check (REFERENCE §4, README "Evaluation protocols"): the untightened
+        constraints and the full terminal set (``tightened=False``), of the rows ``system.anchor_check_kinds``
+        declares (the vehicles: input bounds only). Candidates and proposals still come from the tightened
+        expert; the shift and the terminal controller are the design's."""
+        return cls(system, design, tightened=False, check_kinds=tuple(system.anchor_check_kinds))
 
     @classmethod
     def default(cls, system: System, design: RobustDesign) -> TubeProblem:
@@ -314,12 +348,19 @@ class TubeProblem:
 
     @property
     def is_default(self) -> bool:
-        """No extra margins (the paper's problem)."""
-        return not np.any(self.stage_margin) and self.terminal_scale == 1.0
+        """No extra margins, tightened, every row checked (the paper's problem)."""
+        return (not np.any(self.stage_margin) and self.terminal_scale == 1.0 and self.tightened
+                and len(self.check_rows) == self.system.n_g)
 
     def identity(self) -> dict:
-        """The margins (what distinguishes this problem from the design's default one)."""
-        return {"stage_margin": self.stage_margin.tolist(), "terminal_scale": self.terminal_scale}
+        """The margins (what distinguishes this problem from the design's default one); ``tightened`` and
+        ``check_rows`` only where they differ from it."""
+        out = {"stage_margin": self.stage_margin.tolist(), "terminal_scale": self.terminal_scale}
+        if not self.tightened:
+            out["tightened"] = False
+        if len(self.check_rows) != self.system.n_g:
+            out["check_rows"] = list(self.check_rows)
+        return out
 
     # --- the formulas (over an algebra ``la``) ----------------------------------------------------------------
     def applied_input(self, la, x, v, k: int | None = None, bounds=None):

@@ -103,7 +103,9 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
     Args:
         filt: the safety filter (system + design).
         propose: batched proposal function (see :data:`Propose`).
-        x_init: initial states ``[B, nx]``; ``V_init``: safe initial candidates ``[B, N, nu]`` (wrapped only).
+        x_init: initial states ``[B, nx]``; ``V_init``: safe initial candidates ``[B, N, nu]`` (wrapped only;
+            None: the first candidate is the policy's own first proposal, the anchor implementation's vehicle
+            protocol -- step 0 then compares the proposal with itself, and applies it either way).
         p: scenarios ``[B, n_p]`` (``None`` without scenario parameters).
         disturbance: ``D [steps, B, nu]`` added to the applied inputs in the plant (``None``: nominal plant).
         naive, wrapped: which closed loops to run.
@@ -127,7 +129,7 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
         X[m][:, 0] = x_init
     flags = {k: np.zeros((B, steps), dtype=bool) for k in
              ("accepted", "state_fail", "terminal_fail", "cost_fail", "candidate_ok")} if wrapped else {}
-    Vc = np.array(V_init, dtype=float) if wrapped else None
+    Vc = np.array(V_init, dtype=float) if wrapped and V_init is not None else None  # None: the first proposal
     last = None  # the wrapped loop's last FilterStep (the decrease gate's bound)
     for t in range(steps):
         xs = np.concatenate([X[m][:, t] for m in modes])
@@ -144,6 +146,8 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
                     if saturate:
                         u = np.clip(u, u_lo, u_hi)  # NaN stays NaN
             else:
+                if Vc is None:
+                    Vc = Vp.copy()
                 st = filt.step(x, Vc, Vp, pb, cost_bound=filt.cost_bound(last))
                 u, Vc, last = st.u, st.V_next, st
                 flags["accepted"][:, t] = st.accepted

@@ -18,7 +18,11 @@ Writes to ``EVAL/``:
 intervention steps, ``state``, ``terminal``, ``cost``}, ``reasons_rollouts_pct`` {``n`` = rollouts with an
 intervention; share of them in which the reason occurred}, ``cost_ratio`` {``n``, ``mean``, ``mean_ci95``,
 ``median``} (wrapped policy's closed-loop cost over the expert's from the same start and disturbance),
-``expert`` {``n``, ``safe_pct``, ``target_reached_pct``}}.
+``expert`` {``n``, ``safe_pct``, ``target_reached_pct``}, ``headline_intervention`` (the name of the
+intervention key the protocol reports: ``intervention_rollouts_pct`` for ``paper``, ``intervention_steps_pct``,
+the per-step rate, for ``anchor``)}, ``protocol`` {``name`` (``paper``/``anchor``), ``gate``, ``tol``, ``check``
+(``tightened``/``untightened``), ``check_kinds``, ``first_candidate``, ``intervention``, ``test_preset``}
+(:func:`protocol_settings`; a metrics file without it is ``paper``).
 """
 
 from __future__ import annotations
@@ -35,20 +39,35 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
-from seqampc.utils.identity import cache_root, require_same
+from seqampc.utils.identity import EVAL_OMITTED_DEFAULTS, cache_root, require_same
 from seqampc.evaluation.closed_loop import ExpertProposer, disturbance_sequence, simulate
 from seqampc.evaluation.open_loop import open_loop
 from seqampc.evaluation.stats import mean_ci, pct, put_pct
 from seqampc.safety import SafetyFilter, initial_candidate
 from seqampc.safety.wrapper import check_gate
+from seqampc.design.tube import TubeProblem
+from seqampc.expert.feasibility import CONSTRAINT_TOL
+from seqampc.systems.base import CONSTRAINT_KINDS
 from seqampc.utils.io import atomic_write_text
 from seqampc.utils.log import renamed_keywords
 from seqampc.utils.provenance import provenance
 
-__all__ = ["POLICY_LABELS", "EvalConfig", "EvalResult", "default_duration", "default_target_tolerance", "evaluate",
-           "evaluation_identity"]
+__all__ = ["ANCHOR_TOL", "FIRST_CANDIDATES", "POLICY_LABELS", "PROTOCOLS", "EvalConfig", "EvalResult",
+           "default_duration", "default_target_tolerance", "evaluate", "evaluation_identity", "protocol_settings"]
 
 POLICY_LABELS = {"mlp": "AMPC", "rnn": "Seq-AMPC"}
+
+PROTOCOLS = ("paper", "anchor")
+"""Evaluation protocols (``EvalConfig.protocol``; README "Evaluation protocols"): ``paper``, this code base's
+measurement (the paper's text), and ``anchor``, the anchor implementation's conventions (REFERENCE §4)."""
+FIRST_CANDIDATES = ("auto", "shifted", "unshifted", "proposal")
+"""How a wrapped rollout starts (``EvalConfig.first_candidate``): ``shifted`` -- at the post-action state
+``x_1`` of the stored expert solution with that solution shifted (the paper's protocol); ``unshifted`` -- at the
+test state ``x_0`` with the stored expert solution itself, compared with the proposal at ``t = 0``; ``proposal``
+-- at ``x_0`` with the policy's own first proposal as the candidate (applied at ``t = 0`` either way); ``auto``
+-- the protocol's: ``shifted`` for ``paper``, the system's ``anchor_first_candidate`` for ``anchor``."""
+ANCHOR_TOL = 1e-4
+"""The anchor implementation's tolerance on the (untightened) constraint values of its check."""
 
 
 def default_duration(system) -> float:
@@ -96,6 +115,16 @@ class EvalConfig:
     (J(proposal) <= last applied cost - gamma * last stage cost; see README "Safety wrapper")."""
     gamma: float = 1.0
     """Fraction of the last stage cost the decrease gate demands, in (0, 1] (only used with --gate decrease)."""
+    protocol: str = "paper"
+    """Measurement conventions: paper (this code base's) or anchor (the anchor implementation's: leq cost gate,
+    check of the system's declared rows against the untightened constraints with tolerance 1e-4 and the full
+    terminal set, its first candidate, the per-step intervention rate as headline; needs test data of the
+    system's anchor preset; README "Evaluation protocols"). Under anchor the gate is leq (the default strict
+    becomes leq; decrease is refused)."""
+    first_candidate: str = "auto"
+    """First candidate of a wrapped rollout: auto (the protocol's), shifted (post-action state of the stored
+    expert solution, shifted), unshifted (the test state with the stored solution itself) or proposal (the test
+    state with the policy's own first proposal)."""
     figures: bool = True
     """Render the PNG figures."""
     progress: bool = True
@@ -119,9 +148,53 @@ class EvalConfig:
         if self.target_tolerance is not None and not self.target_tolerance > 0:
             raise SeqampcError(f"target_tolerance must be > 0; got {self.target_tolerance!r}")
         check_gate(self.gate, self.gamma)
+        if self.protocol not in PROTOCOLS:
+            raise SeqampcError(f"protocol must be one of {', '.join(PROTOCOLS)}; got {self.protocol!r}")
+        if self.first_candidate not in FIRST_CANDIDATES:
+            raise SeqampcError(f"first_candidate must be one of {', '.join(FIRST_CANDIDATES)}; got "
+                               f"{self.first_candidate!r}")
+        if self.protocol == "anchor":
+            if self.gate not in ("strict", "leq") or self.gamma != 1.0:
+                raise SeqampcError(f"protocol anchor uses the anchor implementation's cost gate (leq); drop --gate "
+                                   f"{self.gate} / --gamma, or use --protocol paper")
+            object.__setattr__(self, "gate", "leq")  # the default (strict) resolved: the config says what runs
         for f in ("examples", "seed"):  # a seed seeds numpy's generators, which refuse negative ones
             if not (isinstance(getattr(self, f), int) and getattr(self, f) >= 0):
                 raise SeqampcError(f"{f} must be an integer >= 0; got {getattr(self, f)!r}")
+
+
+def protocol_settings(cfg: EvalConfig, system) -> dict:
+    """What ``cfg.protocol`` (and ``cfg.first_candidate``) make the evaluation of ``system`` do, resolved:
+    ``{"name", "gate", "tol", "check", "check_kinds", "first_candidate", "intervention", "test_preset"}``
+    (``check``: ``"tightened"`` or ``"untightened"``; ``intervention``: the closed-loop key of the headline
+    intervention rate). Stored as ``metrics.json["protocol"]``."""
+    anchor = cfg.protocol == "anchor"
+    fc = cfg.first_candidate
+    if fc == "auto":
+        fc = system.anchor_first_candidate if anchor else "shifted"
+    kinds = system.anchor_check_kinds if anchor else CONSTRAINT_KINDS
+    kinds = [k for k in CONSTRAINT_KINDS if k in kinds and k in system.constraint_kinds]  # the kinds checked
+    return {"name": cfg.protocol, "gate": cfg.gate, "tol": ANCHOR_TOL if anchor else CONSTRAINT_TOL,
+            "check": "untightened" if anchor else "tightened", "check_kinds": kinds, "first_candidate": fc,
+            "intervention": "intervention_steps_pct" if anchor else "intervention_rollouts_pct",
+            "test_preset": (system.anchor_preset or None) if anchor else None}
+
+
+def _check_protocol_data(cfg: EvalConfig, system, ds, data_dir) -> None:
+    """The anchor protocol evaluates on test scenarios of the system's ``anchor_preset``: one line unless the
+    test data was generated with it."""
+    from seqampc.systems import PRESETS
+
+    preset = system.anchor_preset if cfg.protocol == "anchor" else ""
+    if not preset:
+        return
+    want = PRESETS.get(preset, {}).get(system.name, {})
+    got = ds.system
+    if got.replace(**want).config_dict() != got.config_dict():
+        sets = ", ".join(f"{k}={v!r}" for k, v in want.items())
+        raise SeqampcError(f"--protocol anchor evaluates {system.name} on the test scenarios of system preset "
+                           f"{preset!r} ({sets}); {data_dir} was not generated with it: generate a test set with "
+                           f"`seqampc generate --system {system.name} --preset {preset} --split test ...`")
 
 
 def _load(run_dir, data_dir):
@@ -159,7 +232,8 @@ def evaluation_identity(cfg: EvalConfig, run_dir) -> dict:
         run = json.loads(rj.read_text())
     except (OSError, ValueError):
         run = None
-    want = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "progress" and v is not None}
+    want = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "progress" and v is not None
+            and not (k in EVAL_OMITTED_DEFAULTS and v == EVAL_OMITTED_DEFAULTS[k])}
     return {"eval_config": want, "run": run}
 
 
@@ -294,9 +368,13 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
     if M < cfg.rollouts:
         raise SeqampcError(f"{data_dir} has {M} test points, fewer than the {cfg.rollouts} rollouts requested; "
                            f"generate more test data or lower --rollouts")
+    _check_protocol_data(cfg, s, ds, data_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    filt = SafetyFilter(s, design, project=cfg.project_inputs, gate=cfg.gate, gamma=cfg.gamma)
+    proto = protocol_settings(cfg, s)
+    problem = TubeProblem.anchor(s, design) if cfg.protocol == "anchor" else None  # None: the design's own
+    filt = SafetyFilter(s, design, tol=proto["tol"], project=cfg.project_inputs, problem=problem,
+                        gate=proto["gate"], gamma=cfg.gamma)
     rng = np.random.default_rng(cfg.seed)
     perm = rng.permutation(M)
     n_ol = min(cfg.open_loop_points, M)
@@ -310,22 +388,23 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
     say(f"open loop: {n_ol} test points")
     x0 = np.asarray(ds.x0[ol_idx])
     p0 = np.asarray(ds.p[ol_idx]) if s.n_p else None
-    ol = open_loop(s, design, propose, x0, p0, project=cfg.project_inputs)
+    ol = open_loop(s, design, propose, x0, p0, project=cfg.project_inputs, problem=problem, tol=proto["tol"])
     ol.pop("_masks")
     timings["open_loop_s"] = time.perf_counter() - t0
 
-    # ---- closed loop: start from the post-action state of the stored expert solution
-    X = np.asarray(ds.X[cl_idx])
-    V = np.asarray(ds.V[cl_idx])
+    # ---- closed loop: from the stored expert solutions, started as the protocol's first candidate says
     p = np.asarray(ds.p[cl_idx]) if s.n_p else None
-    x1, V1 = initial_candidate(s, design, X, V, p)
+    x1, V1 = _first_candidates(proto["first_candidate"], s, design, np.asarray(ds.X[cl_idx]),
+                               np.asarray(ds.V[cl_idx]), p)
     steps = int(round((cfg.duration or default_duration(s)) / s.Ts))  # noqa: RUF046 -- numpy floats round to floats
     tol = cfg.target_tolerance or default_target_tolerance(s)
     eps = s.disturbance if cfg.disturbance_bound is None else cfg.disturbance_bound
     metrics_cl, examples = _closed_loops(cfg, filt, propose, x1, V1, p, steps, tol, eps, timings, say)
 
     # ---- files
-    metrics = _metrics(cfg, policy, run_dir, data_dir, ds, ol, metrics_cl, steps, tol, eps)
+    for block in metrics_cl.values():
+        block["headline_intervention"] = proto["intervention"]  # a key name, not a number
+    metrics = _metrics(cfg, policy, run_dir, data_dir, ds, ol, metrics_cl, steps, tol, eps) | {"protocol": proto}
     curves = Path(run_dir) / "curves.json"
     rows = json.loads(curves.read_text()) if curves.exists() else []
     atomic_write_text(out / "curves.json", json.dumps(rows, indent=0))
@@ -343,6 +422,14 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
     metrics["timings_s"] = timings
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1, default=_json_default))
     return EvalResult(out_dir=str(out), metrics=metrics)
+
+
+def _first_candidates(mode: str, s, design, X, V, p):
+    """Start states ``[B, nx]`` and first candidates ``[B, N, nu]`` (None: the policy's first proposal) of the
+    wrapped rollouts from stored expert solutions ``X [B, N+1, nx]``, ``V [B, N, nu]`` (:data:`FIRST_CANDIDATES`)."""
+    if mode == "shifted":
+        return initial_candidate(s, design, X, V, p)
+    return np.array(X[:, 0]), (np.array(V) if mode == "unshifted" else None)
 
 
 def _closed_loops(cfg: EvalConfig, filt: SafetyFilter, propose, x1, V1, p, steps: int, tol: float, eps: float,
@@ -372,7 +459,8 @@ def _closed_loops(cfg: EvalConfig, filt: SafetyFilter, propose, x1, V1, p, steps
         if mpc is not None:
             ne = cfg.expert_rollouts
             pe = None if p is None else p[:ne]
-            ex_res = _cached_expert(mpc, filt, x1[:ne], V1[:ne], pe, steps, D[:, :ne], cfg.progress, label)
+            ex_res = _cached_expert(mpc, filt, x1[:ne], None if V1 is None else V1[:ne], pe, steps, D[:, :ne],
+                                    cfg.progress, label)
         key = "closed_loop" if label == "nominal" else "closed_loop_disturbed"
         metrics_cl[key] = _closed_loop_block(s, res, ex_res, p, tol, steps, e, label)
         timings[f"{key}_s"] = time.perf_counter() - t1
@@ -422,8 +510,10 @@ def _cached_expert(mpc, filt, x1, V1, p, steps, D, progress, label) -> dict:
     key = [s.config_hash(), filt.design.to_dict(), mpc.config.identity(), steps]  # margins at 0 left out
     if filt.gate != "strict":  # the gate decides what the wrapped expert applies (strict: the key it always had)
         key.append([filt.gate, filt.gamma])
+    if not filt.problem.is_default or filt.tol != CONSTRAINT_TOL:  # so do the check and its tolerance
+        key.append([filt.problem.identity(), filt.tol, V1 is None])
     h.update(json.dumps(key, sort_keys=True, default=str).encode())
-    for a in (x1, V1, p if p is not None else np.zeros(0), D):
+    for a in (x1, np.zeros(0) if V1 is None else V1, p if p is not None else np.zeros(0), D):
         h.update(np.ascontiguousarray(a, dtype=float).tobytes())
     path = cache_root("expert_closed_loop") / f"{s.name}-{h.hexdigest()[:20]}.npz"
     if path.exists():

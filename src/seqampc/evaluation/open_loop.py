@@ -7,12 +7,13 @@ from collections.abc import Callable
 import numpy as np
 
 from seqampc.evaluation.stats import put_pct
-from seqampc.expert.feasibility import check_decisions
+from seqampc.expert.feasibility import CONSTRAINT_TOL, check_decisions
 
 __all__ = ["open_loop"]
 
 
-def open_loop(system, design, propose: Callable, x0: np.ndarray, p, batch: int = 2048, project: bool = True) -> dict:
+def open_loop(system, design, propose: Callable, x0: np.ndarray, p, batch: int = 2048, project: bool = True, *,
+              problem=None, tol: float = CONSTRAINT_TOL) -> dict:
     """Feasibility of ``propose`` at the test states ``x0 [M, nx]`` (scenarios ``p [M, n_p]``) and at their
     successors.
 
@@ -22,7 +23,8 @@ def open_loop(system, design, propose: Callable, x0: np.ndarray, p, batch: int =
       paper's protocol for Table 1.
 
     ``project``: judge the proposal after clipping its inputs to the tightened input box, as the safety wrapper
-    does (:class:`seqampc.safety.SafetyFilter`).
+    does (:class:`seqampc.safety.SafetyFilter`). ``problem``, ``tol``: the check's
+    :class:`~seqampc.design.tube.TubeProblem` (default the design's) and tolerance, as the wrapper's.
 
     Returns ``{"n", "feasible_pct", "successor_feasible_pct", "state_fail_pct", "terminal_fail_pct"}`` with
     ``_ci95`` twins (Wilson, percent) and the per-point masks under ``"_masks"``.
@@ -33,12 +35,12 @@ def open_loop(system, design, propose: Callable, x0: np.ndarray, p, batch: int =
         b = min(M, a + batch)
         pp = None if p is None else p[a:b]
         V = propose(x0[a:b], pp)
-        chk = check_decisions(system, design, x0[a:b], V, pp, project=project)
+        chk = check_decisions(system, design, x0[a:b], V, pp, tol, project, problem=problem)
         feas[a:b], sfail[a:b], tfail[a:b] = chk.feasible, ~chk.state_ok, ~chk.terminal_ok
         x1 = chk.X[:, 1]
         finite = np.all(np.isfinite(x1), axis=-1)
         x1s = np.where(finite[:, None], x1, x0[a:b])
-        chk1 = check_decisions(system, design, x1s, propose(x1s, pp), pp, project=project)
+        chk1 = check_decisions(system, design, x1s, propose(x1s, pp), pp, tol, project, problem=problem)
         succ[a:b] = finite & chk1.feasible
     out: dict = {"n": int(M)}
     put_pct(out, "feasible_pct", feas)

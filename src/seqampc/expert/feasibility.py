@@ -10,7 +10,8 @@ A sequence ``U [..., N, nu]`` of *applied* inputs from ``x0`` is admissible iff,
 forward (``X [..., N+1, nx]``),
 
 * every stage ``k < N`` satisfies the tightened constraints ``g(X_k, U_k, p) + t_k <= tol``
-  (``t_k = c s_k + stage_margin``: ``TubeProblem.stage_tightening``);
+  (``t_k = c s_k + stage_margin``: ``TubeProblem.stage_tightening``; the rows ``TubeProblem.check_rows``,
+  all of them unless the problem selects some);
 * the terminal state is in the tightened terminal set: ``||X_N - x_ref||_P^2 <= (sqrt(alpha) - alpha_s s_N)^2``
   (ellipsoid); or, for a safe stop with ``M = system.terminal_brake_steps``, the ``M``-step rollout of the
   terminal controller ``z_{j+1} = f(z_j, K_f(z_j))`` from ``z_0 = X_N`` satisfies
@@ -185,10 +186,12 @@ def _check_rollout(system: System, tp: TubeProblem, X, U, p_b, batch, tol) -> Se
     N = U.shape[-2]
     la = tp.numpy
     p_stage = np.broadcast_to(p_b[..., None, :], batch + (N, system.n_p))
+    # every row, unless the problem checks a selection (TubeProblem.check_rows)
+    rows = slice(None) if len(tp.check_rows) == system.n_g else list(tp.check_rows)
     with np.errstate(all="ignore"):
-        g = la.g(X[..., :-1, :], U, p_stage) + tp.stage_tightening  # [..., N, n_g]
+        g = (la.g(X[..., :-1, :], U, p_stage) + tp.stage_tightening)[..., rows]  # [..., N, rows]
     g = np.where(np.isnan(g), np.inf, g)
-    max_viol = g.max(axis=(-1, -2))
+    max_viol = g.max(axis=(-1, -2), initial=-np.inf)  # -inf where no row is checked
     state_ok = max_viol <= tol
 
     xN = X[..., -1, :]
@@ -203,8 +206,8 @@ def _check_rollout(system: System, tp: TubeProblem, X, U, p_b, batch, tol) -> Se
             zs, uzs = tp.braking(la, xN_safe, p_b)
             gmax = np.full(batch, -np.inf)
             for z, uz in zip(zs, uzs):
-                gz = la.g(z, uz, p_b) + tp.terminal_tightening
-                gmax = np.maximum(gmax, np.where(np.isnan(gz), np.inf, gz).max(axis=-1))
+                gz = (la.g(z, uz, p_b) + tp.terminal_tightening)[..., rows]
+                gmax = np.maximum(gmax, np.where(np.isnan(gz), np.inf, gz).max(axis=-1, initial=-np.inf))
             hc = la.h(zs[-1], p_b)  # [..., n_h], n_h = 0 for no equalities
             hmax = np.abs(hc).max(axis=-1) if hc.shape[-1] else np.full(batch, -np.inf)
         term_viol = np.maximum(np.where(np.isnan(hmax), np.inf, hmax), gmax)

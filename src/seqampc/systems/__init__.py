@@ -56,6 +56,11 @@ PRESETS: dict[str, dict[str, dict]] = {
         "dynamic_vehicle": {"Ts": 0.01, "N": 40, "v_max": 1.4, "substeps": 4},
     },
     "wall": {"quadcopter": {"wall": 0.145}},
+    # the anchor implementation's test scenarios (`seqampc evaluate --protocol anchor`): 0 / 1 / 2 obstacles in
+    # 20 / 40 / 40 %; the obstacle-count distribution is a sampling field, so the system hash (and the design)
+    # stay those of the default config
+    "anchor": {"quadcopter": {}, "kinematic_vehicle": {"obstacle_counts": (0.2, 0.4, 0.4)},
+               "dynamic_vehicle": {"obstacle_counts": (0.2, 0.4, 0.4)}},
     # Hose et al.'s box is only ~1-2.5% feasible for this NMPC (large |omega| tips the attitude past 20 deg, and
     # distant states cannot reach the terminal set in 1 s), so rejection sampling there costs ~50 solves per
     # sample. This box (positions and velocities halved, |omega| <= pi) was measured 27% feasible (60 states).

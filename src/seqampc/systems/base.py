@@ -42,7 +42,15 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.utils.config import check_fields
 
-__all__ = ["CASADI", "NUMPY", "TORCH", "CasadiOps", "ComponentModel", "NumpyModel", "Ops", "System"]
+__all__ = ["CASADI", "CONSTRAINT_KINDS", "NUMPY", "SAMPLING_FIELD", "TORCH", "CasadiOps", "ComponentModel",
+           "NumpyModel", "Ops", "System"]
+
+CONSTRAINT_KINDS = ("input", "state", "scenario")
+"""The kinds of constraint rows (:attr:`System.constraint_kinds`)."""
+SAMPLING_FIELD = {"sampling": True}
+"""``dataclasses.field(metadata=SAMPLING_FIELD)``: a config field that only changes how datasets draw states or
+scenarios (not the model, the constraints or the design). It is left out of :meth:`System.config_hash`, and out
+of :meth:`System.config_dict` at its default."""
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -232,6 +240,17 @@ class System:
     """Evaluations count the target as reached when :meth:`target_error` at the end of a rollout is at most
     this (units of :meth:`target_error`, e.g. [m] for a position error)."""
 
+    # --- the anchor implementation's evaluation protocol (``seqampc evaluate --protocol anchor``) -----------
+    anchor_check_kinds: ClassVar[tuple[str, ...]] = CONSTRAINT_KINDS
+    """The :attr:`constraint_kinds` whose rows the anchor implementation's safety check tests (README
+    "Evaluation protocols"); default all of them."""
+    anchor_first_candidate: ClassVar[str] = "unshifted"
+    """The anchor implementation's first candidate of a wrapped rollout: ``"unshifted"`` (the dataset's expert
+    solution at ``x_0``, compared with the proposal at ``t = 0``) or ``"proposal"`` (the network's own proposal)."""
+    anchor_preset: ClassVar[str] = ""
+    """The system preset (:data:`seqampc.systems.PRESETS`) of the anchor implementation's test scenarios ("":
+    the system's own config)."""
+
     # --- sizes ----------------------------------------------------------------------------------------------
     @property
     def nx(self) -> int:
@@ -313,20 +332,28 @@ class System:
             raise SeqampcError(f"{self.name}: substeps must be a positive integer; got {self.substeps!r}")
 
     def config_dict(self) -> dict:
-        """The full resolved config, JSON-serialisable, including the system name and model version."""
+        """The full resolved config, JSON-serialisable, including the system name and model version. A field
+        declared with ``metadata={"sampling": True}`` (:data:`SAMPLING_FIELD`) is left out at its default value,
+        so adding such a field changes no existing config."""
         d = {"system": self.name, "model_version": self.version}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if f.metadata.get("sampling") and v == f.default:
+                continue
             if isinstance(v, (int, np.integer)) and not isinstance(v, bool) and str(f.type).startswith("float"):
                 v = float(v)  # Ts=1 and Ts=1.0 are the same config
             d[f.name] = _plain(v)
         return d
 
     def config_hash(self) -> str:
-        """A stable 16-hex-digit hash of :meth:`config_dict` (names cached designs, datasets, checkpoints)."""
+        """A stable 16-hex-digit hash of :meth:`config_dict` (names cached designs, datasets, checkpoints),
+        without the :data:`SAMPLING_FIELD` fields: they change only how datasets draw scenarios, not the model,
+        the constraints or the design, so a system that differs in them has the same design and policies trained
+        for one evaluate on test data of the other (a dataset records them in its ``system_config``)."""
         from seqampc.utils.identity import stable_hash
 
-        return stable_hash(self.config_dict(), 16)
+        sampling = {f.name for f in dataclasses.fields(self) if f.metadata.get("sampling")}
+        return stable_hash({k: v for k, v in self.config_dict().items() if k not in sampling}, 16)
 
     def replace(self, **overrides) -> System:
         """A copy with some fields changed (validated again)."""
@@ -444,6 +471,21 @@ class System:
         x = np.array(x, dtype=float, copy=True)
         x[..., list(self.stop_states)] = 0.0
         return x
+
+    @property
+    def constraint_kinds(self) -> tuple[str, ...]:
+        """What each constraint row is, one of :data:`CONSTRAINT_KINDS` per entry of ``g``: ``"input"`` (depends on
+        the input only), ``"state"`` (on the state, not on the scenario) or ``"scenario"`` (on the scenario
+        parameters too, e.g. an obstacle). Default: read from the structural dependence of the CasADi ``g``;
+        a system whose rows are of another kind than their dependence says overrides it."""
+        x = ca.SX.sym("x", self.nx)
+        u = ca.SX.sym("u", self.nu)
+        p = ca.SX.sym("p", self.n_p)
+        g = ca.vertcat(*self._constraints(ca.vertsplit(x), ca.vertsplit(u), ca.vertsplit(p) if self.n_p else [],
+                                          CASADI))
+        dep = {w: np.asarray(ca.DM(ca.jacobian(g, s).sparsity(), 1)).reshape(g.shape[0], -1).any(axis=1)
+               for w, s in (("x", x), ("p", p))}
+        return tuple("scenario" if dep["p"][j] else "state" if dep["x"][j] else "input" for j in range(g.shape[0]))
 
     def constraint_scales(self) -> np.ndarray:
         """Size of each constraint ``[n_g]`` (units of ``g_j``, > 0): the design scores a tube by its worst

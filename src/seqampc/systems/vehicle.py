@@ -25,12 +25,13 @@ Scenario vector ``p = [o_1x, o_1y, ..., o_nx, o_ny, target_x, target_y]`` (``n_p
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.systems.base import SAMPLING_FIELD
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,10 @@ class VehicleScenarioMixin:
                                f"{self.sample_margin!r}")
         if not (0 <= self.obstacle_active_prob <= 1) or self.obstacle_clearance < 0:
             raise SeqampcError(f"{n}: need 0 <= obstacle_active_prob <= 1 and obstacle_clearance >= 0")
+        oc = self.obstacle_counts
+        if oc and (len(oc) != self.n_obs + 1 or min(oc) < 0 or abs(sum(oc) - 1) > 1e-9):
+            raise SeqampcError(f"{n}: obstacle_counts must be empty or n_obs + 1 = {self.n_obs + 1} probabilities "
+                               f">= 0 (of 0..{self.n_obs} active obstacles) summing to 1; got {oc!r}")
         stop_time = self.stop_time()
         horizon = self.N * self.Ts  # type: ignore[attr-defined]
         if stop_time >= horizon:
@@ -150,6 +155,13 @@ class VehicleScenarioMixin:
     """Closed-loop evaluation length [s]: the expert reaches the target in ~3.5-5.5 s when it gets there."""
     target_tolerance: ClassVar[float] = 0.2
     """Target reached: position within 0.2 m of the target (a fifth of the obstacle radius)."""
+    anchor_check_kinds: ClassVar[tuple[str, ...]] = ("input",)
+    """The anchor implementation's check of the vehicles has no state or obstacle rows (obstacles exist only in
+    its solver): input bounds and the terminal set."""
+    anchor_first_candidate: ClassVar[str] = "proposal"
+    """The anchor implementation's vehicle evaluation starts from the network's own proposal."""
+    anchor_preset: ClassVar[str] = "anchor"
+    """Its test scenarios have 0 / 1 / 2 obstacles in 20 / 40 / 40 % (``obstacle_counts``, preset ``anchor``)."""
 
     def constraint_scales(self) -> np.ndarray:
         """The set-point slacks of ``System.constraint_scales``, except for the obstacles (the last
@@ -182,14 +194,21 @@ class VehicleScenarioMixin:
         return np.array([c for o in obs for c in o] + list(self.target), dtype=float)
 
     obstacle_active_prob: float = 0.8
-    """Probability that each obstacle is active (placed in the arena) in a sampled scenario."""
+    """Probability that each obstacle is active (placed in the arena) in a sampled scenario (used when
+    ``obstacle_counts`` is empty)."""
+    obstacle_counts: tuple[float, ...] = field(default=(), metadata=SAMPLING_FIELD)
+    """Distribution of the number of active obstacles in a sampled scenario: ``n_obs + 1`` probabilities of 0, 1,
+    ..., ``n_obs`` obstacles (summing to 1; which ones are active is drawn uniformly), e.g. ``(0.2, 0.4, 0.4)``,
+    the anchor implementation's (system preset ``anchor``). Empty (default): each obstacle active independently
+    with ``obstacle_active_prob``. Changes only the sampling: not part of the system hash."""
     obstacle_clearance: float = 0.3
     """Sampled obstacles keep r_safe + this clearance [m] from the start window and the target."""
 
     def sample_scenarios(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """``n`` scenarios ``[n, n_p]``: obstacle centres uniform in the arena, each active with
-        ``obstacle_active_prob`` and rejected (redrawn) if it covers the start window or the target; inactive
-        obstacles at ``inactive_obstacle``; the target fixed at ``target``."""
+        ``obstacle_active_prob`` (or as many active as a draw from ``obstacle_counts``) and rejected (redrawn)
+        if it covers the start window or the target; inactive obstacles at ``inactive_obstacle``; the target
+        fixed at ``target``."""
         x0, x1, y0, y1 = self.arena
         sx, sy = self.start[0], self.start[1]
         wx, wy = self.start_window[0], self.start_window[1]
@@ -198,8 +217,9 @@ class VehicleScenarioMixin:
         out = np.empty((n, self.n_p))
         for i in range(n):
             row = []
-            for _ in range(self.n_obs):
-                if rng.uniform() >= self.obstacle_active_prob:
+            active = self._active_obstacles(rng)  # None: drawn one by one below (the default, as always)
+            for j in range(self.n_obs):
+                if not (rng.uniform() < self.obstacle_active_prob if active is None else active[j]):
                     row += list(self.inactive_obstacle)
                     continue
                 for _attempt in range(1000):
@@ -214,6 +234,16 @@ class VehicleScenarioMixin:
                 row += list(o)
             out[i] = row + [tx, ty]
         return out
+
+    def _active_obstacles(self, rng: np.random.Generator) -> list[bool] | None:
+        """Which obstacles of one scenario are active with ``obstacle_counts``: a count ``k`` drawn from it and
+        ``k`` obstacles chosen uniformly; None without it (each obstacle is then drawn active with
+        ``obstacle_active_prob`` just before its centre, the stream every dataset so far was drawn from)."""
+        if not self.obstacle_counts:
+            return None
+        k = int(rng.choice(self.n_obs + 1, p=np.asarray(self.obstacle_counts, dtype=float)))
+        on = set(rng.choice(self.n_obs, size=k, replace=False).tolist()) if k else set()
+        return [j in on for j in range(self.n_obs)]
 
     def sample_initial_states(self, rng: np.random.Generator, n: int, p: np.ndarray | None = None) -> np.ndarray:
         """``n`` initial states ``[n, nx]`` by ``sample_region``: uniform over the arena (outside the obstacles of

@@ -210,13 +210,20 @@ def is_current(stage: str, path, identity: dict, *, samples: int | None = None) 
         return False  # missing, unreadable or not of this kind: not current
 
 
+EVAL_OMITTED_DEFAULTS = {"protocol": "paper", "first_candidate": "auto"}
+"""Evaluation settings added after evaluations were first stored: ``evaluation_identity`` leaves them out at these
+values (a paper-protocol evaluation keeps the identity it always had), and :func:`is_current` compares them with
+these where the request or the stored metrics lack them."""
+
+
 def _evaluation_current(metrics: dict, identity: dict) -> bool:
     """Requested settings equal the stored ones (fields the request leaves at None are resolved by evaluate() and
     not compared) and the evaluated run is the run as it is now: its ``run.json`` identity, or for metrics written
     before ``run_identity`` was recorded, its ``n_train`` and ``best_val_loss``."""
-    # metrics written before the cost gate was recorded used the strict gate
-    old = {"gate": "strict", "gamma": 1.0, **metrics.get("eval_config", {})}
-    if differing_fields(identity["eval_config"], old):
+    # metrics written before the cost gate (the protocol, the first candidate) was recorded used the strict gate
+    # (the paper protocol, its first candidate)
+    old = {"gate": "strict", "gamma": 1.0, **EVAL_OMITTED_DEFAULTS, **metrics.get("eval_config", {})}
+    if differing_fields({**EVAL_OMITTED_DEFAULTS, **identity["eval_config"]}, old):
         return False
     run = identity["run"]
     if run is None:
