@@ -8,8 +8,8 @@ with probability one: the samplers draw continuous values).
 
 Samplers are the system's own (``System.sample_scenarios`` and ``System.sample_initial_states``): the
 quadcopter's uniform box of Hose et al. (``sample_box``), the vehicles' start window ``start +- start_window``
-with obstacle centres uniform in the arena (each active with ``obstacle_active_prob``, inactive ones parked
-outside) and the target.
+with obstacle centres uniform in the arena (each active with ``obstacle_active_prob``, or as many as a draw from
+``obstacle_counts``; inactive ones parked outside) and the target.
 """
 
 from __future__ import annotations

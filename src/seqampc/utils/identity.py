@@ -10,7 +10,8 @@ digits; the values name existing cache files and are stored in committed results
 =============================  ======  ===========================================================================
 function                       digits  what it hashes, where the value lives
 =============================  ======  ===========================================================================
-``System.config_hash()``       16      the system's :meth:`config_dict`; ``system_hash`` in every artefact
+``System.config_hash()``       16      the system's :meth:`config_dict` (without sampling-only fields, e.g. the
+                                       vehicles' ``obstacle_counts``); ``system_hash`` in every artefact
 :func:`design_config_hash`     10      the :class:`DesignConfig` fields; names ``designs/<sys>-<syshash>-<h>.json``
 :func:`design_content_hash`    16      ``RobustDesign.to_dict()`` without timings; ``design_hash`` of datasets and
                                        policies (two computations of one design agree)
