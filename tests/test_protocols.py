@@ -312,3 +312,13 @@ def test_bad_protocol_values_are_one_line_errors(capsys, tmp_path, get_design):
         TubeProblem(s, d, check_kinds=("obstacle",))
     with pytest.raises(SeqampcError, match="check_kinds must be a tuple"):
         TubeProblem(s, d, check_kinds="input")
+    # a system's declarations are checked when it registers
+    import dataclasses as dc
+
+    from seqampc.systems import Quadcopter
+
+    for attr, bad, what in (("anchor_check_kinds", ("obstacle",), "anchor_check_kinds must be a tuple of"),
+                            ("anchor_first_candidate", "x0", "anchor_first_candidate must be")):
+        cls = dc.dataclass(frozen=True)(type("Q2", (Quadcopter,), {attr: bad, "__annotations__": {}}))
+        with pytest.raises(SeqampcError, match=what):
+            systems.register("q2", cls)

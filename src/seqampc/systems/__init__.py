@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
-from seqampc.systems.base import CASADI, NUMPY, TORCH, System
+from seqampc.systems.base import CASADI, CONSTRAINT_KINDS, NUMPY, TORCH, System
 from seqampc.systems.dynamic_vehicle import DynamicVehicle
 from seqampc.systems.kinematic_vehicle import KinematicVehicle
 from seqampc.systems.quadcopter import Quadcopter
@@ -135,6 +135,13 @@ def check_contract(cls: type) -> None:
         if not isinstance(idx, tuple) or not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < nx
                                                  for i in idx):
             raise SeqampcError(f"system {n}: {what} must be a tuple of state indices in [0, {nx}); got {idx!r}")
+    kinds = getattr(cls, "anchor_check_kinds", ())
+    if not isinstance(kinds, tuple) or not all(k in CONSTRAINT_KINDS for k in kinds):
+        raise SeqampcError(f"system {n}: anchor_check_kinds must be a tuple of {', '.join(CONSTRAINT_KINDS)}; "
+                           f"got {kinds!r}")
+    if getattr(cls, "anchor_first_candidate", None) not in ("shifted", "unshifted", "proposal"):
+        raise SeqampcError(f"system {n}: anchor_first_candidate must be 'shifted', 'unshifted' or 'proposal'; got "
+                           f"{getattr(cls, 'anchor_first_candidate', None)!r}")
     for what, unit in (("eval_duration", " [s]"), ("target_tolerance", "")):
         v = getattr(cls, what, None)
         if not isinstance(v, property) and not (isinstance(v, (int, float)) and not isinstance(v, bool)
