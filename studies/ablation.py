@@ -68,6 +68,8 @@ class SystemBudget:
     """``seqampc aggregate`` options."""
     gamma: float = 0.5
     """gamma of the decrease gate."""
+    extra_gammas: tuple[float, ...] = ()
+    """Further gamma values of the decrease gate, each its own configuration ``gate_decrease_g<gamma>``."""
     gate_expert_rollouts: int = 20
     """Expert rollouts of the evaluations with another gate (the expert's cost ratio there is over these)."""
     decrease_valid: bool = False
@@ -98,7 +100,7 @@ BUDGET: dict[str, SystemBudget] = {
         feasibility={"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibility_margin": 0.05},
         augment={"copies": 1, "tube_scale": 0.5, "stages": "all"},
         dagger={"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10},
-        decrease_valid=True),
+        extra_gammas=(0.1,), decrease_valid=True),
 }
 """The stated budget (2-core CPU machine shared with other jobs; everything in about two hours)."""
 
@@ -151,6 +153,8 @@ def single_levers(b: SystemBudget) -> list[Config]:
         Config("gate_leq", ("gate leq",), gate="leq", runs_of="baseline", expert_rollouts=b.gate_expert_rollouts),
         Config("gate_decrease", (f"gate decrease (gamma {b.gamma:g})",), gate="decrease", gamma=b.gamma,
                runs_of="baseline", expert_rollouts=b.gate_expert_rollouts),
+        *[Config(f"gate_decrease_g{g:g}", (f"gate decrease (gamma {g:g})",), gate="decrease", gamma=g,
+                 runs_of="baseline", expert_rollouts=b.gate_expert_rollouts) for g in b.extra_gammas],
     ]
 
 
@@ -389,7 +393,9 @@ class Ablation:
             st = {r["stage"]: r["wall_s"] for r in self.stages.rows}
             times = {k: st.get(f"{self.b.system}: {k} {n} s{seed}") for k, n in
                      (("train", src.folder()), ("dagger", src.folder()), ("evaluate", cfg.folder()))}
-            rec = record(self.b.system, cfg, seed, m, self.b, {k: v for k, v in times.items() if v is not None},
+            budget = dataclasses.replace(self.b, seeds=BUDGET[self.b.system].seeds) if self.b.system in BUDGET \
+                else self.b  # the whole budget, also when --seeds ran a part of it
+            rec = record(self.b.system, cfg, seed, m, budget, {k: v for k, v in times.items() if v is not None},
                          self.command)
             _write(dst / f"seed{seed}.json", rec)
             recs.append(rec)
@@ -530,7 +536,7 @@ def load_results(results: Path) -> dict[str, dict]:
 
 
 def _order(names) -> list[str]:
-    known = [c.name for c in single_levers(BUDGET["kinematic_vehicle"])] + ["best"]
+    known = list(dict.fromkeys(c.name for b in BUDGET.values() for c in single_levers(b))) + ["best"]
     return sorted(names, key=lambda n: (known.index(n) if n in known else len(known), n))
 
 
@@ -739,6 +745,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="only re-render RESULTS/ABLATION.md from RESULTS/ablation/")
     ap.add_argument("--configs", nargs="*", default=None,
                     help="only these configurations (names of single_levers, or best); default all, then best")
+    ap.add_argument("--seeds", nargs="*", type=int, default=None,
+                    help="only these training seeds (default the budget's)")
     ap.add_argument("--progress", action="store_true", help="progress bars")
     args = ap.parse_args(argv)
     if args.report_only is not None:
@@ -758,9 +766,11 @@ def main(argv: list[str] | None = None) -> int:
 
     with limit_threads(1):
         for name in args.systems or list(BUDGET):
-            tag = "-".join(args.configs) if args.configs else ""
-            Ablation(BUDGET[name], Path(args.out), Path(args.results), progress=args.progress,
-                     tag=tag).all(args.configs)
+            b = BUDGET[name]
+            if args.seeds:
+                b = dataclasses.replace(b, seeds=tuple(s for s in b.seeds if s in args.seeds))
+            tag = "-".join((args.configs or []) + [f"s{s}" for s in args.seeds or []])
+            Ablation(b, Path(args.out), Path(args.results), progress=args.progress, tag=tag).all(args.configs)
     res = Path(args.results)
     (res / "ABLATION.md").write_text(render(res))
     print(f"wrote {res / 'ABLATION.md'}")
