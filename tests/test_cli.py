@@ -144,7 +144,7 @@ def test_every_system_float_field_refuses_nan_and_inf(name):
             systems.make(name, **{f: "abc"})
     default = systems.make(name)
     for f in kinds["tuple"]:
-        value = getattr(default, f)
+        value = getattr(default, f) or (0.5,)  # an empty default (the vehicles' obstacle_counts): one entry
         flat = value[0] if isinstance(value[0], tuple) else value
         bad = (flat[:-1] + (math.nan,), *value[1:]) if flat is not value else value[:-1] + (math.nan,)
         with pytest.raises(SeqampcError) as ei:
