@@ -6,8 +6,9 @@
 Copies: ``study.json`` (config + provenance), ``stages.json`` (wall time and machine of every stage), every
 ``eval/<system>/<run>/{metrics.json,curves.json,rollouts.npz,*.png}``, every run's ``run.json``/``curves.csv``, the
 dataset manifests (``data/<system>/<split>/manifest.json``: the Zarr group attributes without the arrays), then
-rebuilds ``REPORT.md`` and ``figures/`` from the copied metrics (so the report's paths point inside results/) and
-appends ``studies/discussion_<preset>.md`` when it exists.
+rebuilds ``REPORT.md`` and ``figures/`` from the copied metrics (so the report's paths point inside results/),
+adds the "Improved controller (ablation's best configuration)" section from ``results/ablation/`` when the ablation
+(``studies/ablation.py``) has run, and appends ``studies/discussion_<preset>.md`` when it exists.
 
 ``--report-only RESULTS`` copies nothing: it re-renders ``RESULTS/REPORT.md`` and ``RESULTS/figures/`` in place
 from the metrics already there, through the same code (``render_report``) as the export, so a change to the report
@@ -36,10 +37,30 @@ def render_report(dst: Path, evals: list[Path] | None = None) -> tuple[Path, int
         evals = sorted(m.parent for m in dst.glob("eval/*/*/metrics.json"))
     name = json.loads((dst / "study.json").read_text())["config"]["name"]
     rep = build_report(evals, dst / "REPORT.md", title=f"seqampc study `{name}`").path
+    section = _ablation_section(dst)
+    if section:  # the ablation's improved controller beside (not replacing) the paper-protocol tables
+        rep.write_text(rep.read_text() + "\n" + section)
     disc = Path(__file__).resolve().parent / f"discussion_{name}.md"
     if disc.exists():  # the hand-written reading of these numbers (studies/discussion_<preset>.md)
         rep.write_text(rep.read_text() + "\n" + disc.read_text())
     return rep, len(evals)
+
+
+def _ablation_section(dst: Path) -> str:
+    """``studies/ablation.py``'s "Improved controller" section from ``dst/ablation/`` ('' without it)."""
+    import importlib.util
+
+    if not (dst / "ablation").is_dir():
+        return ""
+    spec = importlib.util.spec_from_file_location("seqampc_ablation_study", Path(__file__).resolve().parent /
+                                                  "ablation.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses look the module up
+    try:
+        spec.loader.exec_module(mod)
+        return mod.report_section(dst)
+    finally:
+        sys.modules.pop(spec.name, None)
 
 
 def report_only(dst: str) -> int:
