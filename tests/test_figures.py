@@ -4,8 +4,6 @@ off the axes. Fabricated rollouts, no solver."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,13 +17,8 @@ EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "double_integrat
 
 @pytest.fixture(scope="module")
 def di():
-    """The README's user-system example (registers ``double_integrator``)."""
-    name = "_test_figures_double_integrator"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, EXAMPLE)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod  # dataclasses look their module up while the class body runs
-        spec.loader.exec_module(mod)
+    """The README's user-system example (registers ``double_integrator``), loaded as ``--module`` does."""
+    systems.load_modules([str(EXAMPLE)])
     return systems.make("double_integrator")
 
 

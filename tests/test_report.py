@@ -315,18 +315,11 @@ def test_disturbed_table_says_which_cells_equal_the_nominal_and_why(evals, tmp_p
 
 
 def _double_integrator():
-    """The README's user-system example (registers ``double_integrator``)."""
-    import importlib.util
-    import sys
+    """The README's user-system example (registers ``double_integrator``), loaded as ``--module`` does, so that
+    the registry and :func:`systems.modules_for` name the importable file for later tests and worker processes."""
     from pathlib import Path
 
-    name = "_test_report_double_integrator"
-    if name not in sys.modules:
-        path = Path(__file__).resolve().parent.parent / "examples" / "double_integrator.py"
-        spec = importlib.util.spec_from_file_location(name, path)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
+    systems.load_modules([str(Path(__file__).resolve().parent.parent / "examples" / "double_integrator.py")])
     return systems.make("double_integrator")
 
 
