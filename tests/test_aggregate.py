@@ -319,3 +319,14 @@ def test_aggregate_on_several_datasets_starts_from_and_retrains_on_all_of_them(k
     assert ident["data"] == data.open_union([tr, prior]).manifest()["hash"]
     with pytest.raises(SeqampcError, match="--data dataset .*nowhere does not exist"):
         aggregate(source_run[1].run_dir, [tr, tmp_path / "nowhere"], va, tmp_path / "e", AggregateConfig(**TINY))
+
+
+def test_aggregate_names_its_own_option_for_a_missing_run(kin, tmp_path, capsys):
+    from seqampc.cli import main
+
+    tr, va = kin
+    rc = main(["aggregate", "--run", str(tmp_path / "nowhere"), "--data", str(tr), "--val", str(va),
+               "--out", str(tmp_path / "g"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.count("\n") == 0 and err.startswith("error: --run ") and "does not exist" in err
+    assert "--init-from" not in err

@@ -382,7 +382,7 @@ def aggregate(run_dir, data_dir, val_dir, out, cfg: AggregateConfig | None = Non
 
     cfg = cfg or AggregateConfig()
     say = log or (lambda m: None)
-    run = source_dir(run_dir)
+    run = source_dir(run_dir, "--run")
     ds, val = data.open_union(data_dir, "--data"), data.open_union(val_dir, "--val")  # one line if missing
     data.check_compatible(ds, val)
     tc = read_meta(run).get("train_config") or {}

@@ -25,19 +25,20 @@ from seqampc.errors import SeqampcError
 __all__ = ["source_dir", "source_identity", "warm_start"]
 
 
-def source_dir(init_from) -> Path:
+def source_dir(init_from, option: str = "--init-from") -> Path:
     """The run folder ``init_from`` names (the folder itself, or the folder of its ``policy.safetensors`` /
-    ``policy.json``); refuses a path that holds no finished run with a one-line error."""
+    ``policy.json``); refuses a path that holds no finished run with a one-line error naming ``option`` (the
+    command-line option the path came from)."""
     from seqampc.policies.checkpoint import META, WEIGHTS
 
     p = Path(init_from)
     if p.is_file() and p.name in (WEIGHTS, META):
         p = p.parent
     if not p.is_dir():
-        raise SeqampcError(f"--init-from {init_from} does not exist; pass the --out folder of a finished "
+        raise SeqampcError(f"{option} {init_from} does not exist; pass the --out folder of a finished "
                            f"`seqampc train` run")
     if not (p / META).is_file() or not (p / WEIGHTS).is_file():
-        raise SeqampcError(f"--init-from {init_from} holds no trained policy ({META} and {WEIGHTS}); pass the --out "
+        raise SeqampcError(f"{option} {init_from} holds no trained policy ({META} and {WEIGHTS}); pass the --out "
                            f"folder of a finished `seqampc train` run")
     return p
 
