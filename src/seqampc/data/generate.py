@@ -72,6 +72,17 @@ class GenerationSummary:
     regenerated_corrupt: int = 0
     """Pending chunks found corrupt and solved again."""
 
+    @classmethod
+    def of(cls, writer: DatasetWriter, out, system, split: str, start_n: int, t0: float, ex, executor: str,
+           **extra) -> GenerationSummary:
+        """The summary of a finished call from its writer's counts (``start_n`` samples before the call, ``t0``
+        its ``time.perf_counter()`` start, ``ex`` its executor or None)."""
+        c = writer.counts
+        return cls(path=str(out), system=system.name, split=split, samples=writer.n_samples,
+                   attempts=c["attempts"], rejected=dict(c["rejected"]), surplus=c["surplus"],
+                   new_samples=writer.n_samples - start_n, wall_time=time.perf_counter() - t0,
+                   workers=getattr(ex, "workers", 0) if ex else 0, executor=executor, **extra)
+
     @property
     def acceptance(self) -> float:
         """Accepted share of the attempts (surplus excluded)."""
@@ -236,12 +247,7 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
             bar.close()
         if ex is not None:
             ex.close()
-    c = writer.counts
-    return GenerationSummary(path=str(out), system=system.name, split=split, samples=writer.n_samples,
-                             attempts=c["attempts"], rejected={k: v for k, v in c["rejected"].items()},
-                             surplus=c["surplus"], new_samples=writer.n_samples - start_n,
-                             wall_time=time.perf_counter() - t0, workers=getattr(ex, "workers", 0) if ex else 0,
-                             executor=executor, regenerated_corrupt=corrupt)
+    return GenerationSummary.of(writer, out, system, split, start_n, t0, ex, executor, regenerated_corrupt=corrupt)
 
 
 def _split_chunk(system, design, res: dict, need: int, problem=None):

@@ -110,11 +110,7 @@ def label(system, x0, p, out, *, round: int = 1, seed: int = 0, chunk_size: int 
             bar.close()
         if ex is not None:
             ex.close()
-    c = writer.counts
-    return GenerationSummary(path=str(out), system=system.name, split="train", samples=writer.n_samples,
-                             attempts=c["attempts"], rejected=dict(c["rejected"]), surplus=c["surplus"],
-                             new_samples=writer.n_samples - start_n, wall_time=time.perf_counter() - t0,
-                             workers=getattr(ex, "workers", 0) if ex else 0, executor=executor)
+    return GenerationSummary.of(writer, out, system, "train", start_n, t0, ex, executor)
 
 
 def _run(writer, ex, x0, p, identity, meta, design, system, rnd: int, n_chunks: int, bar, say) -> None:
