@@ -35,6 +35,7 @@ import time
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.utils.log import to_stderr
 from seqampc.utils.options import int_option
 
 
@@ -194,7 +195,7 @@ def cmd_generate(args) -> int:
                             workers=None if args.workers is None else _int_arg("--workers", args.workers),
                             executor=args.executor, ray_address=args.ray_address,
                             expert_config=expert, design=d, progress=not args.quiet,
-                            log=lambda m: print(m, file=sys.stderr, flush=True))
+                            log=to_stderr)
     print(summary.line())
     return 0
 
@@ -233,7 +234,7 @@ def cmd_augment(args) -> int:
     with option_errors(AUGMENT_FIELDS):
         cfg = AugmentConfig(**fields)
     res = augment(args.data, args.out, cfg, progress=not args.quiet,
-                  log=lambda m: print(m, file=sys.stderr, flush=True))
+                  log=to_stderr)
     print(res.line())
     return 0
 

@@ -10,9 +10,9 @@ Rerunning the same command on ``DIR`` resumes it (a larger ``--rounds`` adds rou
 
 from __future__ import annotations
 
-import sys
 
 from seqampc.utils.cli_fields import add_field_options, field_values, option_errors
+from seqampc.utils.log import to_stderr
 
 __all__ = ["AGGREGATE_FIELDS", "add_parser", "cmd_aggregate", "config_from_args"]
 
@@ -65,6 +65,6 @@ def cmd_aggregate(args) -> int:
     with limit_threads(threads):
         one = lambda paths: paths[0] if len(paths) == 1 else paths  # noqa: E731
         result = aggregate(args.run, one(args.data), one(args.val), args.out, cfg,
-                           log=lambda m: print(m, file=sys.stderr, flush=True))
+                           log=to_stderr)
     print(result.line())
     return 0

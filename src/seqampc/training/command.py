@@ -11,10 +11,10 @@ trains further). Mistakes raise :class:`SeqampcError` (one line ``error: ...``, 
 
 from __future__ import annotations
 
-import sys
 
 from seqampc.errors import SeqampcError
 from seqampc.utils.cli_fields import add_field_options, field_values, option_errors, option_name
+from seqampc.utils.log import to_stderr
 
 __all__ = ["add_parser", "check_paths", "cmd_train", "config_from_args"]
 
@@ -122,6 +122,6 @@ def cmd_train(args) -> int:
     resolve_device(cfg.device)  # --device cuda without CUDA: one line, before the data are read
     check_paths(args)
     with limit_threads(threads):
-        result = train(cfg, args.data, args.val, args.out, log=lambda m: print(m, file=sys.stderr, flush=True))
+        result = train(cfg, args.data, args.val, args.out, log=to_stderr)
     print(result.line())
     return 0

@@ -12,9 +12,15 @@ or the config field ``TrainConfig.progress`` / ``EvalConfig.progress``). The com
 from __future__ import annotations
 
 import functools
+import sys
 import warnings
 
-__all__ = ["renamed_keywords"]
+__all__ = ["renamed_keywords", "to_stderr"]
+
+
+def to_stderr(message: str) -> None:
+    """The command line's ``log``: one message per line on standard error, flushed (stdout keeps the result)."""
+    print(message, file=sys.stderr, flush=True)
 
 
 def renamed_keywords(**renames: str):
