@@ -52,7 +52,9 @@ class SystemBudget:
     evaluate: dict
     """EvalConfig fields of every evaluation (seed fixed to 0: the same starts for every configuration)."""
     primary: tuple[str, str]
-    """(metric, "min" | "max") that decides whether a lever helps (see :func:`choose_best`)."""
+    """(metric, "min" | "max") that decides whether a training lever helps (see :func:`choose_best`): nominal
+    intervention steps on both systems, the metric the acceptance targets and a deployed controller are judged
+    on (the first edition judged the quadcopter's levers on successor feasibility, which did not predict them)."""
     preset: str | None = None
     expert: dict = field(default_factory=dict)
     """ExpertConfig fields of the data generation (the margin configuration adds ``margin``)."""
@@ -88,16 +90,18 @@ BUDGET: dict[str, SystemBudget] = {
         margin={"stage_margin": 0.05},
         feasibility={"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibility_margin": 0.05},
         augment={"copies": 1, "tube_scale": 0.5, "stages": "all"},
+        cost={"cost_weight": 1.0},
         dagger={"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10},
         decrease_valid=False),
     "quadcopter": SystemBudget(
-        "quadcopter", seeds=(0, 1), n_train=5000, n_val=500, n_test=500, preset="compact",
+        "quadcopter", seeds=(0, 1, 2), n_train=5000, n_val=500, n_test=500, preset="compact",
         expert={"max_iter": 36},
         train={"policy": "rnn", "epochs": 40, "patience": 20, "checkpoint_every": 5},
         evaluate={"rollouts": 200, "open_loop_points": 500, "expert_rollouts": 50, "disturbance": True},
-        primary=("successor_feasible", "max"),
+        primary=("intervention_steps", "min"),
         margin={"stage_margin": 0.05, "terminal_eta": 0.1},
         feasibility={"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibility_margin": 0.05},
+        cost={"cost_weight": 1.0},
         augment={"copies": 1, "tube_scale": 0.5, "stages": "all"},
         dagger={"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10},
         extra_gammas=(0.1,), decrease_valid=True),
@@ -170,47 +174,86 @@ def _mean_std(vals: list[float]) -> tuple[float, float, int]:
     return m, sd, len(vals)
 
 
+def training_levers(b: SystemBudget) -> list[Config]:
+    """The single levers that train (data, loss, DAgger), without the baseline and the gates."""
+    return [c for c in single_levers(b) if c.runs_of is None and c.name != "baseline"]
+
+
+def under_gate(lever: Config, gate: Config) -> Config:
+    """``lever``'s runs evaluated with ``gate``'s cost test (name ``<lever>+<gate>``; no training). Its signature is
+    that of the combination of the two, so a best combination of one training lever and a gate reuses it."""
+    return Config(f"{lever.name}+{gate.name}", lever.levers + gate.levers, margin=lever.margin,
+                  augment=lever.augment, dagger=lever.dagger, train=dict(lever.train), gate=gate.gate,
+                  gamma=gate.gamma, runs_of=lever.name, expert_rollouts=gate.expert_rollouts)
+
+
+def _judge(b: SystemBudget, name: str, recs: list[dict], ref: list[dict], metric: str, sense: str,
+           against: str, cfg: Config) -> dict:
+    """One decision row: does ``recs`` beat ``ref`` on ``metric`` by more than the threshold, safely?"""
+    mb, sb, _ = _mean_std([metric_of(r, metric) for r in ref])
+    ml, sl, n = _mean_std([metric_of(r, metric) for r in recs])
+    gain = (mb - ml) if sense == "min" else (ml - mb)
+    need = max(THRESHOLD_POINTS, math.sqrt((sb ** 2 + sl ** 2) / 2))
+    safe = all(metric_of(r, "wrapped_safe") == 100.0 and metric_of(r, "wrapped_safe_disturbed") in (100.0, None)
+               for r in recs)
+    valid = not (cfg.gate == "decrease" and not b.decrease_valid)
+    why = ("" if valid else "decrease gate not valid on this system (the candidate misses the bound)") or (
+        "" if safe else "a wrapped rollout was unsafe")
+    return {"config": name, "metric": metric, "against": against, "baseline": mb, "value": ml, "gain": gain,
+            "need": need, "n": n, "helps": bool(gain > need and safe and valid), "note": why}
+
+
+def choose_gate(b: SystemBudget, results: dict[str, list[dict]]) -> tuple[Config | None, list[dict]]:
+    """The gate of the best combination, judged on the baseline's runs: among the valid gates that lower the mean
+    nominal intervention steps by more than the threshold (see :func:`choose_best`), the one that lowers them
+    most; None (the strict gate) if none does. Returns the gate and one decision row per gate measured."""
+    base = results.get("baseline") or []
+    rows, best = [], None
+    for cfg in single_levers(b):
+        if cfg.runs_of is None or not results.get(cfg.name) or not base:
+            continue
+        row = _judge(b, cfg.name, results[cfg.name], base, "intervention_steps", "min", "baseline", cfg)
+        rows.append(row)
+        if row["helps"] and (best is None or row["gain"] > best[0]):
+            best = (row["gain"], cfg)
+    return (best[1] if best else None), rows
+
+
 def choose_best(b: SystemBudget, results: dict[str, list[dict]]) -> tuple[Config, list[dict]]:
     """The best combination from the single-lever results ``results[config] = [seed record, ...]``.
 
-    Rule: a training lever (margin data, a loss, augmentation, DAgger) joins the combination iff its mean primary
-    metric (``b.primary``) over seeds beats the baseline's by more than ``THRESHOLD_POINTS`` and more than the
-    pooled seed standard deviation, and every seed's wrapped closed loop stayed 100% safe on both plants. A gate
-    joins iff it lowers the baseline runs' mean nominal intervention steps by the same margin, is valid on the
-    system (the decrease gate only where ``b.decrease_valid``), and is the better of the gates that qualify.
-    Levers without results (not run) are skipped. Returns the configuration and one decision row per lever."""
+    Rule, in two steps, each judged on the mean over seeds against a reference, a lever "helps" iff it beats the
+    reference by more than ``THRESHOLD_POINTS`` and more than the pooled seed standard deviation, with every seed's
+    wrapped closed loop 100% safe on both plants:
+
+    1. **the gate** (:func:`choose_gate`): on the baseline's runs, the valid gate (the decrease gate only where
+       ``b.decrease_valid``) that lowers the nominal intervention steps most;
+    2. **the training levers** (margin data, a loss, augmentation, DAgger), each judged on ``b.primary`` *with the
+       chosen gate*: its runs evaluated with that gate (``under_gate``, records ``<lever>+<gate>``) against the
+       baseline's runs with that gate, so a lever is kept for what it does to the controller that is deployed.
+
+    The combination is the chosen gate plus every training lever that helps. Levers without results (not run) are
+    skipped. Returns the configuration and one decision row per lever (gates first)."""
+    gate, rows = choose_gate(b, results)
     key, sense = b.primary
-    base = results.get("baseline") or []
-    rows, chosen = [], {}
-    cfgs = {c.name: c for c in single_levers(b)}
-    for name, cfg in cfgs.items():
-        if name == "baseline" or not results.get(name) or not base:
+    ref_name = gate.name if gate else "baseline"
+    ref = results.get(ref_name) or []
+    chosen: list[Config] = []
+    for cfg in training_levers(b):
+        name = under_gate(cfg, gate).name if gate else cfg.name
+        if not results.get(name) or not ref:
             continue
-        gate = cfg.runs_of is not None
-        metric, msense = ("intervention_steps", "min") if gate else (key, sense)
-        mb, sb, _ = _mean_std([metric_of(r, metric) for r in base])
-        ml, sl, n = _mean_std([metric_of(r, metric) for r in results[name]])
-        gain = (mb - ml) if msense == "min" else (ml - mb)
-        need = max(THRESHOLD_POINTS, math.sqrt((sb ** 2 + sl ** 2) / 2))
-        safe = all(metric_of(r, "wrapped_safe") == 100.0 and metric_of(r, "wrapped_safe_disturbed") in (100.0, None)
-                   for r in results[name])
-        valid = not (cfg.gate == "decrease" and not b.decrease_valid)
-        helps = bool(gain > need and safe and valid)
-        why = ("" if valid else "decrease gate not valid on this system (the candidate misses the bound)") or (
-            "" if safe else "a wrapped rollout was unsafe")
-        rows.append({"config": name, "metric": metric, "baseline": mb, "value": ml, "gain": gain, "need": need,
-                     "n": n, "helps": helps, "note": why})
-        if helps:
-            chosen[name] = (gain, cfg)
-    gates = [(g, c) for n, (g, c) in chosen.items() if c.runs_of is not None]
-    gate = max(gates, key=lambda t: t[0])[1] if gates else None
+        row = _judge(b, name, results[name], ref, key, sense, ref_name, cfg)
+        rows.append(row)
+        if row["helps"]:
+            chosen.append(cfg)
     train: dict = {}
-    for n, (_g, c) in chosen.items():
-        if c.runs_of is None:
-            train.update(c.train)
-    levers = tuple(lv for n, (_g, c) in chosen.items() if c.runs_of is None for lv in c.levers)
+    for c in chosen:
+        train.update(c.train)
+    levers = tuple(lv for c in chosen for lv in c.levers)
     best = Config("best", levers + (gate.levers if gate else ()),
-                  margin="margin" in chosen, augment="augment" in chosen, dagger="dagger" in chosen, train=train,
+                  margin=any(c.margin for c in chosen), augment=any(c.augment for c in chosen),
+                  dagger=any(c.dagger for c in chosen), train=train,
                   gate=gate.gate if gate else "strict", gamma=gate.gamma if gate else 1.0,
                   expert_rollouts=gate.expert_rollouts if gate else None)
     return best, rows
@@ -404,7 +447,8 @@ class Ablation:
         return recs
 
     def all(self, only: list[str] | None = None) -> None:
-        """Every single-lever configuration (or those in ``only``), then, unless ``only``, the best combination."""
+        """Every single-lever configuration (or those in ``only``), then, unless ``only``, the training levers'
+        runs with the chosen gate (:func:`choose_gate`) and the best combination."""
         results = {}
         for cfg in single_levers(self.b):
             if only is None or cfg.name in only:
@@ -413,8 +457,14 @@ class Ablation:
             return
         results = {name: recs for name, recs in load_results(self.results).get(self.b.system, {})
                    .get("configs", {}).items() if name != "best"} | {k: v for k, v in results.items() if v}
+        gate, _ = choose_gate(self.b, results)
+        gated = [under_gate(c, gate) for c in training_levers(self.b)] if gate else []
+        for cfg in gated:
+            if results.get(cfg.runs_of):
+                results[cfg.name] = self.config(cfg)
         best, rows = choose_best(self.b, results)
-        same = next((c for c in single_levers(self.b) if c.signature() == best.signature()), None)
+        known = single_levers(self.b) + gated
+        same = next((c for c in known if c.signature() == best.signature()), None)
         _write(self.results / "ablation" / self.b.system / "decision.json",
                {"best": dataclasses.asdict(best), "rows": rows, "same_as": same.name if same else None})
         if same is None or not results.get(same.name):
@@ -536,8 +586,16 @@ def load_results(results: Path) -> dict[str, dict]:
 
 
 def _order(names) -> list[str]:
-    known = list(dict.fromkeys(c.name for b in BUDGET.values() for c in single_levers(b))) + ["best"]
-    return sorted(names, key=lambda n: (known.index(n) if n in known else len(known), n))
+    """Single levers in budget order, then each ``<lever>+<gate>`` after them (in lever order), then ``best``."""
+    known = list(dict.fromkeys(c.name for b in BUDGET.values() for c in single_levers(b)))
+
+    def key(n: str):
+        if n == "best":
+            return (2, 0, "")
+        lever, _, gate = n.partition("+")
+        return (1 if gate else 0, known.index(lever) if lever in known else len(known), n)
+
+    return sorted(names, key=key)
 
 
 def _system_table(entry: dict) -> list[str]:
@@ -618,11 +676,11 @@ def _decision_lines(entry: dict) -> list[str]:
     dec = entry.get("decision")
     if not dec:
         return ["(no decision yet: the single-lever configurations have not all finished)"]
-    lines = ["| lever | metric | baseline | lever | gain | needed | seeds | helps |", "|" + "---|" * 8]
+    lines = ["| lever | metric | against | reference | lever | gain | needed | seeds | helps |", "|" + "---|" * 9]
     for r in dec["rows"]:
         helps = ("yes" if r["helps"] else "no") + (f" ({r['note']})" if r["note"] else "")
-        lines.append(f"| {r['config']} | {r['metric']} | {r['baseline']:.1f} | {r['value']:.1f} | {r['gain']:+.1f} | "
-                     f"{r['need']:.1f} | {r['n']} | {helps} |")
+        lines.append(f"| {r['config']} | {r['metric']} | {r.get('against', 'baseline')} | {r['baseline']:.1f} | "
+                     f"{r['value']:.1f} | {r['gain']:+.1f} | {r['need']:.1f} | {r['n']} | {helps} |")
     best = dec["best"]
     same = f" (identical to `{dec['same_as']}`, whose runs it reuses)" if dec.get("same_as") else ""
     lines += ["", f"Best combination: **{', '.join(best['levers']) or 'the baseline (no lever helps)'}**{same}."]
@@ -672,7 +730,8 @@ def render(results: Path) -> str:
              "open-loop points / closed-loop rollouts / closed-loop steps each percentage is counted over (the "
              "expert's target rate over its expert rollouts, the cost ratio over the rollouts where both stayed "
              "safe). Closed-loop columns are the nominal plant unless marked; reasons are shares of the "
-             "intervention steps. Policy: Seq-AMPC. Gates other than `strict` evaluate the baseline's runs.", ""]
+             "intervention steps. Policy: Seq-AMPC. Gate configurations (`gate_*`) evaluate the baseline's runs "
+             "with another cost test, `<lever>+<gate>` a lever's runs with the chosen gate (no retraining).", ""]
     for system, entry in res.items():
         if not entry["configs"]:
             continue
@@ -689,10 +748,13 @@ def render(results: Path) -> str:
             lines += ["Not run at this commit:", *[f"- `{k}`: {v}" for k, v in sorted(entry["unavailable"].items())],
                       ""]
         lines += ["### Which levers help (the rule of `choose_best`)", "",
-                  f"A training lever joins the best combination iff it improves the mean primary metric over the "
-                  f"baseline by more than {THRESHOLD_POINTS:g} points and more than the pooled seed standard "
-                  f"deviation (*needed*), with every wrapped rollout safe; a gate iff it lowers the nominal "
-                  f"intervention steps by as much and is valid on the system.", "", *_decision_lines(entry), ""]
+                  f"Two steps; in each, a lever *helps* iff it beats its reference by more than "
+                  f"{THRESHOLD_POINTS:g} points and more than the pooled seed standard deviation (*needed*), "
+                  f"with every wrapped rollout safe. First the gate: on the baseline's runs, the valid gate that "
+                  f"lowers the nominal intervention steps most. Then each training lever, on the primary metric, "
+                  f"with that gate: its runs evaluated with the chosen gate (`<lever>+<gate>`) against the "
+                  f"baseline's runs with it (*against*). The best combination is the gate and every training "
+                  f"lever that helps.", "", *_decision_lines(entry), ""]
         best = entry["configs"].get("best")
         if best:
             lines += ["### Acceptance targets (#12) with the best combination", "",

@@ -87,6 +87,52 @@ def test_rule_refuses_a_lever_with_an_unsafe_rollout_and_weighs_the_seed_spread(
     assert not rows[0]["helps"] and "unsafe" in rows[0]["note"] and best.train == {}
 
 
+def _gated(ab, b, table: dict) -> dict[str, list[dict]]:
+    """Records of ``<lever>+<gate>`` configurations (the lever's runs evaluated with the gate)."""
+    cfgs = {c.name: c for c in ab.single_levers(b)}
+    out = {}
+    for name, rows in table.items():
+        lever, gate = name.split("+")
+        cfg = ab.under_gate(cfgs[lever], cfgs[gate])
+        out[name] = [ab.record(b.system, cfg, seed, _metrics(*row), b, {}, "python x.py") for seed, row in
+                     enumerate(rows)]
+    return out
+
+
+def test_rule_picks_the_gate_first_then_judges_training_levers_with_it(ab):
+    b = ab.BUDGET["quadcopter"]  # the decrease gate is valid here
+    assert b.primary == ("intervention_steps", "min") and b.seeds == (0, 1, 2)
+    strict = {"baseline": [(84.0, 20.0, 100.0)] * 3,
+              "feasibility": [(86.0, 88.0, 100.0)] * 3,  # strict: no better than the baseline
+              "cost": [(84.0, 30.0, 100.0)] * 3,
+              "margin": [(70.0, 60.0, 100.0)] * 3,  # strict: 14 points better, with the gate worse
+              "gate_leq": [(84.0, 20.0, 100.0)] * 3,
+              "gate_decrease": [(60.0, 20.0, 100.0)] * 3,
+              "gate_decrease_g0.1": [(46.0, 20.0, 100.0)] * 3}
+    recs = _records(ab, strict, "quadcopter") | _gated(ab, b, {
+        "feasibility+gate_decrease_g0.1": [(30.0, 88.0, 100.0)] * 3,  # with the gate: 16 points better
+        "cost+gate_decrease_g0.1": [(20.0, 30.0, 100.0), (30.0, 30.0, 100.0), (40.0, 30.0, 100.0)],
+        "margin+gate_decrease_g0.1": [(50.0, 60.0, 100.0)] * 3})
+    gate, gate_rows = ab.choose_gate(b, recs)
+    assert gate.name == "gate_decrease_g0.1" and gate.gamma == 0.1  # lowers 84 -> 46, more than gamma 0.5's 60
+    assert [r["config"] for r in gate_rows] == ["gate_leq", "gate_decrease", "gate_decrease_g0.1"]
+    best, rows = ab.choose_best(b, recs)
+    by = {r["config"]: r for r in rows}
+    assert by["feasibility+gate_decrease_g0.1"]["against"] == "gate_decrease_g0.1"
+    assert by["feasibility+gate_decrease_g0.1"]["helps"] and by["feasibility+gate_decrease_g0.1"]["gain"] == 16.0
+    assert by["cost+gate_decrease_g0.1"]["helps"]  # gain 16, need sqrt((0 + 100) / 2) = 7.07
+    assert not by["margin+gate_decrease_g0.1"]["helps"]  # helped under strict, not with the chosen gate
+    assert "margin" not in by  # the strict records of a training lever are not what is judged once a gate wins
+    assert best.gate == "decrease" and best.gamma == 0.1 and not best.margin
+    assert best.train == {**b.feasibility, **b.cost}
+    assert best.levers == ("feasibility loss", "cost loss", "gate decrease (gamma 0.1)")
+    one = ab.under_gate(next(c for c in ab.single_levers(b) if c.name == "feasibility"), gate)
+    assert one.signature() == ab.Config("x", (), train=dict(b.feasibility), gate="decrease", gamma=0.1).signature()
+    assert ab._order(["best", "cost+gate_decrease_g0.1", "feasibility+gate_decrease_g0.1", "gate_leq",
+                      "baseline"]) == ["baseline", "gate_leq", "feasibility+gate_decrease_g0.1",
+                                       "cost+gate_decrease_g0.1", "best"]
+
+
 def test_acceptance_rows_say_how_far_each_target_is_missed(ab):
     recs = _records(ab, {"margin": _KIN["margin"]})["margin"]
     rows = ab.acceptance("kinematic_vehicle", recs)
@@ -119,7 +165,7 @@ def test_report_only_renders_the_committed_numbers(ab, tmp_path):
     assert cells[7] == "82.0 ± 2.0"  # intervention steps
     assert cells[9] == "6.0 ± 2.0 / 5.0 ± 0.0 / 40.0 ± 0.0"
     assert cells[10] == "1.50 ± 0.00"
-    assert "| margin | intervention_steps | 82.0 | 71.0 | +11.0 | 2.0 | 3 | yes |" in text
+    assert "| margin | intervention_steps | baseline | 82.0 | 71.0 | +11.0 | 2.0 | 3 | yes |" in text
     assert "Best combination: **margin data** (identical to `margin`, whose runs it reuses)." in text
     assert ("| intervention steps <= 30% (nominal, every seed) | mean 71.0%, worst seed 72.0% | no | 42.0 points |"
             in text)
