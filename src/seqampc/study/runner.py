@@ -6,8 +6,11 @@ Layout of ``OUT``::
     study.json                 the resolved config, seed list, provenance
     stages.json                every stage: name, wall time [s], status, machine, start date
     data/<system>/{train,val,test}   Zarr datasets (seqampc generate)
+    data/<system>/test_anchor        the anchor preset's test scenarios (``anchor_protocol``, vehicles)
     runs/<system>/<policy>[_f<fraction>]_s<seed>     training runs (seqampc train)
-    eval/<system>/<policy>[_f<fraction>]_s<seed>     evaluations (seqampc evaluate)
+    runs/<system>/rnn_improved_s<seed>               the improved Seq-AMPC (``SystemStudy.improved``)
+    eval/<system>/<run>                evaluations (seqampc evaluate), paper protocol
+    eval/<system>/<run>_anchor         the same run under the anchor protocol (``anchor_protocol``)
     REPORT.md, figures/        seqampc report over every eval directory
 """
 
@@ -26,13 +29,17 @@ from seqampc.utils.provenance import machine, provenance
 
 __all__ = ["StudyResult", "run_name", "run_study"]
 
-_SPLIT_SEEDS = {"train": 1, "val": 2, "test": 3}
+_SPLIT_SEEDS = {"train": 1, "val": 2, "test": 3, "test_anchor": 4}
 
 
-def run_name(policy: str, fraction: float, seed: int) -> str:
-    """``rnn_s0``, ``rnn_f0.25_s1``, ..."""
+def run_name(policy: str, fraction: float, seed: int, improved: bool = False) -> str:
+    """``rnn_s0``, ``rnn_f0.25_s1``, ``rnn_improved_s2`` (``improved``: the improved Seq-AMPC), ..."""
     f = "" if fraction == 1.0 else f"_f{fraction:g}"
-    return f"{policy}{f}_s{seed}"
+    return f"{policy}{'_improved' if improved else ''}{f}_s{seed}"
+
+
+ANCHOR_SUFFIX = "_anchor"
+"""``eval/<system>/<run>_anchor``: the run's evaluation under the anchor protocol; ``data/<system>/test_anchor``."""
 
 
 class _Stages:
@@ -115,12 +122,82 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
                           say=log or (lambda m: None))
 
 
-def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, write_report: bool, say) -> StudyResult:
+def _data_stages(cfg: StudyConfig, st: SystemStudy, system, ddir: Path, stages: _Stages, progress: bool, say):
+    """The design and dataset stages of one system; returns the design and ``{protocol: test set folder}``."""
     from seqampc import data, design
+    from seqampc.utils.identity import is_current
+
+    name = st.system
+    # every stage is skipped exactly when its artefact is finished with the identity this run would give it
+    # (seqampc.utils.identity.is_current); else the stage runs, and continues its artefact or says in one
+    # line what differs (a finished run on other data is refused, so a changed preset never reuses it)
+    done = is_current("design", design.artefact_path(system), design.identity(system))
+    dsg = stages.run(f"{name}: design", lambda: design.get(system), skip=done) or design.get(system)
+    expert = st.expert_config()
+    sets = [(split, split, system, n) for split, n in (("train", st.n_train), ("val", st.n_val), ("test", st.n_test))]
+    tests = {"paper": ddir / "test"}
+    if st.anchor_protocol:
+        tests["anchor"] = ddir / "test"
+        anchor = _anchor_system(system)
+        if anchor is not None:  # the anchor preset's test scenarios differ from ours: their own test set
+            sets.append((f"test{ANCHOR_SUFFIX}", "test", anchor, st.n_test))
+            tests["anchor"] = ddir / f"test{ANCHOR_SUFFIX}"
+    for folder, split, sys_, n in sets:
+        path = ddir / folder
+        seed = _SPLIT_SEEDS[folder]
+        identity = data.dataset_identity(sys_, dsg, expert, seed=seed, split=split)
+        stages.run(f"{name}: generate {folder} ({n})",
+                   lambda path=path, split=split, n=n, sys_=sys_, seed=seed: data.generate(
+                       sys_, n, path, seed=seed, split=split, workers=cfg.workers, expert_config=expert,
+                       design=dsg, progress=progress, log=say),
+                   skip=is_current("dataset", path, identity, samples=n))
+    return dsg, tests
+
+
+def _anchor_system(system):
+    """``system`` with the sampling fields of its anchor preset (the anchor protocol's test scenarios), or None
+    where that preset changes nothing (the quadcopter: its anchor test set is the test set)."""
+    from seqampc.systems import PRESETS
+
+    fields = PRESETS.get(system.anchor_preset, {}).get(system.name, {}) if system.anchor_preset else {}
+    anchor = system.replace(**fields) if fields else system
+    return None if anchor.config_dict() == system.config_dict() else anchor
+
+
+def _run_stages(cfg: StudyConfig, st: SystemStudy, out: Path, tests: dict, stages: _Stages, device: str,
+                progress: bool, say) -> list[Path]:
+    """The training and evaluation stages of one system (every seed, policy, fraction, the improved runs, each
+    evaluation under every protocol in ``tests``); returns the EVAL folders in the order run."""
     from seqampc.evaluation import evaluate, evaluation_identity
-    from seqampc.evaluation.report import build_report
     from seqampc.training import run_identity, train
     from seqampc.utils.identity import is_current
+
+    name, ddir = st.system, out / "data" / st.system
+    jobs = [(pol, 1.0, False) for pol in ("mlp", "rnn")] + [("rnn", f, False) for f in st.fractions if f != 1.0]
+    jobs += [("rnn", 1.0, True)] if st.improved else []
+    evals = []
+    for seed in (st.seeds or cfg.seeds):
+        for pol, frac, imp in jobs:
+            rn = run_name(pol, frac, seed, improved=imp)
+            run = out / "runs" / name / rn
+            tcfg = st.train_config(pol, frac, seed, device=device, progress=progress, improved=imp)
+            stages.run(f"{name}: train {rn}",
+                       lambda tcfg=tcfg, run=run: train(tcfg, ddir / "train", ddir / "val", run),
+                       skip=(run / "run.json").exists()  # (the identity opens and checks both datasets)
+                       and is_current("run", run, run_identity(tcfg, ddir / "train", ddir / "val")))
+            for proto, test in tests.items():
+                en = rn + (ANCHOR_SUFFIX if proto == "anchor" else "")
+                edir = out / "eval" / name / en
+                ecfg = st.eval_config(seed, progress=progress, protocol=proto, improved=imp)
+                stages.run(f"{name}: evaluate {en}",
+                           lambda ecfg=ecfg, run=run, edir=edir, test=test: evaluate(run, test, edir, ecfg, log=say),
+                           skip=is_current("evaluation", edir, evaluation_identity(ecfg, run)))
+                evals.append(edir)
+    return evals
+
+
+def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, write_report: bool, say) -> StudyResult:
+    from seqampc.evaluation.report import build_report
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -137,41 +214,9 @@ def _run_study(cfg: StudyConfig, out, *, device: str, progress: bool, write_repo
     evals: list[Path] = []
     for st in cfg.systems:
         system = _system(st)
-        name = st.system
-        ddir = out / "data" / name
-        # every stage is skipped exactly when its artefact is finished with the identity this run would give it
-        # (seqampc.utils.identity.is_current); else the stage runs, and continues its artefact or says in one
-        # line what differs (a finished run on other data is refused, so a changed preset never reuses it)
-        done = is_current("design", design.artefact_path(system), design.identity(system))
-        dsg = stages.run(f"{name}: design", lambda system=system: design.get(system), skip=done) or design.get(system)
-        sizes = {"train": st.n_train, "val": st.n_val, "test": st.n_test}
-        expert = st.expert_config()
-        for split, n in sizes.items():
-            path = ddir / split
-            identity = data.dataset_identity(system, dsg, expert, seed=_SPLIT_SEEDS[split], split=split)
-            stages.run(f"{name}: generate {split} ({n})",
-                       lambda path=path, split=split, n=n, system=system, expert=expert, dsg=dsg: data.generate(
-                           system, n, path, seed=_SPLIT_SEEDS[split], split=split, workers=cfg.workers,
-                           expert_config=expert, design=dsg, progress=progress, log=say),
-                       skip=is_current("dataset", path, identity, samples=n))
-        jobs = [(pol, 1.0) for pol in ("mlp", "rnn")] + [("rnn", f) for f in st.fractions if f != 1.0]
-        for seed in (st.seeds or cfg.seeds):
-            for pol, frac in jobs:
-                rn = run_name(pol, frac, seed)
-                run = out / "runs" / name / rn
-                tcfg = st.train_config(pol, frac, seed, device=device, progress=progress)
-                stages.run(f"{name}: train {rn}",
-                           lambda tcfg=tcfg, run=run, ddir=ddir: train(tcfg, ddir / "train", ddir / "val", run),
-                           skip=(run / "run.json").exists()  # (the identity opens and checks both datasets)
-                           and is_current("run", run, run_identity(tcfg, ddir / "train", ddir / "val")))
-                edir = out / "eval" / name / rn
-                ecfg = st.eval_config(seed, progress=progress)
-                stages.run(f"{name}: evaluate {rn}",
-                           lambda ecfg=ecfg, run=run, edir=edir, ddir=ddir: evaluate(run, ddir / "test", edir, ecfg,
-                                                                                     log=say),
-                           skip=is_current("evaluation", edir, evaluation_identity(ecfg, run)))
-                evals.append(edir)
-        stages.prune(f"{name}: ")
+        _dsg, tests = _data_stages(cfg, st, system, out / "data" / st.system, stages, progress, say)
+        evals += _run_stages(cfg, st, out, tests, stages, device, progress, say)
+        stages.prune(f"{st.system}: ")
     rep = out / "REPORT.md"
     if write_report:
         stages.run("report", lambda: build_report(evals, rep, title=f"seqampc study `{cfg.name}`"))
