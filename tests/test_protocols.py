@@ -322,3 +322,26 @@ def test_bad_protocol_values_are_one_line_errors(capsys, tmp_path, get_design):
         cls = dc.dataclass(frozen=True)(type("Q2", (Quadcopter,), {attr: bad, "__annotations__": {}}))
         with pytest.raises(SeqampcError, match=what):
             systems.register("q2", cls)
+
+
+def test_an_explicit_gate_that_contradicts_the_anchor_protocol_is_refused(capsys, tmp_path):
+    """``--gate`` defaults to ``auto``, the protocol's gate (strict under paper, leq under anchor), stored resolved;
+    an explicit gate other than leq under ``--protocol anchor`` is a one-line error, not silently replaced."""
+    from seqampc.evaluation.command import config_from_args
+
+    base = ("evaluate", "--run", tmp_path / "run", "--data", tmp_path / "data", "--out", tmp_path / "ev")
+    for gate in ("strict", "decrease"):
+        line = _error_line(capsys, *base, "--protocol", "anchor", "--gate", gate)
+        assert f"not --gate {gate}; drop --gate {gate}" in line and "--protocol paper" in line
+    assert "not --gamma 0.5" in _error_line(capsys, *base, "--protocol", "anchor", "--gamma", "0.5")
+    assert "gate must be one of auto, strict, leq, decrease" in _error_line(capsys, *base, "--gate", "lt")
+    parse = lambda *a: config_from_args(cli.build_parser().parse_args([str(x) for x in base + a]))
+    assert parse("--protocol", "anchor").gate == parse("--protocol", "anchor", "--gate", "leq").gate == "leq"
+    assert parse().gate == parse("--gate", "auto").gate == "strict" and parse("--gate", "leq").gate == "leq"
+    # the paper default resolves to the value the default always had: the identity of every stored evaluation holds
+    run = tmp_path / "run"
+    default = evaluation_identity(EvalConfig(), run)
+    assert default == evaluation_identity(EvalConfig(gate="strict"), run)
+    assert default["eval_config"]["gate"] == "strict" and "protocol" not in default["eval_config"]
+    assert dataclasses.asdict(EvalConfig())["gate"] == "strict"
+    assert evaluation_identity(EvalConfig(protocol="anchor"), run)["eval_config"]["gate"] == "leq"

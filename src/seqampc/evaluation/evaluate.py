@@ -44,7 +44,7 @@ from seqampc.evaluation.closed_loop import ExpertProposer, disturbance_sequence,
 from seqampc.evaluation.open_loop import open_loop
 from seqampc.evaluation.stats import mean_ci, pct, put_pct
 from seqampc.safety import SafetyFilter, initial_candidate
-from seqampc.safety.wrapper import check_gate
+from seqampc.safety.wrapper import GATES, check_gate
 from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL
 from seqampc.systems.base import CONSTRAINT_KINDS
@@ -110,17 +110,18 @@ class EvalConfig:
     project_inputs: bool = True
     """Clip proposals to the tightened input box before the safety wrapper (and the open-loop check) checks them
     (:class:`seqampc.safety.SafetyFilter`)."""
-    gate: str = "strict"
-    """Cost gate of the safety wrapper: strict (the paper's J(proposal) < J(candidate)), leq (<=) or decrease
-    (J(proposal) <= last applied cost - gamma * last stage cost; see README "Safety wrapper")."""
+    gate: str = "auto"
+    """Cost gate of the safety wrapper: auto (the protocol's: strict under paper, leq under anchor), strict (the
+    paper's J(proposal) < J(candidate)), leq (<=) or decrease (J(proposal) <= last applied cost - gamma * last
+    stage cost; see README "Safety wrapper"). Stored resolved (auto becomes strict or leq)."""
     gamma: float = 1.0
     """Fraction of the last stage cost the decrease gate demands, in (0, 1] (only used with --gate decrease)."""
     protocol: str = "paper"
     """Measurement conventions: paper (this code base's) or anchor (the anchor implementation's: leq cost gate,
     check of the system's declared rows against the untightened constraints with tolerance 1e-4 and the full
     terminal set, its first candidate, the per-step intervention rate as headline; needs test data of the
-    system's anchor preset; README "Evaluation protocols"). Under anchor the gate is leq (the default strict
-    becomes leq; decrease is refused)."""
+    system's anchor preset; README "Evaluation protocols"). Under anchor the gate is leq (--gate auto, the
+    default, resolves to it; an explicit strict or decrease is refused)."""
     first_candidate: str = "auto"
     """First candidate of a wrapped rollout: auto (the protocol's), shifted (post-action state of the stored
     expert solution, shifted), unshifted (the test state with the stored solution itself) or proposal (the test
@@ -147,17 +148,22 @@ class EvalConfig:
             raise SeqampcError(f"disturbance_bound must be in [0, 1); got {self.disturbance_bound!r}")
         if self.target_tolerance is not None and not self.target_tolerance > 0:
             raise SeqampcError(f"target_tolerance must be > 0; got {self.target_tolerance!r}")
-        check_gate(self.gate, self.gamma)
         if self.protocol not in PROTOCOLS:
             raise SeqampcError(f"protocol must be one of {', '.join(PROTOCOLS)}; got {self.protocol!r}")
         if self.first_candidate not in FIRST_CANDIDATES:
             raise SeqampcError(f"first_candidate must be one of {', '.join(FIRST_CANDIDATES)}; got "
                                f"{self.first_candidate!r}")
-        if self.protocol == "anchor":
-            if self.gate not in ("strict", "leq") or self.gamma != 1.0:
-                raise SeqampcError(f"protocol anchor uses the anchor implementation's cost gate (leq); drop --gate "
-                                   f"{self.gate} / --gamma, or use --protocol paper")
-            object.__setattr__(self, "gate", "leq")  # the default (strict) resolved: the config says what runs
+        if self.gate not in ("auto", *GATES):  # named before the protocol's check below
+            raise SeqampcError(f"gate must be one of auto, {', '.join(GATES)} (the safety wrapper's cost gate); got "
+                               f"{self.gate!r}")
+        if self.protocol == "anchor" and (self.gate not in ("auto", "leq") or self.gamma != 1.0):
+            gate_wrong = self.gate not in ("auto", "leq")
+            what = f"--gate {self.gate}" if gate_wrong else f"--gamma {self.gamma:g}"
+            raise SeqampcError(f"protocol anchor uses the anchor implementation's cost gate (leq), not {what}; drop "
+                               f"{what}{' (or pass --gate leq)' if gate_wrong else ''}, or use --protocol paper")
+        if self.gate == "auto":  # the protocol's gate, stored resolved: the config (and its identity) says what runs
+            object.__setattr__(self, "gate", "leq" if self.protocol == "anchor" else "strict")
+        check_gate(self.gate, self.gamma)
         for f in ("examples", "seed"):  # a seed seeds numpy's generators, which refuse negative ones
             if not (isinstance(getattr(self, f), int) and getattr(self, f) >= 0):
                 raise SeqampcError(f"{f} must be an integer >= 0; got {getattr(self, f)!r}")
