@@ -112,6 +112,12 @@ PAPER: dict = {
 }
 """The paper's published numbers, by table: ``rows[system][policy][metric]`` (Table 3: ``rows[fraction]``)."""
 
+LEVER_FIELDS = ("loss", "feasibility_weight", "terminal_weight", "feasibility_margin", "cost_weight")
+"""TrainConfig fields of the issue-#12 levers: a run's identity records them only when they are not the paper's
+training (MSE, no penalties), so a run with any of them is labelled a variant (:attr:`EvalEntry.variant`)."""
+_VARIANT = "+"
+"""Separates the policy and the variant in a group key's policy, e.g. ``rnn+feasibility_weight 1``."""
+
 _SYSTEM_ORDER = ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
 _POLICY_ORDER = ("mlp", "rnn")
 _DASH = "—"
@@ -145,7 +151,32 @@ class EvalEntry:
 
     @property
     def label(self) -> str:
-        return self.metrics.get("policy_label") or POLICY_LABELS.get(self.policy, self.policy)
+        base = self.metrics.get("policy_label") or POLICY_LABELS.get(self.policy, self.policy)
+        return f"{base} + {self.variant}" if self.variant else base
+
+    @property
+    def protocol(self) -> str:
+        """The evaluation protocol, ``metrics["protocol"]["name"]`` (files written before it: ``paper``)."""
+        return str((self.metrics.get("protocol") or {}).get("name", "paper"))
+
+    @property
+    def train_levers(self) -> str:
+        """The loss levers the run was trained with, e.g. ``feasibility_weight 1`` (:data:`LEVER_FIELDS` its run
+        identity records; they are left out at their defaults), '' for the paper's training."""
+        cfg = _get(self.metrics, "run_identity", "config") or {}
+        return ", ".join(f"{k} {cfg[k]:g}" if _finite(cfg[k]) else f"{k} {cfg[k]}" for k in LEVER_FIELDS if k in cfg)
+
+    @property
+    def variant(self) -> str:
+        """What makes this evaluation's controller not the paper's method: :attr:`train_levers` and, under the
+        paper protocol, a cost gate other than the paper's strict one (``gate decrease (gamma 0.1)``); ''
+        for the paper's method. Rows of a variant are their own group, labelled "Safe Seq-AMPC + <variant>"."""
+        gate = _get(self.metrics, "protocol", "gate") or _get(self.metrics, "eval_config", "gate") or "strict"
+        parts = [self.train_levers] if self.train_levers else []
+        if self.protocol == "paper" and gate != "strict":
+            gamma = _get(self.metrics, "eval_config", "gamma")
+            parts.append(f"gate {gate}" + (f" (gamma {gamma:g})" if gate == "decrease" and _finite(gamma) else ""))
+        return ", ".join(parts)
 
     def closed_loop_sections(self) -> dict[tuple[str, float], dict]:
         """``{(plant, disturbance): section}`` of the closed-loop evaluations in this directory."""
@@ -307,7 +338,15 @@ def _sys_name(s: str) -> str:
 
 
 def _pol_name(p: str) -> str:
+    if _VARIANT in p:  # e.g. "Safe Seq-AMPC + feasibility_weight 1 (RNN; not the paper's method)"
+        base, levers = p.split(_VARIANT, 1)
+        return f"Safe {POLICY_LABELS.get(base, base)} + {levers} ({base.upper()}; not the paper's method)"
     return f"{POLICY_LABELS[p]} ({p.upper()})" if p in POLICY_LABELS else p
+
+
+def _group_policy(e: EvalEntry) -> str:
+    """The policy of ``e``'s group key: its policy, with ``+<variant>`` for a controller that is not the paper's."""
+    return f"{e.policy}{_VARIANT}{e.variant}" if e.variant else e.policy
 
 
 def _src(entries) -> str:
@@ -372,7 +411,7 @@ def summary_table(eval_dirs) -> str:
     """One Markdown table of the headline numbers per (system, policy, fraction): mean ± std over seeds, the
     paper's number in brackets, the seeds as count and ids like the report's tables (``2 (ids 0, 1)``); the
     README's results table (``studies/summary_table.py`` prints it)."""
-    groups = _group([load_eval(d) for d in eval_dirs])
+    groups = _group(_split_protocols([load_eval(d) for d in eval_dirs])[0])  # the main protocol's
     rows = []
     for (system, pol, frac), es in groups.items():
         ms = [e.metrics for e in es]
@@ -381,7 +420,8 @@ def summary_table(eval_dirs) -> str:
         cl = [m["closed_loop"] for m in ms]
         dist = [m["closed_loop_disturbed"]["wrapped_safe_pct"] for m in ms if m.get("closed_loop_disturbed")]
         rows.append([
-            system, POLICY_LABELS.get(pol, pol), str(ms[0]["training"]["n_train"]), _seeds(es),
+            system, es[0].label if _VARIANT in pol else POLICY_LABELS.get(pol, pol), str(ms[0]["training"]["n_train"]),
+            _seeds(es),
             _summary_cell([m["open_loop"]["successor_feasible_pct"] for m in ms], p1),
             _summary_cell([c["naive_safe_pct"] for c in cl], p2.get("safe_pct")),
             f"{_summary_cell([c['wrapped_safe_pct'] for c in cl])} / {_summary_cell(dist)}",
@@ -401,7 +441,7 @@ def summary_table(eval_dirs) -> str:
 def _group(entries: list[EvalEntry]) -> dict[tuple[str, str, float], list[EvalEntry]]:
     groups: dict[tuple[str, str, float], list[EvalEntry]] = {}
     for e in entries:
-        key = (e.system, e.policy, round(e.fraction, 9))
+        key = (e.system, _group_policy(e), round(e.fraction, 9))
         groups.setdefault(key, []).append(e)
     systems = _order({k[0] for k in groups}, _SYSTEM_ORDER)
     out = {}
@@ -895,6 +935,149 @@ def _coverage_notes(groups, entries: list[EvalEntry]) -> list[str]:
     return notes
 
 
+# ----------------------------------------------------------------------------------------------------------------
+# protocols side by side, variants (the improved controller)
+# ----------------------------------------------------------------------------------------------------------------
+_PROTOCOL_TAGS = {"paper": "(a)", "anchor": "(b)"}
+"""How the report names each evaluation protocol (``EvalConfig.protocol``; README "Evaluation protocols")."""
+_LARGE_MOVE = 10.0
+"""A difference between the protocols of at least this many percentage points counts as large: the report then
+lists, beside it, what each protocol measured it with (check rows, gate, first candidate, reasons)."""
+_COMPARED = ((("open_loop", "feasible_pct"), "Feas. test state"),
+             (("open_loop", "successor_feasible_pct"), "Feas. successor"),
+             (("closed_loop", "naive_safe_pct"), "Naive safe"), (("closed_loop", "wrapped_safe_pct"), "Wrapped safe"),
+             (("closed_loop", "intervention_rollouts_pct"), "Interv. rollouts"),
+             (("closed_loop", "intervention_steps_pct"), "Interv. steps"),
+             (("closed_loop", "target_reached_pct"), "Target reached, wrapped"))
+"""The numbers compared between the protocols (nominal plant): metrics path and column name."""
+
+
+def _split_protocols(entries: list[EvalEntry]) -> tuple[list[EvalEntry], dict[str, list[EvalEntry]]]:
+    """The entries of the main protocol (``paper`` when present, else the first one given) and ``{protocol:
+    entries}`` of the others: each protocol's evaluations are aggregated only among themselves."""
+    by: dict[str, list[EvalEntry]] = {}
+    for e in entries:
+        by.setdefault(e.protocol, []).append(e)
+    main = "paper" if "paper" in by else next(iter(by))
+    return by.pop(main), by
+
+
+def _tag(protocol: str) -> str:
+    return _PROTOCOL_TAGS.get(protocol, f"({protocol})")
+
+
+def _retitle(lines: list[str], tag: str) -> list[str]:
+    """A table section one heading level down with ``tag`` in its title: ``### Table 1 (b): open loop``."""
+    if not lines or not lines[0].startswith("## "):
+        return lines
+    head, sep, rest = lines[0][3:].partition(":")
+    return [f"### {head} {tag}{sep}{rest}"] + lines[1:]
+
+
+def _settings(e: EvalEntry) -> str:
+    """What ``e``'s protocol measured with, from its ``metrics["protocol"]`` (files without it: the paper's)."""
+    pr = e.metrics.get("protocol") or {"gate": _get(e.metrics, "eval_config", "gate") or "strict",
+                                       "check": "tightened", "check_kinds": "all", "first_candidate": "shifted",
+                                       "intervention": "intervention_rollouts_pct"}
+    kinds = pr.get("check_kinds")
+    kinds = ", ".join(kinds) if isinstance(kinds, list) else str(kinds)
+    scen = f"system preset {pr['test_preset']!r}" if pr.get("test_preset") else "the study's own"
+    return (f"gate {pr.get('gate')}, {pr.get('check')} check of the {kinds} rows (tol {pr.get('tol', _DASH)}), "
+            f"first candidate {pr.get('first_candidate')}, test scenarios {scen}, headline {pr.get('intervention')}")
+
+
+def _mean(entries, *path) -> float | None:
+    vals = [float(v) for v in (_get(e.metrics, *path) for e in entries) if _finite(v)]
+    return float(np.mean(vals)) if vals else None
+
+
+def _pair_key(key, entries) -> tuple:
+    """Group key of the protocol comparison: the variant's gate belongs to its protocol, so a run's evaluations
+    pair up by its training (policy and :attr:`EvalEntry.train_levers`) and fraction."""
+    s, p, f = key
+    lev = entries[0].train_levers
+    return s, p.split(_VARIANT, 1)[0] + (f"{_VARIANT}{lev}" if lev else ""), f
+
+
+def _why(name: str, moves: list[str], a_es, b_es, tags) -> str:
+    """One bullet: the large moves of group ``name`` and the measured inputs of a sentence "why"."""
+    reasons = []
+    for k in ("state", "terminal", "cost"):
+        ra, rb = _mean(a_es, "closed_loop", "reasons_pct", k), _mean(b_es, "closed_loop", "reasons_pct", k)
+        reasons.append(f"{k} {_fmt(ra)} → {_fmt(rb)}")
+    viol = []
+    for which in ("wrapped", "naive"):
+        keys = {k for e in b_es for k in (_get(e.metrics, "closed_loop", f"{which}_violations_pct") or {})}
+        top = sorted(((k, _mean(b_es, "closed_loop", f"{which}_violations_pct", k)) for k in keys),
+                     key=lambda kv: -(kv[1] or 0))
+        viol.append(f"{which} " + (", ".join(f"{k} {v:.1f}" for k, v in top if v) or "none"))
+    return (f"- **{name}**: {'; '.join(moves)}. Measured with {tags[0]} {_settings(a_es[0])}; {tags[1]} "
+            f"{_settings(b_es[0])}. Reasons for the safe candidate [% intervention steps] {tags[0]} → {tags[1]}: "
+            f"{', '.join(reasons)}. Constraints violated under {tags[1]} [% rollouts]: {'; '.join(viol)}.")
+
+
+def _fmt(v) -> str:
+    return _DASH if v is None else f"{v:.1f}"
+
+
+def _protocol_comparison(groups, other, tags) -> list[str]:
+    """The (a) vs (b) table (seed means, nominal plant) and, for each group with a move of at least
+    :data:`_LARGE_MOVE` points, the bullet of :func:`_why`."""
+    a_by = {_pair_key(k, es): es for k, es in groups.items()}
+    rows, bullets = [], []
+    for key, b_es in other.items():
+        pk = _pair_key(key, b_es)
+        a_es = a_by.get(pk)
+        if a_es is None:
+            continue
+        s, p, f = pk
+        row, moves = [_sys_name(s), _pol_name(p), _fraction_label(f), f"{_seeds(a_es)} / {_seeds(b_es)}"], []
+        for path, col in _COMPARED:
+            va, vb = _mean(a_es, *path), _mean(b_es, *path)
+            d = None if va is None or vb is None else vb - va
+            row.append(f"{_fmt(va)} → {_fmt(vb)}" + ("" if d is None else f" ({d:+.1f})"))
+            if d is not None and abs(d) >= _LARGE_MOVE:
+                moves.append(f"{col} {_fmt(va)} → {_fmt(vb)} ({d:+.1f})")
+        rows.append(row + [f"{_src(a_es)} / {_src(b_es)}"])
+        if moves:
+            bullets.append(_why(f"{_sys_name(s)} / {_pol_name(p)}", moves, a_es, b_es, tags))
+    if not rows:
+        return []
+    header = ["System", "Policy", "Data", f"Seeds {tags[0]} / {tags[1]}"] + [f"{c} [%]" for _, c in _COMPARED]
+    text = (f"Seed means, nominal plant, {tags[0]} → {tags[1]} (difference in points). The same trained runs; only "
+            f"the measurement differs (and, where the protocol names one, the test scenarios).")
+    large = ([f"Differences of at least {_LARGE_MOVE:g} points, with what each protocol measured them with:", ""]
+             + bullets if bullets else [f"No difference reaches {_LARGE_MOVE:g} points."])
+    return ([f"### {tags[0]} vs {tags[1]}", "", text, ""] + _table(header + ["src"], rows) + [""] + large + [""])
+
+
+def _protocol_sections(groups, others: dict, main: str) -> list[str]:
+    """Per protocol besides the main one: its section with Tables 1, 2, 2b and 4 of its evaluations and the
+    comparison with the main protocol (:func:`_protocol_comparison`)."""
+    out = []
+    for proto, og in others.items():
+        tags = (_tag(main), _tag(proto))
+        t2, t2b = _table2(og)
+        first = next(iter(og.values()))[0]
+        out += ([f"## Protocol {tags[1]}: `--protocol {proto}`", "",
+                 (f"The tables above are protocol {tags[0]} (`--protocol {main}`); these are the same runs evaluated "
+                  f"with `seqampc evaluate --protocol {proto}` (README \"Evaluation protocols\"): {_settings(first)}. "
+                  f"The paper columns are the published numbers, as above."), ""]
+                + _retitle(_table1(og), tags[1]) + _retitle(t2, tags[1]) + _retitle(t2b, tags[1])
+                + _retitle(_table4(og), tags[1]) + _protocol_comparison(groups, og, tags))
+    return out
+
+
+def _variant_notes(groups) -> list[str]:
+    """A note naming the rows that are not the paper's method (the improved controller), if any."""
+    names = [_pol_name(p) for (s, p, _f) in groups if _VARIANT in p]
+    if not names:
+        return []
+    return [(f"Rows \"Safe Seq-AMPC + ...\" are not the paper's method: Seq-AMPC trained and/or wrapped with the "
+             f"levers named (TrainConfig loss fields recorded in the run identity; a cost gate other than the "
+             f"paper's strict one), e.g. {names[0]}; they have no paper numbers beside them.")]
+
+
 @dataclass(frozen=True)
 class ReportResult:
     """What :func:`build_report` returns."""
@@ -927,19 +1110,22 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
     eval_dirs = [eval_dirs] if isinstance(eval_dirs, (str, os.PathLike)) else list(eval_dirs)
     if not eval_dirs:
         raise SeqampcError("build_report needs at least one EVAL directory (written by `seqampc evaluate`)")
-    entries = _unique(load_eval(d) for d in eval_dirs)
+    entries, rest = _split_protocols(_unique(load_eval(d) for d in eval_dirs))
+    main = entries[0].protocol
     out_md = Path(out_md)
     out_md.parent.mkdir(parents=True, exist_ok=True)
     report_dir = out_md.parent
     groups = _group(entries)
-    k = 1
-    for es in groups.values():
-        for e in es:
-            e.id = f"M{k}"
-            k += 1
-    entries = [e for es in groups.values() for e in es]
+    others = {proto: _group(es) for proto, es in rest.items()}
+    entries = [e for g in (groups, *others.values()) for es in g.values() for e in es]
+    for k, e in enumerate(entries, 1):
+        e.id = f"M{k}"
 
-    notes = _coverage_notes(groups, entries)
+    notes = _coverage_notes(groups, [e for es in groups.values() for e in es]) + _variant_notes(groups)
+    if others:
+        notes.insert(0, f"Tables 1-5 are protocol {_tag(main)} (`--protocol {main}`); section *Protocol "
+                        f"{_tag(next(iter(others)))}* repeats Tables 1, 2, 2b and 4 under the other protocol and "
+                        f"compares the two.")
     t1 = _table1(groups)
     t2, t2b = _table2(groups)
     t3 = _table3(groups, notes)
@@ -960,6 +1146,7 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
              + "*src*: the metrics files (see Sources)."), ""]
     if notes:
         lines += ["**Notes**", ""] + [f"- {n}" for n in notes] + [""]
-    lines += t1 + t2 + t2b + t3 + t4 + t5 + figs + _sources(entries, report_dir)
+    lines += (t1 + t2 + t2b + t3 + t4 + t5 + _protocol_sections(groups, others, main) + figs
+              + _sources(entries, report_dir))
     atomic_write_text(out_md, "\n".join(lines).rstrip() + "\n")
     return ReportResult(path=out_md, metrics_files=tuple(e.metrics_path for e in entries), notes=tuple(notes))
