@@ -250,4 +250,37 @@ PRESETS: dict[str, StudyConfig] = {
                         disturbance_seeds=(0,), expert={"max_iter": 60}),
         ),
     ),
+    # issue #15's second edition: the paper's vehicle data sizes, three seeds of both policies everywhere, the same
+    # epoch limit for both policies within a benchmark, both protocols, the improved controller. Wall time on the
+    # 2-core CPU machine of results/ (`python studies/estimate_wall.py second`, scaled from results/stages.json):
+    # see the description; not run here
+    "second": StudyConfig(
+        name="second",
+        description=("issue #15's second edition (paper-sized vehicle data, seeds 0-2 for both policies, one epoch "
+                     "limit per benchmark, paper and anchor protocols, the improved Seq-AMPC): about 19 h on the "
+                     "2-core CPU machine of results/ (13 h of it training, 3 h generation, 3 h evaluation; 44 h "
+                     "without the expert's measured speed-up; `python studies/estimate_wall.py second`); a GPU "
+                     "shortens the training part"),
+        seeds=(0, 1, 2),
+        systems=(
+            SystemStudy("quadcopter", n_train=96000, n_val=1000, n_test=1000, train={"epochs": 30, "patience": 10},
+                        fractions=(1.0, 0.25, 0.1), preset="compact", expert={"max_iter": 36},
+                        evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},
+                        anchor_protocol=True,
+                        # TODO(coordinator): the ablation's best quadcopter levers (results/ABLATION.md); placeholder
+                        improved={"feasibility_weight": 1.0, "gate": "decrease", "gamma": 0.1}),
+            SystemStudy("kinematic_vehicle", n_train=55000, n_val=2000, n_test=1000,
+                        train={"epochs": 50, "patience": 30},
+                        evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},
+                        anchor_protocol=True,
+                        # TODO(coordinator): the ablation's best kinematic-vehicle levers; placeholder
+                        improved={"feasibility_weight": 1.0}),
+            SystemStudy("dynamic_vehicle", n_train=116000, n_val=2000, n_test=1000,
+                        train={"epochs": 20, "patience": 10},
+                        evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
+                        disturbance_seeds=(0,), expert={"max_iter": 60}, anchor_protocol=True,
+                        # TODO(coordinator): levers for the dynamic vehicle (not ablated); placeholder
+                        improved={"feasibility_weight": 1.0}),
+        ),
+    ),
 }

@@ -1,0 +1,165 @@
+"""The study's second edition (issue #15) at CI scale: both protocols and the improved Seq-AMPC as study stages,
+exported and rendered; the ``second`` preset's shape; its wall-time estimate."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from seqampc.errors import SeqampcError
+
+ROOT = Path(__file__).resolve().parents[1]
+IMPROVED = {"feasibility_weight": 1.0, "gate": "decrease", "gamma": 0.1}
+RUNS = ("mlp_s0", "rnn_s0", "rnn_improved_s0")
+
+
+def _module(name: str):
+    spec = importlib.util.spec_from_file_location(f"seqampc_test_{name}", ROOT / "studies" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _tiny():
+    from seqampc.study import StudyConfig, SystemStudy
+
+    return StudyConfig(name="second_tiny", seeds=(0,), workers=1, systems=(SystemStudy(
+        "kinematic_vehicle", n_train=30, n_val=10, n_test=10, train={"epochs": 1, "patience": 1},
+        evaluate={"rollouts": 4, "open_loop_points": 10, "expert_rollouts": 0, "duration": 1.0},
+        anchor_protocol=True, improved=IMPROVED),))
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory, design_cache):
+    from seqampc.study import run_study
+
+    out = tmp_path_factory.mktemp("study_second_tiny")
+    logs: list[str] = []
+    res = run_study(_tiny(), out, device="cpu", progress=False, log=logs.append)
+    return out, res, logs
+
+
+@pytest.mark.slow
+def test_both_protocols_and_the_improved_runs_are_study_stages(tiny_study):
+    from seqampc import data
+
+    out, res, logs = tiny_study
+    ev = out / "eval" / "kinematic_vehicle"
+    assert sorted(p.name for p in ev.iterdir()) == sorted(RUNS + tuple(f"{r}_anchor" for r in RUNS))
+    assert [e.name for e in res.evaluations] == [n for r in RUNS for n in (r, f"{r}_anchor")]
+    anchor_set = data.open_dataset(out / "data" / "kinematic_vehicle" / "test_anchor")
+    assert len(anchor_set) == 10 and tuple(anchor_set.system.obstacle_counts) == (0.2, 0.4, 0.4)
+    assert tuple(data.open_dataset(out / "data" / "kinematic_vehicle" / "test").system.obstacle_counts) == ()
+    for run in RUNS:
+        paper = json.loads((ev / run / "metrics.json").read_text())
+        anchor = json.loads((ev / f"{run}_anchor" / "metrics.json").read_text())
+        assert paper["protocol"]["name"] == "paper" and paper["data"].endswith("test")
+        assert anchor["protocol"]["name"] == "anchor" and anchor["data"].endswith("test_anchor")
+        assert anchor["protocol"]["gate"] == "leq" and anchor["protocol"]["check"] == "untightened"
+        assert paper["closed_loop"]["wrapped_safe_pct"] == 100.0 == paper["closed_loop_disturbed"]["wrapped_safe_pct"]
+        improved = run.startswith("rnn_improved")
+        assert paper["protocol"]["gate"] == ("decrease" if improved else "strict")
+        assert paper["eval_config"]["gamma"] == (0.1 if improved else 1.0)
+        assert paper["run_identity"]["config"].get("feasibility_weight") == (1.0 if improved else None)
+        assert paper["run_identity"] == anchor["run_identity"]  # one trained run, two measurements
+    stages = [line[len("[stage] "):] for line in logs if line.startswith("[stage]")]
+    assert "kinematic_vehicle: generate test_anchor (10)" in stages
+    assert "kinematic_vehicle: train rnn_improved_s0" in stages
+    assert "kinematic_vehicle: evaluate rnn_improved_s0_anchor" in stages
+
+
+@pytest.mark.slow
+def test_a_rerun_skips_every_finished_stage(tiny_study):
+    from seqampc.study import run_study
+
+    out, _, _ = tiny_study
+    logs: list[str] = []
+    run_study(_tiny(), out, device="cpu", progress=False, write_report=False, log=logs.append)
+    assert [line for line in logs if line.startswith("[stage]")] == []
+    assert sum(line.startswith("[skip]") for line in logs) == 1 + 4 + 3 + 6  # design, data, train, evaluate
+
+
+@pytest.mark.slow
+def test_exported_report_has_both_protocols_and_the_improved_rows(tiny_study, tmp_path):
+    out, _, _ = tiny_study
+    export = _module("export_results")
+    dst = tmp_path / "results"
+    assert export.main(str(out), str(dst)) == 0
+    assert sorted(p.name for p in (dst / "eval" / "kinematic_vehicle").iterdir()) == sorted(
+        RUNS + tuple(f"{r}_anchor" for r in RUNS))
+    assert (dst / "data" / "kinematic_vehicle" / "test_anchor" / "manifest.json").is_file()
+    text = (dst / "REPORT.md").read_text()
+    main, _, second = text.partition("## Protocol (b): `--protocol anchor`")
+    assert second, "no protocol (b) section"
+    for heading in ("### Table 1 (b)", "### Table 2 (b)", "### Table 2b (b)", "### Table 4 (b)", "### (a) vs (b)"):
+        assert heading in second
+    label = "Safe Seq-AMPC + feasibility_weight 1, gate decrease (gamma 0.1) (RNN; not the paper's method)"
+    t2 = main.partition("## Table 2: closed loop")[2].partition("## Table 3")[0]
+    assert t2.count(f"| {label} |") == 2  # nominal (Table 2) and disturbed (Table 2b)
+    assert "| Safe Seq-AMPC + feasibility_weight 1 (RNN; not the paper's method) |" in second  # the anchor's gate
+    # the comparison's cells are the two evaluations' numbers
+    ev = dst / "eval" / "kinematic_vehicle"
+    a, b = (json.loads((ev / n / "metrics.json").read_text())["closed_loop"] for n in ("mlp_s0", "mlp_s0_anchor"))
+    row = next(r for r in second.partition("### (a) vs (b)")[2].splitlines() if r.startswith("| ST-Vehicle Kinematic "
+                                                                                           "| AMPC (MLP) |"))
+    d = b["intervention_steps_pct"] - a["intervention_steps_pct"]
+    assert f"{a['intervention_steps_pct']:.1f} → {b['intervention_steps_pct']:.1f} ({d:+.1f})" in row
+
+
+def test_improved_and_anchor_fields_are_checked():
+    from seqampc.study import SystemStudy
+
+    base = {"n_train": 30, "n_val": 10, "n_test": 10, "evaluate": {"rollouts": 4}}
+    st = SystemStudy("quadcopter", **base, improved=IMPROVED, anchor_protocol=True)
+    assert st.train_config("rnn", improved=True).feasibility_weight == 1.0
+    assert st.train_config("rnn").feasibility_weight == 0.0 and st.train_config("mlp").feasibility_weight == 0.0
+    assert (st.eval_config(improved=True).gate, st.eval_config(improved=True).gamma) == ("decrease", 0.1)
+    assert st.eval_config().gate == "strict"
+    anchor = st.eval_config(protocol="anchor", improved=True)
+    assert (anchor.protocol, anchor.gate, anchor.gamma) == ("anchor", "leq", 1.0)  # the protocol's own gate
+    for bad, msg in (({"stage_margin": 0.1}, "margin-expert"), ({"policy": "mlp"}, "Seq-AMPC"),
+                     ({"epochs_x": 1}, "not a field of TrainConfig"), ({"seed": 1}, "set per run"),
+                     ({"gate": "nope"}, "improved: gate")):
+        with pytest.raises(SeqampcError, match=msg) as exc:
+            SystemStudy("quadcopter", **base, improved=bad)
+        assert "\n" not in str(exc.value)
+    with pytest.raises(SeqampcError, match="set per run"):
+        SystemStudy("quadcopter", **dict(base, evaluate={"rollouts": 4, "protocol": "anchor"}))
+
+
+def test_second_preset_shape():
+    from seqampc.study import PRESETS
+    from seqampc.study.command import _preset
+
+    cfg = _preset("second").select(None, None)  # what `seqampc study --preset second` builds first
+    sizes = {st.system: st.n_train for st in cfg.systems}
+    assert sizes == {"quadcopter": 96000, "kinematic_vehicle": 55000, "dynamic_vehicle": 116000}
+    for st in cfg.systems:
+        assert tuple(st.seeds or cfg.seeds) == (0, 1, 2) and st.anchor_protocol and st.improved
+        epochs = {st.train_config(p, improved=imp).epochs for p, imp in (("mlp", False), ("rnn", False),
+                                                                         ("rnn", True))}
+        assert len(epochs) == 1, (st.system, epochs)  # one epoch limit for both policies within a benchmark
+    assert "estimate_wall.py second" in PRESETS["second"].description
+
+
+def test_wall_time_estimate_reproduces_the_full_study_it_is_scaled_from():
+    """Estimating ``full`` from its own stage times gives its recorded total (plus the stage time stages.json does
+    not hold; training at the epoch limit, so never below); ``second`` scales it by its sizes."""
+    from seqampc.study import PRESETS
+
+    est_mod = _module("estimate_wall")
+    results = ROOT / "results"
+    rows = json.loads((results / "stages.json").read_text())
+    recorded = sum(r["wall_s"] + r.get("interrupted_s", 0.0) for r in rows if r["stage"] != "report"
+                   and not r["stage"].endswith("design")) + sum(est_mod.UNRECORDED_S.values())
+    full = est_mod.estimate(PRESETS["full"], results)
+    assert recorded <= full["total"] <= 1.05 * recorded
+    assert full["total_sped_up"] < full["total"]
+    second = est_mod.estimate(PRESETS["second"], results)
+    kin_full, kin_second = full["kinematic_vehicle"], second["kinematic_vehicle"]
+    assert np.isclose(kin_second["generate"] / kin_full["generate"], (55000 + 2000 + 2 * 1000) / (3000 + 400 + 1000))
+    assert second["total"] > full["total"]
