@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Rerun the committed study from scratch and refresh results/ (datasets, runs and evaluations go to $OUT).
-#   studies/paper.sh            # the `full` preset (about five hours on a 2-core CPU machine)
-#   PRESET=ci studies/paper.sh  # the CI preset (a few minutes)
+#   studies/paper.sh                # the `full` preset (about five hours on a 2-core CPU machine)
+#   PRESET=second studies/paper.sh  # issue #15's second edition (about 19 h there: studies/estimate_wall.py second)
+#   PRESET=ci studies/paper.sh      # the CI preset (a few minutes)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PRESET="${PRESET:-full}"

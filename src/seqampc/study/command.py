@@ -1,6 +1,6 @@
 """CLI of the study: ``seqampc study`` and ``seqampc demo``.
 
-    seqampc study --preset demo|ci|full --out DIR [--systems ...] [--seeds 0 1 2] [--device auto|cpu|cuda]
+    seqampc study --preset demo|ci|full|second --out DIR [--systems ...] [--seeds 0 1 2] [--device auto|cpu|cuda]
                   [--threads N]
     seqampc demo [--out DIR] [--threads N]        the ``demo`` preset (the README's run command)
 """
@@ -61,7 +61,7 @@ def cmd_demo(args) -> int:
 
 def add_parsers(sub) -> None:
     p = sub.add_parser("study", help="the paper's study (generate, train, evaluate, report) from a preset")
-    p.add_argument("--preset", required=True, help="demo | ci | full")
+    p.add_argument("--preset", required=True, help="demo | ci | full | second")
     p.add_argument("--out", default=None, metavar="DIR", help="study folder (rerun to continue; default study_PRESET)")
     p.add_argument("--systems", nargs="*", default=None, help="subset of the preset's systems")
     p.add_argument("--seeds", nargs="*", default=None, help="training seeds (default: the preset's)")
