@@ -345,3 +345,30 @@ def test_an_explicit_gate_that_contradicts_the_anchor_protocol_is_refused(capsys
     assert default["eval_config"]["gate"] == "strict" and "protocol" not in default["eval_config"]
     assert dataclasses.asdict(EvalConfig())["gate"] == "strict"
     assert evaluation_identity(EvalConfig(protocol="anchor"), run)["eval_config"]["gate"] == "leq"
+
+
+def test_outcomes_npz_holds_the_per_point_outcomes_behind_the_percentages(sets, tmp_path):
+    """``outcomes.npz`` (for the report's intervals over seeds and test points): per test point and per rollout
+    the 0/1 outcomes whose shares are the percentages of ``metrics.json``, the per-rollout share of intervention
+    steps and the per-expert-rollout cost ratio (NaN where not counted), for both plants."""
+    cfg = EvalConfig(**(SMALL | {"expert_rollouts": 1, "disturbance": True}))
+    m = evaluate(sets / "run", sets / "test", tmp_path / "ev", cfg).metrics
+    with np.load(tmp_path / "ev" / "outcomes.npz", allow_pickle=False) as z:
+        o = {k: z[k] for k in z.files}
+    assert len(o["open_loop__index"]) == m["open_loop"]["n"] == len(o["open_loop__successor_feasible"])
+    for name in ("feasible", "successor_feasible"):
+        assert o[f"open_loop__{name}"].dtype == bool
+        assert 100 * o[f"open_loop__{name}"].mean() == pytest.approx(m["open_loop"][f"{name}_pct"])
+    for block in ("closed_loop", "closed_loop_disturbed"):
+        sec = m[block]
+        for name in ("naive_safe", "wrapped_safe", "intervention_rollouts", "target_reached", "naive_target_reached"):
+            a = o[f"{block}__{name}"]
+            assert a.dtype == bool and a.size == sec["n"] == len(o["closed_loop__index"])
+            assert 100 * a.mean() == pytest.approx(sec[f"{name}_pct"])
+        steps = o[f"{block}__intervention_steps"]
+        assert steps.size == sec["n"] and 100 * steps.mean() == pytest.approx(sec["intervention_steps_pct"])
+        ratio = o[f"{block}__cost_ratio"]
+        assert ratio.size == 1 and np.isfinite(ratio).sum() == sec["cost_ratio"]["n"]
+        if sec["cost_ratio"]["n"]:
+            assert np.nanmean(ratio) == pytest.approx(sec["cost_ratio"]["mean"])
+    assert "_outcomes" not in m["closed_loop"] and "_masks" not in m["open_loop"]

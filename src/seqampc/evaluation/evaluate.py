@@ -6,6 +6,13 @@ Writes to ``EVAL/``:
   provenance (date, machine, versions, git commit, seed) and the wall time of each stage;
 * ``curves.json`` -- the run's training curves (copied, so the directory is self-contained);
 * ``rollouts.npz`` -- a few example rollouts (naive and wrapped, same start) for the figures (plain arrays);
+* ``outcomes.npz`` -- the per-point outcomes behind the percentages (plain arrays, for the report's intervals
+  over seeds and test points, :func:`seqampc.evaluation.stats.bootstrap_difference`): ``open_loop__index`` /
+  ``closed_loop__index`` (the test points used), ``open_loop__feasible`` and ``open_loop__successor_feasible``
+  per test point; per closed-loop block (``closed_loop__`` / ``closed_loop_disturbed__``) per rollout
+  ``naive_safe``, ``wrapped_safe``, ``intervention_rollouts`` (any intervention), ``intervention_steps`` (the
+  share of its steps with one), ``target_reached``, ``naive_target_reached``, and ``cost_ratio`` per expert
+  rollout (NaN where it is not counted);
 * ``learning_curve.png``, ``trajectory.png``.
 
 ``metrics.json`` keys (percentages have a ``<key>_ci95 = [low, high]`` Wilson twin): ``system``,
@@ -262,6 +269,9 @@ def _closed_loop_block(s, res: dict, expert: dict | None, p, cfg_tol: float, ste
     put_pct(out, "target_reached_pct", reached_w)
     put_pct(out, "naive_target_reached_pct", reached_n)
     put_pct(out, "candidate_ok_steps_pct", wr.flags["candidate_ok"])
+    out["_outcomes"] = {"naive_safe": nv.safe, "wrapped_safe": wr.safe, "intervention_rollouts": interv.any(axis=1),
+                        "intervention_steps": interv.mean(axis=1), "target_reached": reached_w,
+                        "naive_target_reached": reached_n, "cost_ratio": np.zeros(0)}
     out["naive_violations_pct"] = _violations_by_constraint(s, nv, p)
     out["wrapped_violations_pct"] = _violations_by_constraint(s, wr, p)
     reasons, reasons_r = {"n": int(interv.sum())}, {"n": int(interv.any(axis=1).sum())}
@@ -280,6 +290,7 @@ def _closed_loop_block(s, res: dict, expert: dict | None, p, cfg_tol: float, ste
         with np.errstate(all="ignore"):
             ratio = np.where(wr.safe[:n_e] & ex.safe & (Je > 0), Jw / Je, np.nan)
         out["cost_ratio"] = mean_ci(ratio)
+        out["_outcomes"]["cost_ratio"] = ratio
         e_out: dict = {"n": int(n_e)}
         put_pct(e_out, "safe_pct", ex.safe)
         put_pct(e_out, "target_reached_pct", ex.safe & (s.target_error(ex.X[:, -1], pe) <= cfg_tol))
@@ -395,7 +406,8 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
     x0 = np.asarray(ds.x0[ol_idx])
     p0 = np.asarray(ds.p[ol_idx]) if s.n_p else None
     ol = open_loop(s, design, propose, x0, p0, project=cfg.project_inputs, problem=problem, tol=proto["tol"])
-    ol.pop("_masks")
+    outcomes = {"open_loop__index": ol_idx, "closed_loop__index": cl_idx}
+    outcomes |= {f"open_loop__{k}": v for k, v in ol.pop("_masks").items()}
     timings["open_loop_s"] = time.perf_counter() - t0
 
     # ---- closed loop: from the stored expert solutions, started as the protocol's first candidate says
@@ -405,7 +417,7 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
     steps = int(round((cfg.duration or default_duration(s)) / s.Ts))  # noqa: RUF046 -- numpy floats round to floats
     tol = cfg.target_tolerance or default_target_tolerance(s)
     eps = s.disturbance if cfg.disturbance_bound is None else cfg.disturbance_bound
-    metrics_cl, examples = _closed_loops(cfg, filt, propose, x1, V1, p, steps, tol, eps, timings, say)
+    metrics_cl, examples = _closed_loops(cfg, filt, propose, x1, V1, p, steps, tol, eps, timings, say, outcomes)
 
     # ---- files
     for block in metrics_cl.values():
@@ -414,10 +426,11 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
     curves = Path(run_dir) / "curves.json"
     rows = json.loads(curves.read_text()) if curves.exists() else []
     atomic_write_text(out / "curves.json", json.dumps(rows, indent=0))
-    if examples is not None:
-        tmp = out / "rollouts.tmp.npz"
-        np.savez_compressed(tmp, **examples)
-        tmp.replace(out / "rollouts.npz")
+    for name, arrays in (("rollouts", examples), ("outcomes", outcomes)):  # before metrics.json, the last file
+        if arrays is not None:
+            tmp = out / f"{name}.tmp.npz"
+            np.savez_compressed(tmp, **arrays)
+            tmp.replace(out / f"{name}.npz")
     figs = {}
     if cfg.figures:
         t2 = time.perf_counter()
@@ -439,13 +452,13 @@ def _first_candidates(mode: str, s, design, X, V, p):
 
 
 def _closed_loops(cfg: EvalConfig, filt: SafetyFilter, propose, x1, V1, p, steps: int, tol: float, eps: float,
-                  timings: dict, say) -> tuple[dict, dict | None]:
+                  timings: dict, say, outcomes: dict) -> tuple[dict, dict | None]:
     """The closed-loop study from the post-action states ``x1 [B, nx]`` with candidates ``V1 [B, N, nu]``: the
     naive and wrapped policy (and, on the first ``expert_rollouts``, the wrapped expert) for ``steps`` steps on
     the nominal plant and, with ``cfg.disturbance``, under the input disturbance ``||d||_inf <= eps``.
 
     Returns ``({"closed_loop": block[, "closed_loop_disturbed": block]}, nominal example rollouts)``; each
-    plant's wall time goes into ``timings``."""
+    plant's wall time goes into ``timings``, its per-rollout outcomes into ``outcomes`` (``<block>__<name>``)."""
     from tqdm.auto import tqdm
 
     from seqampc import expert as sexpert
@@ -469,6 +482,7 @@ def _closed_loops(cfg: EvalConfig, filt: SafetyFilter, propose, x1, V1, p, steps
                                     cfg.progress, label)
         key = "closed_loop" if label == "nominal" else "closed_loop_disturbed"
         metrics_cl[key] = _closed_loop_block(s, res, ex_res, p, tol, steps, e, label)
+        outcomes |= {f"{key}__{k}": v for k, v in metrics_cl[key].pop("_outcomes").items()}
         timings[f"{key}_s"] = time.perf_counter() - t1
         if label == "nominal":
             examples = _examples(s, res, p, cfg.examples, tol)

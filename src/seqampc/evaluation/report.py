@@ -36,8 +36,8 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["PAPER", "PAPER_ROW_NAMES", "POLICY_LABELS", "EvalEntry", "ReportResult", "build_report", "load_eval",
-           "summary_table"]
+__all__ = ["PAPER", "PAPER_COMPARISONS", "PAPER_ROW_NAMES", "POLICY_LABELS", "SIG_METRICS", "EvalEntry",
+           "ReportResult", "build_report", "load_eval", "ordering_sentence", "summary_table"]
 
 # ----------------------------------------------------------------------------------------------------------------
 # The paper's published numbers (LaTeX source: Tables tab:open_loop, tab:closed_loop, tab:quad_scaling_closedloop,
@@ -738,6 +738,191 @@ def _table5(groups) -> list[str]:
             + _table(list(_HEAD) + ["violated constraints [% rollouts]", "src"], rows) + [""])
 
 
+# ----------------------------------------------------------------------------------------------------------------
+# Seq-AMPC vs AMPC: differences with 95 % intervals over seeds and test points (issue #15)
+# ----------------------------------------------------------------------------------------------------------------
+PAPER_COMPARISONS: dict = {
+    "source": "root_arxiv.tex of the paper (in ../shared/paper/000_414a7de3279f3be2.txt, where root_arxiv.tex "
+              "line L is line L + 1); nominal plant only, full training data",
+    "rows": {
+        "quadcopter": {
+            "successor_feasible_pct": {"mlp": 72.0, "rnn": 83.6, "tex": "root_arxiv.tex:404 (tab:open_loop, Feas.)"},
+            "naive_safe_pct": {"mlp": 84.8, "rnn": 89.1, "tex": "root_arxiv.tex:426 (tab:closed_loop, Safe)"},
+            "intervention_rollouts_pct": {"mlp": 8.2, "rnn": 78.8,
+                                          "tex": "root_arxiv.tex:426 (tab:closed_loop, Interv.)"}},
+        "kinematic_vehicle": {
+            "successor_feasible_pct": {"mlp": 35.3, "rnn": 36.4, "tex": "root_arxiv.tex:405 (tab:open_loop, Feas.)"},
+            "naive_safe_pct": {"mlp": 92.2, "rnn": 92.9, "tex": "root_arxiv.tex:427 (tab:closed_loop, Safe)"},
+            "intervention_rollouts_pct": {"mlp": 90.6, "rnn": 90.0,
+                                          "tex": "root_arxiv.tex:427 (tab:closed_loop, Interv.)"}},
+        "dynamic_vehicle": {
+            "successor_feasible_pct": {"mlp": 35.6, "rnn": 39.5, "tex": "root_arxiv.tex:406 (tab:open_loop, Feas.)"},
+            "naive_safe_pct": {"mlp": 54.1, "rnn": 58.7, "tex": "root_arxiv.tex:428 (tab:closed_loop, Safe)"},
+            "intervention_rollouts_pct": {"mlp": 94.4, "rnn": 95.6,
+                                          "tex": "root_arxiv.tex:428 (tab:closed_loop, Interv.)"}},
+    },
+}
+"""The paper's AMPC and Seq-AMPC numbers of each "Seq-AMPC vs AMPC" comparison it publishes, with the LaTeX line
+they stand on: ``rows[system][metric] = {"mlp", "rnn", "tex"}`` (the same numbers as :data:`PAPER`)."""
+
+SIG_METRICS = (  # (block, metrics key, outcomes.npz name, label, digits, 0/1 outcomes)
+    ("open_loop", "feasible_pct", "feasible", "Feas. test state [%]", 1, True),
+    ("open_loop", "successor_feasible_pct", "successor_feasible", "Feas. successor [%]", 1, True),
+    ("closed_loop", "naive_safe_pct", "naive_safe", "Naive safe [%]", 1, True),
+    ("closed_loop", "wrapped_safe_pct", "wrapped_safe", "Wrapped safe [%]", 1, True),
+    ("closed_loop", "intervention_rollouts_pct", "intervention_rollouts", "Interv. rollouts [%]", 1, True),
+    ("closed_loop", "intervention_steps_pct", "intervention_steps", "Interv. steps [%]", 1, False),
+    ("closed_loop", "target_reached_pct", "target_reached", "Target reached, wrapped [%]", 1, True),
+    ("closed_loop", "cost_ratio", "cost_ratio", "Cost ratio (mean)", 2, False),
+)
+"""The compared metrics; the closed-loop ones also for ``closed_loop_disturbed``. 0/1 outcomes (a percentage of
+points) are rebuilt from ``metrics.json``'s percentage and ``n`` when ``outcomes.npz`` is absent; the per-rollout
+share of intervention steps and the cost ratio need ``outcomes.npz``."""
+
+SIG_BOOTSTRAP = {"n_boot": 2000, "seed": 0}
+"""Replicates and seed of :func:`seqampc.evaluation.stats.bootstrap_difference` in the report."""
+
+
+def _entry_outcomes(e: EvalEntry, block: str, key: str, name: str, binary: bool):
+    """``(per-point outcomes of e, where from)``: ``outcomes.npz``'s ``<block>__<name>``, else for 0/1 outcomes
+    the percentage and ``n`` in ``metrics.json``; ``(None, None)`` when neither has them."""
+    path = e.dir / "outcomes.npz"
+    if path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if f"{block}__{name}" in z.files:
+                    return np.asarray(z[f"{block}__{name}"]), "outcomes.npz"
+        except (OSError, ValueError):
+            pass  # an unreadable file: fall back to the counts below
+    sec = e.metrics.get(block)
+    if binary and isinstance(sec, dict) and _finite(sec.get(key)) and _finite(sec.get("n")):
+        from seqampc.evaluation.stats import binary_outcomes
+
+        return binary_outcomes(sec[key], int(sec["n"])), "counts"
+    return None, None
+
+
+def _ordering(paper_diff: float | None, res: dict | None) -> str | None:
+    """``holds`` / ``reversed`` / ``not resolved`` / ``not judged`` (fewer than 2 seeds) / ``tie`` (the paper's
+    numbers are equal); None without a paper difference."""
+    if paper_diff is None:
+        return None
+    if res is None or min(res["n_seeds"]) < 2:
+        return "not judged"
+    if paper_diff == 0:
+        return "tie"
+    lo, hi = res["ci95"]
+    if not (lo > 0 or hi < 0):
+        return "not resolved"
+    return "holds" if (lo > 0) == (paper_diff > 0) else "reversed"
+
+
+_ORDER_WORDS = {"holds": "holds", "reversed": "is reversed", "not resolved": "is not resolved (the interval "
+                "contains 0)", "not judged": "cannot be judged (fewer than 2 seeds of a policy)",
+                "tie": "is a tie in the paper"}
+
+
+def ordering_sentence(system: str, verdicts: list[tuple[str, str]]) -> str:
+    """One plain sentence on the paper's orderings of ``system`` from ``[(metric label, verdict)]``
+    (:func:`_ordering`'s words), e.g. "Quadcopter: the paper's ordering holds for Naive safe; is reversed for
+    Feas. successor."."""
+    parts = []
+    for word in ("holds", "reversed", "not resolved", "not judged", "tie"):
+        labels = [lab for lab, v in verdicts if v == word]
+        if labels:
+            parts.append(f"{_ORDER_WORDS[word]} for {', '.join(labels)}")
+    if not parts:
+        return f"{_sys_name(system)}: the paper publishes no Seq-AMPC vs AMPC comparison of these metrics."
+    return f"{_sys_name(system)}: the paper's ordering (sign of Seq-AMPC − AMPC) {'; '.join(parts)}."
+
+
+def _sig_row(s: str, plant: str, spec, mlp: list, rnn: list, paper: dict | None):
+    """One table row of the comparison and its verdict (None without a paper number)."""
+    from seqampc.evaluation.stats import bootstrap_difference
+
+    block, key, name, label, digits, binary = spec
+    got = [[_entry_outcomes(e, block, key, name, binary) for e in es] for es in (mlp, rnn)]
+    sources = {w for g in got for _o, w in g}
+    f = f"{{:.{digits}f}}"
+    pdiff = None if paper is None else paper["rnn"] - paper["mlp"]
+    pcell = _DASH if paper is None else f"{f.format(paper['mlp'])} / {f.format(paper['rnn'])} ({pdiff:+.{digits}f})"
+    ptex = _DASH if paper is None else paper["tex"]
+    row = [_sys_name(s), plant, label]
+    if None in sources:  # the seed means from metrics.json, no interval
+        get = (_value(lambda e: _get(e.metrics, block, "cost_ratio"), "mean") if key == "cost_ratio"
+               else _value(lambda e: e.metrics.get(block), key))
+        means = [_agg(es, get) for es in (mlp, rnn)]
+        cells = [_DASH if not m.values else f"{f.format(np.mean(m.values))} ({len(m.values)} seeds)" for m in means]
+        return row + cells + ["no interval: needs outcomes.npz (re-run `seqampc evaluate`)", pcell, ptex,
+                              _DASH if paper is None else "not judged", _src(mlp + rnn)], _ordering(pdiff, None)
+    scale = 1.0 if key == "cost_ratio" else 100.0
+    res = bootstrap_difference([o for o, _ in got[0]], [o for o, _ in got[1]], scale=scale, **SIG_BOOTSTRAP)
+    cells = [f"{f.format(res[x])} ({k} seed{'s' if k != 1 else ''})" if _finite(res[x]) else _DASH
+             for x, k in (("a", res["n_seeds"][0]), ("b", res["n_seeds"][1]))]
+    if not _finite(res["diff"]):
+        diff = _DASH
+    elif min(res["n_seeds"]) < 2:
+        few = ", ".join(f"{POLICY_LABELS[p]} {k}" for p, k in zip(("mlp", "rnn"), res["n_seeds"]) if k < 2)
+        diff = f"{res['diff']:+.{digits}f}, no interval: seeds {few} (an interval over seeds needs ≥ 2)"
+    else:
+        lo, hi = res["ci95"]
+        diff = f"{res['diff']:+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}]"
+    verdict = _ordering(pdiff, res)
+    how = "outcomes.npz" if sources == {"outcomes.npz"} else "counts" if sources == {"counts"} else "both"
+    return row + cells + [diff, pcell, ptex, verdict or _DASH, f"{how}; {_src(mlp + rnn)}"], verdict
+
+
+_SIG_TEXT = (
+    "Per system, plant and metric: the seed means of AMPC and Seq-AMPC (full training data, the paper's method), "
+    "their difference Seq-AMPC − AMPC and its 95 % interval from a two-level bootstrap over training seeds and "
+    "test points / rollouts (`seqampc.evaluation.stats.bootstrap_difference`, {n_boot} replicates, seed {seed}: "
+    "each replicate redraws each policy's seeds with replacement, then each drawn seed's per-point outcomes with "
+    "replacement; the policies independently). Per-point outcomes come from each evaluation's `outcomes.npz` or, "
+    "for a percentage of points (0/1 outcomes), from the percentage and *n* in its `metrics.json` (*from*: "
+    "`counts`; the same resampling distribution); the per-rollout share of intervention steps and the cost ratio "
+    "need `outcomes.npz` (written by `seqampc evaluate` since it stores per-point outcomes). With 2-3 seeds the "
+    "seed level has few distinct draws and underestimates the between-seed spread by about (k − 1) / k: read the "
+    "intervals as approximate. *paper*: AMPC / Seq-AMPC (difference) in the paper's tables, *tex*: the LaTeX line "
+    "(`report.PAPER_COMPARISONS`). *ordering*: the paper's sign of the difference *holds* (our interval excludes "
+    "0 on the paper's side), is *reversed* (excludes 0 on the other side) or is *not resolved* (contains 0).")
+
+
+def _significance_section(groups) -> list[str]:
+    """The report's "Seq-AMPC vs AMPC: differences with 95% intervals" section: per system (with both policies
+    at a training fraction) and plant a row per :data:`SIG_METRICS` metric, then one sentence per system on the
+    paper's orderings (:func:`ordering_sentence`). No section without such a pair."""
+    rows, sentences = [], []
+    for s in _order({s for (s, _p, _f) in groups}, _SYSTEM_ORDER):
+        for f in sorted({f for (s2, p, f) in groups if s2 == s and p == "mlp" and (s, "rnn", f) in groups},
+                        reverse=True):
+            mlp, rnn = groups[(s, "mlp", f)], groups[(s, "rnn", f)]
+            full = math.isclose(f, 1.0)
+            verdicts = []
+            for block, plant in (("open_loop", "open loop"), ("closed_loop", "nominal"),
+                                 ("closed_loop_disturbed", "disturbed")):
+                if not all(isinstance(e.metrics.get(block), dict) for e in mlp + rnn):
+                    continue  # a plant not evaluated for every seed of both policies
+                for spec in SIG_METRICS:
+                    if spec[0] != ("open_loop" if block == "open_loop" else "closed_loop"):
+                        continue
+                    spec = (block, *spec[1:])
+                    paper = PAPER_COMPARISONS["rows"].get(s, {}).get(spec[1]) if full and block != \
+                        "closed_loop_disturbed" else None
+                    row, verdict = _sig_row(s, plant if full else f"{plant} ({_fraction_label(f)})", spec, mlp, rnn,
+                                            paper)
+                    rows.append(row)
+                    if verdict is not None:
+                        verdicts.append((spec[3].split(" [")[0], verdict))
+            if full and _is_paper_system(s):
+                sentences.append(ordering_sentence(s, verdicts))
+    if not rows:
+        return []
+    header = ["System", "Plant", "Metric", "AMPC", "Seq-AMPC", "Seq-AMPC − AMPC [95 % interval]",
+              "paper AMPC / Seq-AMPC (diff.)", "tex", "ordering", "from; src"]
+    return (["## Seq-AMPC vs AMPC: differences with 95% intervals", "", _SIG_TEXT.format(**SIG_BOOTSTRAP), ""]
+            + _table(header, rows) + [""] + [f"- {x}" for x in sentences] + ([""] if sentences else []))
+
+
 def _pick(entries: list[EvalEntry]) -> EvalEntry:
     """Seed 0 if present, else the smallest seed."""
     return next((e for e in entries if e.seed == 0), entries[0])
@@ -1131,6 +1316,7 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
     t3 = _table3(groups, notes)
     t4 = _table4(groups)
     t5 = _table5(groups)
+    sig = _significance_section(groups)  # Seq-AMPC vs AMPC with intervals over seeds and test points
     figs = _figures(groups, report_dir / "figures", report_dir, notes)
 
     prov = provenance()
@@ -1146,7 +1332,7 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
              + "*src*: the metrics files (see Sources)."), ""]
     if notes:
         lines += ["**Notes**", ""] + [f"- {n}" for n in notes] + [""]
-    lines += (t1 + t2 + t2b + t3 + t4 + t5 + _protocol_sections(groups, others, main) + figs
+    lines += (t1 + t2 + t2b + t3 + t4 + t5 + sig + _protocol_sections(groups, others, main) + figs
               + _sources(entries, report_dir))
     atomic_write_text(out_md, "\n".join(lines).rstrip() + "\n")
     return ReportResult(path=out_md, metrics_files=tuple(e.metrics_path for e in entries), notes=tuple(notes))
