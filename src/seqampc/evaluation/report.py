@@ -11,6 +11,10 @@ them by ``(system, policy, training.fraction)`` (and the closed-loop plant), and
   it is missing;
 * Table 4, reasons for applying the safe candidate, per intervention step and per intervention rollout;
 * Table 5, the constraints the naive rollouts violated;
+* "Seq-AMPC vs AMPC: differences with 95% intervals" (:func:`_significance_section`): per system, plant and
+  metric the difference with a two-level bootstrap interval over seeds and test points
+  (:func:`seqampc.evaluation.stats.bootstrap_difference`), the paper's difference (:data:`PAPER_COMPARISONS`)
+  and one sentence per system on whether the paper's ordering holds;
 * per system a learning-curve figure (both policies) and the naive-vs-safe trajectory figure (``figures/``);
 * the list of every ``metrics.json`` used (paths relative to the report) with its provenance.
 

@@ -1,4 +1,5 @@
-"""Interval estimates used by every reported number (percentages with Wilson intervals, means with t-ish CIs)."""
+"""Interval estimates used by every reported number (percentages with Wilson intervals, means with t-ish CIs)
+and the two-level (seeds, test points) bootstrap of a difference between two policies."""
 
 from __future__ import annotations
 
