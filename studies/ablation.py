@@ -187,6 +187,12 @@ def under_gate(lever: Config, gate: Config) -> Config:
                   gamma=gate.gamma, runs_of=lever.name, expert_rollouts=gate.expert_rollouts)
 
 
+def source_of(cfg: Config) -> Config:
+    """The configuration whose runs ``cfg`` evaluates: itself, or for a gate or ``<lever>+<gate>`` configuration
+    the one it names in ``runs_of`` with the strict gate (same data, loss and DAgger: the same runs)."""
+    return cfg if cfg.runs_of is None else dataclasses.replace(cfg, name=cfg.runs_of, gate="strict", gamma=1.0)
+
+
 def _judge(b: SystemBudget, name: str, recs: list[dict], ref: list[dict], metric: str, sense: str,
            against: str, cfg: Config) -> dict:
     """One decision row: does ``recs`` beat ``ref`` on ``metric`` by more than the threshold, safely?"""
@@ -430,7 +436,7 @@ class Ablation:
         (dst / "unavailable.json").unlink(missing_ok=True)
         recs = []
         for seed in self.b.seeds:
-            src = cfg if cfg.runs_of is None else dataclasses.replace(cfg, name=cfg.runs_of, gate="strict")
+            src = source_of(cfg)
             run = self.run(src, seed)
             m = self.evaluate(cfg, seed, run)
             st = {r["stage"]: r["wall_s"] for r in self.stages.rows}

@@ -128,6 +128,11 @@ def test_rule_picks_the_gate_first_then_judges_training_levers_with_it(ab):
     assert best.levers == ("feasibility loss", "cost loss", "gate decrease (gamma 0.1)")
     one = ab.under_gate(next(c for c in ab.single_levers(b) if c.name == "feasibility"), gate)
     assert one.signature() == ab.Config("x", (), train=dict(b.feasibility), gate="decrease", gamma=0.1).signature()
+    cfgs = {c.name: c for c in ab.single_levers(b)}
+    for lever in ab.training_levers(b):  # a gated configuration evaluates exactly the lever's own runs
+        src = ab.source_of(ab.under_gate(lever, gate))
+        assert src.name == lever.name and src.signature() == cfgs[lever.name].signature()
+    assert ab.source_of(cfgs["gate_decrease_g0.1"]).signature() == cfgs["baseline"].signature()
     assert ab._order(["best", "cost+gate_decrease_g0.1", "feasibility+gate_decrease_g0.1", "gate_leq",
                       "baseline"]) == ["baseline", "gate_leq", "feasibility+gate_decrease_g0.1",
                                        "cost+gate_decrease_g0.1", "best"]
