@@ -79,6 +79,10 @@ class SystemBudget:
     quadcopter yes, vehicles no); only then may the decrease gate enter the best combination."""
     workers: int = 1
     """Generation processes."""
+    extra: tuple[tuple[str, ...], ...] = ()
+    """Combinations measured beyond the rule (each a tuple of single-lever names, at most one gate): the rule adds
+    levers that help alone, so it cannot see two levers that only help together; these rows show two such
+    candidates with their numbers. They are labelled and never become the best combination."""
 
 
 BUDGET: dict[str, SystemBudget] = {
@@ -92,7 +96,7 @@ BUDGET: dict[str, SystemBudget] = {
         augment={"copies": 1, "tube_scale": 0.5, "stages": "all"},
         cost={"cost_weight": 1.0},
         dagger={"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10},
-        decrease_valid=False),
+        decrease_valid=False, extra=(("margin", "feasibility", "augment"),)),
     "quadcopter": SystemBudget(
         "quadcopter", seeds=(0, 1, 2), n_train=5000, n_val=500, n_test=500, preset="compact",
         expert={"max_iter": 36},
@@ -104,7 +108,7 @@ BUDGET: dict[str, SystemBudget] = {
         cost={"cost_weight": 1.0},
         augment={"copies": 1, "tube_scale": 0.5, "stages": "all"},
         dagger={"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10},
-        extra_gammas=(0.1,), decrease_valid=True),
+        extra_gammas=(0.1,), decrease_valid=True, extra=(("feasibility", "dagger", "gate_decrease_g0.1"),)),
 }
 """The stated budget (2-core CPU machine shared with other jobs; everything in about two hours)."""
 
@@ -130,6 +134,8 @@ class Config:
     expert_rollouts: int | None = None
     """Expert rollouts of its evaluations (None: the budget's). The gate variants run fewer: the wrapped expert's
     closed loop is cached per gate, and the acceptance check takes the expert's target rate from the baseline."""
+    beyond_rule: bool = False
+    """A combination of :attr:`SystemBudget.extra`: measured and shown, never chosen by the rule."""
 
     def signature(self) -> tuple:
         return (self.margin, self.augment, self.dagger, tuple(sorted(self.train.items())), self.gate, self.gamma)
@@ -172,6 +178,23 @@ def _mean_std(vals: list[float]) -> tuple[float, float, int]:
     m = sum(vals) / len(vals)
     sd = math.sqrt(sum((v - m) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else 0.0
     return m, sd, len(vals)
+
+
+def combination(b: SystemBudget, names: tuple[str, ...]) -> Config:
+    """The configuration combining the single levers ``names`` (at most one gate), marked ``beyond_rule``."""
+    cfgs = {c.name: c for c in single_levers(b)}
+    parts = [cfgs[n] for n in names]
+    gates = [c for c in parts if c.runs_of is not None]
+    if len(gates) > 1:
+        raise ValueError(f"combination {names}: more than one gate")
+    train: dict = {}
+    for c in parts:
+        train.update(c.train)
+    g = gates[0] if gates else None
+    return Config("+".join(names), tuple(lv for c in parts for lv in c.levers), margin=any(c.margin for c in parts),
+                  augment=any(c.augment for c in parts), dagger=any(c.dagger for c in parts), train=train,
+                  gate=g.gate if g else "strict", gamma=g.gamma if g else 1.0,
+                  expert_rollouts=g.expert_rollouts if g else None, beyond_rule=True)
 
 
 def training_levers(b: SystemBudget) -> list[Config]:
@@ -397,7 +420,8 @@ class Ablation:
 
     def dagger(self, cfg: Config, seed: int, data, va: Path, run: Path, tcfg) -> Path:
         """``seqampc aggregate``: DAgger rounds from the trained run of the same data and loss (warm start)."""
-        base = dataclasses.replace(cfg, dagger=False)  # the same data and loss without DAgger: an existing run
+        # the same data and loss without DAgger (and with the strict gate, which training does not see): a run
+        base = dataclasses.replace(cfg, dagger=False, gate="strict", gamma=1.0, beyond_rule=False)
         same = next((c for c in single_levers(self.b) if c.signature() == base.signature()), None)
         start = self.run(dataclasses.replace(base, name=same.name) if same else base, seed)
         d = self.b.dagger
@@ -473,6 +497,8 @@ class Ablation:
         same = next((c for c in known if c.signature() == best.signature()), None)
         _write(self.results / "ablation" / self.b.system / "decision.json",
                {"best": dataclasses.asdict(best), "rows": rows, "same_as": same.name if same else None})
+        for names in self.b.extra:
+            self.config(combination(self.b, names))
         if same is None or not results.get(same.name):
             self.config(best)
             return
@@ -611,7 +637,8 @@ def _system_table(entry: dict) -> list[str]:
         recs = entry["configs"][name]
         levers = ", ".join(recs[0]["levers"]) or "none"
         seeds = f"{len(recs)} ({', '.join(str(r['seed']) for r in recs)})"
-        cells = [name, levers, seeds, _n_line(recs)] + [_cell(recs, m) for _, m in _COLUMNS]
+        mark = " (beyond the rule)" if recs[0].get("configuration", {}).get("beyond_rule") else ""
+        cells = [name + mark, levers, seeds, _n_line(recs)] + [_cell(recs, m) for _, m in _COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 

@@ -138,6 +138,21 @@ def test_rule_picks_the_gate_first_then_judges_training_levers_with_it(ab):
                                        "cost+gate_decrease_g0.1", "best"]
 
 
+def test_combinations_beyond_the_rule_are_measured_but_never_chosen(ab):
+    b = ab.BUDGET["quadcopter"]
+    assert b.extra == (("feasibility", "dagger", "gate_decrease_g0.1"),)
+    c = ab.combination(b, b.extra[0])
+    assert c.beyond_rule and c.dagger and not c.margin and c.train == b.feasibility
+    assert (c.gate, c.gamma, c.runs_of) == ("decrease", 0.1, None)
+    assert c.levers == ("feasibility loss", "DAgger", "gate decrease (gamma 0.1)")
+    with pytest.raises(ValueError, match="more than one gate"):
+        ab.combination(b, ("gate_leq", "gate_decrease"))
+    extra = ab.record(b.system, c, 0, _metrics(1.0, 99.0, 100.0), b, {}, "python x.py")
+    recs = _records(ab, {"baseline": [(84.0, 20.0, 100.0)] * 3}, "quadcopter")
+    best, rows = ab.choose_best(b, recs | {c.name: [extra] * 3})
+    assert best.levers == () and c.name not in {r["config"] for r in rows}
+
+
 def test_acceptance_rows_say_how_far_each_target_is_missed(ab):
     recs = _records(ab, {"margin": _KIN["margin"]})["margin"]
     rows = ab.acceptance("kinematic_vehicle", recs)
