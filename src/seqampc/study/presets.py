@@ -207,6 +207,9 @@ class StudyConfig:
         return dataclasses.asdict(self)
 
 
+_FEASIBILITY_LOSS = {"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibility_margin": 0.05}
+"""The feasibility-aware loss at the ablation's settings (studies/ablation.py BUDGET; results/ABLATION.md)."""
+
 PRESETS: dict[str, StudyConfig] = {
     # README's run command: kinematic vehicle, small, ~3.5 min on 2 cores (measured: README "Quick start")
     "demo": StudyConfig(
@@ -267,20 +270,23 @@ PRESETS: dict[str, StudyConfig] = {
                         fractions=(1.0, 0.25, 0.1), preset="compact", expert={"max_iter": 36},
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},
                         anchor_protocol=True,
-                        # TODO(coordinator): the ablation's best quadcopter levers (results/ABLATION.md); placeholder
-                        improved={"feasibility_weight": 1.0, "gate": "decrease", "gamma": 0.1}),
+                        # the ablation's best (results/ABLATION.md) is DAgger + the decrease gate, gamma 0.1; the
+                        # study runs no DAgger rounds, so its improved rows are the gate alone (45% intervention steps
+                        # in the ablation, against 32% with DAgger); the training levers all raised them with it
+                        improved={"gate": "decrease", "gamma": 0.1}),
             SystemStudy("kinematic_vehicle", n_train=55000, n_val=2000, n_test=1000,
                         train={"epochs": 50, "patience": 30},
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},
                         anchor_protocol=True,
-                        # TODO(coordinator): the ablation's best kinematic-vehicle levers; placeholder
-                        improved={"feasibility_weight": 1.0}),
+                        # the ablation's best: the feasibility-aware loss alone (results/ABLATION.md)
+                        improved=dict(_FEASIBILITY_LOSS)),
             SystemStudy("dynamic_vehicle", n_train=116000, n_val=2000, n_test=1000,
                         train={"epochs": 20, "patience": 10},
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
                         disturbance_seeds=(0,), expert={"max_iter": 60}, anchor_protocol=True,
-                        # TODO(coordinator): levers for the dynamic vehicle (not ablated); placeholder
-                        improved={"feasibility_weight": 1.0}),
+                        # not ablated: the kinematic vehicle's best, carried over (the same braking terminal set,
+                        # on which the decrease gate is not valid either)
+                        improved=dict(_FEASIBILITY_LOSS)),
         ),
     ),
 }
