@@ -4,11 +4,13 @@
     python studies/export_results.py --report-only results/
 
 Copies: ``study.json`` (config + provenance), ``stages.json`` (wall time and machine of every stage), every
-``eval/<system>/<run>/{metrics.json,curves.json,rollouts.npz,*.png}``, every run's ``run.json``/``curves.csv``, the
-dataset manifests (``data/<system>/<split>/manifest.json``: the Zarr group attributes without the arrays), then
-rebuilds ``REPORT.md`` and ``figures/`` from the copied metrics (so the report's paths point inside results/),
-adds the "Improved controller (ablation's best configuration)" section from ``results/ablation/`` when the ablation
-(``studies/ablation.py``) has run, and appends ``studies/discussion_<preset>.md`` when it exists.
+``eval/<system>/<run>/{metrics.json,curves.json,rollouts.npz,*.png}``, every run's ``run.json``/``curves.csv``,
+the DAgger rounds of the improved runs (``runs/<system>/<run>/{aggregate.json,rounds.csv,round_<k>/metrics.json}``
+and each round's run files), the dataset manifests (``data/<system>/<split>/manifest.json``: the Zarr group
+attributes without the arrays), then rebuilds ``REPORT.md`` and ``figures/`` from the copied metrics (so the
+report's paths point inside results/), adds the "Improved controller (ablation's best configuration)" section from
+``results/ablation/`` when the ablation (``studies/ablation.py``) has run, and appends
+``studies/discussion_<preset>.md`` when it exists.
 
 ``--report-only RESULTS`` copies nothing: it re-renders ``RESULTS/REPORT.md`` and ``RESULTS/figures/`` in place
 from the metrics already there, through the same code (``render_report``) as the export, so a change to the report
@@ -107,6 +109,13 @@ def main(src: str, dst: str) -> int:
         for name in ("run.json", "curves.csv", "policy.json"):
             if (r.parent / name).exists():
                 shutil.copy2(r.parent / name, out / name)
+    for a in sorted(src_p.glob("runs/*/*/aggregate.json")):  # DAgger rounds (seqampc aggregate): not their data
+        files = [a, a.parent / "rounds.csv", *a.parent.glob("round_*/metrics.json"),
+                 *(r / n for r in a.parent.glob("round_*/run") for n in ("run.json", "curves.csv", "policy.json"))]
+        for f in (f for f in files if f.is_file()):
+            out = dst_p / f.relative_to(src_p)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(f, out)
     for z in sorted(src_p.glob("data/*/*/zarr.json")):
         ds = data.open_dataset(z.parent)
         out = dst_p / z.parent.relative_to(src_p)

@@ -330,3 +330,18 @@ def test_aggregate_names_its_own_option_for_a_missing_run(kin, tmp_path, capsys)
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.count("\n") == 0 and err.startswith("error: --run ") and "does not exist" in err
     assert "--init-from" not in err
+
+
+def test_is_finished_holds_exactly_for_a_complete_folder_of_the_same_identity(kin, source_run, dagger_once,
+                                                                              tmp_path):
+    from seqampc.aggregation import AggregateConfig, is_finished
+
+    tr, va = kin
+    run = source_run[1].run_dir
+    out, _ = dagger_once
+    assert is_finished(out, run, tr, va, AggregateConfig(**TINY))
+    assert is_finished(out, run, tr, va, AggregateConfig(**{**TINY, "workers": 2}))  # not of the identity
+    assert not is_finished(out, run, tr, va, AggregateConfig(**{**TINY, "rounds": 2}))  # round 2 missing
+    assert not is_finished(out, run, tr, va, AggregateConfig(**{**TINY, "epochs": 3}))  # other settings
+    assert not is_finished(out, run, va, va, AggregateConfig(**TINY))  # other data
+    assert not is_finished(tmp_path / "none", run, tr, va, AggregateConfig(**TINY))  # no folder: never raises

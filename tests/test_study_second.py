@@ -138,6 +138,10 @@ def test_second_preset_shape():
     cfg = _preset("second").select(None, None)  # what `seqampc study --preset second` builds first
     sizes = {st.system: st.n_train for st in cfg.systems}
     assert sizes == {"quadcopter": 96000, "kinematic_vehicle": 55000, "dynamic_vehicle": 116000}
+    quad = next(st for st in cfg.systems if st.system == "quadcopter")
+    assert quad.improved == {"dagger": {"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10},
+                             "gate": "decrease", "gamma": 0.1}  # the ablation's best (results/ABLATION.md)
+    assert not quad.improved_trains and not any(st.dagger for st in cfg.systems if st is not quad)
     for st in cfg.systems:
         assert tuple(st.seeds or cfg.seeds) == (0, 1, 2) and st.anchor_protocol and st.improved
         epochs = {st.train_config(p, improved=imp).epochs for p, imp in (("mlp", False), ("rnn", False),
@@ -163,3 +167,92 @@ def test_wall_time_estimate_reproduces_the_full_study_it_is_scaled_from():
     kin_full, kin_second = full["kinematic_vehicle"], second["kinematic_vehicle"]
     assert np.isclose(kin_second["generate"] / kin_full["generate"], (55000 + 2000 + 2 * 1000) / (3000 + 400 + 1000))
     assert second["total"] > full["total"]
+
+
+DAGGER = {"dagger": {"rounds": 1, "rollouts": 3, "steps": 10, "max_states": 4, "epochs": 1, "evaluate": False},
+          "gate": "decrease", "gamma": 0.1}
+"""The quadcopter's shape of ``second`` (DAgger + the decrease gate, no training levers) at CI scale."""
+DAGGER_RUN = "rnn_improved_dagger_s0"
+
+
+@pytest.fixture(scope="module")
+def dagger_study(tiny_study, tmp_path_factory):
+    """The tiny study's data and runs (copied) with DAgger as the improved controller: only the DAgger rounds from
+    ``rnn_s0`` and their evaluations run."""
+    import dataclasses
+    import shutil
+
+    from seqampc.study import run_study
+
+    src, _, _ = tiny_study
+    out = tmp_path_factory.mktemp("study_second_dagger")
+    for sub in ("data", "runs", "eval"):  # (not the tiny study's improved runs)
+        shutil.copytree(src / sub, out / sub, ignore=shutil.ignore_patterns("rnn_improved*"))
+    shutil.copy2(src / "study.json", out / "study.json")
+    cfg = _tiny()
+    cfg = dataclasses.replace(cfg, systems=(dataclasses.replace(cfg.systems[0], improved=DAGGER),))
+    logs: list[str] = []
+    res = run_study(cfg, out, device="cpu", progress=False, log=logs.append)
+    return out, cfg, res, logs
+
+
+@pytest.mark.slow
+def test_dagger_rounds_are_a_study_stage_and_their_last_round_is_evaluated(dagger_study, tmp_path):
+    from seqampc.study import run_study
+    from seqampc.training.warm import source_identity
+
+    out, cfg, res, logs = dagger_study
+    stages = [line[len("[stage] "):] for line in logs if line.startswith("[stage]")]
+    sys_ = "kinematic_vehicle"
+    assert stages == [f"{sys_}: dagger {DAGGER_RUN}", f"{sys_}: evaluate {DAGGER_RUN}",
+                      f"{sys_}: evaluate {DAGGER_RUN}_anchor", "report"]  # rnn_s0 is not trained twice
+    adir = out / "runs" / sys_ / DAGGER_RUN
+    round_run = adir / "round_1" / "run"
+    assert not (out / "runs" / sys_ / "rnn_improved_s0").exists()
+    rm = json.loads((adir / "round_1" / "metrics.json").read_text())
+    assert 0 < rm["states"]["labelled"] <= 4 and rm["train"]["epochs_run"] == 1
+    assert [e.name for e in res.evaluations][-2:] == [DAGGER_RUN, f"{DAGGER_RUN}_anchor"]
+    run_id = json.loads((round_run / "run.json").read_text())["identity"]
+    assert run_id["config"]["init_from"] == source_identity(out / "runs" / sys_ / "rnn_s0")  # started from rnn_s0
+    for en, gate in ((DAGGER_RUN, "decrease"), (f"{DAGGER_RUN}_anchor", "leq")):
+        m = json.loads((out / "eval" / sys_ / en / "metrics.json").read_text())
+        assert Path(m["run"]) == round_run and m["run_identity"] == run_id  # the final round's policy
+        assert m["training"]["dagger_rounds"] == 1 and m["protocol"]["gate"] == gate
+        assert m["closed_loop"]["wrapped_safe_pct"] == 100.0 or en.endswith("_anchor")  # (its untightened check)
+    plain = json.loads((out / "eval" / sys_ / "rnn_s0" / "metrics.json").read_text())
+    assert "dagger_rounds" not in plain["training"]
+    label = "Safe Seq-AMPC + DAgger (1 round), gate decrease (gamma 0.1) (RNN; not the paper's method)"
+    main = (out / "REPORT.md").read_text().partition("## Protocol (b)")[0]
+    t2 = main.partition("## Table 2: closed loop")[2].partition("## Table 3")[0]
+    assert t2.count(f"| {label} |") == 2  # nominal and disturbed
+    dst = tmp_path / "results"
+    assert _module("export_results").main(str(out), str(dst)) == 0
+    for f in ("aggregate.json", "rounds.csv", "round_1/metrics.json", "round_1/run/run.json"):
+        assert (dst / "runs" / sys_ / DAGGER_RUN / f).is_file(), f
+    assert not (dst / "runs" / sys_ / DAGGER_RUN / "round_1" / "data").exists()  # no datasets exported
+    again: list[str] = []
+    run_study(cfg, out, device="cpu", progress=False, write_report=False, log=again.append)
+    assert [line for line in again if line.startswith("[stage]")] == []
+    assert f"[skip] {sys_}: dagger {DAGGER_RUN} (already complete)" in again
+
+
+def test_dagger_fields_are_checked():
+    from seqampc.study import SystemStudy
+
+    base = {"n_train": 30, "n_val": 10, "n_test": 10, "evaluate": {"rollouts": 4}}
+    st = SystemStudy("quadcopter", **base, improved=DAGGER)
+    assert st.dagger and not st.improved_trains
+    acfg = st.dagger_config(seed=2, workers=3, progress=False)
+    assert (acfg.rounds, acfg.rollouts, acfg.max_states, acfg.epochs, acfg.seed, acfg.workers) == (1, 3, 4, 1, 2, 3)
+    assert st.train_config("rnn", improved=True) == st.train_config("rnn")  # "dagger" is no TrainConfig field
+    assert SystemStudy("quadcopter", **base, improved=IMPROVED).dagger_config() is None
+    both = SystemStudy("quadcopter", **base, improved={**IMPROVED, **DAGGER})
+    assert both.improved_trains and both.train_config("rnn", improved=True).feasibility_weight == 1.0
+    for bad, msg in (({"roundz": 1}, "improved dagger 'roundz': not a field of AggregateConfig"),
+                     ({"seed": 1}, "improved dagger 'seed': set per run"),
+                     ({"workers": 1}, "set per run"), ({"rounds": 0}, "improved dagger: rounds must be"),
+                     ({"beta": 2.0}, "beta must be in"), ([2], "must be a non-empty dict"),
+                     ({}, "must be a non-empty dict")):
+        with pytest.raises(SeqampcError, match=msg) as exc:
+            SystemStudy("quadcopter", **base, improved={"dagger": bad})
+        assert "\n" not in str(exc.value)

@@ -6,9 +6,11 @@
 >>> res.rounds[-1].metrics["rollouts_after"]["intervention_steps_pct"]            # doctest: +SKIP
 
 The rounds: :mod:`seqampc.aggregation.loop`; labelling given states: :mod:`seqampc.data.label`; the warm start:
-:mod:`seqampc.training.warm`; the ``seqampc aggregate`` command: :mod:`seqampc.aggregation.command`.
+:mod:`seqampc.training.warm`; the ``seqampc aggregate`` command: :mod:`seqampc.aggregation.command`;
+:func:`is_finished` tells whether a rounds folder is complete for a config (the study's skip test).
 """
 
-from seqampc.aggregation.loop import AggregateConfig, AggregateResult, RoundResult, aggregate, collect_states
+from seqampc.aggregation.loop import (AggregateConfig, AggregateResult, RoundResult, aggregate, collect_states,
+                                      is_finished)
 
-__all__ = ["AggregateConfig", "AggregateResult", "RoundResult", "aggregate", "collect_states"]
+__all__ = ["AggregateConfig", "AggregateResult", "RoundResult", "aggregate", "collect_states", "is_finished"]

@@ -45,7 +45,7 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.utils.io import atomic_open, atomic_write_text
 
-__all__ = ["AggregateConfig", "AggregateResult", "RoundResult", "aggregate", "collect_states"]
+__all__ = ["AggregateConfig", "AggregateResult", "RoundResult", "aggregate", "collect_states", "is_finished"]
 
 _NOT_IDENTITY = ("rounds", "workers", "progress")
 """AggregateConfig fields that may change when ``DIR`` is resumed."""
@@ -269,6 +269,22 @@ def _identity(cfg: AggregateConfig, run: Path, ds, val) -> dict:
 
     return json.loads(json.dumps({"config": cfg.identity(), "run": source_identity(run), "data": ds.manifest()["hash"],
                                   "val": val.manifest()["hash"]}))
+
+
+def is_finished(out, run_dir, data_dir, val_dir, cfg: AggregateConfig) -> bool:
+    """True iff :func:`aggregate` with these arguments would change nothing in ``out``: its ``aggregate.json``
+    holds this identity and rounds ``1 .. cfg.rounds`` have their ``metrics.json`` (never raises: a missing,
+    foreign or unreadable folder is not finished, and :func:`aggregate` itself says what is wrong)."""
+    from seqampc import data
+
+    out = Path(out)
+    try:
+        found = json.loads((out / "aggregate.json").read_text()).get("identity")
+        ds, val = data.open_union(data_dir, "--data"), data.open_union(val_dir, "--val")
+        same = found == _identity(cfg, Path(run_dir), ds, val)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, SeqampcError):
+        return False
+    return same and all((out / f"round_{k}" / "metrics.json").is_file() for k in range(1, cfg.rounds + 1))
 
 
 def _collect(cfg: AggregateConfig, k: int, policy, ds, starts, rd: Path, expert, say) -> tuple[dict, dict]:

@@ -17,7 +17,8 @@ Writes to ``EVAL/``:
 
 ``metrics.json`` keys (percentages have a ``<key>_ci95 = [low, high]`` Wilson twin): ``system``,
 ``system_config``, ``policy`` (``mlp``/``rnn``), ``policy_label``, ``seed``, ``training`` {``epochs``,
-``best_epoch``, ``n_train``, ``fraction``, ``best_val_loss``, ``stopped``, ``wall_s``}, ``open_loop`` {``n``,
+``best_epoch``, ``n_train``, ``fraction``, ``best_val_loss``, ``stopped``, ``wall_s``; ``dagger_rounds`` only for a
+policy trained on DAgger-labelled data}, ``open_loop`` {``n``,
 ``feasible_pct``, ``successor_feasible_pct``, ``state_fail_pct``, ``terminal_fail_pct``}, ``closed_loop`` (and
 ``closed_loop_disturbed`` with ``--disturbance``) {``plant``, ``disturbance``, ``n``, ``steps``, ``duration_s``,
 ``naive_safe_pct``, ``wrapped_safe_pct``, ``intervention_rollouts_pct``, ``intervention_steps_pct``,
@@ -506,7 +507,7 @@ def _metrics(cfg: EvalConfig, policy, run_dir, data_dir, ds, ol: dict, metrics_c
                      "n_train": int(meta.get("n_train", 0)), "fraction": float(meta.get("fraction", 1.0)),
                      "best_val_loss": float(meta.get("best_val_loss", math.nan)), "stopped": meta.get("stopped"),
                      "wall_s": float(run_info.get("wall_time", math.nan)),
-                     "device": run_info.get("device")},
+                     "device": run_info.get("device"), **_dagger_rounds(meta)},
         "test_data": {"n": int(len(ds)), "manifest": _manifest(ds)},
         "open_loop": ol, **metrics_cl,
         "eval_config": dataclasses.asdict(cfg) | {"steps": steps, "target_tolerance": tol,
@@ -514,6 +515,15 @@ def _metrics(cfg: EvalConfig, policy, run_dir, data_dir, ds, ol: dict, metrics_c
         "provenance": provenance(cfg.seed) | {"command": " ".join(["seqampc"] + sys.argv[1:])
                                               if Path(sys.argv[0]).name == "seqampc" else " ".join(sys.argv)},
     }
+
+
+def _dagger_rounds(meta: dict) -> dict:
+    """``{"dagger_rounds": k}`` for a policy trained on DAgger-labelled data (``seqampc aggregate``: the highest
+    ``labels.round`` among its training datasets' manifests), ``{}`` otherwise (metrics.json unchanged)."""
+    train = (meta.get("datasets") or {}).get("train") or {}
+    rounds = [int((m.get("labels") or {}).get("round") or 0) for m in (train.get("parts") or [train])
+              if isinstance(m, dict)]
+    return {"dagger_rounds": max(rounds)} if rounds and max(rounds) > 0 else {}
 
 
 def _cached_expert(mpc, filt, x1, V1, p, steps, D, progress, label) -> dict:

@@ -165,10 +165,15 @@ class EvalEntry:
 
     @property
     def train_levers(self) -> str:
-        """The loss levers the run was trained with, e.g. ``feasibility_weight 1`` (:data:`LEVER_FIELDS` its run
-        identity records; they are left out at their defaults), '' for the paper's training."""
+        """The training levers of the run, e.g. ``feasibility_weight 1`` (:data:`LEVER_FIELDS` its run identity
+        records; they are left out at their defaults) and ``DAgger (2 rounds)`` (a policy of ``seqampc aggregate``:
+        ``metrics["training"]["dagger_rounds"]``), '' for the paper's training."""
         cfg = _get(self.metrics, "run_identity", "config") or {}
-        return ", ".join(f"{k} {cfg[k]:g}" if _finite(cfg[k]) else f"{k} {cfg[k]}" for k in LEVER_FIELDS if k in cfg)
+        parts = [f"{k} {cfg[k]:g}" if _finite(cfg[k]) else f"{k} {cfg[k]}" for k in LEVER_FIELDS if k in cfg]
+        rounds = _get(self.metrics, "training", "dagger_rounds")
+        if rounds:
+            parts.append(f"DAgger ({rounds} round{'s' if rounds != 1 else ''})")
+        return ", ".join(parts)
 
     @property
     def variant(self) -> str:
@@ -1263,8 +1268,9 @@ def _variant_notes(groups) -> list[str]:
     if not names:
         return []
     return [(f"Rows \"Safe Seq-AMPC + ...\" are not the paper's method: Seq-AMPC trained and/or wrapped with the "
-             f"levers named (TrainConfig loss fields recorded in the run identity; a cost gate other than the "
-             f"paper's strict one), e.g. {names[0]}; they have no paper numbers beside them.")]
+             f"levers named (TrainConfig loss fields recorded in the run identity; DAgger rounds of "
+             f"`seqampc aggregate`; a cost gate other than the paper's strict one), e.g. {names[0]}; they have "
+             f"no paper numbers beside them.")]
 
 
 @dataclass(frozen=True)

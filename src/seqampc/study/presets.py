@@ -16,11 +16,13 @@ __all__ = ["PRESETS", "StudyConfig", "SystemStudy"]
 
 
 _PER_RUN = {"train": ("policy", "fraction", "seed", "device", "progress"),
-            "evaluate": ("seed", "progress", "protocol")}
+            "evaluate": ("seed", "progress", "protocol"), "dagger": ("seed", "workers", "progress")}
 """Fields the study sets for every run itself (the run's policy, fraction and seed; the device of the command;
-the protocol: ``anchor_protocol``)."""
+the protocol: ``anchor_protocol``; the DAgger rounds' workers: ``StudyConfig.workers``)."""
 _IMPROVED_EVAL = ("gate", "gamma")
-"""The EvalConfig fields of :attr:`SystemStudy.improved` (the rest are TrainConfig fields)."""
+"""The EvalConfig fields of :attr:`SystemStudy.improved` (the rest are TrainConfig fields and ``"dagger"``)."""
+DAGGER = "dagger"
+"""The key of :attr:`SystemStudy.improved` whose value (AggregateConfig fields) adds DAgger rounds."""
 STUDY_EVAL_DEFAULTS = {"disturbance": True}
 """EvalConfig fields where a study differs from ``seqampc evaluate``: it also runs the disturbed plant."""
 
@@ -69,8 +71,14 @@ class SystemStudy:
     TrainConfig fields on top of ``train`` and ``rnn`` (the levers, e.g. ``{"feasibility_weight": 1.0}``) and
     evaluated like the other runs, nominal and disturbed (and under the anchor protocol with
     ``anchor_protocol``), its paper-protocol evaluations with the safety wrapper's cost gate given here
-    (``"gate"``, ``"gamma"``: EvalConfig's). Empty: no improved runs. Margin-expert data (``stage_margin``,
-    ``terminal_eta``) is refused: the study does not generate a second dataset yet."""
+    (``"gate"``, ``"gamma"``: EvalConfig's). ``"dagger"``: a dict of
+    :class:`~seqampc.aggregation.AggregateConfig` fields (e.g. ``{"rounds": 2, "rollouts": 32, "max_states": 500,
+    "epochs": 10}``; seed, workers and progress are the study's) adds DAgger rounds (``seqampc aggregate``) to
+    every seed, started from ``rnn_improved_s<seed>`` (trained first; not evaluated) or, with no training levers,
+    from ``rnn_s<seed>`` (not trained twice), into ``runs/<system>/rnn_improved_dagger_s<seed>``, whose last
+    round's policy is the improved run evaluated as ``eval/<system>/rnn_improved_dagger_s<seed>``. Empty: no
+    improved runs. Margin-expert data (``stage_margin``, ``terminal_eta``) is refused: the study does not generate
+    a second dataset yet."""
 
     def __post_init__(self) -> None:
         for f in ("n_train", "n_val", "n_test"):
@@ -113,11 +121,41 @@ class SystemStudy:
         if "policy" in self.improved:
             raise SeqampcError(f"study {self.system}: improved 'policy': the improved controller is Seq-AMPC (rnn); "
                                f"drop the key")
+        if DAGGER in self.improved:
+            if isinstance(self.improved[DAGGER], dict):  # a copy (frozen: the caller's dict may change)
+                object.__setattr__(self, "improved", {**self.improved, DAGGER: dict(self.improved[DAGGER])})
+            self.dagger_config()  # validates
+
+    @property
+    def dagger(self) -> bool:
+        """Whether the improved Seq-AMPC runs DAgger rounds (``improved["dagger"]``)."""
+        return DAGGER in self.improved
+
+    @property
+    def improved_trains(self) -> bool:
+        """Whether :attr:`improved` has training levers (else a DAgger start is the plain ``rnn_s<seed>`` run)."""
+        return bool(self._improved_parts()[0])
+
+    def dagger_config(self, seed: int = 0, workers: int | None = None, progress: bool = True):
+        """The :class:`~seqampc.aggregation.AggregateConfig` of the DAgger rounds of seed ``seed`` (None without
+        ``improved["dagger"]``); unknown or per-run fields and bad values raise in one line."""
+        from seqampc.aggregation import AggregateConfig
+
+        if DAGGER not in self.improved:
+            return None
+        given = self.improved[DAGGER]
+        if not isinstance(given, dict) or not given:
+            raise SeqampcError(f"study {self.system}: improved 'dagger' must be a non-empty dict of AggregateConfig "
+                               f"fields, e.g. {{'rounds': 2, 'rollouts': 32}}; got {given!r}")
+        self._check("improved dagger", AggregateConfig, given, _PER_RUN["dagger"])
+        return self._make("improved dagger", AggregateConfig, dict(given, seed=seed, workers=workers,
+                                                                    progress=progress))
 
     def _improved_parts(self) -> tuple[dict, dict]:
-        """``improved`` split into its TrainConfig fields and its EvalConfig fields (the gate)."""
+        """``improved`` split into its TrainConfig fields and its EvalConfig fields (the gate); ``"dagger"`` is in
+        neither (:meth:`dagger_config`)."""
         ev = {k: v for k, v in self.improved.items() if k in _IMPROVED_EVAL}
-        return {k: v for k, v in self.improved.items() if k not in _IMPROVED_EVAL}, ev
+        return {k: v for k, v in self.improved.items() if k not in _IMPROVED_EVAL and k != DAGGER}, ev
 
     def _eval_fields(self) -> dict:
         from seqampc.evaluation.evaluate import EvalConfig
@@ -209,6 +247,8 @@ class StudyConfig:
 
 _FEASIBILITY_LOSS = {"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibility_margin": 0.05}
 """The feasibility-aware loss at the ablation's settings (studies/ablation.py BUDGET; results/ABLATION.md)."""
+_DAGGER = {"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10}
+"""The DAgger rounds at the ablation's settings (studies/ablation.py BUDGET ``dagger``; ``seqampc aggregate``)."""
 
 PRESETS: dict[str, StudyConfig] = {
     # README's run command: kinematic vehicle, small, ~3.5 min on 2 cores (measured: README "Quick start")
@@ -270,10 +310,11 @@ PRESETS: dict[str, StudyConfig] = {
                         fractions=(1.0, 0.25, 0.1), preset="compact", expert={"max_iter": 36},
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},
                         anchor_protocol=True,
-                        # the ablation's best (results/ABLATION.md) is DAgger + the decrease gate, gamma 0.1; the
-                        # study runs no DAgger rounds, so its improved rows are the gate alone (45% intervention steps
-                        # in the ablation, against 32% with DAgger); the training levers all raised them with it
-                        improved={"gate": "decrease", "gamma": 0.1}),
+                        # the ablation's best (results/ABLATION.md): DAgger (its rounds, rollouts, states and
+                        # warm-started epochs per round) from rnn_s<seed> + the decrease gate, gamma 0.1 (32%
+                        # intervention steps in the ablation, against 45% with the gate alone); no training levers
+                        # (they all raised the intervention steps with the gate)
+                        improved={"dagger": dict(_DAGGER), "gate": "decrease", "gamma": 0.1}),
             SystemStudy("kinematic_vehicle", n_train=55000, n_val=2000, n_test=1000,
                         train={"epochs": 50, "patience": 30},
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},

@@ -9,6 +9,8 @@ Layout of ``OUT``::
     data/<system>/test_anchor        the anchor preset's test scenarios (``anchor_protocol``, vehicles)
     runs/<system>/<policy>[_f<fraction>]_s<seed>     training runs (seqampc train)
     runs/<system>/rnn_improved_s<seed>               the improved Seq-AMPC (``SystemStudy.improved``)
+    runs/<system>/rnn_improved_dagger_s<seed>        its DAgger rounds (``improved["dagger"]``; seqampc
+                                                     aggregate): round_<k>/run, the last one evaluated
     eval/<system>/<run>                evaluations (seqampc evaluate), paper protocol
     eval/<system>/<run>_anchor         the same run under the anchor protocol (``anchor_protocol``)
     REPORT.md, figures/        seqampc report over every eval directory
@@ -32,10 +34,11 @@ __all__ = ["StudyResult", "run_name", "run_study"]
 _SPLIT_SEEDS = {"train": 1, "val": 2, "test": 3, "test_anchor": 4}
 
 
-def run_name(policy: str, fraction: float, seed: int, improved: bool = False) -> str:
-    """``rnn_s0``, ``rnn_f0.25_s1``, ``rnn_improved_s2`` (``improved``: the improved Seq-AMPC), ..."""
+def run_name(policy: str, fraction: float, seed: int, improved: bool = False, dagger: bool = False) -> str:
+    """``rnn_s0``, ``rnn_f0.25_s1``, ``rnn_improved_s2`` (``improved``: the improved Seq-AMPC),
+    ``rnn_improved_dagger_s2`` (``dagger``: its DAgger rounds), ..."""
     f = "" if fraction == 1.0 else f"_f{fraction:g}"
-    return f"{policy}{'_improved' if improved else ''}{f}_s{seed}"
+    return f"{policy}{'_improved' if improved else ''}{'_dagger' if dagger else ''}{f}_s{seed}"
 
 
 ANCHOR_SUFFIX = "_anchor"
@@ -166,33 +169,70 @@ def _anchor_system(system):
 
 def _run_stages(cfg: StudyConfig, st: SystemStudy, out: Path, tests: dict, stages: _Stages, device: str,
                 progress: bool, say) -> list[Path]:
-    """The training and evaluation stages of one system (every seed, policy, fraction, the improved runs, each
-    evaluation under every protocol in ``tests``); returns the EVAL folders in the order run."""
-    from seqampc.evaluation import evaluate, evaluation_identity
-    from seqampc.training import run_identity, train
-    from seqampc.utils.identity import is_current
-
-    name, ddir = st.system, out / "data" / st.system
+    """The training and evaluation stages of one system (every seed, policy, fraction, the improved runs and their
+    DAgger rounds, each evaluation under every protocol in ``tests``); returns the EVAL folders in the order run."""
+    name = st.system
     jobs = [(pol, 1.0, False) for pol in ("mlp", "rnn")] + [("rnn", f, False) for f in st.fractions if f != 1.0]
-    jobs += [("rnn", 1.0, True)] if st.improved else []
+    # with DAgger and no training levers the rounds start from rnn_s<seed>: no second training of the same run
+    jobs += [("rnn", 1.0, True)] if st.improved and (st.improved_trains or not st.dagger) else []
     evals = []
     for seed in (st.seeds or cfg.seeds):
         for pol, frac, imp in jobs:
             rn = run_name(pol, frac, seed, improved=imp)
             run = out / "runs" / name / rn
-            tcfg = st.train_config(pol, frac, seed, device=device, progress=progress, improved=imp)
-            stages.run(f"{name}: train {rn}",
-                       lambda tcfg=tcfg, run=run: train(tcfg, ddir / "train", ddir / "val", run),
-                       skip=(run / "run.json").exists()  # (the identity opens and checks both datasets)
-                       and is_current("run", run, run_identity(tcfg, ddir / "train", ddir / "val")))
-            for proto, test in tests.items():
-                en = rn + (ANCHOR_SUFFIX if proto == "anchor" else "")
-                edir = out / "eval" / name / en
-                ecfg = st.eval_config(seed, progress=progress, protocol=proto, improved=imp)
-                stages.run(f"{name}: evaluate {en}",
-                           lambda ecfg=ecfg, run=run, edir=edir, test=test: evaluate(run, test, edir, ecfg, log=say),
-                           skip=is_current("evaluation", edir, evaluation_identity(ecfg, run)))
-                evals.append(edir)
+            _train_stage(st, stages, st.train_config(pol, frac, seed, device=device, progress=progress,
+                                                     improved=imp), out, run, rn)
+            if not (imp and st.dagger):  # a DAgger start is evaluated through its last round
+                evals += _eval_stages(st, stages, out, tests, run, rn, seed, imp, progress, say)
+        if st.dagger:
+            start = out / "runs" / name / run_name("rnn", 1.0, seed, improved=st.improved_trains)
+            rn = run_name("rnn", 1.0, seed, improved=True, dagger=True)
+            run = _dagger_stage(cfg, st, stages, out, start, out / "runs" / name / rn, rn, seed, progress, say)
+            evals += _eval_stages(st, stages, out, tests, run, rn, seed, True, progress, say)
+    return evals
+
+
+def _train_stage(st: SystemStudy, stages: _Stages, tcfg, out: Path, run: Path, rn: str) -> None:
+    """``<system>: train <run>`` (skipped when the run is finished with this identity)."""
+    from seqampc.training import run_identity, train
+    from seqampc.utils.identity import is_current
+
+    ddir = out / "data" / st.system
+    stages.run(f"{st.system}: train {rn}", lambda: train(tcfg, ddir / "train", ddir / "val", run),
+               skip=(run / "run.json").exists()  # (the identity opens and checks both datasets)
+               and is_current("run", run, run_identity(tcfg, ddir / "train", ddir / "val")))
+
+
+def _dagger_stage(cfg: StudyConfig, st: SystemStudy, stages: _Stages, out: Path, start: Path, adir: Path, rn: str,
+                  seed: int, progress: bool, say) -> Path:
+    """``<system>: dagger <run>``: the DAgger rounds of ``improved["dagger"]`` from the trained run ``start`` into
+    the rounds folder ``adir`` (:func:`seqampc.aggregation.aggregate`: resumable; skipped when every round is
+    finished with this identity); returns the last round's run."""
+    from seqampc.aggregation import aggregate, is_finished
+
+    ddir = out / "data" / st.system
+    acfg = st.dagger_config(seed, workers=cfg.workers, progress=progress)
+    data, val = ddir / "train", ddir / "val"
+    stages.run(f"{st.system}: dagger {rn}", lambda: aggregate(start, data, val, adir, acfg, log=say),
+               skip=is_finished(adir, start, data, val, acfg))
+    return adir / f"round_{acfg.rounds}" / "run"
+
+
+def _eval_stages(st: SystemStudy, stages: _Stages, out: Path, tests: dict, run: Path, rn: str, seed: int,
+                 imp: bool, progress: bool, say) -> list[Path]:
+    """``<system>: evaluate <run>[_anchor]`` of ``run`` under every protocol in ``tests``; returns the EVAL folders."""
+    from seqampc.evaluation import evaluate, evaluation_identity
+    from seqampc.utils.identity import is_current
+
+    evals = []
+    for proto, test in tests.items():
+        en = rn + (ANCHOR_SUFFIX if proto == "anchor" else "")
+        edir = out / "eval" / st.system / en
+        ecfg = st.eval_config(seed, progress=progress, protocol=proto, improved=imp)
+        stages.run(f"{st.system}: evaluate {en}",
+                   lambda ecfg=ecfg, edir=edir, test=test: evaluate(run, test, edir, ecfg, log=say),
+                   skip=is_current("evaluation", edir, evaluation_identity(ecfg, run)))
+        evals.append(edir)
     return evals
 
 
