@@ -12,7 +12,10 @@ Every stage's time is a measured rate of the ``full`` study (``results/stages.js
   ``results/runs/*/run.json``), times ``n_train * fraction * epochs`` (the preset's epoch limit: an upper bound
   where early stopping ends a run sooner); the improved Seq-AMPC at :data:`PENALTY_FACTOR` times the RNN's rate;
 * evaluation: seconds per closed-loop rollout and plant of that system and policy, times ``rollouts`` times the
-  plants run (nominal, and disturbed where the preset runs it); an anchor-protocol evaluation as a paper one.
+  plants run (nominal, and disturbed where the preset runs it); an anchor-protocol evaluation as a paper one;
+* DAgger rounds (``improved["dagger"]``, :func:`dagger`): their warm-started epochs as training (RNN rate, on the
+  training set plus the states labelled so far), their labelled states as generation (per verified sample) and
+  their rollouts (naive and wrapped, each plant, again after training with ``evaluate``) as evaluation.
 """
 
 from __future__ import annotations
@@ -85,18 +88,34 @@ def estimate(preset, results: Path) -> dict:
         train = evaluate = 0.0
         protocols = 2 if st.anchor_protocol else 1
         jobs = [("mlp", 1.0, False), ("rnn", 1.0, False)] + [("rnn", f, False) for f in st.fractions if f != 1.0]
-        jobs += [("rnn", 1.0, True)] if st.improved else []
+        jobs += [("rnn", 1.0, True)] if st.improved and (st.improved_trains or not st.dagger) else []
         for seed in st.seeds or preset.seeds:
             plants = 2 if st.eval_config(seed).disturbance else 1
             for pol, frac, imp in jobs:
                 tc = st.train_config(pol, frac, seed, improved=imp)
                 train += st.n_train * frac * tc.epochs * rt["train"][(s, pol)] * (PENALTY_FACTOR if imp else 1.0)
-                evaluate += protocols * st.eval_config(seed).rollouts * plants * rt["evaluate"][(s, pol)]
+                if not (imp and st.dagger):  # (a DAgger start is evaluated through its last round)
+                    evaluate += protocols * st.eval_config(seed).rollouts * plants * rt["evaluate"][(s, pol)]
+            if st.dagger:
+                d = dagger(st, seed, rt)
+                gen, train = gen + d["generate"], train + d["train"]
+                evaluate += d["evaluate"] + protocols * st.eval_config(seed).rollouts * plants * rt["evaluate"][
+                    (s, "rnn")]  # its last round's evaluations
         out[s] = {"generate": gen, "generate_sped_up": gen / EXPERT_SPEEDUP[s], "train": train, "evaluate": evaluate}
     out["total"] = sum(v["generate"] + v["train"] + v["evaluate"] for v in out.values())
     out["total_sped_up"] = sum(v["generate_sped_up"] + v["train"] + v["evaluate"]
                                for k, v in out.items() if isinstance(v, dict))
     return out
+
+
+def dagger(st, seed: int, rt: dict) -> dict:
+    """``{"generate", "train", "evaluate"}`` seconds of the DAgger rounds of ``st`` (module docstring)."""
+    a, s = st.dagger_config(seed), st.system
+    states = a.max_states or a.rollouts  # (0, every collected state: one per rollout counted, a lower bound)
+    epochs = sum(a.epochs * (st.n_train + states * k) for k in range(1, a.rounds + 1))
+    rollouts = a.rounds * a.rollouts * 2 * (2 if a.disturbed else 1) * (2 if a.evaluate else 1)
+    return {"generate": a.rounds * states * rt["generate"][s], "train": epochs * rt["train"][(s, "rnn")],
+            "evaluate": rollouts * rt["evaluate"][(s, "rnn")]}
 
 
 def table(est: dict) -> str:

@@ -256,3 +256,28 @@ def test_dagger_fields_are_checked():
         with pytest.raises(SeqampcError, match=msg) as exc:
             SystemStudy("quadcopter", **base, improved={"dagger": bad})
         assert "\n" not in str(exc.value)
+
+
+def test_wall_time_estimate_counts_dagger_rounds_instead_of_a_second_training():
+    """The ``second`` quadcopter (DAgger from ``rnn_s<seed>``, no training levers): its estimate is the one without
+    improved runs plus the rounds (:func:`dagger`: 2 x 10 epochs on 96K + the labelled states) and the last
+    round's evaluations; no 30-epoch improved training."""
+    import dataclasses
+
+    from seqampc.study import PRESETS
+
+    est_mod = _module("estimate_wall")
+    results = ROOT / "results"
+    second = PRESETS["second"]
+    quad = next(st for st in second.systems if st.system == "quadcopter")
+    plain = dataclasses.replace(second, systems=(dataclasses.replace(quad, improved={}),))
+    a, b = est_mod.estimate(plain, results)["quadcopter"], est_mod.estimate(second, results)["quadcopter"]
+    rt = est_mod.rates(results)
+    seeds = second.seeds
+    d = [est_mod.dagger(quad, s, rt) for s in seeds]
+    assert np.isclose(b["train"] - a["train"], sum(x["train"] for x in d))
+    assert np.isclose(sum(x["train"] for x in d), len(seeds) * 10 * (2 * 96000 + 500 + 1000) * rt["train"][
+        ("quadcopter", "rnn")])
+    assert np.isclose(b["generate"] - a["generate"], len(seeds) * 2 * 500 * rt["generate"]["quadcopter"])
+    evals = sum(2 * quad.eval_config(s).rollouts * 2 * rt["evaluate"][("quadcopter", "rnn")] for s in seeds)
+    assert np.isclose(b["evaluate"] - a["evaluate"], sum(x["evaluate"] for x in d) + evals)
