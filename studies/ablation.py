@@ -688,6 +688,22 @@ def acceptance(system: str, recs: list[dict], expert_recs: list[dict] | None = N
     return rows
 
 
+def _targets_lines(system: str, entry: dict) -> list[str]:
+    """Every configuration against the #12 targets (``acceptance``): how far each one is from each target, so the
+    reader sees whether any measured configuration, chosen by the rule or not, meets them all."""
+    names = [n for n in _order(entry["configs"]) if n != "best"]
+    if not names:
+        return []
+    base = entry["configs"].get("baseline")
+    heads = [a["target"] for a in acceptance(system, entry["configs"][names[0]], base)]
+    lines = ["| config | " + " | ".join(heads) + " | targets met |", "|" + "---|" * (len(heads) + 2)]
+    for n in names:
+        rows = acceptance(system, entry["configs"][n], base)
+        cells = [a["value"] + ("" if a["met"] else f" (missed by {a['gap']:.1f})") for a in rows]
+        lines.append(f"| {n} | " + " | ".join(cells) + f" | {sum(a['met'] for a in rows)} of {len(rows)} |")
+    return lines
+
+
 def _budget_lines(entry: dict) -> list[str]:
     b = max((r for rs in entry["configs"].values() for r in rs), key=lambda r: r["provenance"]["date"])["budget"]
     t = b["train"]
@@ -796,6 +812,11 @@ def render(results: Path) -> str:
                 gap = "" if a["met"] else f"{a['gap']:.1f} points"
                 lines.append(f"| {a['target']} | {a['value']} | {'yes' if a['met'] else 'no'} | {gap} |")
             lines += ["", "Why, measured (best combination):", *_why_lines(best), ""]
+        tl = _targets_lines(system, entry)
+        if tl:
+            lines += ["### Every configuration against the targets", "",
+                      "The same targets for every measured configuration (rule or not; gate variants and "
+                      "`<lever>+<gate>` rows included), worst seed where the target is per seed:", "", *tl, ""]
         st = _stage_lines(entry)
         if st:
             lines += ["### Stage times", "", *st, ""]

@@ -189,6 +189,8 @@ def test_report_only_renders_the_committed_numbers(ab, tmp_path):
     assert "Best combination: **margin data** (identical to `margin`, whose runs it reuses)." in text
     assert ("| intervention steps <= 30% (nominal, every seed) | mean 71.0%, worst seed 72.0% | no | 42.0 points |"
             in text)
+    assert ("| margin | min 100.0% | mean 71.0%, worst seed 72.0% (missed by 42.0) | 32.0% vs expert 40.0% = 80% of "
+            "it | 2 of 3 |") in text  # every configuration against the targets
     sec = ab.report_section(tmp_path)
     assert sec.startswith("## Improved controller (ablation's best configuration)") and "ABLATION.md" in sec
     best_row = next(line for line in sec.splitlines() if line.startswith("| kinematic_vehicle | best |"))
