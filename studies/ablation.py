@@ -108,7 +108,9 @@ BUDGET: dict[str, SystemBudget] = {
         cost={"cost_weight": 1.0},
         augment={"copies": 1, "tube_scale": 0.5, "stages": "all"},
         dagger={"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10},
-        extra_gammas=(0.1,), decrease_valid=True, extra=(("feasibility", "dagger", "gate_decrease_g0.1"),)),
+        extra_gammas=(0.1,), decrease_valid=True,
+        extra=(("feasibility", "dagger", "gate_decrease_g0.1"),
+               ("margin", "feasibility", "cost", "augment", "gate_decrease_g0.1"))),
 }
 """The stated budget (2-core CPU machine shared with other jobs; everything in about two hours)."""
 

@@ -140,7 +140,7 @@ def test_rule_picks_the_gate_first_then_judges_training_levers_with_it(ab):
 
 def test_combinations_beyond_the_rule_are_measured_but_never_chosen(ab):
     b = ab.BUDGET["quadcopter"]
-    assert b.extra == (("feasibility", "dagger", "gate_decrease_g0.1"),)
+    assert b.extra[0] == ("feasibility", "dagger", "gate_decrease_g0.1")
     c = ab.combination(b, b.extra[0])
     assert c.beyond_rule and c.dagger and not c.margin and c.train == b.feasibility
     assert (c.gate, c.gamma, c.runs_of) == ("decrease", 0.1, None)
