@@ -281,3 +281,32 @@ def test_wall_time_estimate_counts_dagger_rounds_instead_of_a_second_training():
     assert np.isclose(b["generate"] - a["generate"], len(seeds) * 2 * 500 * rt["generate"]["quadcopter"])
     evals = sum(2 * quad.eval_config(s).rollouts * 2 * rt["evaluate"][("quadcopter", "rnn")] for s in seeds)
     assert np.isclose(b["evaluate"] - a["evaluate"], sum(x["evaluate"] for x in d) + evals)
+
+
+@pytest.mark.slow
+def test_a_gate_only_improved_controller_evaluates_the_plain_run_without_training_it_again(tiny_study,
+                                                                                          tmp_path_factory):
+    import dataclasses
+    import shutil
+
+    from seqampc.study import run_study
+
+    src, _, _ = tiny_study
+    out = tmp_path_factory.mktemp("study_second_gate_only")
+    for sub in ("data", "runs", "eval"):
+        shutil.copytree(src / sub, out / sub, ignore=shutil.ignore_patterns("rnn_improved*"))
+    shutil.copy2(src / "study.json", out / "study.json")
+    cfg = _tiny()
+    cfg = dataclasses.replace(cfg, systems=(dataclasses.replace(cfg.systems[0],
+                                                                improved={"gate": "decrease", "gamma": 0.1}),))
+    logs: list[str] = []
+    run_study(cfg, out, device="cpu", progress=False, write_report=False, log=logs.append)
+    sys_ = "kinematic_vehicle"
+    stages = [line[len("[stage] "):] for line in logs if line.startswith("[stage]")]
+    assert stages == [f"{sys_}: evaluate rnn_improved_s0", f"{sys_}: evaluate rnn_improved_s0_anchor"]
+    assert not (out / "runs" / sys_ / "rnn_improved_s0").exists()
+    plain = json.loads((out / "eval" / sys_ / "rnn_s0" / "metrics.json").read_text())
+    gated = json.loads((out / "eval" / sys_ / "rnn_improved_s0" / "metrics.json").read_text())
+    assert Path(gated["run"]) == out / "runs" / sys_ / "rnn_s0" and gated["run_identity"] == plain["run_identity"]
+    assert (gated["protocol"]["gate"], gated["eval_config"]["gamma"]) == ("decrease", 0.1)
+    assert plain["protocol"]["gate"] == "strict"

@@ -173,15 +173,19 @@ def _run_stages(cfg: StudyConfig, st: SystemStudy, out: Path, tests: dict, stage
     DAgger rounds, each evaluation under every protocol in ``tests``); returns the EVAL folders in the order run."""
     name = st.system
     jobs = [(pol, 1.0, False) for pol in ("mlp", "rnn")] + [("rnn", f, False) for f in st.fractions if f != 1.0]
-    # with DAgger and no training levers the rounds start from rnn_s<seed>: no second training of the same run
+    # without training levers the improved Seq-AMPC is rnn_s<seed> itself (evaluated with the improved gate, or the
+    # start of the DAgger rounds): the same run is never trained twice
     jobs += [("rnn", 1.0, True)] if st.improved and (st.improved_trains or not st.dagger) else []
     evals = []
     for seed in (st.seeds or cfg.seeds):
         for pol, frac, imp in jobs:
             rn = run_name(pol, frac, seed, improved=imp)
             run = out / "runs" / name / rn
-            _train_stage(st, stages, st.train_config(pol, frac, seed, device=device, progress=progress,
-                                                     improved=imp), out, run, rn)
+            if imp and not st.improved_trains:  # only a gate: the plain rnn_s<seed> run, evaluated with it
+                run = out / "runs" / name / run_name(pol, frac, seed)
+            else:
+                _train_stage(st, stages, st.train_config(pol, frac, seed, device=device, progress=progress,
+                                                         improved=imp), out, run, rn)
             if not (imp and st.dagger):  # a DAgger start is evaluated through its last round
                 evals += _eval_stages(st, stages, out, tests, run, rn, seed, imp, progress, say)
         if st.dagger:
