@@ -79,6 +79,9 @@ class SystemBudget:
     quadcopter yes, vehicles no); only then may the decrease gate enter the best combination."""
     workers: int = 1
     """Generation processes."""
+    levers: tuple[str, ...] | None = None
+    """The single-lever configurations this system runs (None: all of :func:`single_levers`); a smaller set states
+    a smaller budget (the dynamic vehicle's: its expert and its evaluations cost several times the others')."""
     extra: tuple[tuple[str, ...], ...] = ()
     """Combinations measured beyond the rule (each a tuple of single-lever names, at most one gate): the rule adds
     levers that help alone, so it cannot see two levers that only help together; these rows show two such
@@ -111,6 +114,13 @@ BUDGET: dict[str, SystemBudget] = {
         extra_gammas=(0.1,), decrease_valid=True,
         extra=(("feasibility", "dagger", "gate_decrease_g0.1"),
                ("margin", "feasibility", "cost", "augment", "gate_decrease_g0.1"))),
+    "dynamic_vehicle": SystemBudget(
+        "dynamic_vehicle", seeds=(0, 1, 2), n_train=3000, n_val=400, n_test=300, expert={"max_iter": 60},
+        train={"policy": "rnn", "epochs": 30, "patience": 20, "checkpoint_every": 5},
+        evaluate={"rollouts": 100, "open_loop_points": 300, "expert_rollouts": 20, "disturbance": True},
+        primary=("intervention_steps", "min"),
+        feasibility={"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibility_margin": 0.05},
+        levers=("baseline", "feasibility", "gate_leq"), decrease_valid=False),
 }
 """The stated budget (2-core CPU machine shared with other jobs; everything in about two hours)."""
 
@@ -153,8 +163,8 @@ class Config:
 
 
 def single_levers(b: SystemBudget) -> list[Config]:
-    """The baseline and each lever alone."""
-    return [
+    """The baseline and each lever alone (those of ``b.levers`` when it names them)."""
+    cfgs = [
         Config("baseline", ()),
         Config("margin", ("margin data",), margin=True),
         Config("mae", ("MAE loss",), train={"loss": "mae"}),
@@ -168,6 +178,7 @@ def single_levers(b: SystemBudget) -> list[Config]:
         *[Config(f"gate_decrease_g{g:g}", (f"gate decrease (gamma {g:g})",), gate="decrease", gamma=g,
                  runs_of="baseline", expert_rollouts=b.gate_expert_rollouts) for g in b.extra_gammas],
     ]
+    return cfgs if b.levers is None else [c for c in cfgs if c.name in b.levers]
 
 
 # ------------------------------------------------------------------------------------- the best-combination rule
