@@ -142,8 +142,10 @@ def test_second_preset_shape():
     assert quad.improved == {"dagger": {"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10},
                              "gate": "decrease", "gamma": 0.1}  # the ablation's best (results/ABLATION.md)
     assert not quad.improved_trains and not any(st.dagger for st in cfg.systems if st is not quad)
+    improved = {st.system: bool(st.improved) for st in cfg.systems}  # the ablation's best, none on the dynamic one
+    assert improved == {"quadcopter": True, "kinematic_vehicle": True, "dynamic_vehicle": False}
     for st in cfg.systems:
-        assert tuple(st.seeds or cfg.seeds) == (0, 1, 2) and st.anchor_protocol and st.improved
+        assert tuple(st.seeds or cfg.seeds) == (0, 1, 2) and st.anchor_protocol
         epochs = {st.train_config(p, improved=imp).epochs for p, imp in (("mlp", False), ("rnn", False),
                                                                          ("rnn", True))}
         assert len(epochs) == 1, (st.system, epochs)  # one epoch limit for both policies within a benchmark

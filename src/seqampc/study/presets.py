@@ -300,8 +300,8 @@ PRESETS: dict[str, StudyConfig] = {
     "second": StudyConfig(
         name="second",
         description=("issue #15's second edition (paper-sized vehicle data, seeds 0-2 for both policies, one epoch "
-                     "limit per benchmark, paper and anchor protocols, the improved Seq-AMPC): about 19 h on the "
-                     "2-core CPU machine of results/ (13 h of it training, 3 h generation, 3 h evaluation; 44 h "
+                     "limit per benchmark, paper and anchor protocols, the improved Seq-AMPC): about 14 h on the "
+                     "2-core CPU machine of results/ (8 h of it training, 3 h generation, 3 h evaluation; 39 h "
                      "without the expert's measured speed-up; `python studies/estimate_wall.py second`); a GPU "
                      "shortens the training part"),
         seeds=(0, 1, 2),
@@ -325,9 +325,10 @@ PRESETS: dict[str, StudyConfig] = {
                         train={"epochs": 20, "patience": 10},
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
                         disturbance_seeds=(0,), expert={"max_iter": 60}, anchor_protocol=True,
-                        # not ablated: the kinematic vehicle's best, carried over (the same braking terminal set,
-                        # on which the decrease gate is not valid either)
-                        improved=dict(_FEASIBILITY_LOSS)),
+                        # no improved rows: the ablation's rule found no lever here (results/ABLATION.md: the
+                        # feasibility loss 97.4 -> 95.9% intervention steps on its first seed, below the threshold;
+                        # leq equals strict; the decrease gate is not valid on the braking terminal set)
+                        improved={}),
         ),
     ),
 }
