@@ -326,7 +326,7 @@ PRESETS: dict[str, StudyConfig] = {
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
                         disturbance_seeds=(0,), expert={"max_iter": 60}, anchor_protocol=True,
                         # no improved rows: the ablation's rule found no lever here (results/ABLATION.md: the
-                        # feasibility loss 97.4 -> 95.9% intervention steps on its first seed, below the threshold;
+                        # feasibility loss 97.4 -> 96.7% intervention steps over three seeds, below the threshold;
                         # leq equals strict; the decrease gate is not valid on the braking terminal set)
                         improved={}),
         ),
