@@ -74,3 +74,14 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
+
+
+def cli_error_line(capsys, *argv) -> str:
+    """Run the CLI; assert exit status 2 and exactly one ``error: ...`` line on stderr; return that line."""
+    from seqampc import cli
+
+    rc = cli.main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), (rc, err)
+    return lines[0]

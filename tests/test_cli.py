@@ -13,6 +13,7 @@ import typing
 from pathlib import Path
 
 import pytest
+from conftest import cli_error_line
 
 from seqampc import cli, systems
 from seqampc.design.robust import DesignConfig
@@ -23,15 +24,6 @@ from seqampc.utils.config import field_types, parse_field
 
 NAMES = ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _error_line(capsys, *argv) -> str:
-    """Run the CLI; assert exit status 2 and exactly one ``error: ...`` line on stderr; return that line."""
-    rc = cli.main([str(a) for a in argv])
-    err = capsys.readouterr().err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), (rc, err)
-    return lines[0]
 
 
 def _kinds(cls):
@@ -111,18 +103,18 @@ def test_parse_field_bool_and_str():
     ("v_max", "v_max", "FIELD=VALUE"),
 ])
 def test_set_refuses_bad_values_in_one_line(capsys, item, field, what):
-    line = _error_line(capsys, "design", "--system", "kinematic_vehicle", "--set", item)
+    line = cli_error_line(capsys, "design", "--system", "kinematic_vehicle", "--set", item)
     assert field in line and what in line, line
 
 
 def test_set_on_other_commands_and_systems(capsys, tmp_path):
-    line = _error_line(capsys, "solve", "--system", "quadcopter", "--set", "m=nan")
+    line = cli_error_line(capsys, "solve", "--system", "quadcopter", "--set", "m=nan")
     assert "quadcopter: m must be a finite number" in line
-    line = _error_line(capsys, "generate", "--system", "dynamic_vehicle", "--samples", 3, "--out", tmp_path / "d",
+    line = cli_error_line(capsys, "generate", "--system", "dynamic_vehicle", "--samples", 3, "--out", tmp_path / "d",
                        "--set", "mu=inf")
     assert "dynamic_vehicle: mu must be a finite number" in line
     assert not (tmp_path / "d").exists()
-    line = _error_line(capsys, "design", "--system", "quadcopter", "--set", "wall=abc")
+    line = cli_error_line(capsys, "design", "--system", "quadcopter", "--set", "wall=abc")
     assert "wall expects a float or none" in line
 
 
@@ -238,7 +230,7 @@ def test_out_locations_that_cannot_work(capsys, tmp_path):
         ("train", "--data", tmp_path / "tr", "--val", tmp_path / "va", "--policy", "mlp", "--out", below),
     ]
     for argv in cases:
-        line = _error_line(capsys, *argv)
+        line = cli_error_line(capsys, *argv)
         assert "--out" in line and ("is a file" in line or "is a folder" in line), (argv, line)
     assert f.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
 
@@ -277,7 +269,7 @@ def no_data(monkeypatch):
 def test_train_checks_options_before_data(capsys, tmp_path, no_data, opt, value, what):
     # --data exists (an empty folder): only the option can be at fault, and nothing may be read
     (tmp_path / "tr").mkdir()
-    line = _error_line(capsys, "train", "--data", tmp_path / "tr", "--val", tmp_path / "tr", "--policy", "mlp",
+    line = cli_error_line(capsys, "train", "--data", tmp_path / "tr", "--val", tmp_path / "tr", "--policy", "mlp",
                        "--out", tmp_path / "run", opt, value)
     assert opt in line and what in line, line
     assert not (tmp_path / "run").exists()
@@ -285,17 +277,17 @@ def test_train_checks_options_before_data(capsys, tmp_path, no_data, opt, value,
 
 def test_train_checks_policy_device_and_paths_before_data(capsys, tmp_path, no_data):
     base = ["train", "--data", tmp_path / "missing", "--val", tmp_path / "missing", "--out", tmp_path / "run"]
-    assert "unknown policy 'cnn'" in _error_line(capsys, *base, "--policy", "cnn")
-    assert "--step-input applies to --policy rnn only" in _error_line(capsys, *base, "--policy", "mlp",
+    assert "unknown policy 'cnn'" in cli_error_line(capsys, *base, "--policy", "cnn")
+    assert "--step-input applies to --policy rnn only" in cli_error_line(capsys, *base, "--policy", "mlp",
                                                                       "--step-input", "state")
     # the option is reported, not the missing dataset
-    assert "--epochs" in _error_line(capsys, *base, "--policy", "mlp", "--epochs", "0")
-    line = _error_line(capsys, *base, "--policy", "mlp")
+    assert "--epochs" in cli_error_line(capsys, *base, "--policy", "mlp", "--epochs", "0")
+    line = cli_error_line(capsys, *base, "--policy", "mlp")
     assert "--data" in line and "does not exist" in line
     import torch
 
     if not torch.cuda.is_available():
-        assert "no CUDA device" in _error_line(capsys, *base, "--policy", "mlp", "--device", "cuda")
+        assert "no CUDA device" in cli_error_line(capsys, *base, "--policy", "mlp", "--device", "cuda")
 
 
 def test_train_option_errors_do_not_import_torch():

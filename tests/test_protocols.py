@@ -10,6 +10,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import cli_error_line
 from test_deploy import assert_same, proposals, scenario
 
 from seqampc import cli, data, deploy, systems
@@ -288,21 +289,13 @@ def test_paper_and_anchor_evaluations(sets, tmp_path):
     assert "\n" not in str(ei.value)
 
 
-def _error_line(capsys, *argv) -> str:
-    rc = cli.main([str(a) for a in argv])
-    err = capsys.readouterr().err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), (rc, err)
-    return lines[0]
-
-
 def test_bad_protocol_values_are_one_line_errors(capsys, tmp_path, get_design):
     base = ("evaluate", "--run", tmp_path / "run", "--data", tmp_path / "data", "--out", tmp_path / "ev")
-    assert "protocol must be one of paper, anchor; got 'bogus'" in _error_line(capsys, *base, "--protocol", "bogus")
+    assert "protocol must be one of paper, anchor; got 'bogus'" in cli_error_line(capsys, *base, "--protocol", "bogus")
     assert "--first-candidate must be one of auto, shifted, unshifted, proposal; got 'x0'" in \
-        _error_line(capsys, *base, "--first-candidate", "x0")
+        cli_error_line(capsys, *base, "--first-candidate", "x0")
     assert "protocol anchor uses the anchor implementation's cost gate" in \
-        _error_line(capsys, *base, "--protocol", "anchor", "--gate", "decrease")
+        cli_error_line(capsys, *base, "--protocol", "anchor", "--gate", "decrease")
     with pytest.raises(SeqampcError, match="protocol must be one of"):
         dataclasses.replace(EvalConfig(), protocol="Anchor")
     s, d = systems.make("quadcopter"), get_design("quadcopter")
@@ -331,10 +324,10 @@ def test_an_explicit_gate_that_contradicts_the_anchor_protocol_is_refused(capsys
 
     base = ("evaluate", "--run", tmp_path / "run", "--data", tmp_path / "data", "--out", tmp_path / "ev")
     for gate in ("strict", "decrease"):
-        line = _error_line(capsys, *base, "--protocol", "anchor", "--gate", gate)
+        line = cli_error_line(capsys, *base, "--protocol", "anchor", "--gate", gate)
         assert f"not --gate {gate}; drop --gate {gate}" in line and "--protocol paper" in line
-    assert "not --gamma 0.5" in _error_line(capsys, *base, "--protocol", "anchor", "--gamma", "0.5")
-    assert "gate must be one of auto, strict, leq, decrease" in _error_line(capsys, *base, "--gate", "lt")
+    assert "not --gamma 0.5" in cli_error_line(capsys, *base, "--protocol", "anchor", "--gamma", "0.5")
+    assert "gate must be one of auto, strict, leq, decrease" in cli_error_line(capsys, *base, "--gate", "lt")
     parse = lambda *a: config_from_args(cli.build_parser().parse_args([str(x) for x in base + a]))
     assert parse("--protocol", "anchor").gate == parse("--protocol", "anchor", "--gate", "leq").gate == "leq"
     assert parse().gate == parse("--gate", "auto").gate == "strict" and parse("--gate", "leq").gate == "leq"
