@@ -193,21 +193,27 @@ def _mean_std(vals: list[float]) -> tuple[float, float, int]:
     return m, sd, len(vals)
 
 
+def merge(name: str, parts: list[Config], beyond_rule: bool = False) -> Config:
+    """One configuration doing what every config in ``parts`` does: their levers in order, their data and DAgger
+    flags, their training fields, and the gate of the one gate among them (the strict gate without one)."""
+    gates = [c for c in parts if c.runs_of is not None]
+    if len(gates) > 1:
+        raise ValueError(f"combination {tuple(c.name for c in parts)}: more than one gate")
+    g = gates[0] if gates else None
+    train: dict = {}
+    for c in parts:
+        if c.runs_of is None:
+            train.update(c.train)
+    return Config(name, tuple(lv for c in parts for lv in c.levers), margin=any(c.margin for c in parts),
+                  augment=any(c.augment for c in parts), dagger=any(c.dagger for c in parts), train=train,
+                  gate=g.gate if g else "strict", gamma=g.gamma if g else 1.0,
+                  expert_rollouts=g.expert_rollouts if g else None, beyond_rule=beyond_rule)
+
+
 def combination(b: SystemBudget, names: tuple[str, ...]) -> Config:
     """The configuration combining the single levers ``names`` (at most one gate), marked ``beyond_rule``."""
     cfgs = {c.name: c for c in single_levers(b)}
-    parts = [cfgs[n] for n in names]
-    gates = [c for c in parts if c.runs_of is not None]
-    if len(gates) > 1:
-        raise ValueError(f"combination {names}: more than one gate")
-    train: dict = {}
-    for c in parts:
-        train.update(c.train)
-    g = gates[0] if gates else None
-    return Config("+".join(names), tuple(lv for c in parts for lv in c.levers), margin=any(c.margin for c in parts),
-                  augment=any(c.augment for c in parts), dagger=any(c.dagger for c in parts), train=train,
-                  gate=g.gate if g else "strict", gamma=g.gamma if g else 1.0,
-                  expert_rollouts=g.expert_rollouts if g else None, beyond_rule=True)
+    return merge("+".join(names), [cfgs[n] for n in names], beyond_rule=True)
 
 
 def training_levers(b: SystemBudget) -> list[Config]:
@@ -289,16 +295,7 @@ def choose_best(b: SystemBudget, results: dict[str, list[dict]]) -> tuple[Config
         rows.append(row)
         if row["helps"]:
             chosen.append(cfg)
-    train: dict = {}
-    for c in chosen:
-        train.update(c.train)
-    levers = tuple(lv for c in chosen for lv in c.levers)
-    best = Config("best", levers + (gate.levers if gate else ()),
-                  margin=any(c.margin for c in chosen), augment=any(c.augment for c in chosen),
-                  dagger=any(c.dagger for c in chosen), train=train,
-                  gate=gate.gate if gate else "strict", gamma=gate.gamma if gate else 1.0,
-                  expert_rollouts=gate.expert_rollouts if gate else None)
-    return best, rows
+    return merge("best", chosen + ([gate] if gate else [])), rows
 
 
 # ---------------------------------------------------------------------------------------- metrics of a record
