@@ -16,11 +16,14 @@ from seqampc.policies.normalize import Normalization
 def test_parameter_counts_at_defaults():
     q = systems.make("quadcopter")
     assert policies.make("mlp", q).n_parameters() == 1_010_430  # ~1.0M (AMPC widths 200-400-600-600-400-200)
-    assert policies.make("rnn", q).n_parameters() == 532_739  # ~0.53M (see the rnn module docstring)
+    assert policies.make("rnn", q).n_parameters() == 543_619  # ~0.54M: the paper topology (rnn module docstring)
+    assert abs(policies.make("rnn", q).n_parameters() / 0.54e6 - 1) < 0.02  # the paper's "about 0.54M"
+    assert policies.make("rnn", q, topology="stacked").n_parameters() == 532_739  # ~0.53M
     for name in ("kinematic_vehicle", "dynamic_vehicle"):
         s = systems.make(name)
         assert 1.0e6 < policies.make("mlp", s).n_parameters() < 1.05e6
-        assert 0.5e6 < policies.make("rnn", s).n_parameters() < 0.55e6
+        for topology in policies.TOPOLOGIES:
+            assert 0.5e6 < policies.make("rnn", s, topology=topology).n_parameters() < 0.55e6
 
 
 @pytest.mark.parametrize("name", ["quadcopter", "kinematic_vehicle"])

@@ -4,7 +4,7 @@
 >>> s = systems.make("quadcopter")
 >>> net = policies.make("mlp", s)                  # untrained torch.nn.Module
 >>> net.n_parameters(), policies.make("rnn", s).n_parameters()
-(1010430, 532739)
+(1010430, 543619)
 >>> pol = policies.load("runs/quad-rnn")           # doctest: +SKIP
 >>> pol.predict(x, p=None).shape                   # doctest: +SKIP
 (..., 10, 3)
@@ -24,13 +24,14 @@ from seqampc.errors import SeqampcError
 from seqampc.policies.base import TARGETS, PolicyNet
 from seqampc.policies.mlp import MLPConfig, MLPPolicy
 from seqampc.policies.normalize import Normalization
-from seqampc.policies.rnn import STEP_INPUTS, RNNConfig, RNNPolicy
+from seqampc.policies.rnn import STEP_INPUTS, TOPOLOGIES, RNNConfig, RNNPolicy
 
 __all__ = [
     "CONFIGS",
     "KINDS",
     "STEP_INPUTS",
     "TARGETS",
+    "TOPOLOGIES",
     "MLPConfig",
     "MLPPolicy",
     "Normalization",

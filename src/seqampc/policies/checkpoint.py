@@ -8,7 +8,9 @@ A run folder holds (written atomically: temporary file + fsync + rename)::
                          (versions, git commit)
     last.pt              resume state (see seqampc.training.loop); loaded with torch.load(weights_only=True)
 
-:func:`load_policy` refuses a checkpoint whose system config differs from the system it is used with.
+:func:`load_policy` refuses a checkpoint whose system config differs from the system it is used with. An RNN
+``policy.json`` written before ``RNNConfig.topology`` existed holds a "stacked" network and loads as one
+(:func:`stored_policy_config`).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ __all__ = [
     "read_meta",
     "save_policy",
     "save_torch_state",
+    "stored_policy_config",
 ]
 
 FORMAT = "seqampc-policy"
@@ -110,6 +113,18 @@ def check_system(meta: dict, system, where) -> None:
                  str(where), "use the system config it was trained for or retrain")
 
 
+def stored_policy_config(meta: dict) -> dict:
+    """The policy config fields of a ``policy.json`` as this version reads them: an RNN config without
+    ``topology`` (written before the paper topology existed) is ``topology="stacked"``
+    (:data:`seqampc.policies.rnn.LEGACY_TOPOLOGY`), the network it was trained as."""
+    from seqampc.policies.rnn import LEGACY_TOPOLOGY
+
+    pc = dict(meta["policy_config"])
+    if meta.get("kind") == "rnn" and "topology" not in pc:
+        pc["topology"] = LEGACY_TOPOLOGY
+    return pc
+
+
 def load_policy(run_dir, system=None):
     """-> ``(net, meta, system)``: the network with the checkpoint's weights, its metadata and system."""
     from safetensors import SafetensorError
@@ -127,7 +142,12 @@ def load_policy(run_dir, system=None):
                      str(run_dir), f"it was trained with another version of the {system.name} model: retrain")
     else:
         check_system(meta, system, run_dir)
-    net = make(meta["kind"], system, **meta["policy_config"])
+    pc = stored_policy_config(meta)
+    try:
+        net = make(meta["kind"], system, **pc)
+    except SeqampcError as exc:
+        raise SeqampcError(f"{run_dir}/{META}: its {meta['kind']} config {pc} does not build with this seqampc "
+                           f"({exc}); retrain") from None
     try:
         state = load_file(str(Path(run_dir) / WEIGHTS))
     except (FileNotFoundError, SafetensorError, OSError) as exc:
@@ -135,7 +155,8 @@ def load_policy(run_dir, system=None):
     try:
         net.load_state_dict(state, strict=True)
     except RuntimeError as exc:
-        raise SeqampcError(f"{run_dir}/{WEIGHTS} does not match its {META} ({str(exc).splitlines()[0]})") from None
+        raise SeqampcError(f"{run_dir}/{WEIGHTS} does not match its {META} (a {meta['kind']} network of config "
+                           f"{pc}: {str(exc).splitlines()[0]})") from None
     net.eval()
     return net, meta, system
 

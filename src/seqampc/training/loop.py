@@ -166,6 +166,13 @@ class TrainConfig:
         for k, off in _OFF.items():  # the loss options at their defaults: absent (runs before them resume)
             if out[k] == off:
                 out.pop(k)
+        if self.policy == "rnn":  # the topology, which the field's default no longer names (stacked: as before it)
+            from seqampc.policies.rnn import LEGACY_TOPOLOGY, RNNConfig
+
+            pc = dict(out["policy_config"])
+            topology = RNNConfig(**pc).topology
+            pc.pop("topology", None)
+            out["policy_config"] = pc if topology == LEGACY_TOPOLOGY else {**pc, "topology": topology}
         if self.init_from:
             from seqampc.training.warm import source_identity
 

@@ -68,11 +68,14 @@ def warm_start(net, cfg, system, design) -> dict:
     policy kind or config, system config or design raises a one-line :class:`SeqampcError`."""
     from seqampc import policies
     from seqampc.data.storage import design_hash
-    from seqampc.policies.checkpoint import load_policy, read_meta
+    from seqampc.policies.checkpoint import load_policy, read_meta, stored_policy_config
     from seqampc.utils.identity import require_same
 
     p = source_dir(cfg.init_from)
     meta = _meta(p, read_meta)
+    if meta.get("kind") == "rnn" and "topology" not in meta.get("policy_config", {"topology": None}):
+        # a source from before RNNConfig.topology: a stacked network; compared with all of today's fields
+        meta = {**meta, "policy_config": dataclasses.asdict(policies.make_config("rnn", **stored_policy_config(meta)))}
     want = {"kind": cfg.policy,
             "policy_config": dataclasses.asdict(policies.make_config(cfg.policy, **cfg.policy_config)),
             "design_hash": design_hash(design.to_dict())}
