@@ -8,7 +8,7 @@ Two parts, one run:
 1. **Training rate at batch 256, one thread** (``torch.set_num_threads(1)``): Adam steps (forward, backward, step)
    of the untrained networks on random inputs of each system's sizes, "paper" and "stacked" interleaved in
    ``--rate-rounds`` rounds of ``--rate-steps`` steps (a loaded machine slows both alike); reported: samples/s per
-   topology (median over rounds) and the median of the per-round ratios.
+   topology (median over rounds) and the median of the per-round ratios; all three systems (their ``N``).
 2. **The ablation's budget** (``studies/ablation.py`` :data:`BUDGET`: its datasets, seeds, TrainConfig fields and
    EvalConfig fields, evaluation seed 0; the datasets and runs are built by :class:`Ablation` itself, so they are
    the ablation's, cached in ``--out``): per system and seed it trains AMPC (``mlp``, needed for the comparison),
@@ -54,6 +54,8 @@ LABELS = {"mlp": "AMPC (mlp)", "paper": "Seq-AMPC paper", "stacked": "Seq-AMPC s
 METRICS = {"successor_feasible": ("open_loop", "successor_feasible_pct", "successor_feasible", "max"),
            "intervention_steps": ("closed_loop", "intervention_steps_pct", "intervention_steps", "min")}
 """name -> (metrics.json block, key, outcomes.npz name, better)."""
+RATE_SYSTEMS = ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
+"""Systems of part 1 (untrained networks on random inputs: cheap, so all three horizons N)."""
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -270,12 +272,13 @@ def main():
     if args.skip_rate and js.exists():
         prev = json.loads(js.read_text())
     rates = prev.get("training_rate") or [training_rate(n, 256, args.rate_steps, args.rate_rounds)
-                                         for n in args.systems]
+                                         for n in RATE_SYSTEMS]
     for r in rates:
         print(f"{r['system']}: paper/stacked {r['ratio_median']:.2f}x ({r['samples_per_s']})", flush=True)
     import dataclasses
 
     abs_ = {}
+    Path(args.out).mkdir(parents=True, exist_ok=True)
     for name in args.systems:
         try:
             b = dataclasses.replace(BUDGET[name], workers=args.workers)
