@@ -118,3 +118,94 @@ def test_load_refuses_other_system_config(tmp_path):
         policies.load(tmp_path, system=systems.make("quadcopter", wall=0.145))
     with pytest.raises(SeqampcError, match="no trained policy"):
         policies.load(tmp_path / "nothing")
+
+
+# --- Seq-AMPC topologies: the paper's network (hoisted) and the stacked one -------------------------------------
+@pytest.mark.parametrize("name,cfg", [("quadcopter", {}), ("kinematic_vehicle", {}),
+                                      ("quadcopter", {"layers": 2, "encoder_widths": (32, 48), "hidden": 24})])
+def test_paper_topology_hoisted_equals_stepwise(name, cfg):
+    """The hoisted recurrence (W_ih e once, one addmm per step, the head once) is the step-by-step nn.RNNCell
+    unroll: outputs to 1e-6 and every parameter's gradient to 1e-6 relative (float32)."""
+    s = systems.make(name)
+    net, _ = _trained_like("rnn", s, **cfg)
+    assert net.config.topology == "paper" and net.config.step_input == "encoding"
+    rng = np.random.default_rng(1)
+    x = torch.as_tensor(rng.standard_normal((7, s.nx)), dtype=torch.float32)
+    p = torch.as_tensor(s.sample_scenarios(rng, 7), dtype=torch.float32) if s.n_p else None
+    y = torch.as_tensor(rng.standard_normal((7, s.N, s.nu)), dtype=torch.float32)
+    grads = []
+    for fwd in (net.forward, net.forward_stepwise):
+        net.zero_grad()
+        out = fwd(x, p)
+        (out - y).square().mean().backward()
+        grads.append((out.detach(), {k: v.grad.clone() for k, v in net.named_parameters()}))
+    (o1, g1), (o2, g2) = grads
+    assert o1.shape == (7, s.N, s.nu)
+    np.testing.assert_allclose(o1.numpy(), o2.numpy(), rtol=0, atol=1e-6)
+    assert g1.keys() == g2.keys() and len(g1) == 2 * len(cfg.get("encoder_widths", (0, 0, 0))) + 4 * net.config.layers + 2
+    for k in g1:
+        scale = float(g2[k].abs().max())
+        assert scale > 0, k
+        np.testing.assert_allclose(g1[k].numpy(), g2[k].numpy(), rtol=0, atol=1e-6 * max(1.0, scale), err_msg=k)
+    # leading batch dimensions and a single state
+    xb = x.reshape(7, 1, s.nx).expand(7, 2, s.nx)
+    pb = None if p is None else p.reshape(7, 1, s.n_p).expand(7, 2, s.n_p)
+    np.testing.assert_allclose(net(xb, pb)[:, 1].detach().numpy(), o1.numpy(), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(net(x[0], None if p is None else p[0]).detach().numpy(), o1[0].numpy(), rtol=0,
+                               atol=1e-6)
+
+
+def test_paper_topology_parameters_and_config():
+    q = systems.make("quadcopter")
+    net = policies.make("rnn", q)
+    # 10*200+200 + 200*400+400 + 400*600+600 (encoder) + 600*256+256*256+2*256 (cell) + 256*3+3 (head)
+    assert net.n_parameters() == 323_200 + 219_648 + 771
+    assert [type(m).__name__ for m in net.encoder] == ["Linear", "Tanh"] * 3 and len(net.cells) == 1
+    assert (net.cells[0].input_size, net.cells[0].hidden_size) == (600, 256)
+    c = policies.RNNConfig()
+    assert (c.topology, c.layers, c.encoder_widths, c.encoder_hidden, c.step_input) == \
+        ("paper", 1, (200, 400, 600), None, "encoding")
+    st = policies.RNNConfig(topology="stacked")
+    assert (st.layers, st.encoder_hidden, st.step_input, st.encoder_widths) == (3, 256, "state", None)
+    assert policies.RNNConfig(step_input="rollout").topology == "stacked"  # a stacked-only field names its topology
+    assert policies.RNNConfig(encoder_hidden=32, layers=2).topology == "stacked"
+    assert policies.RNNConfig(encoder_widths=[64, 32]).encoder_widths == (64, 32)
+    for cfg, match in [({"topology": "paper", "step_input": "state"}, "needs topology=stacked"),
+                       ({"topology": "paper", "encoder_hidden": 128}, "field of the stacked topology"),
+                       ({"encoder_hidden": 128, "encoder_widths": (8,)}, "field of the paper topology"),
+                       ({"topology": "stacked", "encoder_widths": (8,)}, "field of the paper topology"),
+                       ({"topology": "stacked", "step_input": "encoding"}, "must be one of state"),
+                       ({"topology": "deep"}, "topology must be one of paper, stacked"),
+                       ({"encoder_widths": ()}, "encoder_widths must be positive")]:
+        with pytest.raises(SeqampcError, match=match) as e:
+            policies.make("rnn", q, **cfg)
+        assert "\n" not in str(e.value)
+
+
+def test_stacked_checkpoint_from_before_topology_loads(tmp_path):
+    """A policy.json written before RNNConfig.topology existed (no topology / encoder_widths fields) holds a
+    stacked network and loads as one, with identical outputs; a config that does not build is one line naming it."""
+    import json
+
+    s = systems.make("quadcopter")
+    net, K = _trained_like("rnn", s, topology="stacked")
+    _save(tmp_path, net, s, K)
+    meta = json.loads((tmp_path / "policy.json").read_text())
+    old = {k: v for k, v in meta["policy_config"].items() if k not in ("topology", "encoder_widths")}
+    assert old == {"hidden": 256, "layers": 3, "encoder_hidden": 256, "step_input": "state", "target": "v",
+                   "rollout_grad": False, "state_clip": 10.0}  # the fields of the old RNNConfig
+    (tmp_path / "policy.json").write_text(json.dumps({**meta, "policy_config": old}))
+    pol = policies.load(tmp_path)
+    assert pol.net.config.topology == "stacked" and pol.net.n_parameters() == 532_739
+    x = np.random.default_rng(0).standard_normal((4, s.nx))
+    np.testing.assert_array_equal(pol.predict(x), policies.Policy(net, s, K).predict(x))
+    # weights of the other topology under a config: one line naming the config
+    (tmp_path / "policy.json").write_text(json.dumps({**meta, "policy_config": {"topology": "paper"}}))
+    with pytest.raises(SeqampcError, match=r"does not match its policy.json \(a rnn network of config "
+                                           r"\{'topology': 'paper'\}") as e:
+        policies.load(tmp_path)
+    assert "\n" not in str(e.value)
+    (tmp_path / "policy.json").write_text(json.dumps({**meta, "policy_config": {**old, "step_input": "encoding"}}))
+    with pytest.raises(SeqampcError, match=r"its rnn config \{.*'topology': 'stacked'\} does not build") as e:
+        policies.load(tmp_path)
+    assert "\n" not in str(e.value)

@@ -203,3 +203,58 @@ def test_streaming_from_zarr_matches_in_memory_statistics(kin, tmp_path):
                                    rtol=1e-6, atol=1e-9)
     assert streamed.curve[-1]["train_loss"] < 0.5 * streamed.initial_train_loss
     assert mem.curve[0]["val_loss"] == pytest.approx(streamed.curve[0]["val_loss"], rel=1e-5)
+
+
+def test_paper_recipe_and_large_batches_keep_one_pass_per_epoch(kin, tmp_path):
+    """The paper's recipe (MAE, constant lr 1e-3, batch 6,250 / 1,000, patience 1,000); a batch larger than the data,
+    or not dividing it, in memory or streamed, still makes an epoch one pass: every row once per epoch, and
+    epochs / patience / checkpoint_every count passes."""
+    from seqampc.training import RECIPES, paper_recipe, recipe
+    from seqampc.training.loop import _splits
+
+    assert paper_recipe("quadcopter") == {"loss": "mae", "lr": 1e-3, "lr_schedule": "constant", "batch_size": 6250,
+                                          "patience": 1000}
+    assert paper_recipe("kinematic_vehicle")["batch_size"] == paper_recipe("dynamic_vehicle")["batch_size"] == 1000
+    cfg = recipe("paper", "dynamic_vehicle", epochs=7)
+    assert (cfg.loss, cfg.batch_size, cfg.epochs, cfg.patience, cfg.policy) == ("mae", 1000, 7, 1000, "rnn")
+    assert set(RECIPES) == {"paper"}
+    with pytest.raises(SeqampcError, match="unknown training recipe 'keras'; choose one of paper"):
+        recipe("keras", "quadcopter")
+    tr, va = kin
+    tr_ds, va_ds = data.open_dataset(tr), data.open_dataset(va)
+    for batch, limit, block in ((6, 4.0, 65536), (6, 1e-9, 5), (6, 1e-9, 13), (6250, 4.0, 65536), (6250, 1e-9, 8)):
+        c = TrainConfig(policy="mlp", batch_size=batch, memory_limit_gb=limit, stream_block=block, **{
+            k: v for k, v in FAST.items() if k != "batch_size"})
+        src, _, in_memory = _splits(c, tr_ds, va_ds, "cpu")
+        assert in_memory == (limit > 1)
+        gen = torch.Generator().manual_seed(0)
+        sizes, rows = [], []
+        for x, _p, _y in src.batches(batch, gen):
+            sizes.append(x.shape[0])
+            rows.append(x)
+        assert sum(sizes) == 16  # one pass: every training row once
+        # full minibatches but the pass's remainder (streamed blocks come in shuffled order): never cut at a block
+        assert sorted(sizes) == ([4, 6, 6] if batch == 6 else [16]), (batch, limit, block, sizes)
+        seen = torch.cat(rows)
+        assert torch.unique(seen, dim=0).shape[0] == torch.unique(torch.as_tensor(np.asarray(tr_ds.x0[:]),
+                                                                               dtype=torch.float32), dim=0).shape[0]
+    # the recipe's batch on 16 samples: one Adam step per epoch; epochs, patience and checkpoints count epochs
+    ends = []
+    r = train(recipe("paper", "kinematic_vehicle", policy="rnn", policy_config={"hidden": 16, "encoder_widths": (16,)},
+                     epochs=4, patience=2, progress=False, checkpoint_every=3), tr, va, tmp_path / "run",
+              on_epoch_end=ends.append)
+    assert r.epochs_run == len(ends) == len(r.curve) - 1 <= 4
+    assert r.stopped == ("max_epochs" if r.epochs_run == 4 else "early_stopping")
+    ident = json.loads((tmp_path / "run" / "run.json").read_text())["identity"]["config"]
+    assert ident["loss"] == "mae" and ident["batch_size"] == 1000
+    assert ident["policy_config"] == {"hidden": 16, "encoder_widths": [16], "topology": "paper"}
+
+
+def test_run_identity_names_the_topology():
+    """Run identities from before RNNConfig.topology (stacked networks) stay equal with topology="stacked"; the new
+    default (the paper's network) is another identity, so an old run folder is not resumed with it."""
+    assert TrainConfig(policy="rnn", policy_config={"topology": "stacked"}).identity()["policy_config"] == {}
+    assert TrainConfig(policy="rnn", policy_config={"step_input": "rollout"}).identity()["policy_config"] == \
+        {"step_input": "rollout"}
+    assert TrainConfig(policy="rnn").identity()["policy_config"] == {"topology": "paper"}
+    assert TrainConfig(policy="mlp").identity()["policy_config"] == {}

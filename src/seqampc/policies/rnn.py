@@ -77,14 +77,15 @@ _DEFAULTS = {"paper": {"layers": 1, "encoder_widths": (200, 400, 600), "encoder_
 @dataclass(frozen=True)
 class RNNConfig:
     """Config of :class:`RNNPolicy`. Fields left ``None`` take the topology's value (``_DEFAULTS``), so
-    ``RNNConfig()`` is the paper's network and ``RNNConfig(topology="stacked")`` (or a stacked ``step_input``) the
+    ``RNNConfig()`` is the paper's network and ``RNNConfig(topology="stacked")`` (or a field only it has) the
     first project variant."""
 
     topology: str | None = None
     """"paper" (dense encoder, one cell fed the encoding at every step, h_0 = 0; the paper's network) or "stacked"
     (encoder -> initial hidden states of three stacked cells fed ``step_input``); see the module docstring. None:
-    "stacked" if ``step_input`` names one of its step inputs (state, prev_input, rollout), else "paper" — the
-    network the paper reports, and several times cheaper to train (``benchmarks/results/seq_topology.md``)."""
+    "stacked" if a field only it has is set (``encoder_hidden``, or ``step_input`` state, prev_input or rollout),
+    else "paper" — the network the paper reports, and about 3x cheaper to train at batch 256
+    (``benchmarks/results/seq_topology.md``)."""
     hidden: int = 256
     """Hidden size of every RNN cell."""
     layers: int | None = None
@@ -109,8 +110,9 @@ class RNNConfig:
         from seqampc.utils.config import check_fields
 
         check_fields(self, "rnn ")  # types of every field (encoder_widths stored as a tuple); state_clip: finite
-        if self.topology is None:
-            object.__setattr__(self, "topology", "stacked" if self.step_input in STEP_INPUTS[1:] else "paper")
+        if self.topology is None:  # a field only the stacked topology has names it; else the paper's
+            stacked = self.step_input in STEP_INPUTS[1:] or self.encoder_hidden is not None
+            object.__setattr__(self, "topology", "stacked" if stacked else "paper")
         check_choice("rnn topology", self.topology, TOPOLOGIES)
         other = "stacked" if self.topology == "paper" else "paper"
         for name, value in _DEFAULTS[self.topology].items():

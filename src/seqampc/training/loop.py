@@ -22,8 +22,11 @@ Data: ``data_dir`` (and ``val_dir``) may name several compatible datasets, read 
 (:class:`seqampc.data.DatasetUnion`). The training subset (``fraction``) is the first ``ceil(fraction * M)`` indices
 of a permutation seeded by ``seed`` over all ``M`` rows (of the union: not per dataset), so smaller fractions are
 nested in larger ones. If it fits in ``memory_limit_gb`` it is loaded once
-(on the GPU when training there); otherwise it is streamed from Zarr in blocks of ``stream_block`` rows (block
-order and rows within a block shuffled per epoch).
+(on the GPU when training there); otherwise it is streamed from Zarr in blocks of ``stream_block`` rows (a whole number of minibatches; block
+order and rows within a block shuffled per epoch). Either way an epoch is one pass over the training subset,
+whatever ``batch_size`` (its last minibatch is the remainder), so ``epochs``, ``patience`` and
+``checkpoint_every`` count passes, not Adam steps. :data:`RECIPES` holds named sets of fields, e.g. the paper's
+training (:func:`paper_recipe`: MAE, constant lr 1e-3, batch 6,250 / 1,000, patience 1,000).
 """
 
 from __future__ import annotations
@@ -44,8 +47,8 @@ from seqampc.errors import SeqampcError
 from seqampc.utils.identity import require_same
 from seqampc.utils.log import renamed_keywords
 
-__all__ = ["LOSSES", "LR_SCHEDULES", "TrainConfig", "TrainResult", "dataset_manifest", "resolve_device",
-           "run_identity", "train"]
+__all__ = ["LOSSES", "LR_SCHEDULES", "PAPER_BATCH", "RECIPES", "TrainConfig", "TrainResult", "dataset_manifest",
+           "paper_recipe", "recipe", "resolve_device", "run_identity", "train"]
 
 LR_SCHEDULES = ("plateau", "cosine", "constant")
 LOSSES = ("mse", "mae")
@@ -121,7 +124,8 @@ class TrainConfig:
     memory_limit_gb: float = 4.0
     """Load the datasets into memory if their float32 arrays take at most this much; stream from Zarr otherwise."""
     stream_block: int = 65536
-    """Streaming: rows read from Zarr at a time (the shuffle buffer)."""
+    """Streaming: rows read from Zarr at a time (the shuffle buffer), rounded down to a whole number of minibatches
+    (at least one), so a large ``batch_size`` is never cut at a block border."""
     progress: bool = True
     """Show a tqdm progress bar (epoch, losses, best epoch)."""
 
@@ -178,6 +182,37 @@ class TrainConfig:
 
             out["init_from"] = source_identity(self.init_from)
         return out
+
+
+PAPER_BATCH = {"quadcopter": 6250}
+"""Minibatch size of the paper's code per system (``../shared/REFERENCE.md`` section 4); 1,000 for every other
+system (the vehicles)."""
+
+
+def paper_recipe(system: str) -> dict:
+    """TrainConfig fields of the paper's training (its code, ``RNN_rollout.py``; ``../shared/REFERENCE.md``
+    section 4): MAE imitation loss, Adam at a constant learning rate 1e-3, minibatch 6,250 (quadcopter) or 1,000
+    (vehicles, any other system), early stopping after 1,000 epochs without a new best validation loss. The best
+    weights are restored at the end, as :func:`train` always does; ``epochs`` is the caller's budget.
+
+    An epoch stays one pass over the training subset whatever the batch (the last minibatch of a pass is the
+    remainder; streamed blocks hold a whole number of minibatches), so ``epochs``, ``patience`` and
+    ``checkpoint_every`` count passes. Note what a large batch means on a small dataset: ``ceil(n_train /
+    batch)`` Adam steps per epoch (2 for 9,600 quadcopter samples at 6,250; the paper trained on 9.6M)."""
+    return {"loss": "mae", "lr": 1e-3, "lr_schedule": "constant", "batch_size": PAPER_BATCH.get(system, 1000),
+            "patience": 1000}
+
+
+RECIPES = {"paper": paper_recipe}
+"""Named training recipes: ``name -> (system name -> TrainConfig fields)``."""
+
+
+def recipe(name: str, system: str, **fields) -> TrainConfig:
+    """The :class:`TrainConfig` of recipe ``name`` (:data:`RECIPES`) for ``system``, ``fields`` on top (e.g.
+    ``recipe("paper", "quadcopter", policy="rnn", epochs=200)``)."""
+    if name not in RECIPES:
+        raise SeqampcError(f"unknown training recipe {name!r}; choose one of {', '.join(RECIPES)}")
+    return TrainConfig(**{**RECIPES[name](system), **fields})
 
 
 @dataclass(frozen=True)
@@ -488,8 +523,11 @@ def _splits(cfg: TrainConfig, tr_ds, va_ds, device):
     idx_va = np.arange(len(va_ds))
     row_bytes = 4 * (system.nx + system.n_p + system.N * system.nu)
     in_memory = (idx_tr.size + idx_va.size) * row_bytes <= cfg.memory_limit_gb * 2**30
-    train_src = _Source(tr_ds, idx_tr, key, device, in_memory, cfg.stream_block)
-    val_src = _Source(va_ds, idx_va, key, device, in_memory, cfg.stream_block)
+    # streamed: blocks of a whole number of minibatches (at least one), so a large batch is never cut at a block
+    # border; either way an epoch is one pass over the subset
+    block = max(1, cfg.stream_block // cfg.batch_size) * cfg.batch_size
+    train_src = _Source(tr_ds, idx_tr, key, device, in_memory, block)
+    val_src = _Source(va_ds, idx_va, key, device, in_memory, block)
     return train_src, val_src, in_memory
 
 
