@@ -26,7 +26,7 @@ TRAIN_FIELDS = ("fraction", "epochs", "patience", "batch_size", "lr", "lr_schedu
 """The :class:`~seqampc.training.TrainConfig` fields ``seqampc train`` takes as options (flag, type, default and
 help from the dataclass: :mod:`seqampc.utils.cli_fields`)."""
 POLICY_CONFIG = "seqampc.policies.rnn:RNNConfig"
-POLICY_FIELDS = ("step_input", "target")
+POLICY_FIELDS = ("topology", "step_input", "target")
 """Policy config fields (``TrainConfig.policy_config``) taken as options; ``target`` is also an MLPConfig field."""
 _RANGES = {"fraction": (0, 1, True), "epochs": (1, None, False), "patience": (1, None, False),
            "batch_size": (1, None, False), "lr": (0, None, True), "seed": (0, None, False),
@@ -62,8 +62,9 @@ def add_parser(subparsers):
                                 "feasibility_weight": "W", "terminal_weight": "W", "feasibility_margin": "M",
                                 "cost_weight": "W"})
     add_field_options(p, POLICY_CONFIG, POLICY_FIELDS,
-                      metavars={"step_input": "state|prev_input|rollout", "target": "v|u"},
-                      helps={"step_input": " (rnn only)"})
+                      metavars={"topology": "paper|stacked", "step_input": "encoding|state|prev_input|rollout",
+                                "target": "v|u"},
+                      helps={"topology": " (rnn only)", "step_input": " (rnn only)"})
     p.add_argument("--threads", default=None, metavar="N",
                    help="PyTorch threads of this process (default $SEQAMPC_THREADS or 1; see README)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -89,8 +90,9 @@ def config_from_args(args):
     if args.policy not in ("mlp", "rnn"):  # = seqampc.policies.KINDS, which TrainConfig checks again (with torch)
         raise SeqampcError(f"unknown policy {args.policy!r}; choose --policy mlp or rnn")
     pc = field_values(args, POLICY_CONFIG, POLICY_FIELDS)
-    if "step_input" in pc and args.policy != "rnn":
-        raise SeqampcError("--step-input applies to --policy rnn only")
+    for name in ("topology", "step_input"):
+        if name in pc and args.policy != "rnn":
+            raise SeqampcError(f"{option_name(name)} applies to --policy rnn only")
     with option_errors(TRAIN_FIELDS + POLICY_FIELDS):
         return TrainConfig(policy=args.policy, policy_config=pc, progress=not args.quiet, **opts)
 
