@@ -252,14 +252,18 @@ def _states(pol, n=3):
     return [(s.sample_initial_states(rng, 1, P[i])[0], P[i] if s.n_p else None) for i in range(n)]
 
 
-CASES = [  # both architectures on every system, plus target "u" (the RNN with the model-rollout step input)
+CASES = [  # both architectures on every system, plus target "u" (the RNN with the model-rollout step input) and
+    # both Seq-AMPC topologies (the paper's, default, with its hoisted input projection; the stacked one)
     ("quadcopter", "mlp", {}), ("quadcopter", "rnn", {}), ("kinematic_vehicle", "mlp", {}),
     ("kinematic_vehicle", "rnn", {"step_input": "rollout", "target": "u"}), ("dynamic_vehicle", "mlp", {}),
     ("dynamic_vehicle", "rnn", {}), ("quadcopter", "mlp", {"target": "u"}),
+    ("quadcopter", "rnn", {"topology": "stacked"}),
 ]
+IDS = [f"{c[0]}-{c[1]}-{c[2].get('target', 'v')}" + ("-stacked" if c[2].get("topology") == "stacked" else "")
+       for c in CASES]
 
 
-@pytest.mark.parametrize("name,kind,config", CASES, ids=[f"{c[0]}-{c[1]}-{c[2].get('target', 'v')}" for c in CASES])
+@pytest.mark.parametrize("name,kind,config", CASES, ids=IDS)
 def test_torchscript_matches_eager(name, kind, config, tmp_path):
     pol = _policy(name, kind, **config)
     runner = deploy.TorchScriptPolicy(deploy.export_torchscript(pol, tmp_path / "policy.pt"))
@@ -268,7 +272,7 @@ def test_torchscript_matches_eager(name, kind, config, tmp_path):
         np.testing.assert_allclose(runner(x, p), pol.decisions(x, p), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("name,kind,config", CASES, ids=[f"{c[0]}-{c[1]}-{c[2].get('target', 'v')}" for c in CASES])
+@pytest.mark.parametrize("name,kind,config", CASES, ids=IDS)
 def test_onnx_matches_eager(name, kind, config, tmp_path):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")
