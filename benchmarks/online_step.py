@@ -10,7 +10,8 @@ guess or the NumPy verification). At every visited state the safe policy step us
 solution as its candidate.
 
 Policies: UNTRAINED networks of the default architectures (AMPC ``mlp`` ~1M parameters, Seq-AMPC ``rnn``
-~0.5M): the timing does not depend on the weights, and the safety step costs the same whether it accepts or
+~0.54M: the paper's topology, input projection hoisted out of the recurrence; ``rnn-stacked``, the stacked
+topology, ~0.53M): the timing does not depend on the weights, and the safety step costs the same whether it accepts or
 rejects. Variants of the safe policy step (proposal + Algorithm 1):
 
 * ``eager``: ``Policy.decisions`` (eager PyTorch) + NumPy ``SafetyFilter`` (``SafeController``);
@@ -45,6 +46,8 @@ from seqampc.policies import Policy
 from seqampc.safety import SafeController, SafetyFilter
 
 SYSTEMS = ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
+POLICIES = {"mlp": ("mlp", {}), "rnn": ("rnn", {"topology": "paper"}), "rnn-stacked": ("rnn", {"topology": "stacked"})}
+"""``--policies`` names -> (policy kind, config)."""
 GOAL_SPEEDUP = 100.0
 GOAL_QUAD_MS = 0.2
 
@@ -144,7 +147,8 @@ def run_system(name, args, workdir):
            "policies": {}}
     for kind in args.policies:
         torch.manual_seed(0)
-        pol = Policy(policies.make(kind, s, K_delta=d.K_delta), s, d.K_delta)
+        net_kind, config = POLICIES[kind]
+        pol = Policy(policies.make(net_kind, s, K_delta=d.K_delta, **config), s, d.K_delta)
         res = {"n_parameters": pol.net.n_parameters()}
         eager_ctrl = SafeController(np_filter, pol.decisions)
         res["eager"] = bench_variant(pol.decisions, np_filter.step, eager_ctrl, visits, args.repeats,
@@ -196,7 +200,7 @@ def table(results, quick):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--systems", nargs="*", default=list(SYSTEMS), choices=SYSTEMS)
-    ap.add_argument("--policies", nargs="*", default=["mlp", "rnn"], choices=["mlp", "rnn"])
+    ap.add_argument("--policies", nargs="*", default=list(POLICIES), choices=list(POLICIES))
     ap.add_argument("--repeats", type=int, default=1000, help="timed calls per measurement (at most)")
     ap.add_argument("--max-seconds", type=float, default=3.0, help="time cap per measurement (at least 5 calls)")
     ap.add_argument("--starts", type=int, default=3, help="feasible initial states per system")
@@ -228,7 +232,8 @@ def main():
         ort = "onnxruntime not installed (no onnx rows)"
     runtime = {"onnxruntime": ort, "c_compiler": deploy.find_compiler(), "torch_threads": torch.get_num_threads()}
     text = (table(results, args.quick) + "\n\n" + "\n".join(f"- {e}" for e in extra) +
-            f"\n\nUntrained networks of the default architectures (timing only). One thread everywhere "
+            f"\n\nUntrained networks of the default architectures (timing only; rnn: the paper's Seq-AMPC, "
+            f"rnn-stacked: the stacked one). One thread everywhere "
             f"(torch.set_num_threads(1), {ort} with 1 intra-op thread, BLAS pinned). Expert: warm-started solver "
             f"call along its closed loop; speed-up = median warm expert solve / median safe step. Goals of the "
             f"issue: safe step >= {GOAL_SPEEDUP:.0f}x faster than the expert, <= {GOAL_QUAD_MS} ms on the "

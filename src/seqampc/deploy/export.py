@@ -11,6 +11,11 @@
 Every runner maps ONE state to the decision sequence ``V [N, nu]`` (float64), exactly what
 :meth:`seqampc.policies.Policy.decisions` returns for it (to float32 round-off): for target ``"v"`` the network
 output itself, for target ``"u"`` the ``V`` of the nominal rollout ``u_k = K_delta x_k + v_k``.
+
+Both exports trace :meth:`seqampc.policies.RNNPolicy.forward`, so a Seq-AMPC of the paper topology is exported in
+its hoisted form: the encoder and the input projection ``W_ih e`` once, then one ``hidden x hidden`` product per
+horizon step, the head once over all steps (``benchmarks/results/online_step.md``, rows ``rnn`` and
+``rnn-stacked``).
 """
 
 from __future__ import annotations
