@@ -11,6 +11,8 @@ Every stage's time is a measured rate of the ``full`` study (``results/stages.js
 * training: seconds per sample-epoch of that system and policy (each run's ``n_train * epochs_run`` from
   ``results/runs/*/run.json``), times ``n_train * fraction * epochs`` (the preset's epoch limit: an upper bound
   where early stopping ends a run sooner); the improved Seq-AMPC at :data:`PENALTY_FACTOR` times the RNN's rate;
+  ``results/`` trained the stacked Seq-AMPC, so a run of the paper's topology (``RNNConfig.topology``) is at that
+  rate divided by the measured :data:`TOPOLOGY_SPEEDUP` (:func:`rnn_factor`);
 * evaluation: seconds per closed-loop rollout and plant of that system and policy, times ``rollouts`` times the
   plants run (nominal, and disturbed where the preset runs it); an anchor-protocol evaluation as a paper one;
 * DAgger rounds (``improved["dagger"]``, :func:`dagger`): their warm-started epochs as training (RNN rate, on the
@@ -32,6 +34,11 @@ UNRECORDED_S = {"quadcopter: generate train (96000)": 85 * 60}
 EXPERT_SPEEDUP = {"quadcopter": 3.63, "kinematic_vehicle": 1.56, "dynamic_vehicle": 14.08}
 """Expert speed-up on the mean per attempt since ``full`` was generated (``benchmarks/results/expert_speed.md``,
 one thread, landed vs new expert)."""
+TOPOLOGY_SPEEDUP = {"quadcopter": 2.95, "kinematic_vehicle": 3.15, "dynamic_vehicle": 3.51}
+"""Training-rate factor of the paper's Seq-AMPC (``RNNConfig`` topology "paper") over the stacked one that
+``results/`` trained, per system (its ``N``): ``benchmarks/results/seq_topology.md`` part 1 (forward + backward +
+Adam at batch 256, one thread, median of 5 interleaved rounds). The recipe's larger batches (6,250 / 1,000) are
+not credited, which can only overestimate."""
 PENALTY_FACTOR = 1.5
 """Training-time factor of the loss levers over plain imitation (``benchmarks/results/feasibility_loss_*.md``
 measured 0.6-2.8x on five-epoch runs; not measured in a study)."""
@@ -72,6 +79,15 @@ def rates(results: Path) -> dict:
     return {k: {key: w / u for key, (w, u) in v.items()} for k, v in acc.items()}
 
 
+def rnn_factor(st, seed: int = 0) -> float:
+    """Time factor of ``st``'s Seq-AMPC runs on the stacked rate of ``results/``: ``1 / TOPOLOGY_SPEEDUP`` for the
+    paper topology, 1 for the stacked one."""
+    from seqampc.policies import RNNConfig
+
+    topology = RNNConfig(**st.train_config("rnn", 1.0, seed).policy_config).topology
+    return 1.0 / TOPOLOGY_SPEEDUP[st.system] if topology == "paper" else 1.0
+
+
 def estimate(preset, results: Path) -> dict:
     """``{system: {"generate", "generate_sped_up", "train", "evaluate"}}`` in seconds, and ``"total"`` /
     ``"total_sped_up"``, for the :class:`~seqampc.study.StudyConfig` ``preset``."""
@@ -93,7 +109,9 @@ def estimate(preset, results: Path) -> dict:
             plants = 2 if st.eval_config(seed).disturbance else 1
             for pol, frac, imp in jobs:
                 tc = st.train_config(pol, frac, seed, improved=imp)
-                train += st.n_train * frac * tc.epochs * rt["train"][(s, pol)] * (PENALTY_FACTOR if imp else 1.0)
+                topo = rnn_factor(st, seed) if pol == "rnn" else 1.0
+                train += (st.n_train * frac * tc.epochs * rt["train"][(s, pol)] * topo
+                          * (PENALTY_FACTOR if imp else 1.0))
                 if not (imp and st.dagger):  # (a DAgger start is evaluated through its last round)
                     evaluate += protocols * st.eval_config(seed).rollouts * plants * rt["evaluate"][(s, pol)]
             if st.dagger:
@@ -114,7 +132,8 @@ def dagger(st, seed: int, rt: dict) -> dict:
     states = a.max_states or a.rollouts  # (0, every collected state: one per rollout counted, a lower bound)
     epochs = sum(a.epochs * (st.n_train + states * k) for k in range(1, a.rounds + 1))
     rollouts = a.rounds * a.rollouts * 2 * (2 if a.disturbed else 1) * (2 if a.evaluate else 1)
-    return {"generate": a.rounds * states * rt["generate"][s], "train": epochs * rt["train"][(s, "rnn")],
+    return {"generate": a.rounds * states * rt["generate"][s],
+            "train": epochs * rt["train"][(s, "rnn")] * rnn_factor(st, seed),
             "evaluate": rollouts * rt["evaluate"][(s, "rnn")]}
 
 

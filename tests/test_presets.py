@@ -17,6 +17,7 @@ from seqampc.study.runner import run_name
 from seqampc.training import TrainConfig
 
 _QUAD_CI = dict(epochs=3, patience=3)
+STACKED = {"policy_config": {"topology": "stacked"}}  # full: the Seq-AMPC of the committed results/
 EXPECTED = {
     "demo": {
         "kinematic_vehicle": dict(
@@ -43,18 +44,18 @@ EXPECTED = {
         "quadcopter": dict(
             sizes=(96000, 1000, 1000), expert=dict(max_iter=36), seeds=(0, 1), fractions=(1.0, 0.25, 0.1),
             train={"mlp": dict(epochs=30, patience=10, checkpoint_every=3),
-                   "rnn": dict(epochs=20, patience=10, checkpoint_every=3)},
+                   "rnn": dict(epochs=20, patience=10, checkpoint_every=3, **STACKED)},
             eval={s: dict(rollouts=1000, open_loop_points=1000, expert_rollouts=10, disturbance=True) for s in (0, 1)}),
         "kinematic_vehicle": dict(
             sizes=(3000, 400, 1000), expert={}, seeds=(0, 1, 2), fractions=(1.0,),
             train={"mlp": dict(epochs=200, patience=30, checkpoint_every=10),
-                   "rnn": dict(epochs=50, patience=30, checkpoint_every=10)},
+                   "rnn": dict(epochs=50, patience=30, checkpoint_every=10, **STACKED)},
             eval={s: dict(rollouts=1000, open_loop_points=1000, expert_rollouts=10, disturbance=True)
                   for s in (0, 1, 2)}),
         "dynamic_vehicle": dict(
             sizes=(800, 200, 1000), expert=dict(max_iter=60), seeds=(0, 1, 2), fractions=(1.0,),
             train={"mlp": dict(epochs=200, patience=30, checkpoint_every=10),
-                   "rnn": dict(epochs=50, patience=30, checkpoint_every=10)},
+                   "rnn": dict(epochs=50, patience=30, checkpoint_every=10, **STACKED)},
             eval={s: dict(rollouts=1000, open_loop_points=1000, expert_rollouts=2, disturbance=s == 0)
                   for s in (0, 1, 2)}),
     },
@@ -114,3 +115,27 @@ def test_override_dicts_are_copied():
     train["epochs"] = 0
     assert st.train_config("mlp").epochs == 2
     assert dataclasses.replace(st, evaluate={"rollouts": 4}).eval_config().rollouts == 4
+
+
+def test_second_preset_trains_the_papers_seq_ampc():
+    """second: Seq-AMPC is the paper's network with the paper's recipe (MAE, constant lr 1e-3, batch 6,250 / 1,000)
+    at the preset's epoch limit and patience; AMPC keeps the defaults; every Seq-AMPC run of the preset (data
+    fractions, the improved runs) is the paper topology. The CI and demo presets train the default (paper)
+    network at their old sizes."""
+    from seqampc.policies import RNNConfig
+
+    for st in PRESETS["second"].systems:
+        batch = 6250 if st.system == "quadcopter" else 1000
+        rnn = st.train_config("rnn", 1.0, 0, device="cpu", progress=False)
+        assert (rnn.policy_config, rnn.loss, rnn.lr, rnn.lr_schedule, rnn.batch_size) == \
+            ({"topology": "paper"}, "mae", 1e-3, "constant", batch)
+        assert rnn.patience == st.train["patience"] and rnn.epochs == st.train["epochs"]
+        mlp = st.train_config("mlp", 1.0, 0, device="cpu", progress=False)
+        assert (mlp.policy_config, mlp.loss, mlp.batch_size) == ({}, "mse", 256)
+        for frac in st.fractions:
+            assert st.train_config("rnn", frac, 1).policy_config == {"topology": "paper"}
+        if st.improved_trains:
+            assert st.train_config("rnn", 1.0, 0, improved=True).policy_config == {"topology": "paper"}
+    for name in ("ci", "demo"):
+        for st in PRESETS[name].systems:
+            assert RNNConfig(**st.train_config("rnn").policy_config).topology == "paper"

@@ -279,7 +279,7 @@ def test_wall_time_estimate_counts_dagger_rounds_instead_of_a_second_training():
     d = [est_mod.dagger(quad, s, rt) for s in seeds]
     assert np.isclose(b["train"] - a["train"], sum(x["train"] for x in d))
     assert np.isclose(sum(x["train"] for x in d), len(seeds) * 10 * (2 * 96000 + 500 + 1000) * rt["train"][
-        ("quadcopter", "rnn")])
+        ("quadcopter", "rnn")] / est_mod.TOPOLOGY_SPEEDUP["quadcopter"])  # the paper's Seq-AMPC: faster than results/
     assert np.isclose(b["generate"] - a["generate"], len(seeds) * 2 * 500 * rt["generate"]["quadcopter"])
     evals = sum(2 * quad.eval_config(s).rollouts * 2 * rt["evaluate"][("quadcopter", "rnn")] for s in seeds)
     assert np.isclose(b["evaluate"] - a["evaluate"], sum(x["evaluate"] for x in d) + evals)

@@ -249,6 +249,21 @@ _FEASIBILITY_LOSS = {"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibi
 """The feasibility-aware loss at the ablation's settings (studies/ablation.py BUDGET; results/ABLATION.md)."""
 _DAGGER = {"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10}
 """The DAgger rounds at the ablation's settings (studies/ablation.py BUDGET ``dagger``; ``seqampc aggregate``)."""
+_STACKED = {"policy_config": {"topology": "stacked"}}
+"""The Seq-AMPC the committed ``results/`` were trained with (``RNNConfig`` topology "stacked", the default before
+the paper's network was; the run identities are those of the runs in ``results/``)."""
+
+
+def _paper_rnn(system: str) -> dict:
+    """The paper's Seq-AMPC as ``SystemStudy.rnn`` fields: its network (``RNNConfig`` topology "paper") and its
+    training recipe (:func:`seqampc.training.paper_recipe`: MAE, constant learning rate 1e-3, batch 6,250 for
+    the quadcopter and 1,000 for the vehicles) except the patience, which stays the preset's (the paper's 1,000
+    epochs are beyond every epoch limit here; the best weights are restored either way)."""
+    from seqampc.training.loop import paper_recipe
+
+    fields = {k: v for k, v in paper_recipe(system).items() if k != "patience"}
+    return {"policy_config": {"topology": "paper"}, **fields}
+
 
 PRESETS: dict[str, StudyConfig] = {
     # README's run command: kinematic vehicle, small, ~3.5 min on 2 cores (measured: README "Quick start")
@@ -282,14 +297,15 @@ PRESETS: dict[str, StudyConfig] = {
         seeds=(0, 1, 2),
         systems=(
             SystemStudy("quadcopter", n_train=96000, n_val=1000, n_test=1000, train={"epochs": 30, "patience": 10},
-                        rnn={"epochs": 20}, fractions=(1.0, 0.25, 0.1),
+                        rnn={"epochs": 20, **_STACKED}, fractions=(1.0, 0.25, 0.1),
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},
                         preset="compact", seeds=(0, 1), expert={"max_iter": 36}),
             SystemStudy("kinematic_vehicle", n_train=3000, n_val=400, n_test=1000,
-                        train={"epochs": 200, "patience": 30}, rnn={"epochs": 50},
+                        train={"epochs": 200, "patience": 30}, rnn={"epochs": 50, **_STACKED},
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10}),
             SystemStudy("dynamic_vehicle", n_train=800, n_val=200, n_test=1000, train={"epochs": 200, "patience": 30},
-                        rnn={"epochs": 50}, evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
+                        rnn={"epochs": 50, **_STACKED},
+                        evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
                         disturbance_seeds=(0,), expert={"max_iter": 60}),
         ),
     ),
@@ -300,14 +316,15 @@ PRESETS: dict[str, StudyConfig] = {
     "second": StudyConfig(
         name="second",
         description=("issue #15's second edition (paper-sized vehicle data, seeds 0-2 for both policies, one epoch "
-                     "limit per benchmark, paper and anchor protocols, the improved Seq-AMPC): about 14 h on the "
-                     "2-core CPU machine of results/ (8 h of it training, 3 h generation, 3 h evaluation; 39 h "
-                     "without the expert's measured speed-up; `python studies/estimate_wall.py second`); a GPU "
-                     "shortens the training part"),
+                     "limit per benchmark, paper and anchor protocols, the paper's Seq-AMPC network and training "
+                     "recipe, the improved Seq-AMPC): about 8.5 h on the 2-core CPU machine of results/ (3.2 h of "
+                     "it training, 2.7 h generation, 2.6 h evaluation; 33 h without the expert's measured speed-up; "
+                     "`python studies/estimate_wall.py second`); a GPU shortens the training part"),
         seeds=(0, 1, 2),
         systems=(
             SystemStudy("quadcopter", n_train=96000, n_val=1000, n_test=1000, train={"epochs": 30, "patience": 10},
-                        fractions=(1.0, 0.25, 0.1), preset="compact", expert={"max_iter": 36},
+                        rnn=_paper_rnn("quadcopter"), fractions=(1.0, 0.25, 0.1), preset="compact",
+                        expert={"max_iter": 36},
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},
                         anchor_protocol=True,
                         # the ablation's best (results/ABLATION.md): DAgger (its rounds, rollouts, states and
@@ -316,13 +333,13 @@ PRESETS: dict[str, StudyConfig] = {
                         # (they all raised the intervention steps with the gate)
                         improved={"dagger": dict(_DAGGER), "gate": "decrease", "gamma": 0.1}),
             SystemStudy("kinematic_vehicle", n_train=55000, n_val=2000, n_test=1000,
-                        train={"epochs": 50, "patience": 30},
+                        train={"epochs": 50, "patience": 30}, rnn=_paper_rnn("kinematic_vehicle"),
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},
                         anchor_protocol=True,
                         # the ablation's best: the feasibility-aware loss alone (results/ABLATION.md)
                         improved=dict(_FEASIBILITY_LOSS)),
             SystemStudy("dynamic_vehicle", n_train=116000, n_val=2000, n_test=1000,
-                        train={"epochs": 20, "patience": 10},
+                        train={"epochs": 20, "patience": 10}, rnn=_paper_rnn("dynamic_vehicle"),
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
                         disturbance_seeds=(0,), expert={"max_iter": 60}, anchor_protocol=True,
                         # no improved rows: the ablation's rule found no lever here (results/ABLATION.md: the
