@@ -238,7 +238,7 @@ def render(rates: list[dict], rows: list[dict], online: dict, comps: dict, budge
                      + ")" if any(x == "Seq-AMPC worse" for x in verdicts) else
                      "not resolved" if verdicts else "–")
             lines.append(f"| {system} | {v} | {cells[0]} | {cells[1]} | {holds} |")
-    lines += ["", f"Budget per system (studies/ablation.py BUDGET, seeds run here: {', '.join(map(str, seeds))}): "
+    lines += ["", f"Budget per system (studies/ablation.py BUDGET; seeds: the tables' column; last seeds run: {', '.join(map(str, seeds))}): "
               + "; ".join(f"{k}: {v['n_train']} train / {v['n_val']} val / {v['n_test']} test samples, TrainConfig "
                           f"{v['train']}, EvalConfig {v['evaluate']}" for k, v in budget.items())
               + ". All three policies train with these settings (MSE, batch 256, the plateau schedule) on the same "
@@ -264,13 +264,20 @@ def main():
     ap.add_argument("--max-seconds", type=float, default=2.0, help="online step: time cap per measurement")
     ap.add_argument("--workers", type=int, default=1, help="generation processes")
     ap.add_argument("--skip-rate", action="store_true", help="reuse part 1 from the existing results file")
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the existing results file's rows of the systems not run now (a system run later, "
+                         "e.g. at another commit: every part's systems and commit are listed)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     t0 = time.time()
     prev = {}
     js = Path(__file__).resolve().parent / "results" / "seq_topology.json"
-    if args.skip_rate and js.exists():
+    if (args.skip_rate or args.merge) and js.exists():
         prev = json.loads(js.read_text())
+    if not args.skip_rate:
+        prev.pop("training_rate", None)
+    if not args.merge:
+        prev = {k: v for k, v in prev.items() if k == "training_rate"}
     rates = prev.get("training_rate") or [training_rate(n, 256, args.rate_steps, args.rate_rounds)
                                          for n in RATE_SYSTEMS]
     for r in rates:
@@ -286,8 +293,14 @@ def main():
         except Exception as exc:  # noqa: BLE001 - e.g. a design that fails here: the other system still runs
             print(f"[skip] {name}: {type(exc).__name__}: {exc}", flush=True)
     seeds = args.seeds if args.seeds is not None else list(BUDGET[args.systems[0]].seeds)
-    rows, online, comps, done_seeds = [], {}, {}, []
-    budget = {n: {"n_train": a.b.n_train, "n_val": a.b.n_val, "n_test": a.b.n_test, "train": a.b.train,
+    other = lambda d: {k: v for k, v in (d or {}).items() if k not in args.systems}  # noqa: E731
+    kept = [r for r in prev.get("rows", []) if r["system"] not in args.systems]
+    rows, online, comps, done_seeds = [], other(prev.get("online_step")), other(prev.get("comparison")), []
+    from seqampc.utils.provenance import provenance
+
+    parts = [q for q in prev.get("parts", []) if not set(q["systems"]) <= set(args.systems)]
+    parts.append({"systems": list(abs_), "git_commit": provenance()["git_commit"], "date": provenance()["date"]})
+    budget = other(prev.get("budget")) | {n: {"n_train": a.b.n_train, "n_val": a.b.n_val, "n_test": a.b.n_test, "train": a.b.train,
                   "evaluate": a.b.evaluate, "preset": a.b.preset, "expert": a.b.expert} for n, a in abs_.items()}
     for seed in seeds:
         for name, ab in abs_.items():
@@ -300,11 +313,14 @@ def main():
                                            args.max_seconds)
             comps[name] = {v: comparison(rows, name, v) for v in ("paper", "stacked")}
         done_seeds.append(seed)
-        text = render(rates, rows, online, comps, budget, done_seeds, time.time() - t0)
+        text = render(rates, kept + rows, online, comps, budget, done_seeds, time.time() - t0)
+        if len(parts) > 1:
+            text += "\nRun in parts: " + "; ".join(f"{', '.join(q['systems'])} at {q['git_commit'][:7]} ({q['date']})"
+                                                   for q in parts) + ".\n"
         print(text, flush=True)
-        write_results("seq_topology", text, {"training_rate": rates, "rows": rows, "online_step": online,
+        write_results("seq_topology", text, {"training_rate": rates, "rows": kept + rows, "online_step": online,
                                              "comparison": comps, "budget": budget, "seeds": done_seeds,
-                                             "args": vars(args)})
+                                             "parts": parts, "args": vars(args)})
 
 
 if __name__ == "__main__":
