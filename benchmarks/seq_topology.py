@@ -238,7 +238,8 @@ def render(rates: list[dict], rows: list[dict], online: dict, comps: dict, budge
                      + ")" if any(x == "Seq-AMPC worse" for x in verdicts) else
                      "not resolved" if verdicts else "–")
             lines.append(f"| {system} | {v} | {cells[0]} | {cells[1]} | {holds} |")
-    lines += ["", f"Budget per system (studies/ablation.py BUDGET; seeds: the tables' column; last seeds run: {', '.join(map(str, seeds))}): "
+    lines += ["", f"Budget per system (studies/ablation.py BUDGET; seeds: the tables' column; last run's seeds: "
+                  f"{', '.join(map(str, seeds))}): "
               + "; ".join(f"{k}: {v['n_train']} train / {v['n_val']} val / {v['n_test']} test samples, TrainConfig "
                           f"{v['train']}, EvalConfig {v['evaluate']}" for k, v in budget.items())
               + ". All three policies train with these settings (MSE, batch 256, the plateau schedule) on the same "
