@@ -2,17 +2,22 @@
 #   make run    sets up .venv and runs the main job on a small default
 #   make test   sets up .venv and runs the test suite (the full suite, as CI does; prints its slowest tests)
 #   make test-fast   the suite without the tests marked slow (the CI study): for development
+#   make test-latest the suite in .venv-latest against the newest versions the registry serves (no constraints)
+# Both install the package versions the suite last passed with (constraints.txt); CONSTRAINTS= (empty) installs
+# the newest versions into .venv instead.
 PYTHON ?= python3
 VENV   ?= .venv
+CONSTRAINTS ?= constraints.txt
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+PIN    := $(if $(CONSTRAINTS),-c $(CONSTRAINTS),)
 
-.PHONY: run test test-fast bench clean
+.PHONY: run test test-fast test-latest bench clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml $(CONSTRAINTS)
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e ".[test,ray,deploy]"
+	$(PY) -m pip install --quiet $(PIN) torch==2.13.0
+	$(PY) -m pip install --quiet $(PIN) -e ".[test,ray,deploy]"
 	touch $(STAMP)
 
 run: $(STAMP)
@@ -24,8 +29,11 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
 
+test-latest:
+	$(MAKE) test VENV=.venv-latest CONSTRAINTS=
+
 bench: $(STAMP)
 	$(PY) benchmarks/expert_speed.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .venv-latest .pytest_cache

@@ -19,8 +19,9 @@ SYSTEM_NAMES = ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
 def solver_warnings_ignored():
     """Silence CVXPY's "Solution may be inaccurate" UserWarning.
 
-    The design accepts ``optimal_inaccurate`` LMI solutions on purpose (and verifies them on the nonlinear
-    model), but CVXPY warns about them, and ``pyproject.toml`` turns warnings into errors.
+    The design checks the certificate of every LMI solution exactly, ``optimal_inaccurate`` ones included (and
+    verifies the result on the nonlinear model), but CVXPY warns about those, and ``pyproject.toml`` turns
+    warnings into errors.
     """
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)

@@ -12,7 +12,8 @@ from seqampc import design, systems
 from seqampc.design import DesignConfig
 from seqampc.errors import DesignInfeasibleError, SeqampcError
 
-# The design accepts "optimal_inaccurate" LMI solutions on purpose; CVXPY warns about them.
+# The design checks the certificate of every LMI solution exactly, "optimal_inaccurate" ones included; CVXPY warns
+# about those.
 pytestmark = pytest.mark.filterwarnings("ignore:Solution may be inaccurate:UserWarning")
 
 NAMES = ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
@@ -64,11 +65,22 @@ def test_design_shapes_and_identity(case):
 
 
 def test_verification_margins(case):
+    """Every margin passes its threshold, and the ones a design guarantees positive are positive: terminal
+    decrease and constraint margins, the stop set's constraint margin (>= DesignConfig.min_margin); the stop
+    set's equalities hold to 1e-9; the tube LMI's status, iterations and certificate are recorded."""
     s, d = case
     margins = {k: v for k, v in d.verification.items() if k.endswith("_margin")}
     assert margins, d.verification
+    thr = d.margin_thresholds()
+    assert set(thr) == set(margins)
     for k, v in margins.items():
-        assert v >= -1e-6, f"{s.name}: {k} = {v}"
+        assert v >= thr[k], f"{s.name}: {k} = {v}"
+    positive = ("terminal_decrease_margin", "terminal_constraint_margin") if s.terminal == "ellipsoid" else (
+        "stop_set_constraint_margin",)
+    for k in positive:
+        assert thr[k] == DesignConfig().min_margin > 0 and margins[k] >= 1e-6, (s.name, k, margins[k])
+    assert d.verification["tube_lmi_status"] in ("optimal", "optimal_inaccurate")
+    assert d.verification["tube_lmi_iterations"] > 0
 
 
 def test_contraction_on_fresh_samples(case):
@@ -249,18 +261,23 @@ def test_infeasible_design_is_a_clear_error(tmp_path):
     assert not list(tmp_path.glob("*.json"))  # nothing cached
 
 
-# The design content hashes (the `design_hash` datasets and runs record) of the default benchmark designs, as
-# computed before the design's own verification moved onto TubeProblem; the kinematic and dynamic vehicle values
-# are the ones the committed results/ record. A change of any stored number of a design changes its hash.
-CONTENT_HASHES = {"quadcopter": "005a24526fda9f11", "kinematic_vehicle": "5565dbfecdd7adf8",
-                  "dynamic_vehicle": "4ec6eb224ba9776b"}
+# Key numbers of the default benchmark designs (the LMIs with back-off, issue #21). Their content hashes are not
+# pinned: the last digits of an LMI solution differ between machines and solver builds, and a design must not
+# hinge on them (tests/test_design_certificates.py); a real change of the design moves these numbers.
+DESIGN_NUMBERS = {"quadcopter": {"rho": 0.871990, "w_bar": 9.781e-3, "alpha": 2.4268},
+                  "kinematic_vehicle": {"rho": 1.005013, "w_bar": 5.085e-3},
+                  "dynamic_vehicle": {"rho": 1.008113, "w_bar": 1.725e-3}}
 
 
-def test_design_content_hashes_unchanged(case):
-    """The session's freshly computed designs (verified through TubeProblem on NumPy) store the same numbers as
-    before: the same content hash."""
+def test_design_numbers_unchanged(case):
+    """The session's freshly computed designs have the recorded rate, disturbance bound and terminal level (to
+    the solver-independent digits)."""
     s, d = case
-    assert d.identity()["content_hash"] == CONTENT_HASHES[s.name]
+    want = DESIGN_NUMBERS[s.name]
+    assert d.rho == pytest.approx(want["rho"], rel=1e-4)
+    assert d.w_bar == pytest.approx(want["w_bar"], rel=1e-3)
+    if "alpha" in want:
+        assert d.alpha == pytest.approx(want["alpha"], rel=1e-2)
 
 
 def test_terminal_verification_reads_the_tube_problem(designs):
@@ -273,11 +290,12 @@ def test_terminal_verification_reads_the_tube_problem(designs):
     s, d = systems.make("quadcopter"), designs["quadcopter"]
     dec0, g0 = robust._verify_terminal(TubeProblem(s, d), d.alpha, np.random.default_rng(1), 500)
     dec1, g1 = robust._verify_terminal(TubeProblem(s, d, stage_margin=1e-3), d.alpha, np.random.default_rng(1), 500)
-    assert dec1 == dec0 and g1 == pytest.approx(g0 - 1e-3, abs=1e-12) and g0 >= -1e-6
+    assert dec1 == dec0 and g1 == pytest.approx(g0 - 1e-3, abs=1e-12) and g0 >= 1e-6
     k, dk = systems.make("kinematic_vehicle"), designs["kinematic_vehicle"]
     m0 = robust._verify_stop(TubeProblem(k, dk), np.random.default_rng(2), 200)
     assert m0 == robust._verify_stop(TubeProblem(k, dk, stage_margin=0.1), np.random.default_rng(2), 200)
     assert min(m0) >= -robust.STOP_SET_TOL
-    robust._check_stopped_set_point(TubeProblem(k, dk), k.default_params())
+    assert robust._check_stopped_set_point(TubeProblem(k, dk), k.default_params(), 1e-6) == pytest.approx(
+        dk.verification["stop_set_constraint_margin"], abs=1e-12)
     with pytest.raises(DesignInfeasibleError, match="stopped set point violates"):
-        robust._check_stopped_set_point(TubeProblem(k, dk, stage_margin=1e3), k.default_params())
+        robust._check_stopped_set_point(TubeProblem(k, dk, stage_margin=1e3), k.default_params(), 1e-6)

@@ -170,9 +170,11 @@ def test_design_of_the_stop_type_user_system(pm, design_cache):
     assert d.terminal == "stop" and d.rho < 1 and d.constraint_labels == pm.constraint_labels
     np.testing.assert_array_equal(d.K_f, np.zeros((1, 2)))
     np.testing.assert_array_equal(d.P, design.DesignConfig().stop_cost_scale * pm.Q)
-    tol = d.margin_tolerances()
-    for k in ("contraction_margin", "stop_set_equality_margin", "stop_set_motion_margin"):
-        assert d.verification[k] >= -tol[k], k
+    thr = d.margin_thresholds()
+    for k in ("contraction_margin", "stop_set_equality_margin", "stop_set_motion_margin",
+              "stop_set_constraint_margin"):
+        assert d.verification[k] >= thr[k], k
+    assert d.verification["stop_set_constraint_margin"] >= design.DesignConfig().min_margin > 0
     # linear constraints: c_j = ||P_delta^-1/2 (grad_x g_j + K_delta^T grad_u g_j)|| exactly
     w, V = np.linalg.eigh(d.P_delta)
     Phi = (V / np.sqrt(w)) @ V.T

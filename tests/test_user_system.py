@@ -191,25 +191,28 @@ def test_cli_module_option_and_environment(tmp_path, design_cache):
 # ----------------------------------------------------------------------------------------------------------
 # design: the margins and the tolerance they are accepted with
 # ----------------------------------------------------------------------------------------------------------
-def test_design_of_the_example_verifies_and_states_its_tolerance(di, design_cache, capsys):
+def test_design_of_the_example_verifies_and_states_its_thresholds(di, design_cache, capsys):
     from seqampc import design
 
     with solver_warnings_ignored():
         d = design.get(di)
     assert d.rho < 1 and d.alpha > 0 and d.terminal_level > 0
     assert d.K_delta.shape == (1, 2) and d.K_f.shape == (1, 2)
-    tol = d.margin_tolerances()
+    thr = d.margin_thresholds()
     margins = {k: v for k, v in d.verification.items() if k.endswith("_margin")}
     assert set(margins) == {"contraction_margin", "terminal_decrease_margin", "terminal_constraint_margin"}
     for k, v in margins.items():
-        assert v >= -tol[k], (k, v)
+        assert v >= thr[k], (k, v)
+    # the terminal margins are required positive, not merely >= -round-off
+    assert thr["terminal_decrease_margin"] == design.DesignConfig().min_margin == 1e-6
+    assert margins["terminal_decrease_margin"] > 1e-6 and margins["terminal_constraint_margin"] > 1e-6
+    assert d.verification["terminal_lmi_certificate"] >= design.DesignConfig().min_certificate
     text = d.summary()
     header = next(ln for ln in text.splitlines() if "verification" in ln)
-    assert "passes if >= -tol" in header and f"{tol['terminal_decrease_margin']:g}" in header
-    assert tol["terminal_decrease_margin"] == design.DesignConfig().verify_tol == 1e-6
-    for k in margins:  # every printed margin says whether it passed and against which tolerance
+    assert "passes if >= its threshold" in header
+    for k in margins:  # every printed margin says whether it passed and against which threshold
         line = next(ln for ln in text.splitlines() if ln.strip().startswith(f"{k}:"))
-        assert "pass" in line and ("within" in line or ">= 0" in line), line
+        assert f"(pass: >= {thr[k] + 0.0:g})" in line, line
 
 
 def test_solve_runs_the_expert_on_the_user_system(di, design_cache, capsys):

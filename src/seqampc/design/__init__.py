@@ -7,8 +7,15 @@
 
 The artefact is a JSON file named ``<system>-<system hash>-<design config hash>.json`` in ``cache_root("designs")``
 (``$SEQAMPC_CACHE/designs``, default ``~/.cache/seqampc/designs``; :mod:`seqampc.utils.identity`), holding every
-matrix, the verification margins, the full system and design config, timings and package versions. Its identity
-(:func:`identity`, :meth:`RobustDesign.identity`) is the system name, system hash and design config hash.
+matrix, the verification margins, the full system and design config, timings and package versions
+(``format_version`` :data:`FORMAT_VERSION`). Its identity (:func:`identity`, :meth:`RobustDesign.identity`) is the
+system name, system hash and design config hash.
+
+The file also stores its ``content_hash`` (the design's content identity, the ``design_hash`` datasets record),
+checked on every load: a design edited by hand or damaged in a copy (``rho``, ``K_delta`` or ``alpha`` changed in
+valid JSON) no longer matches it. :func:`load` then stops with one line; :func:`get` recomputes the design (and
+says so through ``log``) instead of generating data against a terminal set that was never verified. A file of an
+older format (no checksum; designs before the LMI back-off) is stale the same way.
 
 The robust OCP the design enables is :class:`TubeProblem` (:mod:`seqampc.design.tube`), the one definition that
 the expert, the admissibility check, the safety wrapper and the compiled filter evaluate.
@@ -30,8 +37,12 @@ from seqampc.utils.io import atomic_write_text
 from seqampc.utils.log import renamed_keywords
 from seqampc.utils.provenance import provenance
 
-__all__ = ["DesignConfig", "RobustDesign", "TubeProblem", "artefact_path", "cache_dir", "compute_design", "get",
-           "identity", "load"]
+__all__ = ["FORMAT_VERSION", "DesignConfig", "RobustDesign", "TubeProblem", "artefact_path", "cache_dir",
+           "compute_design", "get", "identity", "load"]
+
+FORMAT_VERSION = 2
+"""Version of the design file: 2 adds the ``content_hash`` checked on load (and the designs of the LMI back-off);
+files of version 1 are recomputed by :func:`get` and refused by :func:`load`."""
 
 
 def cache_dir() -> Path:
@@ -54,16 +65,31 @@ def artefact_path(system: System, config: DesignConfig | None = None, directory:
 
 
 def load(path: str | os.PathLike, system: System | None = None) -> RobustDesign:
-    """Load an artefact; with ``system`` given, refuse one computed for another system config."""
+    """Load an artefact, checking its content against the checksum it stores; with ``system`` given, refuse one
+    computed for another system config. Any failure is one :class:`SeqampcError` line."""
     p = Path(path)
     try:
         data = json.loads(p.read_text())
         design = RobustDesign.from_dict(data["design"])
+        version, stored = data.get("format_version"), data.get("content_hash")
     except FileNotFoundError:
         raise SeqampcError(f"design file {p} does not exist; run `seqampc design --system NAME` first") from None
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SeqampcError(f"design file {p} cannot be read ({exc}); check the path and its permissions") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
         raise SeqampcError(f"design file {p} is corrupt or not a seqampc design ({exc}); delete it and rerun "
                            f"`seqampc design`") from None
+    if version != FORMAT_VERSION:
+        raise SeqampcError(f"design file {p} has format version {version!r}, not {FORMAT_VERSION} (written by another "
+                           f"seqampc, without the content checksum); recompute it with `seqampc design`")
+    try:
+        actual = design.identity()["content_hash"]
+    except (TypeError, ValueError) as exc:
+        raise SeqampcError(f"design file {p} is corrupt ({exc}); delete it and rerun `seqampc design`") from None
+    if stored != actual:
+        raise SeqampcError(f"design file {p} does not match its checksum (content hash {actual}, stored {stored}): "
+                           f"it was edited or damaged, so its terminal set is not the verified one; recompute it "
+                           f"with `seqampc design --recompute` (or delete the file)")
     if system is not None:
         require_same("design", {"system": system.name, "system_hash": system.config_hash()}, design.identity(),
                      f"design file {p}", "recompute it for this config (`seqampc design`)")
@@ -82,11 +108,16 @@ def get(system: System, config: DesignConfig | None = None, *, directory: Path |
     if path.exists() and not recompute:
         try:
             return load(path, system)
-        except SeqampcError:
-            pass  # corrupt cache entry: recompute and overwrite
+        except SeqampcError as exc:  # damaged, edited or stale cache entry: recompute and overwrite
+            if log is not None:
+                log(f"recomputing the design: {exc}")
     design = compute_design(system, cfg, log=log)
-    payload = {"format": "seqampc-design", "format_version": 1, "design": design.to_dict(),
-               "provenance": provenance()}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(payload, indent=1, allow_nan=False))
+    payload = {"format": "seqampc-design", "format_version": FORMAT_VERSION, "design": design.to_dict(),
+               "content_hash": design.identity()["content_hash"], "provenance": provenance()}
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(payload, indent=1, allow_nan=False))
+    except OSError as exc:
+        raise SeqampcError(f"cannot write the design to {path} ({exc.strerror or exc}); make the folder writable "
+                           f"or point SEQAMPC_CACHE at a writable folder") from None
     return design

@@ -19,19 +19,33 @@ Everything is discrete time (the model is the discretised ``System.step``):
   falls back to the slowest feasible growth rate (``rho = exp(+lambda Ts) >= 1``); the tube then grows
   geometrically and the tightening holds over the horizon (``s_N``) rather than forever. The artefact says so in ``notes``.
 * **Terminal ingredients** (``terminal == "ellipsoid"``): ``P``, ``K_f`` from
-  ``[[X, (A_i X + B_i Y)^T, (Q^.5 X)^T, (R^.5 Y)^T], [., X, 0, 0], [., 0, I, 0], [., 0, 0, I]] >= 0``,
-  maximising ``log det X``; ``alpha`` the largest level with the ellipsoid inside the constraints tightened by
+  ``[[X, (A_i X + B_i Y)^T, (Q^.5 X)^T, (R^.5 Y)^T], [., X, 0, 0], [., 0, I, 0], [., 0, 0, I]] >= 0`` with the
+  stage cost backed off to ``(1 + epsilon)(Q, R)`` (``DesignConfig.terminal_backoff``), maximising ``log det X``;
+  ``alpha`` slightly inside the largest level with the ellipsoid inside the constraints tightened by
   ``c_j s_inf``, then shrunk until the *nonlinear* model passes the decrease condition
   ``V_f(f(x, K_f x)) - V_f(x) <= -l(x, K_f x)`` on ``n_verify`` samples. ``alpha_s = ||P^.5 P_delta^-.5||``; the
   OCP uses the tightened terminal set ``||x_N - x_ref||_P <= sqrt(alpha) - alpha_s s_N``.
+
+**LMIs with positive slack.** Every LMI is posed in scaled coordinates (:func:`_scaling`: the set point's LQR
+for the terminal LMI, the operating box for the tube LMI) with ``X`` and every block ``>= lmi_slack * I``, and
+solved by Clarabel. Its status is not trusted: the certificate is checked *exactly* on the returned numbers
+before any sampling (:func:`_terminal_certificate`: the decrease holds at every grid point with
+``terminal_lmi_certificate`` times the stage cost to spare, required ``>= min_certificate``; the tube's grid
+contraction factor stays below ``rho``). A terminal LMI that fails is retried along
+``DesignConfig.terminal_ladder`` (larger back-off, no scaling, a smaller grid around the set point); when every
+rung fails, one line names the LMI, what each rung returned and the knobs. The status, iterations and slack of
+both LMIs are stored in ``verification``. (Before this, a Clarabel ``optimal_inaccurate`` answer whose decrease
+LMI was violated by 0.12 at the set point was used as is, and the design failed on some machines.)
   (``terminal == "stop"``): a safe-stop set (the system's terminal equalities, path constraints tightened with
   the terminal tube size) with the system's hold input as terminal controller; ``P = stop_cost_scale * Q``.
 
 Verification on the nonlinear model (``n_verify`` fresh samples, never the grid): contraction factor of the
 Jacobians, disturbance bound of the true one-step map, terminal decrease/invariance. Worst margins are stored
-in the artefact; a margin below ``-tol`` raises :class:`~seqampc.errors.VerificationError` (``tol``:
-``DesignConfig.verify_tol`` = 1e-6 for the terminal margins, :data:`STOP_SET_TOL` = 1e-9 for the stop set, 0 for
-the contraction margin; :meth:`RobustDesign.margin_tolerances`). The summary prints each margin with its verdict.
+in the artefact and must be *positive*: the terminal decrease (relative to ``V_f``), the terminal constraint
+margin and the stop set's constraint margin ``>= DesignConfig.min_margin`` (1e-6), the contraction margin
+``>= 0`` (by construction), the stop set's equalities exact to :data:`STOP_SET_TOL`
+(:meth:`RobustDesign.margin_thresholds`); otherwise :class:`~seqampc.errors.VerificationError`. The summary
+prints each margin with its verdict.
 """
 
 from __future__ import annotations
@@ -56,7 +70,12 @@ if TYPE_CHECKING:  # cvxpy (~1 s to import) is loaded only where a design is com
 __all__ = ["STOP_SET_TOL", "DesignConfig", "RobustDesign", "compute_design"]
 
 STOP_SET_TOL = 1e-9
-"""Allowed negative stop-set margins (the hold input keeps a stopped state exactly, up to round-off)."""
+"""Allowed round-off of the stop set's *equalities* (the hold input keeps a stopped state exactly): the equality
+and motion margins are ``-max |h|`` and ``-max |moved|``, zero when exact, so they are accepted ``>= -STOP_SET_TOL``;
+every other verification margin must be positive (``DesignConfig.min_margin``)."""
+
+SCALINGS = ("lqr", "none", "box")
+"""State/input scalings of the LMIs (:func:`_scaling`)."""
 
 
 @dataclass(frozen=True)
@@ -75,10 +94,40 @@ class DesignConfig:
     """Fresh samples of the nonlinear model used to verify every condition."""
     rho_margin: float = 0.02
     """LMIs are solved for rho_lmi = rho - rho_margin (1 - rho) ... so sampled points between grid points pass."""
-    verify_tol: float = 1e-6
-    """Allowed negative verification margin (round-off)."""
     stop_cost_scale: float = 10.0
     """Stop-set systems: terminal cost P = stop_cost_scale * Q (a cost-to-go proxy for the stopped state)."""
+    terminal_backoff: float = 0.2
+    """Back-off ``epsilon`` of the terminal decrease LMI: it is solved with ``(1 + epsilon) Q`` and
+    ``(1 + epsilon) R``, so the returned ``(P, K_f)`` satisfy the decrease with ``epsilon`` times the stage cost to
+    spare at every grid point (``terminal_lmi_certificate`` ~ ``epsilon``), far above any solver tolerance; the
+    nonlinear model between grid points and inside the ellipsoid eats into that spare. 0.2 verified on every
+    benchmark and example; the issue's measurement (1.2 Q) found the same."""
+    terminal_ladder: tuple[tuple[float, str, float], ...] = (
+        (1.0, "lqr", 1.0), (2.5, "lqr", 1.0), (1.0, "none", 1.0), (1.0, "lqr", 0.5), (2.5, "lqr", 0.25))
+    """Retries of the terminal LMI, in order, until one verifies: ``(back-off multiplier, state scaling, grid
+    extent)``. The back-off is ``multiplier * terminal_backoff``; the scaling is ``"lqr"`` (states divided by
+    ``sqrt(diag P_lqr)`` of the set point's discrete LQR, inputs by ``sqrt(diag(R + B' P_lqr B))``) or
+    ``"none"``; the grid extent shrinks the terminal grid's box towards the set point (1 = the operating box)."""
+    tube_scaling: str = "box"
+    """State/input scaling of the tube (contraction) LMI: ``"box"`` (the operating box's half-widths, the scale
+    of the constraint rows it bounds) or ``"none"``."""
+    lmi_slack: float = 1e-6
+    """Every LMI block matrix, and ``X``, is required ``>= lmi_slack * I`` in the scaled coordinates."""
+    lmi_tol: float = 1e-8
+    """Clarabel's feasibility and gap tolerances (``tol_feas``, ``tol_gap_abs``, ``tol_gap_rel``)."""
+    min_certificate: float = 1e-3
+    """Required slack of the exact certificate checks on the returned numbers, before any sampling. Terminal:
+    ``P - A_cl' P A_cl >= (1 + slack)(Q + K_f' R K_f)`` at every terminal grid point (``slack`` ~
+    ``terminal_backoff`` when the solver is exact). Tube (contraction rates): the grid contraction factor
+    ``||P_delta^.5 (A + B K_delta) P_delta^-.5||`` stays ``slack * (rho - rho_lmi)`` below ``rho``. 1e-3 is 1e5
+    times Clarabel's default tolerance."""
+    min_margin: float = 1e-6
+    """Required *positive* margin of the nonlinear verification: the terminal decrease
+    ``-(V_f(x+) - V_f(x) + l(x, K_f x)) / V_f(x)``, the terminal constraint margin ``-(g + tightening)`` over the
+    ellipsoid, and the stop set's constraint margin at the stopped set point, each ``>= min_margin``."""
+    alpha_backoff: float = 0.01
+    """The terminal level starts at ``((1 - alpha_backoff) * r)^2``, ``r`` the largest radius inside the tightened
+    constraints (linearised), so the constraint margin is positive for linear constraints by construction."""
     seed: int = 0
     """Seed of the grid and verification samples."""
     # (rates are overridden per system by System.contraction_rates(), e.g. the vehicles have none < 1)
@@ -95,6 +144,18 @@ class DesignConfig:
             raise SeqampcError("design: rho_margin must be in [0, 1)")
         if self.stop_cost_scale <= 0:
             raise SeqampcError("design: stop_cost_scale must be > 0")
+        if self.terminal_backoff <= 0 or self.lmi_slack <= 0 or self.lmi_tol <= 0 or self.min_certificate <= 0:
+            raise SeqampcError("design: terminal_backoff, lmi_slack, lmi_tol and min_certificate must be > 0 "
+                               "(the LMIs are solved with a positive back-off and their certificates checked with "
+                               "a positive slack)")
+        if self.min_margin <= 0 or not 0 <= self.alpha_backoff < 1:
+            raise SeqampcError("design: min_margin must be > 0 and alpha_backoff in [0, 1)")
+        if not self.terminal_ladder or any(m <= 0 or sc not in SCALINGS or not 0 < ext <= 1
+                                           for m, sc, ext in self.terminal_ladder):
+            raise SeqampcError("design: terminal_ladder needs (back-off multiplier > 0, scaling in "
+                               f"{SCALINGS[:2]}, grid extent in (0, 1]) entries")
+        if self.tube_scaling not in ("box", "none"):
+            raise SeqampcError("design: tube_scaling must be 'box' or 'none'")
 
 
 @dataclass(frozen=True)
@@ -172,18 +233,19 @@ class RobustDesign:
 
         return design_identity(self.to_dict())
 
-    def margin_tolerances(self) -> dict[str, float]:
-        """``{margin name: tol}``: the design was accepted because each ``verification[name] >= -tol``.
+    def margin_thresholds(self) -> dict[str, float]:
+        """``{margin name: threshold}``: the design was accepted because each ``verification[name] >= threshold``.
 
-        ``contraction_margin``: 0 (``rho`` is the worst sampled rate, so the margin is >= 0 by construction);
-        the terminal margins: ``DesignConfig.verify_tol`` (numerical round-off); the stop-set margins:
-        :data:`STOP_SET_TOL`.
+        Positive (``DesignConfig.min_margin``, 1e-6 by default) for the terminal decrease and constraint margins
+        and the stop set's constraint margin; 0 for the contraction margin (``rho`` is at least the worst sampled
+        rate, so it is ``>= 0`` by construction); ``-STOP_SET_TOL`` for the stop set's equality and motion margins
+        (``-max |h|`` and ``-max |moved|``: exact up to round-off, never positive).
         """
-        verify_tol = float(self.config.get("design", {}).get("verify_tol", DesignConfig.verify_tol))
-        tol = {"contraction_margin": 0.0, "terminal_decrease_margin": verify_tol,
-               "terminal_constraint_margin": verify_tol, "stop_set_equality_margin": STOP_SET_TOL,
-               "stop_set_motion_margin": STOP_SET_TOL}
-        return {k: tol[k] for k in self.verification if k in tol}
+        min_margin = float(self.config.get("design", {}).get("min_margin", DesignConfig.min_margin))
+        thr = {"contraction_margin": 0.0, "terminal_decrease_margin": min_margin,
+               "terminal_constraint_margin": min_margin, "stop_set_constraint_margin": min_margin,
+               "stop_set_equality_margin": -STOP_SET_TOL, "stop_set_motion_margin": -STOP_SET_TOL}
+        return {k: thr[k] for k in self.verification if k in thr}
 
     def summary(self) -> str:
         lines = [
@@ -201,18 +263,16 @@ class RobustDesign:
             lines.append("  K_f = " + np.array2string(self.K_f, precision=3, max_line_width=200).replace("\n", "\n" + " " * 8))
         else:
             lines.append("  terminal: safe stop (hold input), P = stop_cost_scale * Q")
-        tol = self.margin_tolerances()
-        stated = sorted({f"{t:g}" for t in tol.values() if t > 0})
-        lines.append("  verification on fresh samples of the nonlinear model (worst values; a margin passes if >= "
-                     f"-tol, tol = numerical tolerance {' or '.join(stated) or '0'}, 0 for the contraction margin):")
+        thr = self.margin_thresholds()
+        lines.append("  LMI certificates (exact, on the returned matrices) and verification on fresh samples of the "
+                     "nonlinear model (worst values; a margin passes if >= its threshold):")
         for k, v in self.verification.items():
-            if k not in tol:
-                lines.append(f"    {k}: {v}")
-            elif v >= 0:
-                lines.append(f"    {k}: {v + 0.0:.6g}  (pass: >= 0)")  # + 0.0: no "-0"
+            if k not in thr:
+                shown = f"{v:.6g}" if isinstance(v, float) else v
+                lines.append(f"    {k}: {shown}")
             else:
-                verdict = "pass: within the tolerance" if v >= -tol[k] else "FAIL: below the tolerance"
-                lines.append(f"    {k}: {v:.6g}  ({verdict} -{tol[k]:g})")
+                verdict = "pass" if v >= thr[k] else "FAIL"
+                lines.append(f"    {k}: {v + 0.0:.6g}  ({verdict}: >= {thr[k] + 0.0:g})")  # + 0.0: no "-0"
         for n in self.notes:
             lines.append(f"  note: {n}")
         return "\n".join(lines)
@@ -260,19 +320,64 @@ def _box_vertices(eps: float, nu: int) -> np.ndarray:
     return np.array(list(itertools.product([-eps, eps], repeat=nu)), dtype=float)
 
 
-def _solve(prob: cp.Problem) -> str:
-    """Solve with Clarabel; "optimal_inaccurate" is accepted because every result is verified afterwards."""
+@dataclass(frozen=True)
+class _LMISolve:
+    """What Clarabel said about one LMI: ``status`` (cvxpy's), ``iterations`` and the solve time [s]."""
+
+    status: str
+    iterations: int
+    solve_s: float
+
+
+def _solve(prob: cp.Problem, cfg: DesignConfig) -> _LMISolve:
+    """Solve with Clarabel at ``cfg.lmi_tol``. ``"optimal_inaccurate"`` is not trusted as such: every caller
+    checks the certificate on the returned numbers exactly (:func:`_terminal_certificate`,
+    :func:`_tube_certificate`) and retries or refuses when it does not hold with a positive slack."""
     import warnings
 
     import cvxpy as cp
 
+    t0 = time.perf_counter()
+    tol = cfg.lmi_tol
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Solution may be inaccurate")
         try:
-            prob.solve(solver=cp.CLARABEL)
+            prob.solve(solver=cp.CLARABEL, tol_feas=tol, tol_gap_abs=tol, tol_gap_rel=tol)
         except cp.error.SolverError:
-            return "solver_error"
-    return prob.status
+            return _LMISolve("solver_error", 0, time.perf_counter() - t0)
+    stats = prob.solver_stats
+    iters = int(stats.num_iters) if stats is not None and stats.num_iters is not None else 0
+    return _LMISolve(str(prob.status), iters, time.perf_counter() - t0)
+
+
+def _scaling(system: System, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonal state and input scalings ``(s_x [nx], s_u [nu])``: the LMIs are posed in ``x = diag(s_x) x~``,
+    ``u = diag(s_u) u~`` (the same problem, better conditioned; the results are mapped back exactly).
+
+    ``"box"``: the operating box's half-widths (1 where a width is 0). ``"lqr"``: ``1/sqrt(diag P_lqr)`` and
+    ``1/sqrt(diag(R + B' P_lqr B))`` of the discrete LQR at the set point, so the terminal cost is ~1 per
+    coordinate (unit scaling where the set point is not stabilisable). ``"none"``: ones."""
+    nx, nu = system.nx, system.nu
+    if kind == "none":
+        return np.ones(nx), np.ones(nu)
+    if kind == "box":
+        xlo, xhi, ulo, uhi = system.operating_box()
+        half = lambda lo, hi: np.where(np.asarray(hi) > np.asarray(lo), (np.asarray(hi) - np.asarray(lo)) / 2, 1.0)
+        return half(xlo, xhi), half(ulo, uhi)
+    import scipy.linalg
+
+    p0 = system.default_params()
+    xr, ur = system.reference(p0 if system.n_p else None)
+    A, B = _jacobians(system, np.asarray(xr)[None], np.asarray(ur)[None], p0[None])
+    try:
+        with np.errstate(all="ignore"):
+            P = scipy.linalg.solve_discrete_are(A[0], B[0], system.Q, system.R)
+    except (np.linalg.LinAlgError, ValueError):
+        return np.ones(nx), np.ones(nu)
+    dx, du = np.diag(P), np.diag(system.R + B[0].T @ P @ B[0])
+    if not (np.all(np.isfinite(dx)) and np.all(dx > 0) and np.all(np.isfinite(du)) and np.all(du > 0)):
+        return np.ones(nx), np.ones(nu)
+    return 1 / np.sqrt(dx), 1 / np.sqrt(du)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -288,35 +393,42 @@ def _slack_scales(system: System) -> np.ndarray:
     return scale
 
 
-def _tube_lmi(system, rho_lmi, A, B, rows, Bd_grid, eps):
+def _tube_lmi(system, cfg: DesignConfig, rho_lmi, A, B, rows, Bd_grid, eps):
+    """The contraction, tightening-row and disturbance LMIs in ``X = P_delta^-1``, ``Y = K_delta X``, posed in the
+    scaled coordinates of ``cfg.tube_scaling`` with every block ``>= cfg.lmi_slack * I``
+    -> ``(P_delta, K_delta, _LMISolve)``, or ``(None, None, _LMISolve)`` when no solution came back."""
     import cvxpy as cp
 
     nx, nu = system.nx, system.nu
+    sx, su = _scaling(system, cfg.tube_scaling)
+    Sx, Su, Sxi = np.diag(sx), np.diag(su), np.diag(1 / sx)
+    d = cfg.lmi_slack
     X = cp.Variable((nx, nx), symmetric=True)
     Y = cp.Variable((nu, nx))
     gamma = cp.Variable(nonneg=True)
-    cons = [X >> 1e-8 * np.eye(nx)]
+    cons = [X >> d * np.eye(nx)]
     for Ai, Bi in zip(A, B):
-        AXBY = Ai @ X + Bi @ Y
-        cons.append(cp.bmat([[rho_lmi**2 * X, AXBY.T], [AXBY, X]]) >> 0)
+        AXBY = (Sxi @ Ai @ Sx) @ X + (Sxi @ Bi @ Su) @ Y
+        cons.append(cp.bmat([[rho_lmi**2 * X, AXBY.T], [AXBY, X]]) >> d * np.eye(2 * nx))
     for Lx, Lu in rows:
-        r = cp.reshape(Lx @ X + Lu @ Y, (1, nx), order="C")
+        r = cp.reshape((Lx @ Sx) @ X + (Lu @ Su) @ Y, (1, nx), order="C")
         cons.append(cp.bmat([[np.ones((1, 1)), r], [r.T, X]]) >> 0)
     verts = _box_vertices(eps, nu)
     for Bi in Bd_grid:
-        for d in verts:
-            w = (Bi @ d).reshape(nx, 1)
+        for dv in verts:
+            w = (Sxi @ Bi @ dv).reshape(nx, 1)
             cons.append(cp.bmat([[cp.reshape(gamma, (1, 1), order="C"), w.T], [w, X]]) >> 0)
     prob = cp.Problem(cp.Minimize(gamma), cons)
-    status = _solve(prob)
-    if status not in ("optimal", "optimal_inaccurate") or X.value is None:
-        return None
+    res = _solve(prob, cfg)
+    if res.status not in ("optimal", "optimal_inaccurate") or X.value is None or Y.value is None:
+        return None, None, res
     Xv = 0.5 * (X.value + X.value.T)
-    if np.min(np.linalg.eigvalsh(Xv)) <= 0:
-        return None
-    P_delta = np.linalg.inv(Xv)
-    K = Y.value @ P_delta
-    return P_delta, K, status
+    if not np.all(np.isfinite(Xv)) or np.min(np.linalg.eigvalsh(Xv)) <= 0:
+        return None, None, res
+    Pt = np.linalg.inv(Xv)
+    P_delta = Sxi @ Pt @ Sxi
+    K = Su @ (Y.value @ Pt) @ Sxi
+    return 0.5 * (P_delta + P_delta.T), K, res
 
 
 def _rows_for_lmi(system, gx, gu, scale, max_rows: int = 8):
@@ -378,38 +490,59 @@ def _tube_sizes(rho, w_bar, N):
 # ------------------------------------------------------------------------------------------------------------
 # terminal ingredients
 # ------------------------------------------------------------------------------------------------------------
-def _terminal_lmi(system, A, B):
+def _terminal_lmi(system, cfg: DesignConfig, A, B, backoff: float, scaling: str):
+    """The terminal decrease LMI at every grid Jacobian ``(A [n,nx,nx], B [n,nx,nu])`` with stage cost
+    ``(1 + backoff)(Q, R)``, maximising ``log det X``, posed in the ``scaling`` coordinates with ``X`` and every
+    block ``>= cfg.lmi_slack * I`` -> ``(P, K_f, _LMISolve)`` (``P``, ``K_f`` None when no solution came back)."""
     import cvxpy as cp
 
     nx, nu = system.nx, system.nu
-    Qh = _sqrtm_psd(system.Q)
-    Rh = _sqrtm_psd(system.R)
+    sx, su = _scaling(system, scaling)
+    Sx, Su, Sxi = np.diag(sx), np.diag(su), np.diag(1 / sx)
+    Qh = _sqrtm_psd((1 + backoff) * Sx @ system.Q @ Sx)
+    Rh = _sqrtm_psd((1 + backoff) * Su @ system.R @ Su)
+    d = cfg.lmi_slack
     X = cp.Variable((nx, nx), symmetric=True)
     Y = cp.Variable((nu, nx))
-    cons = []
+    cons = [X >> d * np.eye(nx)]
     Z = lambda a, b: np.zeros((a, b))
     for Ai, Bi in zip(A, B):
-        AXBY = Ai @ X + Bi @ Y
+        AXBY = (Sxi @ Ai @ Sx) @ X + (Sxi @ Bi @ Su) @ Y
         M = cp.bmat([
             [X, AXBY.T, (Qh @ X).T, (Rh @ Y).T],
             [AXBY, X, Z(nx, nx), Z(nx, nu)],
             [Qh @ X, Z(nx, nx), np.eye(nx), Z(nx, nu)],
             [Rh @ Y, Z(nu, nx), Z(nu, nx), np.eye(nu)],
         ])
-        cons.append(0.5 * (M + M.T) >> 0)
+        cons.append(0.5 * (M + M.T) >> d * np.eye(3 * nx + nu))
     prob = cp.Problem(cp.Maximize(cp.log_det(X)), cons)
-    status = _solve(prob)
-    if status not in ("optimal", "optimal_inaccurate") or X.value is None:
-        raise DesignInfeasibleError(
-            f"{system.name}: terminal LMI infeasible ({status}); the linearisations are not uniformly "
-            f"stabilisable with this cost - shrink the operating region or change Q/R")
+    res = _solve(prob, cfg)
+    if res.status not in ("optimal", "optimal_inaccurate") or X.value is None or Y.value is None:
+        return None, None, res
     Xv = 0.5 * (X.value + X.value.T)
-    P = np.linalg.inv(Xv)
-    return 0.5 * (P + P.T), Y.value @ P
+    if not np.all(np.isfinite(Xv)) or np.min(np.linalg.eigvalsh(Xv)) <= 0:
+        return None, None, res
+    Pt = np.linalg.inv(Xv)
+    P = Sxi @ Pt @ Sxi
+    return 0.5 * (P + P.T), Su @ (Y.value @ Pt) @ Sxi, res
 
 
-def _alpha_from_constraints(system, P, K_f, tight, p0):
-    """Largest level with the ellipsoid inside ``g + tight <= 0`` (linearised; exact for linear g)."""
+def _terminal_certificate(system, P, K_f, A, B) -> float:
+    """Exact slack of the terminal decrease LMI on the returned numbers: the largest ``s`` with
+    ``P - A_cl,i' P A_cl,i >= (1 + s) W`` at every grid point ``i`` (``A_cl = A + B K_f``, ``W = Q + K_f' R K_f``,
+    regularised by ``1e-12 tr(P)/nx I`` for a semidefinite ``Q``). ``s >= 0`` means ``V_f(x+) - V_f(x) <= -l(x,
+    K_f x)`` holds for the linearisations with ``s`` times the stage cost to spare."""
+    W = system.Q + K_f.T @ system.R @ K_f
+    W = 0.5 * (W + W.T) + 1e-12 * np.trace(P) / system.nx * np.eye(system.nx)
+    Wi = np.linalg.inv(_sqrtm_psd(W))
+    Acl = A + B @ K_f  # [n, nx, nx]
+    D = P[None] - np.transpose(Acl, (0, 2, 1)) @ P @ Acl
+    return float(np.linalg.eigvalsh(Wi @ (0.5 * (D + np.transpose(D, (0, 2, 1)))) @ Wi).min() - 1.0)
+
+
+def _alpha_from_constraints(system, P, K_f, tight, p0, backoff: float = 0.0):
+    """Level ``((1 - backoff) r)^2``, ``r^2`` the largest level with the ellipsoid inside ``g + tight <= 0``
+    (linearised; exact for linear g)."""
     xr, ur = system.reference(p0)
     g0 = system.constraints(xr, ur, p0)
     gx, gu = _constraint_gradients(system, xr[None], ur[None], (np.zeros((1, 0)) if p0 is None else p0[None]))
@@ -422,7 +555,7 @@ def _alpha_from_constraints(system, P, K_f, tight, p0):
         raise DesignInfeasibleError(f"{system.name}: the set point violates the tightened constraints {bad}; "
                                     f"reduce the disturbance bound")
     ratios = np.where(nrm > 1e-12, slack / np.maximum(nrm, 1e-300), np.inf)
-    return float(np.min(ratios) ** 2)
+    return float(((1.0 - backoff) * np.min(ratios)) ** 2)
 
 
 def _sample_ellipsoid(rng, P, alpha, n):
@@ -447,18 +580,20 @@ def _problem(system: System, tube: dict, P: np.ndarray, K_f: np.ndarray) -> Tube
 
 
 def _verify_terminal(problem: TubeProblem, alpha: float, rng, n: int) -> tuple[float, float]:
-    """Worst sampled margins of the ellipsoid ``{V_f(x) <= alpha}`` under the terminal input ``K_f(x)``: decrease
-    ``-(V_f(f(x, K_f(x))) - V_f(x) + l(x, K_f(x))) / alpha`` and constraint ``-(g(x, K_f(x)) + terminal
-    tightening)`` (``V_f = ||x - x_ref||_P^2``), each required ``>= 0``."""
+    """Worst sampled margins of the ellipsoid ``{V_f(x) <= alpha}`` under the terminal input ``K_f(x)``: the
+    relative decrease ``-(V_f(f(x, K_f(x))) - V_f(x) + l(x, K_f(x))) / V_f(x)`` (scale-free: the fraction of
+    ``V_f`` the decrease has to spare; it tends to the LMI certificate's slack times ``l / V_f`` at the set
+    point) and the constraint margin ``-(g(x, K_f(x)) + terminal tightening)`` (``V_f = ||x - x_ref||_P^2``),
+    each required ``>= DesignConfig.min_margin``."""
     la = problem.numpy
     xr, _ = la.ref(None)
     x = xr + _sample_ellipsoid(rng, problem.P, alpha, n)
     u = problem.terminal_input(la, x, None)
     Vf = problem.terminal_value(la, x, None)
     Vn = problem.terminal_value(la, la.step(x, u, None), None)
-    dec = -(Vn - Vf + problem.stage_cost(la, x, u, None))  # >= 0 required
+    dec = -(Vn - Vf + problem.stage_cost(la, x, u, None))  # > 0 required
     g = la.g(x, u, None) + problem.terminal_tightening
-    return float(dec.min() / max(alpha, 1e-300)), float((-g).min())
+    return float((dec / np.maximum(Vf, 1e-12 * alpha)).min()), float((-g).min())
 
 
 def _verify_stop(problem: TubeProblem, rng, n: int) -> tuple[float, float]:
@@ -538,41 +673,55 @@ def _linearise(system: System, cfg: DesignConfig, rng: np.random.Generator) -> _
                           gx=np.concatenate([gx, gxv]), gu=np.concatenate([gu, guv]))
 
 
-def _tube_candidate(system: System, lin: _Linearisation, rho_target: float, rho_lmi: float) -> dict | None:
-    """Solve the tube LMI at ``rho_lmi`` and evaluate it on the verification samples (None if infeasible).
+def _tube_candidate(system: System, cfg: DesignConfig, lin: _Linearisation, rho_target: float,
+                    rho_lmi: float) -> dict:
+    """Solve the tube LMI at ``rho_lmi``, check its certificate exactly on the grid, and evaluate it on the
+    verification samples. ``{"ok": False, "why": ..., "lmi": _LMISolve}`` when there is no solution or the grid
+    certificate fails.
 
     The tube rate is ``max(rho_target, worst sampled rate)``; ``score`` is the largest scaled tightening
-    ``c_j s / scale_j`` (``s = s_inf``, or ``s_N`` for a growing tube), smaller is better."""
+    ``c_j s / scale_j`` (``s = s_inf``, or ``s_N`` for a growing tube), smaller is better. The certificate is
+    ``rho_target - max_grid ||P_delta^.5 (A + B K) P_delta^-.5||``; for a contraction rate it must be at least
+    ``cfg.min_certificate * (rho_target - rho_lmi)``, for a growth rate (``rho_lmi = rho_target``) it is recorded
+    only: the tube then uses the sampled rate."""
     eps = float(system.disturbance)
-    sol = _tube_lmi(system, rho_lmi, lin.A, lin.B, lin.rows, lin.Bd, eps)
-    if sol is None:
-        return None
-    P_delta, K, _ = sol
+    P_delta, K, res = _tube_lmi(system, cfg, rho_lmi, lin.A, lin.B, lin.rows, lin.Bd, eps)
+    if P_delta is None:
+        return {"ok": False, "why": f"no solution ({res.status})", "lmi": res}
+    cert = float(rho_target - _contraction_factor(P_delta, K, lin.A, lin.B).max())
+    need = cfg.min_certificate * (rho_target - rho_lmi)
+    if rho_lmi < rho_target and cert < need:
+        return {"ok": False, "lmi": res, "certificate": cert,
+                "why": f"{res.status}, grid certificate {cert:.3e} < {need:.3e}"}
     rho_v = float(_contraction_factor(P_delta, K, lin.Av, lin.Bv).max())
     rho_used = max(rho_target, rho_v)
     c = _tightening_constants(P_delta, K, lin.gx, lin.gu)
     w_bar = _w_bar(system, P_delta, lin.xv, lin.uv, lin.pv, eps)
     s, s_inf = _tube_sizes(rho_used, w_bar, system.N)
     s_score = s_inf if np.isfinite(s_inf) else s[-1]
-    return {"score": float(np.max(c * s_score / lin.scale)), "rho": rho_used, "rho_lmi": rho_target,
-            "P_delta": P_delta, "K": K, "rho_v": rho_v, "c": c, "w_bar": w_bar, "s": s, "s_inf": s_inf}
+    return {"ok": True, "score": float(np.max(c * s_score / lin.scale)), "rho": rho_used, "rho_lmi": rho_target,
+            "P_delta": P_delta, "K": K, "rho_v": rho_v, "c": c, "w_bar": w_bar, "s": s, "s_inf": s_inf,
+            "lmi": res, "certificate": cert}
 
 
 def _select_tube(system: System, cfg: DesignConfig, lin: _Linearisation, say, notes: list[str]) -> dict:
     """The best-scoring verified tube over the contraction rates (``System.contraction_rates()`` or
     ``cfg.rates``); without one, the tube of the slowest feasible growth rate of ``cfg.growth_rates`` (a note
     says so). Raises :class:`DesignInfeasibleError` if there is neither."""
-    candidates = []
+    candidates, tried = [], []
     rates = system.contraction_rates()
     for lam in sorted(cfg.rates if rates is None else rates):
         rho = float(np.exp(-lam * system.Ts))
         say(f"tube LMI: rho = {rho:.5f} (lambda = {lam:g} 1/s)")
-        cand = _tube_candidate(system, lin, rho, rho - cfg.rho_margin * (1 - rho))
-        if cand is not None and cand["rho_v"] >= 1:
-            say(f"  rejected: contraction verified only to {cand['rho_v']:.5f} on the nonlinear samples")
-            cand = None
-        if cand is not None:
-            candidates.append(cand)
+        cand = _tube_candidate(system, cfg, lin, rho, rho - cfg.rho_margin * (1 - rho))
+        if cand["ok"] and cand["rho_v"] >= 1:
+            cand = {**cand, "ok": False,
+                    "why": f"contraction verified only to {cand['rho_v']:.5f} on the nonlinear samples"}
+        if not cand["ok"]:
+            say(f"  rejected: {cand['why']}")
+            tried.append(f"rho {rho:.5f}: {cand['why']}")
+            continue
+        candidates.append(cand)
     if candidates:
         return min(candidates, key=lambda t: t["score"])
     # No contraction: find the slowest *growth* rate lambda >= 0 (rho = exp(lambda Ts) >= 1) for which an
@@ -582,8 +731,9 @@ def _select_tube(system: System, cfg: DesignConfig, lin: _Linearisation, say, no
     for lam in cfg.growth_rates:
         rho = float(np.exp(lam * system.Ts))
         say(f"tube LMI: no contraction; trying growth rate {lam:g} 1/s (rho = {rho:.5f})")
-        cand = _tube_candidate(system, lin, rho, rho)
-        if cand is None:
+        cand = _tube_candidate(system, cfg, lin, rho, rho)
+        if not cand["ok"]:
+            tried.append(f"growth rho {rho:.5f}: {cand['why']}")
             continue
         notes.append(
             f"no contraction rate < 1 exists over the operating region{why}; the smallest feasible growth "
@@ -591,10 +741,11 @@ def _select_tube(system: System, cfg: DesignConfig, lin: _Linearisation, say, no
             f"after verification), so the tube grows over the horizon and robust constraint satisfaction "
             f"is guaranteed for the predicted horizon (tightening c_j s_k, k <= N), not for all time")
         return cand
+    shown = "; ".join(tried[:3]) + ("; ..." if len(tried) > 3 else "")
     raise DesignInfeasibleError(
-        f"{system.name}: no incremental metric found for any rate in DesignConfig.rates or growth_rates; "
-        f"shrink the operating region or the constraint set, or reduce the disturbance bound "
-        f"(currently {float(system.disturbance)})")
+        f"{system.name}: tube (contraction) LMI: no incremental metric for any rate in DesignConfig.rates or "
+        f"growth_rates ({shown}); shrink the operating region or the constraint set, reduce the disturbance "
+        f"bound (currently {float(system.disturbance)}), or set DesignConfig.tube_scaling")
 
 
 def _terminal_ingredients(system: System, cfg: DesignConfig, rng: np.random.Generator, tube: dict, p0,
@@ -612,23 +763,49 @@ def _terminal_ingredients(system: System, cfg: DesignConfig, rng: np.random.Gene
         if min(hmarg, moved) < -STOP_SET_TOL:
             raise VerificationError(f"{system.name}: the terminal controller does not bring states to rest and "
                                     f"hold them there")
-        _check_stopped_set_point(problem, p0)
+        verification["stop_set_constraint_margin"] = _check_stopped_set_point(problem, p0, cfg.min_margin)
         return P, K_f, 0.0, 0.0
-    # Jacobians at the set point region: use the grid restricted to a neighbourhood is conservative; the
-    # whole operating grid is used (valid for any alpha inside the region).
-    xt, ut = _terminal_grid(system)
-    At, Bt = _jacobians(system, xt, ut, np.zeros((xt.shape[0], 0)))
-    P, K_f = _terminal_lmi(system, At, Bt)
-    problem = _problem(system, tube, P, K_f)
-    alpha = _alpha_from_constraints(system, P, K_f, problem.terminal_tightening, p0)
-    for _ in range(40):
-        dec, gmarg = _verify_terminal(problem, alpha, rng, cfg.n_verify)
-        if dec >= -cfg.verify_tol and gmarg >= -cfg.verify_tol:
-            break
-        alpha *= 0.7
+    # the ladder: each rung solves the decrease LMI with its back-off, scaling and grid, checks the certificate
+    # exactly on the returned numbers, then shrinks alpha until the nonlinear model passes; the first rung that
+    # passes both is the design (DesignConfig.terminal_ladder)
+    tried = []
+    for mult, scaling, extent in cfg.terminal_ladder:
+        backoff = mult * cfg.terminal_backoff
+        rung = f"back-off {backoff:g}, scaling {scaling}, grid {extent:g}"
+        xt, ut = _terminal_grid(system, extent=extent)
+        At, Bt = _jacobians(system, xt, ut, np.repeat(system.default_params()[None], xt.shape[0], axis=0))
+        P, K_f, res = _terminal_lmi(system, cfg, At, Bt, backoff, scaling)
+        if P is None:
+            tried.append(f"{rung}: {res.status}")
+            continue
+        cert = _terminal_certificate(system, P, K_f, At, Bt)
+        if cert < cfg.min_certificate:
+            tried.append(f"{rung}: {res.status}, certificate {cert:.3g} < {cfg.min_certificate:g}")
+            continue
+        problem = _problem(system, tube, P, K_f)
+        alpha = _alpha_from_constraints(system, P, K_f, problem.terminal_tightening, p0, cfg.alpha_backoff)
+        for _ in range(40):
+            dec, gmarg = _verify_terminal(problem, alpha, rng, cfg.n_verify)
+            if dec >= cfg.min_margin and gmarg >= cfg.min_margin:
+                break
+            alpha *= 0.7
+        else:
+            tried.append(f"{rung}: certificate {cert:.3g} but the nonlinear decrease/constraint margins stay below "
+                         f"{cfg.min_margin:g} (worst {min(dec, gmarg):.3g}) for every alpha tried")
+            continue
+        break
     else:
-        raise VerificationError(f"{system.name}: terminal decrease fails on the nonlinear model for every "
-                                f"alpha tried; check the model or increase DesignConfig.n_grid")
+        raise VerificationError(
+            f"{system.name}: terminal (decrease) LMI: no rung of DesignConfig.terminal_ladder verifies ("
+            + "; ".join(tried) + "); change Q/R or the operating box, raise DesignConfig.terminal_backoff, or use "
+            "terminal = 'stop'")
+    verification["terminal_lmi_status"] = res.status
+    verification["terminal_lmi_iterations"] = res.iterations
+    verification["terminal_lmi_backoff"] = backoff
+    verification["terminal_lmi_scaling"] = scaling
+    verification["terminal_lmi_grid_extent"] = extent
+    verification["terminal_lmi_certificate"] = cert
+    verification["terminal_lmi_attempts"] = len(tried) + 1
     verification["terminal_decrease_margin"] = dec
     verification["terminal_constraint_margin"] = gmarg
     alpha_s = float(np.linalg.norm(_sqrtm_psd(P) @ np.linalg.inv(_sqrtm_psd(tube["P_delta"])), ord=2))
@@ -660,12 +837,15 @@ def compute_design(system: System, config: DesignConfig | None = None, *,
     # The tube uses rho = max(LMI rate, worst rate measured on the nonlinear samples), so the margin below is
     # >= 0 by construction; how far the grid design was off is recorded too.
     verification = {
+        "tube_lmi_status": best["lmi"].status,
+        "tube_lmi_iterations": best["lmi"].iterations,
+        "tube_lmi_certificate": best["certificate"],
         "contraction_rho_lmi": rho_lmi_target,
         "contraction_rho_sampled_max": rho_v,
         "contraction_margin": rho - rho_v,
         "contraction_samples": int(lin.xv.shape[0]),
     }
-    if rho_v > rho_lmi_target + cfg.verify_tol:
+    if rho_v > rho_lmi_target + 1e-9:
         notes.append(f"the grid LMI rate {rho_lmi_target:.5f} was exceeded between grid points (worst sampled "
                      f"{rho_v:.5f}); the tube uses the sampled rate")
     # the disturbance bound is computed on the verification samples of the true map (not the grid)
@@ -697,19 +877,21 @@ def compute_design(system: System, config: DesignConfig | None = None, *,
         timings={"tube_s": t_tube, "terminal_s": t_term, "total_s": time.perf_counter() - t0},
     )
 
-def _check_stopped_set_point(problem: TubeProblem, p0) -> None:
-    """Refuse a stop-set design whose stopped set point (``project_stopped(x_ref)`` under the terminal (hold)
-    input) violates the terminally tightened constraints ``g + terminal tightening <= 0``: no terminal state near
-    the target is then admissible (e.g. a lower speed bound tightened above 0)."""
+def _check_stopped_set_point(problem: TubeProblem, p0, min_margin: float) -> float:
+    """The stop set's constraint margin ``min_j -(g_j + terminal tightening_j)`` at the stopped set point
+    (``project_stopped(x_ref)`` under the terminal (hold) input); refuses a design where it is below
+    ``min_margin``: no terminal state near the target is then admissible (e.g. a lower speed bound tightened
+    above 0)."""
     system, la = problem.system, problem.numpy
     xr, _ = la.ref(p0)
     xs = system.project_stopped(xr)
-    g = la.g(xs, problem.terminal_input(la, xs, p0), p0) + problem.terminal_tightening
-    bad = [f"{lab} ({v:.3e} > 0)" for lab, v in zip(system.constraint_labels, g) if v > 0]
+    g = np.asarray(la.g(xs, problem.terminal_input(la, xs, p0), p0) + problem.terminal_tightening, dtype=float)
+    bad = [f"{lab} ({v:.3e} > -{min_margin:g})" for lab, v in zip(system.constraint_labels, g) if v > -min_margin]
     if bad:
         raise DesignInfeasibleError(
             f"{system.name}: the stopped set point violates the tightened constraints {', '.join(bad)}, so the "
             f"stopped terminal state is inadmissible; loosen these bounds or lower the disturbance bound")
+    return float(-g.max())
 
 
 def _with_corners(system, x, u, max_dims: int = 6):
@@ -732,8 +914,9 @@ def _with_corners(system, x, u, max_dims: int = 6):
     return np.concatenate([x, corners[:, : system.nx]]), np.concatenate([u, corners[:, system.nx :]])
 
 
-def _terminal_grid(system, max_dims: int = 2):
-    """Set point plus a {low, set point, high} grid over the first ``max_dims`` dependence coordinates.
+def _terminal_grid(system, max_dims: int = 2, extent: float = 1.0):
+    """Set point plus a {low, set point, high} grid over the first ``max_dims`` dependence coordinates, low and
+    high moved towards the set point by ``extent`` (1: the operating box's bounds).
 
     The terminal set is a small neighbourhood of the set point, so the grid stays around it; the nonlinear
     verification (and the shrinking of alpha) covers what the grid misses.
@@ -748,7 +931,7 @@ def _terminal_grid(system, max_dims: int = 2):
     for combo in itertools.product(range(3), repeat=len(dep)):
         z = z0.copy()
         for lev, i in zip(combo, dep):
-            z[i] = [lo[i], z0[i], hi[i]][lev]
+            z[i] = [z0[i] + extent * (lo[i] - z0[i]), z0[i], z0[i] + extent * (hi[i] - z0[i])][lev]
         pts.append(z)
     pts = np.array(pts) if pts else z0[None]
     return pts[:, : system.nx], pts[:, system.nx :]
