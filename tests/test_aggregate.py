@@ -345,3 +345,33 @@ def test_is_finished_holds_exactly_for_a_complete_folder_of_the_same_identity(ki
     assert not is_finished(out, run, tr, va, AggregateConfig(**{**TINY, "epochs": 3}))  # other settings
     assert not is_finished(out, run, va, va, AggregateConfig(**TINY))  # other data
     assert not is_finished(tmp_path / "none", run, tr, va, AggregateConfig(**TINY))  # no folder: never raises
+
+
+def test_warm_start_and_dagger_from_a_stacked_rnn_run_from_before_the_topology_field(kin, tmp_path):
+    """A Seq-AMPC run trained before ``RNNConfig.topology`` (its policy.json and train_config name no topology: a
+    stacked network) warm-starts a stacked run, and ``aggregate`` retrains it as stacked (not the new default)."""
+    import dataclasses
+
+    from seqampc import policies
+    from seqampc.aggregation.loop import aggregate
+    from seqampc.training import TrainConfig, train
+
+    tr, va = kin
+    small = {"hidden": 8, "layers": 1}  # without a topology: the paper's network today
+    cfg = TrainConfig(policy="rnn", policy_config={**small, "topology": "stacked"}, epochs=1, patience=100, **FAST)
+    res = train(cfg, tr, va, tmp_path / "old")
+    meta_path = tmp_path / "old" / "policy.json"
+    meta = json.loads(meta_path.read_text())
+    meta["policy_config"] = {k: v for k, v in meta["policy_config"].items() if k not in ("topology", "encoder_widths")}
+    meta["train_config"]["policy_config"] = small
+    meta_path.write_text(json.dumps(meta))  # as the old RNNConfig and TrainConfig wrote it
+    warm = dataclasses.replace(cfg, policy_config={**small, "topology": "stacked"}, init_from=res.run_dir, seed=3)
+    r = train(warm, tr, va, tmp_path / "warm")
+    assert r.curve[0]["val_loss"] == pytest.approx(res.best_val_loss, rel=1e-12)
+    paper = dataclasses.replace(warm, policy_config=small)
+    with pytest.raises(SeqampcError, match=r"warm start with other settings \(different policy_config"):
+        train(paper, tr, va, tmp_path / "paper")
+    from seqampc.aggregation import AggregateConfig
+
+    out = aggregate(tmp_path / "old", tr, va, tmp_path / "dagger", AggregateConfig(**TINY))
+    assert policies.load(out.run_dir).net.config.topology == "stacked"

@@ -393,6 +393,7 @@ def aggregate(run_dir, data_dir, val_dir, out, cfg: AggregateConfig | None = Non
     from seqampc import data
     from seqampc.expert import RobustNMPC
     from seqampc.policies.checkpoint import read_meta
+    from seqampc.policies.rnn import LEGACY_TOPOLOGY
     from seqampc.training import TrainConfig
     from seqampc.training.warm import source_dir
 
@@ -401,7 +402,11 @@ def aggregate(run_dir, data_dir, val_dir, out, cfg: AggregateConfig | None = Non
     run = source_dir(run_dir, "--run")
     ds, val = data.open_union(data_dir, "--data"), data.open_union(val_dir, "--val")  # one line if missing
     data.check_compatible(ds, val)
-    tc = read_meta(run).get("train_config") or {}
+    meta = read_meta(run)
+    tc = dict(meta.get("train_config") or {})
+    if meta.get("kind") == "rnn" and "topology" not in meta.get("policy_config", {}):
+        # a run from before RNNConfig.topology trained the stacked network (its run identity: unchanged)
+        tc["policy_config"] = {**(tc.get("policy_config") or {}), "topology": LEGACY_TOPOLOGY}
     train_cfg = TrainConfig(**{k: v for k, v in tc.items() if k in {f.name for f in dataclasses.fields(TrainConfig)}})
     out = Path(out)
     _open_dir(out, _identity(cfg, run, ds, val))
