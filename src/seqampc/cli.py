@@ -184,6 +184,7 @@ def cmd_generate(args) -> int:
     samples = _int_arg("--samples", args.samples)
     check_writable(args.out, "--out")  # a file, or below one: one line before any design is computed
     expert = _expert_config(args)  # bad solver options fail here, before any design is computed
+    budget = _attempt_budget(args)
     s = _system(args)
     from seqampc import design
 
@@ -195,9 +196,23 @@ def cmd_generate(args) -> int:
                             workers=None if args.workers is None else _int_arg("--workers", args.workers),
                             executor=args.executor, ray_address=args.ray_address,
                             expert_config=expert, design=d, progress=not args.quiet,
-                            log=to_stderr)
+                            log=to_stderr, budget=budget)
     print(summary.line())
     return 0
+
+
+BUDGET_CONFIG = "seqampc.data.generate:AttemptBudget"
+BUDGET_FIELDS = ("min_acceptance", "check_after")
+"""The :class:`seqampc.data.AttemptBudget` fields ``seqampc generate`` takes as options."""
+
+
+def _attempt_budget(args):
+    from seqampc.data.generate import AttemptBudget
+    from seqampc.utils.cli_fields import field_values, option_errors
+
+    given = field_values(args, BUDGET_CONFIG, BUDGET_FIELDS)
+    with option_errors(BUDGET_FIELDS):
+        return AttemptBudget(**given)
 
 
 EXPERT_CONFIG = "seqampc.expert.nmpc:ExpertConfig"
@@ -373,6 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                                  "stage_margin": "F", "terminal_eta": "ETA"},
                       helps={"max_iter": "; infeasible attempts run to it, so a limit just above what accepted "
                                          "solves need (see `seqampc inspect`) cuts their cost"})
+    add_field_options(p, BUDGET_CONFIG, BUDGET_FIELDS, metavars={"min_acceptance": "F", "check_after": "K"})
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_generate)
     _add_augment_parser(sub)

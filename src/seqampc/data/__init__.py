@@ -14,13 +14,21 @@ Format: :mod:`seqampc.data.storage`; determinism: :mod:`seqampc.data.sampling`; 
 
 from seqampc.data.augment import AugmentConfig, AugmentSummary, augment
 from seqampc.data.executors import STATUS_NAMES, make_executor, solve_chunk
-from seqampc.data.generate import DEFAULT_CHUNK_SIZE, GenerationSummary, dataset_identity, generate, is_current
+from seqampc.data.generate import (
+    DEFAULT_CHUNK_SIZE,
+    AttemptBudget,
+    GenerationSummary,
+    dataset_identity,
+    generate,
+    is_current,
+)
 from seqampc.data.sampling import SPLITS, chunk_rng, sample_chunk
 from seqampc.data.storage import FORMAT, FORMAT_VERSION, Dataset, check_compatible, design_hash, open_dataset
 from seqampc.data.union import DatasetUnion, open_union
 from seqampc.data.verify import verify_samples
 
 __all__ = [
+           "AttemptBudget",
            "AugmentConfig",
            "AugmentSummary",
            "DEFAULT_CHUNK_SIZE",

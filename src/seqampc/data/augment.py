@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.utils.lock import folder_lock
 
 __all__ = ["STAGES", "AugmentConfig", "AugmentSummary", "augment", "augment_chunk", "tube_radii"]
 
@@ -191,9 +192,7 @@ def augment(source, out, config: AugmentConfig | None = None, *, progress: bool 
     :class:`AugmentSummary`. ``config`` (an :class:`AugmentConfig`) or its fields as keywords (``copies=4,
     tube_scale=0.5, seed=0, stages="0", check="expert"``); ``progress`` switches a tqdm bar over chunks; ``log``
     receives one-line messages (None: silent)."""
-    from tqdm import tqdm
-
-    from seqampc.data.storage import DatasetWriter, open_dataset, trailing_shapes
+    from seqampc.data.storage import DatasetWriter, open_dataset
     from seqampc.data.verify import expert_problem
 
     if config is not None and fields:
@@ -213,6 +212,19 @@ def augment(source, out, config: AugmentConfig | None = None, *, progress: bool 
     system, design = ds.system, ds.design
     identity, meta = _describe(ds, cfg)
     problem = expert_problem(system, design, identity["expert"])
+    DatasetWriter.existing(out, identity)  # a foreign folder or another dataset: refused before a lock file is made
+    with folder_lock(out, "--out"):  # one writer per folder (seqampc.utils.lock)
+        return _augment(ds, out, source, cfg, identity, meta, problem, say, progress, t0)
+
+
+def _augment(ds, out, source, cfg: AugmentConfig, identity: dict, meta: dict, problem, say, progress: bool,
+             t0: float) -> AugmentSummary:
+    """:func:`augment` with the lock of ``out`` held."""
+    from tqdm import tqdm
+
+    from seqampc.data.storage import DatasetWriter, trailing_shapes
+
+    system, design = ds.system, ds.design
     writer = DatasetWriter(out, identity, meta, trailing_shapes(system.nx, system.nu, system.n_p, system.N))
     start = writer.n_samples
     C, M = cfg.chunk_rows, len(ds)

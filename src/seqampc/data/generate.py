@@ -14,9 +14,12 @@ chunks in any order; the parent
 
 from __future__ import annotations
 
+import json
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -35,12 +38,43 @@ from seqampc.data.verify import expert_problem, verify_samples
 from seqampc.errors import SeqampcError
 from seqampc.utils.identity import is_current as stage_is_current
 from seqampc.utils.identity import require_same, stable_hash
+from seqampc.utils.lock import LOCK_NAME, folder_lock
 from seqampc.utils.log import renamed_keywords
 
-__all__ = ["DEFAULT_CHUNK_SIZE", "GenerationSummary", "dataset_identity", "generate", "is_current"]
+__all__ = ["DEFAULT_CHUNK_SIZE", "AttemptBudget", "GenerationSummary", "dataset_identity", "generate", "is_current"]
 
 DEFAULT_CHUNK_SIZE = 32
 """Attempts per chunk (part of the dataset's identity: changing it changes which samples are drawn)."""
+
+
+@dataclass(frozen=True)
+class AttemptBudget:
+    """When :func:`generate` gives up on settings for which (almost) no attempt is feasible (``seqampc generate
+    --min-acceptance F --check-after K``). Not part of the dataset's identity: it decides when to stop, not which
+    samples a dataset holds. The check runs after every committed chunk, in chunk order, on the dataset's counts
+    (resumes included), so where a run stops does not depend on the number of workers."""
+
+    min_acceptance: float = 0.01
+    """Least share of accepted attempts (surplus included) once check_after attempts are committed; below it
+    generation stops with one line, keeping the committed samples (0 never stops)."""
+    check_after: int = 1000
+    """Committed attempts after which the acceptance is checked (the benchmarks accept 24-84%: a real dataset
+    passes by far)."""
+
+    def __post_init__(self) -> None:
+        v = self.min_acceptance
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+            raise SeqampcError(f"min_acceptance must be a share in [0, 1]; got {v!r}")
+        if isinstance(self.check_after, bool) or not isinstance(self.check_after, int) or self.check_after < 1:
+            raise SeqampcError(f"check_after must be a positive integer; got {self.check_after!r}")
+
+    def exhausted(self, attempts: int, accepted: int) -> bool:
+        """Whether ``accepted`` of ``attempts`` committed attempts is too few to go on."""
+        return self.min_acceptance > 0 and attempts >= self.check_after and accepted < self.min_acceptance * attempts
+
+
+class _BudgetExhausted(Exception):
+    """Raised inside :func:`_run` at the chunk whose commit exhausts the :class:`AttemptBudget`."""
 
 
 @dataclass(frozen=True)
@@ -179,7 +213,7 @@ def _describe(system, design, expert_config, seed: int, split: str, chunk_size: 
 def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", chunk_size: int = DEFAULT_CHUNK_SIZE,
              workers: int | None = None, executor: str = "local", ray_address: str | None = None,
              expert_config=None, design=None, progress: bool = True,
-             log: Callable[[str], None] | None = None) -> GenerationSummary:
+             log: Callable[[str], None] | None = None, budget: AttemptBudget | None = None) -> GenerationSummary:
     """Generate (or continue) the dataset in ``out``; returns a :class:`GenerationSummary`.
 
     ``progress`` switches the tqdm bar; ``log(message)`` receives one-line messages (a corrupt pending chunk
@@ -194,13 +228,52 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
         executor: ``"local"`` or ``"ray"`` (``ray_address``: a running cluster; default a local instance).
         expert_config: :class:`seqampc.expert.ExpertConfig` (default fatrop).
         design: the :class:`RobustDesign` (default ``seqampc.design.get(system)``).
+        budget: the :class:`AttemptBudget` (default ``AttemptBudget()``): when the acceptance stays below its
+            ``min_acceptance`` after ``check_after`` committed attempts, generation stops with a one-line
+            :class:`SeqampcError`; the committed samples are kept (the dataset stays incomplete).
     """
     samples, chunk_size, seed, workers = _check_arguments(samples, chunk_size, seed, split, executor, workers)
+    budget = AttemptBudget() if budget is None else budget
+    if not isinstance(budget, AttemptBudget):
+        raise SeqampcError(f"budget must be an AttemptBudget; got {type(budget).__name__}")
     say = log or (lambda m: None)
     d, identity, meta = _describe(system, design, expert_config, seed, split, chunk_size)
+    t0 = time.perf_counter()
+    created = not Path(out).exists()
+    DatasetWriter.existing(out, identity)  # a foreign folder or another dataset: refused before a lock file is made
+    with folder_lock(out, "--out"):  # one writer per folder: a second one gets one line naming the first
+        try:
+            return _generate(system, samples, out, seed, split, chunk_size, workers, executor, ray_address, progress,
+                             budget, say, d, identity, meta, t0)
+        except BaseException:
+            if created:
+                _remove_if_empty(out)  # a call that failed before committing anything leaves no folder behind
+            raise
+
+
+def _remove_if_empty(out) -> None:
+    """Remove the dataset folder ``out`` if it holds no committed row and no pending chunk (only metadata)."""
+    out = Path(out)
+    try:
+        attrs = json.loads((out / "zarr.json").read_text()).get("attributes", {})
+    except (OSError, ValueError):
+        attrs = None
+    pending = out / "pending"
+    if attrs is not None and (attrs.get("n_samples") or attrs.get("n_rejected") or attrs.get("committed_chunks")
+                              or (pending.is_dir() and any(pending.iterdir()))):
+        return
+    if attrs is None and any(c.name != LOCK_NAME for c in out.iterdir()):
+        return  # not a dataset this call started: leave it
+    for child in out.iterdir():
+        if child.name != LOCK_NAME:
+            shutil.rmtree(child) if child.is_dir() else child.unlink()
+
+
+def _generate(system, samples, out, seed, split, chunk_size, workers, executor, ray_address, progress, budget, say,
+              d, identity, meta, t0) -> GenerationSummary:
+    """:func:`generate` with the folder's lock held."""
     ddict, modules = meta["design"], meta["system_modules"]
     shapes = trailing_shapes(system.nx, system.nu, system.n_p, system.N)
-    t0 = time.perf_counter()
     old = DatasetWriter.existing(out, identity)
     have = 0 if old is None else int(old["n_samples"])
     if have > samples:
@@ -239,7 +312,12 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
 
             bar = tqdm(total=samples, initial=writer.n_samples, unit="sample", desc=f"{system.name}/{split}",
                        disable=not progress, dynamic_ncols=True, smoothing=0.1)
-            _run(writer, ex, pending, samples, task_base, system, d, bar, check_result)
+            if writer.attrs.get("complete") or writer.attrs.get("target_samples") != samples:
+                writer.set_attrs(complete=False, target_samples=samples)  # readers see it is being extended
+            try:
+                _run(writer, ex, pending, samples, task_base, system, d, bar, check_result, budget)
+            except _BudgetExhausted:
+                raise SeqampcError(_budget_line(writer, budget, out)) from None
         writer.set_attrs(complete=writer.n_samples >= samples, target_samples=samples)
         writer.finish()
     finally:
@@ -248,6 +326,18 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
         if ex is not None:
             ex.close()
     return GenerationSummary.of(writer, out, system, split, start_n, t0, ex, executor, regenerated_corrupt=corrupt)
+
+
+def _budget_line(writer: DatasetWriter, budget: AttemptBudget, out) -> str:
+    """The one line of a generation stopped by its :class:`AttemptBudget`."""
+    c = writer.counts
+    ok = c["accepted"] + c["surplus"]
+    rej = ", ".join(f"{k} {v}" for k, v in sorted(c["rejected"].items(), key=lambda kv: -kv[1]) if v) or "none"
+    return (f"generation stopped: {ok} of {c['attempts']} attempts accepted ({100 * ok / max(1, c['attempts']):.2f}% "
+            f"< --min-acceptance {budget.min_acceptance:g} after {budget.check_after} attempts; rejected: {rej}): "
+            f"the expert finds (almost) no feasible solution for these settings; check the --set values and the "
+            f"design (`seqampc design`), or pass --min-acceptance 0 to go on; the {writer.n_samples} samples so far "
+            f"are kept in {out} (incomplete)")
 
 
 def _split_chunk(system, design, res: dict, need: int, problem=None):
@@ -280,7 +370,8 @@ def _concat(parts: list[dict]) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def _run(writer: DatasetWriter, ex, pending: dict, samples: int, task_base: dict, system, design, bar, check_result):
+def _run(writer: DatasetWriter, ex, pending: dict, samples: int, task_base: dict, system, design, bar, check_result,
+         budget: AttemptBudget):
     inflight: dict = {}  # handle -> chunk index
     in_flight_idx: set = set()
     next_submit = writer.committed_chunks
@@ -291,17 +382,25 @@ def _run(writer: DatasetWriter, ex, pending: dict, samples: int, task_base: dict
     def commit_ready():
         parts_a, parts_r, recs = [], [], []
         n = writer.n_samples
-        while writer.committed_chunks + len(recs) in pending and n < samples:
+        attempts = writer.counts["attempts"]
+        accepted = writer.counts["accepted"] + writer.counts["surplus"]
+        stop = budget.exhausted(attempts, accepted)  # a resumed dataset that already stopped: stop again
+        while not stop and writer.committed_chunks + len(recs) in pending and n < samples:
             i = writer.committed_chunks + len(recs)
             res = pending.pop(i)
             a, r, rec = _split_chunk(system, design, res, samples - n, problem)
             t_rate["attempts"] += int(res["x0"].shape[0])
             t_rate["accepted"] += rec["accepted"] + rec["surplus"]
             n += rec["accepted"]
+            attempts += rec["accepted"] + rec["rejected"] + rec["surplus"]
+            accepted += rec["accepted"] + rec["surplus"]
             parts_a.append(a)
             parts_r.append(r)
             recs.append(rec)
+            stop = n < samples and budget.exhausted(attempts, accepted)  # in chunk order: the same stop point
         if not recs:
+            if stop:
+                raise _BudgetExhausted
             return
         writer.commit(_concat(parts_a), _concat(parts_r), recs, {"target_samples": samples})
         for rec in recs:
@@ -310,6 +409,8 @@ def _run(writer: DatasetWriter, ex, pending: dict, samples: int, task_base: dict
         bar.set_postfix(accepted=c["accepted"], rejected=sum(c["rejected"].values()), chunks=writer.committed_chunks,
                         refresh=False)
         bar.update(writer.n_samples - bar.n)
+        if stop:
+            raise _BudgetExhausted
 
     def expected_accepted() -> float:
         rate = t_rate["accepted"] / t_rate["attempts"] if t_rate["attempts"] else 0.0

@@ -56,6 +56,7 @@ from seqampc.utils.identity import (
     stable_hash,
 )
 from seqampc.utils.io import atomic_open
+from seqampc.utils.lock import only_lock_left
 
 __all__ = [
     "FORMAT",
@@ -67,6 +68,7 @@ __all__ = [
     "check_compatible",
     "design_hash",
     "open_dataset",
+    "require_complete",
 ]
 
 FORMAT = DATASET_FORMAT
@@ -417,6 +419,32 @@ def open_dataset(path: str | os.PathLike) -> Dataset:
     return Dataset(path)
 
 
+def require_complete(path: str | os.PathLike, option: str, allow: bool = False) -> None:
+    """Refuse (one :class:`SeqampcError` line) a dataset whose writer has not finished it: ``attrs["complete"]`` is
+    False (a ``seqampc generate`` still running, stopped by its attempt budget, interrupted or failed) or another
+    process holds its writer's lock (:mod:`seqampc.utils.lock`). ``allow`` (``--allow-incomplete``) lets it
+    through. Datasets written before ``complete`` was recorded pass; an unreadable one is left to the reader
+    (which names the damage)."""
+    from seqampc.utils.lock import is_locked
+
+    if allow:
+        return
+    p = Path(path)
+    try:
+        attrs = json.loads((p / "zarr.json").read_text())["attributes"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    if not isinstance(attrs, dict) or attrs.get("format") != FORMAT:
+        return
+    writing = is_locked(p)
+    if attrs.get("complete", True) is not False and not writing:
+        return
+    n, target = attrs.get("n_samples", "?"), attrs.get("target_samples", "?")
+    why = "being written by another process now" if writing else "its `seqampc generate` stopped before the end"
+    raise SeqampcError(f"{option} {p} is incomplete ({n} of {target} samples; {why}): finish it by rerunning that "
+                       f"`seqampc generate` command, or pass --allow-incomplete to use the {n} samples it holds")
+
+
 def check_compatible(a: Dataset, b: Dataset) -> None:
     """Raise :class:`SeqampcError` unless ``a`` and ``b`` come from the same system config and design."""
     want = {k: a.attrs.get(k) for k in ("system", "system_hash", "design_hash")}
@@ -456,7 +484,7 @@ class DatasetWriter:
         dataset of another configuration with a one-line error. Creates nothing."""
         path = Path(path)
         if not (path / "zarr.json").exists():
-            if path.exists() and (not path.is_dir() or any(path.iterdir())):
+            if path.exists() and (not path.is_dir() or not only_lock_left(path)):
                 raise SeqampcError(f"--out {path} exists and is not a seqampc dataset; choose another --out or "
                                    f"delete it")
             return None
@@ -483,7 +511,9 @@ class DatasetWriter:
             attrs = {"format": FORMAT, **identity, **meta, "n_samples": 0, "n_rejected": 0, "committed_chunks": 0,
                      "counts": _empty_counts(meta["status_names"]), "last_chunk": None, "complete": False}
             attrs = _jsonable(attrs)
-            self.group = zarr.open_group(str(self.path), mode="w-", attributes=attrs)
+            # "a", not "w-": the folder may hold its writer's lock file (seqampc.utils.lock), and existing() has
+            # just found no group in it
+            self.group = zarr.open_group(str(self.path), mode="a", attributes=attrs)
         else:
             self.group = _open_group(self.path, "r+")
         self.attrs = attrs

@@ -29,6 +29,9 @@ def cmd_evaluate(args) -> int:
 
     check_writable(args.out, "--out")  # a file or an unwritable place: one line now, not after the work
     cfg = config_from_args(args)
+    from seqampc.data.storage import require_complete
+
+    require_complete(args.data, "--data", args.allow_incomplete)
     with limit_threads(threads):
         res = evaluate(args.run, args.data, args.out, cfg, log=print)
     ol = res.open_loop
@@ -71,6 +74,8 @@ def add_parsers(sub) -> None:
                       helps={"expert_rollouts": " (at most --rollouts)"})
     p.add_argument("--threads", default=None, metavar="N",
                    help="PyTorch threads of this process (default $SEQAMPC_THREADS or 1; see README)")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="evaluate on a test set whose `seqampc generate` has not finished (refused otherwise)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_evaluate)
 

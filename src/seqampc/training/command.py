@@ -67,6 +67,8 @@ def add_parser(subparsers):
                       helps={"topology": " (rnn only)", "step_input": " (rnn only)"})
     p.add_argument("--threads", default=None, metavar="N",
                    help="PyTorch threads of this process (default $SEQAMPC_THREADS or 1; see README)")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="train on a dataset whose `seqampc generate` has not finished (refused otherwise)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
     return p
@@ -101,6 +103,7 @@ def check_paths(args) -> None:
     """Cheap checks of ``--out``, ``--data``, ``--val`` and ``--init-from`` before any dataset is opened."""
     from pathlib import Path
 
+    from seqampc.data.storage import require_complete
     from seqampc.utils.io import check_writable
 
     check_writable(args.out, "--out")
@@ -108,6 +111,7 @@ def check_paths(args) -> None:
         for path in [paths] if isinstance(paths, str) else paths:
             if not Path(path).exists():
                 raise SeqampcError(f"{opt} {path} does not exist; create it with `seqampc generate`")
+            require_complete(path, opt, getattr(args, "allow_incomplete", False))
     if getattr(args, "init_from", None):
         from seqampc.training.warm import source_dir
 
