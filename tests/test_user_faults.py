@@ -171,3 +171,71 @@ def test_a_lock_held_elsewhere_refuses_the_api_too(di, tmp_path):
     with folder_lock(fresh):
         assert fresh.is_dir()
     assert not fresh.exists()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 2. damaged compiled expert objects (real files), a compiler that writes garbage, an unwritable cache
+# ----------------------------------------------------------------------------------------------------------
+needs_cc = pytest.mark.skipif(__import__("shutil").which("gcc") is None and __import__("shutil").which("cc") is None,
+                              reason="no C compiler")
+
+
+def _expert(di, design):
+    from seqampc.expert import RobustNMPC
+
+    return RobustNMPC(di, design, codegen=True)
+
+
+@needs_cc
+@pytest.mark.parametrize("damage", ["random", "truncated"])
+def test_damaged_cached_objects_are_rebuilt_once(di, tmp_path, monkeypatch, damage):
+    from seqampc import design
+
+    d = design.get(di)
+    monkeypatch.setenv("SEQAMPC_CACHE", str(tmp_path))
+    x0 = np.array([0.5, 0.0])
+    want = _expert(di, d).solve(x0)
+    objects = sorted((tmp_path / "expert").glob("*/objects/*.o"))
+    assert objects and want.feasible
+    for o in objects:  # what a crash, a full disk or a copy from another machine leaves
+        if damage == "random":
+            o.write_bytes(np.random.default_rng(0).bytes(300))
+        else:
+            with open(o, "r+b") as f:
+                f.truncate(o.stat().st_size // 3)
+    got = _expert(di, d).solve(x0)  # rebuilt from the source, no error
+    assert got.feasible and got.cost == pytest.approx(want.cost, rel=1e-12)
+    assert all(o.stat().st_size > 1000 for o in objects)
+
+
+@needs_cc
+def test_objects_that_never_load_are_one_line_naming_the_cache(di, tmp_path, monkeypatch, capsys):
+    fake = tmp_path / "fakecc"
+    fake.write_text('#!/bin/sh\nwhile [ $# -gt 0 ]; do [ "$1" = "-o" ] && out="$2"; shift; done\n'
+                    'head -c 500 /dev/urandom > "$out"\n')
+    fake.chmod(0o755)
+    cache = tmp_path / "cache"
+    from seqampc import design
+
+    design.get(di)
+    import shutil
+
+    shutil.copytree(Path(os.environ["SEQAMPC_CACHE"]) / "designs", cache / "designs")
+    monkeypatch.setenv("SEQAMPC_CACHE", str(cache))
+    monkeypatch.setenv("CC", str(fake))
+    monkeypatch.setenv("SEQAMPC_EXPERT_CODEGEN", "1")
+    line = _error(capsys, *MOD, "solve", "--system", "double_integrator", "--steps", 1)
+    assert "fail to build even after their objects were compiled afresh" in line
+    assert str(cache / "expert") in line and "SEQAMPC_EXPERT_CODEGEN=0" in line
+
+
+def test_an_unwritable_cache_is_one_line(di, tmp_path, monkeypatch, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("SEQAMPC_CACHE", str(blocker / "cache"))
+    line = _error(capsys, *MOD, "design", "--system", "double_integrator")
+    assert "cannot write the cache" in line and "SEQAMPC_CACHE" in line
+    from seqampc.expert.codegen import jit_options_in
+
+    with pytest.raises(SeqampcError, match="cannot write the compiled-code cache"):
+        jit_options_in(blocker / "cache" / "expert" / "p", "gcc")

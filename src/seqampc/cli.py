@@ -449,6 +449,23 @@ def _positive_int(v: str) -> int:
     return n
 
 
+def _cache_write_error(exc: OSError) -> str | None:
+    """The one line for a file error inside the cache root (``$SEQAMPC_CACHE``: designs, compiled code, expert
+    rollouts) that cannot be written, or None for any other error (which is not the cache's)."""
+    from pathlib import Path
+
+    from seqampc.utils.identity import cache_root
+
+    names = [n for n in (exc.filename, exc.filename2) if n]
+    root = cache_root()
+    for name in names:
+        p = Path(os.fspath(name)).absolute()
+        if p == root.absolute() or root.absolute() in p.parents:
+            return (f"cannot write the cache {root} ({exc.strerror or type(exc).__name__}: {p}); set SEQAMPC_CACHE "
+                    f"to a writable folder")
+    return None
+
+
 def _terminate(signum, frame):
     raise KeyboardInterrupt  # a scheduler's SIGTERM unwinds like Ctrl-C: finished work is saved, workers are stopped
 
@@ -475,6 +492,12 @@ def main(argv: list[str] | None = None) -> int:
         with contextlib.suppress(OSError, ValueError):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at interpreter exit
         return 141
+    except OSError as exc:
+        line = _cache_write_error(exc)
+        if line is None:
+            raise
+        print(f"error: {line}", file=sys.stderr)
+        return 2
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

@@ -28,9 +28,13 @@ import threading
 import time
 from pathlib import Path
 
+from seqampc.errors import SeqampcError
 
-__all__ = ["CFLAGS", "building", "codegen_enabled", "compiled_step", "compiler_wrapper", "expert_cache_dir",
-           "jit_options", "jit_options_in", "problem_key", "remove_sources"]
+__all__ = ["CFLAGS", "FALLBACK", "build_cached", "building", "codegen_enabled", "compiled_step", "compiler_wrapper",
+           "expert_cache_dir", "jit_options", "jit_options_in", "problem_key", "remove_sources"]
+
+FALLBACK = "set SEQAMPC_EXPERT_CODEGEN=0 to run the expert on the SX VM (same results, slower)"
+"""What a cache or compiler failure's one line offers instead."""
 
 CFLAGS = ("-O1",)
 """Optimisation flags of the compiled NLP functions. Measured on the quadcopter (compact box): ``-O1`` compiles
@@ -42,8 +46,12 @@ _WRAPPER = '''#!{python}
 import hashlib, os, shutil, subprocess, sys
 REAL, CACHE = {real!r}, {cache!r}
 args = sys.argv[1:]
-if "-c" not in args or "-o" not in args:  # not a compile step (e.g. linking): run the real compiler
-    sys.exit(subprocess.call([REAL] + args))
+if "-c" not in args or "-o" not in args:  # not a compile step (linking): the real compiler, its output logged
+    proc = subprocess.run([REAL] + args, capture_output=True, text=True)
+    if proc.returncode != 0:  # e.g. a damaged cached object: seqampc rebuilds once, then names this log
+        with open(os.path.join(os.path.dirname(CACHE), "link_error.log"), "w") as fh:
+            fh.write(" ".join([REAL] + args) + "\\n" + proc.stdout + proc.stderr)
+    sys.exit(proc.returncode)
 src, obj = args[args.index("-c") + 1], args[args.index("-o") + 1]
 flags = [a for a in args if a not in (src, obj)]
 with open(src, "rb") as fh:
@@ -128,12 +136,18 @@ def jit_options(system, design, config, compiler: str, problem=None) -> dict:
 
 
 def jit_options_in(directory: Path, compiler: str) -> dict:
-    """:func:`jit_options` with objects cached in ``directory``."""
-    wrapper = compiler_wrapper(directory, compiler)
-    tmp = _temporary_directory(directory)
+    """:func:`jit_options` with objects cached in ``directory`` (a folder that cannot be written: one
+    :class:`SeqampcError` line)."""
+    from seqampc.utils.ccompile import cache_error
+
+    try:
+        wrapper = compiler_wrapper(directory, compiler)
+        tmp = _temporary_directory(directory)
+    except OSError as exc:
+        raise cache_error(directory, exc, FALLBACK) from None
     return {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_name": "seqampc_expert",
             "jit_temp_suffix": False,
-            "jit_options": {"compiler": str(wrapper), "linker": compiler, "flags": list(CFLAGS),
+            "jit_options": {"compiler": str(wrapper), "linker": str(wrapper), "flags": list(CFLAGS),
                             "directory": str(tmp) + os.sep, "verbose": False, "cleanup": False}}
 
 
@@ -158,6 +172,33 @@ def building(options: dict):
 _CWD_LOCK = threading.Lock()
 
 
+def build_cached(options: dict, build, compiler: str | None = None):
+    """``build(options)`` inside :func:`building` ``(options)``; returns its result. With compiled objects (``options``
+    from :func:`jit_options`), a build that fails (a cached object truncated, overwritten or built elsewhere
+    makes CasADi's link or load fail) is retried once with this problem's cached objects removed, so they are
+    compiled afresh with ``compiler`` (the real one); a second failure is one :class:`SeqampcError` line naming
+    the cache folder (and the linker's log ``link_error.log`` there)."""
+    if not options:
+        return build(options)
+    directory = Path(options["jit_options"]["compiler"]).parent  # the problem's folder (wrapper, objects/)
+    for attempt in (1, 2):
+        try:
+            with building(options):
+                return build(options)
+        except RuntimeError as exc:
+            if attempt == 2 or compiler is None:
+                log = directory / "link_error.log"
+                msg = " ".join(str(exc).split())[-120:]
+                raise SeqampcError(f"the expert's compiled NLP functions in the cache {directory} fail to build "
+                                   f"even after their objects were compiled afresh (...{msg}"
+                                   f"{'; linker output in ' + str(log) if log.is_file() else ''}); delete {directory} "
+                                   f"and rerun, or {FALLBACK}") from None
+            shutil.rmtree(directory / "objects", ignore_errors=True)
+            (directory / "link_error.log").unlink(missing_ok=True)
+            options = jit_options_in(directory, compiler)  # a fresh build directory
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
 def remove_sources(options: dict) -> None:
     """Remove the temporary directory of a finished build: generated sources, objects and the linked libraries
     (already loaded; a loaded library stays mapped after its file is removed)."""
@@ -172,10 +213,9 @@ def compiled_step(system, compiler: str, directory: Path | None = None):
     per stage (``RobustNMPC._build_lifted``) instead of flattening the RK4 of every stage into one expression."""
     import casadi as ca
 
-    from seqampc.utils.ccompile import compile_library
+    from seqampc.utils.ccompile import load_library
 
     fn = system.casadi.step
     directory = directory or expert_cache_dir() / f"{system.name}-{system.config_hash()}-step"
-    so = compile_library([fn, fn.jacobian()], directory, "step", compiler, [*CFLAGS, "-fPIC", "-shared"],
-                         "set SEQAMPC_EXPERT_CODEGEN=0 to use the SX VM")
-    return ca.external("step", str(so))
+    return load_library([fn, fn.jacobian()], directory, "step", compiler, [*CFLAGS, "-fPIC", "-shared"],
+                        FALLBACK, lambda so: ca.external("step", str(so)))

@@ -29,8 +29,8 @@ import numpy as np
 from seqampc.design.robust import RobustDesign
 from seqampc.design.tube import CasadiAlgebra, TubeProblem
 from seqampc.errors import SeqampcError
-from seqampc.expert.codegen import (CFLAGS, building, codegen_enabled, compiled_step, expert_cache_dir, jit_options,
-                                    problem_key)
+from seqampc.expert.codegen import (CFLAGS, FALLBACK, build_cached, codegen_enabled, compiled_step, expert_cache_dir,
+                                    jit_options, problem_key)
 from seqampc.expert.feasibility import check_sequences
 from seqampc.systems.base import System
 from seqampc.utils.log import renamed_keywords
@@ -316,9 +316,11 @@ class RobustNMPC:
         # the NLP functions are generated and compiled (or loaded from the cache) here
         jit = jit_options(s, d, cfg, self.compiler, tp) if self.compiler else {}
         hess = self._gauss_newton_hessian(opti, step_rows) if cfg.hessian == "gauss_newton" else None
-        with building(jit):
+        def build(jit: dict) -> None:  # again with fresh objects if cached ones fail to link or load
             self._build_solver(opti, cfg, jit, hess)
             self._fn = opti.to_function("robust_nmpc", [x0, p_in, z], [z], ["x0", "p", "z_init"], ["z"])
+
+        build_cached(jit, build, self.compiler)
         self._guess = self._guess_function()
 
     @staticmethod
@@ -446,12 +448,11 @@ class RobustNMPC:
                ca.Function("nmpc_jac_g", [z, xp, S, ca.horzcat(*JX), ca.horzcat(*JU), XA, UA],
                            [ca.jacobian(g_lin, z)]),
                ca.Function("nmpc_hess", [*hess_in, lam_f, lam_g], [H])]
-        from seqampc.utils.ccompile import compile_library
+        from seqampc.utils.ccompile import load_library
 
-        so = compile_library(fns, expert_cache_dir() / problem_key(s, self.design, cfg, self.problem), "nlp",
-                             self.compiler, [*CFLAGS, "-fPIC", "-shared"],
-                             "set SEQAMPC_EXPERT_CODEGEN=0 to use the SX VM")
-        args, fc, gc, jac, hess = (ca.external(fn.name(), str(so)) for fn in fns)
+        args, fc, gc, jac, hess = load_library(
+            fns, expert_cache_dir() / problem_key(s, self.design, cfg, self.problem), "nlp", self.compiler,
+            [*CFLAGS, "-fPIC", "-shared"], FALLBACK, lambda so: [ca.external(fn.name(), str(so)) for fn in fns])
         self._lifted = (self._lifted_solver(step, args, fc, gc, jac, hess, M), lbg, ubg, lbx, ubx)
 
     def _lifted_solver(self, step, args, fc, gc, jac, hess, M: int) -> ca.Function:

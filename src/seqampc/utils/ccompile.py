@@ -19,7 +19,7 @@ from pathlib import Path
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["compile_library", "find_compiler"]
+__all__ = ["cache_error", "compile_library", "find_compiler", "load_library"]
 
 
 def find_compiler() -> str | None:
@@ -39,8 +39,12 @@ def compile_library(functions: Sequence, directory: Path, name: str, compiler: s
     ``fallback`` (what to do instead)."""
     import casadi as ca
 
-    directory.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        tmp_dir = tempfile.TemporaryDirectory(dir=directory)
+    except OSError as exc:
+        raise cache_error(directory, exc, fallback) from None
+    with tmp_dir as tmp:
         gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for fn in functions:
             gen.add(fn)
@@ -62,3 +66,28 @@ def compile_library(functions: Sequence, directory: Path, name: str, compiler: s
                                        f"{proc.stderr[-2000:]}")
                 os.replace(out, so)  # atomic
     return so
+
+
+def cache_error(directory: Path, exc: BaseException, fallback: str) -> SeqampcError:
+    """The one line for a cache folder that cannot be written (``exc`` an :class:`OSError`)."""
+    why = getattr(exc, "strerror", None) or str(exc)
+    return SeqampcError(f"cannot write the compiled-code cache {directory} ({why}); set SEQAMPC_CACHE to a writable "
+                        f"folder, or {fallback}")
+
+
+def load_library(functions: Sequence, directory: Path, name: str, compiler: str, flags: Sequence[str], fallback: str,
+                 load):
+    """:func:`compile_library`, then ``load(path)`` (e.g. ``casadi.external``); a cached library that fails to load
+    (truncated, overwritten, built elsewhere) is deleted and built once more, and a second failure is one
+    :class:`SeqampcError` line naming the library in the cache. Returns what ``load`` returns."""
+    for attempt in (1, 2):
+        so = compile_library(functions, directory, name, compiler, flags, fallback)
+        try:
+            return load(so)
+        except (RuntimeError, OSError) as exc:
+            if attempt == 2:
+                msg = " ".join(str(exc).split())[:160]
+                raise SeqampcError(f"the compiled library {so} does not load even after it was rebuilt ({msg}); "
+                                   f"delete {directory} and rerun, or {fallback}") from None
+            with contextlib.suppress(OSError):
+                so.unlink()
