@@ -2,6 +2,7 @@
 
     python studies/export_results.py STUDY_DIR results/
     python studies/export_results.py --report-only results/
+    python studies/export_results.py --progress STUDY_DIR results/second/
 
 Copies: ``study.json`` (config + provenance), ``stages.json`` (wall time and machine of every stage), every
 ``eval/<system>/<run>/{metrics.json,curves.json,rollouts.npz,*.png}``, every run's ``run.json``/``curves.csv``,
@@ -11,6 +12,11 @@ attributes without the arrays), then rebuilds ``REPORT.md`` and ``figures/`` fro
 report's paths point inside results/), adds the "Improved controller (ablation's best configuration)" section from
 ``results/ablation/`` when the ablation (``studies/ablation.py``) has run, and appends
 ``studies/discussion_<preset>.md`` when it exists.
+
+``--progress STUDY_DIR DST`` is for a study still running (the second edition runs over several sessions): it
+copies what is finished the same way, renders no report, and writes ``DST/PROGRESS.md`` (stages done of the
+planned ones, ``seqampc.study.plan_stages``; measured hours per system; the stages still to run), so the
+finished work is committed before a session stops.
 
 ``--report-only RESULTS`` copies nothing: it re-renders ``RESULTS/REPORT.md`` and ``RESULTS/figures/`` in place
 from the metrics already there, through the same code (``render_report``) as the export, so a change to the report
@@ -80,7 +86,38 @@ def report_only(dst: str) -> int:
     return 0
 
 
-def main(src: str, dst: str) -> int:
+def progress(src: Path, dst: Path) -> str:
+    """``PROGRESS.md`` of the study in ``src``: stages done of planned, measured hours, per system (Markdown)."""
+    import time
+
+    from seqampc.study import PRESETS, plan_stages
+
+    name = json.loads((src / "study.json").read_text())["config"]["name"]
+    plan = plan_stages(PRESETS[name])
+    rows = {r["stage"]: r for r in json.loads((src / "stages.json").read_text())} if (
+        src / "stages.json").exists() else {}
+    # a design found in the cache is skipped without a row: done once a later stage of its system has run
+    started = {n.split(":")[0] for n in rows if ":" in n}
+    done = [n for n in plan if rows.get(n, {}).get("status") == "done"
+            or (n.endswith(": design") and n.split(":")[0] in started)]
+    hours = sum(r["wall_s"] + r.get("interrupted_s", 0.0) for r in rows.values()) / 3600
+    lines = [f"# Progress of the study `{name}`", "",
+             f"Snapshot {time.strftime('%Y-%m-%d %H:%M %Z')}: **{len(done)} of {len(plan)} stages done**, "
+             f"{hours:.2f} h measured (stage wall times, interrupted attempts included). The run resumes where it "
+             f"stopped (`PRESET={name} studies/paper.sh`); finished artefacts are copied here by "
+             f"`python studies/export_results.py --progress {src} {dst}`.", "",
+             "| system | stages done | planned | measured [h] |", "|---|---|---|---|"]
+    for system in dict.fromkeys(n.split(":")[0] for n in plan if ":" in n):
+        mine = [n for n in plan if n.startswith(f"{system}: ")]
+        h = sum(rows[n]["wall_s"] + rows[n].get("interrupted_s", 0.0) for n in mine if n in rows) / 3600
+        lines.append(f"| {system} | {sum(n in done for n in mine)} | {len(mine)} | {h:.2f} |")
+    todo = [n for n in plan if n not in done]
+    lines += ["", f"Next stages ({len(todo)} to run): " + ", ".join(f"`{n}`" for n in todo[:8])
+              + (", ..." if len(todo) > 8 else "")]
+    return "\n".join(lines) + "\n"
+
+
+def main(src: str, dst: str, partial: bool = False) -> int:
     from seqampc import data
 
     src_p, dst_p = Path(src), Path(dst)
@@ -93,7 +130,8 @@ def main(src: str, dst: str) -> int:
         return 2
     dst_p.mkdir(parents=True, exist_ok=True)
     for name in ("study.json", "stages.json"):
-        shutil.copy2(src_p / name, dst_p / name)
+        if (src_p / name).exists():
+            shutil.copy2(src_p / name, dst_p / name)
     evals = []
     for m in sorted(src_p.glob("eval/*/*/metrics.json")):
         rel = m.parent.relative_to(src_p)
@@ -117,12 +155,21 @@ def main(src: str, dst: str) -> int:
             out.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(f, out)
     for z in sorted(src_p.glob("data/*/*/zarr.json")):
-        ds = data.open_dataset(z.parent)
+        try:
+            ds = data.open_dataset(z.parent)
+        except Exception as exc:  # noqa: BLE001 - a dataset still being written (a running study): next time
+            if partial:
+                continue
+            raise exc
         out = dst_p / z.parent.relative_to(src_p)
         out.mkdir(parents=True, exist_ok=True)
         attrs = dict(ds.attrs)
         attrs.pop("design", None)  # the full design artefact is large; its hash stays in design_hash
         (out / "manifest.json").write_text(json.dumps(attrs, indent=1, default=str))
+    if partial:
+        (dst_p / "PROGRESS.md").write_text(progress(src_p, dst_p))
+        print(f"copied {len(evals)} finished evaluations to {dst_p}; progress {dst_p / 'PROGRESS.md'}")
+        return 0
     rep, _n = render_report(dst_p, evals)  # the evaluations just copied
     print(f"exported {len(evals)} evaluations to {dst_p}; report {rep}")
     return 0
@@ -132,6 +179,8 @@ if __name__ == "__main__":
     args = sys.argv[1:]
     if len(args) == 2 and args[0] == "--report-only":
         sys.exit(report_only(args[1]))
+    if len(args) == 3 and args[0] == "--progress":
+        sys.exit(main(args[1], args[2], partial=True))
     if len(args) != 2 or any(a.startswith("-") for a in args):
         print(__doc__)
         sys.exit(2)

@@ -48,6 +48,18 @@ def ci_study(tmp_path_factory, design_cache, request):
     return out, rep, logs
 
 
+def test_the_plan_is_the_stages_the_ci_study_ran(ci_study):
+    """``seqampc.study.plan_stages`` names the CI study's stages as the runner ran them, in order."""
+    from seqampc.study import PRESETS, plan_stages
+
+    out, _, logs = ci_study
+    ran = [m.split("] ", 1)[1].removesuffix(" (already complete)") for m in logs
+           if m.startswith(("[stage] ", "[skip] "))]
+    assert plan_stages(PRESETS["ci"]) == ran
+    executed = [m.split("] ", 1)[1] for m in logs if m.startswith("[stage] ")]  # (skipped ones leave no row)
+    assert [r["stage"] for r in json.loads((out / "stages.json").read_text())] == executed
+
+
 def test_ci_study_runs_end_to_end(ci_study):
     out, rep, _ = ci_study
     text = rep.read_text()

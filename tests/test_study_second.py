@@ -312,3 +312,55 @@ def test_a_gate_only_improved_controller_evaluates_the_plain_run_without_trainin
     assert Path(gated["run"]) == out / "runs" / sys_ / "rnn_s0" and gated["run_identity"] == plain["run_identity"]
     assert (gated["protocol"]["gate"], gated["eval_config"]["gamma"]) == ("decrease", 0.1)
     assert plain["protocol"]["gate"] == "strict"
+
+
+def _stage_names(logs) -> list[str]:
+    """The stages a study run announced, run or skipped, in order."""
+    return [m.split("] ", 1)[1].removesuffix(" (already complete)") for m in logs
+            if m.startswith(("[stage] ", "[skip] "))]
+
+
+@pytest.mark.slow
+def test_the_plan_is_every_stage_the_study_runs(tiny_study, dagger_study):
+    """``plan_stages`` (the denominator of a long run's progress) lists exactly the stages the runner ran or
+    skipped, in order: both protocols, the anchor test set, the improved runs and the DAgger rounds."""
+    from seqampc.study import plan_stages
+
+    _, _, logs = tiny_study
+    plan = plan_stages(_tiny())
+    assert plan == _stage_names(logs)
+    assert "kinematic_vehicle: generate test_anchor (10)" in plan and "report" in plan
+    _, cfg, _, dlogs = dagger_study
+    assert plan_stages(cfg) == _stage_names(dlogs)
+    assert any(": dagger " in n for n in plan_stages(cfg))
+
+
+@pytest.mark.slow
+def test_a_progress_snapshot_copies_the_finished_work_and_counts_the_stages(tiny_study, tmp_path, monkeypatch):
+    """``export_results.py --progress`` (what a session commits while the second edition runs): the finished
+    evaluations with their outcomes, the stage log, and PROGRESS.md with stages done of planned; a stage that has
+    not run yet is counted as to do."""
+    import json as _json
+
+    from seqampc.study import presets
+
+    out, _, _ = tiny_study
+    monkeypatch.setitem(presets.PRESETS, "second_tiny", _tiny())
+    exp = _module("export_results")
+    assert exp.main(str(out), str(tmp_path / "snap"), partial=True) == 0
+    snap = tmp_path / "snap"
+    assert (snap / "stages.json").exists() and not (snap / "REPORT.md").exists()
+    assert sorted(p.parent.name for p in snap.glob("eval/kinematic_vehicle/*/metrics.json")) == sorted(
+        p.parent.name for p in out.glob("eval/kinematic_vehicle/*/metrics.json"))
+    assert list(snap.glob("eval/kinematic_vehicle/*/outcomes.npz"))
+    from seqampc.study import plan_stages
+
+    n = len(plan_stages(_tiny()))
+    text = (snap / "PROGRESS.md").read_text()
+    assert f"**{n} of {n} stages done**" in text
+    rows = _json.loads((out / "stages.json").read_text())
+    (tmp_path / "partial").mkdir()
+    __import__("shutil").copy2(out / "study.json", tmp_path / "partial" / "study.json")
+    (tmp_path / "partial" / "stages.json").write_text(_json.dumps(rows[:3]))
+    want = 3 + (0 if any(r["stage"].endswith(": design") for r in rows[:3]) else 1)  # (a cached design: no row)
+    assert f"**{want} of {n} stages done**" in exp.progress(tmp_path / "partial", snap)

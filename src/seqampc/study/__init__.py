@@ -9,9 +9,9 @@ torch and CasADi), and importing ``seqampc.study.command`` (the CLI's parser) mu
 """
 
 _WHERE = {"PRESETS": "presets", "StudyConfig": "presets", "StudyResult": "runner", "SystemStudy": "presets",
-          "run_study": "runner"}
+          "plan_stages": "runner", "run_study": "runner"}
 
-__all__ = ["PRESETS", "StudyConfig", "StudyResult", "SystemStudy", "run_study"]
+__all__ = ["PRESETS", "StudyConfig", "StudyResult", "SystemStudy", "plan_stages", "run_study"]
 
 
 def __getattr__(name: str):

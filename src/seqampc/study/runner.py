@@ -29,7 +29,7 @@ from seqampc.utils.io import atomic_write_text
 from seqampc.utils.log import renamed_keywords
 from seqampc.utils.provenance import machine, provenance
 
-__all__ = ["StudyResult", "run_name", "run_study"]
+__all__ = ["StudyResult", "plan_stages", "run_name", "run_study"]
 
 _SPLIT_SEEDS = {"train": 1, "val": 2, "test": 3, "test_anchor": 4}
 
@@ -155,6 +155,38 @@ def _data_stages(cfg: StudyConfig, st: SystemStudy, system, ddir: Path, stages: 
                        design=dsg, progress=progress, log=say),
                    skip=is_current("dataset", path, identity, samples=n))
     return dsg, tests
+
+
+def plan_stages(cfg: StudyConfig, write_report: bool = True) -> list[str]:
+    """The names of every stage :func:`run_study` runs for ``cfg``, in the order it runs them (nothing is computed
+    or opened: the progress of a long study is ``done / len(plan_stages(cfg))``, ``studies/progress.py``). The
+    same loops as the runner's (:func:`_data_stages`, :func:`_run_stages`, :func:`_eval_stages`); the CI study
+    checks that the two agree."""
+    names: list[str] = []
+    for st in cfg.systems:
+        name, system = st.system, _system(st)
+        names.append(f"{name}: design")
+        sets = [("train", st.n_train), ("val", st.n_val), ("test", st.n_test)]
+        protocols = [""]
+        if st.anchor_protocol:
+            protocols.append(ANCHOR_SUFFIX)
+            if _anchor_system(system) is not None:
+                sets.append((f"test{ANCHOR_SUFFIX}", st.n_test))
+        names += [f"{name}: generate {folder} ({n})" for folder, n in sets]
+        jobs = [(pol, 1.0, False) for pol in ("mlp", "rnn")] + [("rnn", f, False) for f in st.fractions if f != 1.0]
+        jobs += [("rnn", 1.0, True)] if st.improved and (st.improved_trains or not st.dagger) else []
+        for seed in (st.seeds or cfg.seeds):
+            for pol, frac, imp in jobs:
+                rn = run_name(pol, frac, seed, improved=imp)
+                if not (imp and not st.improved_trains):
+                    names.append(f"{name}: train {rn}")
+                if not (imp and st.dagger):
+                    names += [f"{name}: evaluate {rn}{suffix}" for suffix in protocols]
+            if st.dagger:
+                rn = run_name("rnn", 1.0, seed, improved=True, dagger=True)
+                names.append(f"{name}: dagger {rn}")
+                names += [f"{name}: evaluate {rn}{suffix}" for suffix in protocols]
+    return names + (["report"] if write_report else [])
 
 
 def _anchor_system(system):
