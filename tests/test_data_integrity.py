@@ -212,12 +212,20 @@ def test_damaged_chunk_is_located_in_any_block_size(sets, tmp_path, block_bytes)
     assert "\n" not in msg and "array V" in msg and "rows 4-7" in msg and str(bad / "V" / "c" / "1" / "0" / "0") in msg
 
 
-def test_absent_chunk_of_all_zero_status_is_content(sets, tmp_path):
-    """Zarr does not store a chunk that holds only the fill value: an all-``success`` status chunk is absent on
-    disk and reads as zeros, which is the data; the same absence in a continuous array (cost) is lost data."""
+def _legacy(d):
+    """Make dataset ``d`` one written before every chunk was stored (no ``chunks_stored`` attribute)."""
+    meta = json.loads((d / "zarr.json").read_text())
+    del meta["attributes"]["chunks_stored"]
+    (d / "zarr.json").write_text(json.dumps(meta))
+
+
+def test_absent_chunk_of_all_zero_status_is_content_in_legacy_datasets(sets, tmp_path):
+    """Before every chunk was stored, Zarr did not store a chunk that holds only the fill value: an all-``success``
+    status chunk is absent on disk and reads as zeros, which is the data; the same absence in a continuous array
+    (cost) is lost data. (Datasets written now store every chunk: test_user_faults.py.)"""
     ds = data.open_dataset(sets["train"])
     codes = np.asarray(ds.status[:])
-    bad = _damaged(sets["train"], tmp_path, lambda d: _rewrite(d, "status", lambda a: np.zeros_like(a)))
+    bad = _damaged(sets["train"], tmp_path, lambda d: (_rewrite(d, "status", lambda a: np.zeros_like(a)), _legacy(d)))
     assert not (bad / "status" / "c" / "0").exists()
     assert np.all(data.open_dataset(bad).status[:] == 0)
     data.open_dataset(bad).check_integrity()

@@ -239,3 +239,125 @@ def test_an_unwritable_cache_is_one_line(di, tmp_path, monkeypatch, capsys):
 
     with pytest.raises(SeqampcError, match="cannot write the compiled-code cache"):
         jit_options_in(blocker / "cache" / "expert" / "p", "gcc")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 6. a damaged run.json; damaged weights of a finished run are rewritten with a message, never silently
+# ----------------------------------------------------------------------------------------------------------
+def _train_argv(di_sets, run, *extra):
+    return ("train", "--data", di_sets["train"], "--val", di_sets["val"], "--policy", "mlp", "--out", run,
+            "--epochs", 1, "--batch-size", 16, "--device", "cpu", "--quiet", *extra)
+
+
+@pytest.fixture(scope="module")
+def di_run(di_sets, tmp_path_factory):
+    run = tmp_path_factory.mktemp("di_run") / "run"
+    assert cli.main([str(a) for a in _train_argv(di_sets, run)]) == 0
+    return run
+
+
+def _copy_run(di_run, tmp_path):
+    import shutil
+
+    dst = tmp_path / "run"
+    shutil.copytree(di_run, dst)
+    return dst
+
+
+@pytest.mark.parametrize("damage", [b"{\"format\": \"seqampc-run\", \"ident", b"", b"[1, 2]"])
+def test_a_damaged_run_json_is_one_line_in_evaluate_and_resume(di_sets, di_run, tmp_path, capsys, damage):
+    run = _copy_run(di_run, tmp_path)
+    (run / "run.json").write_bytes(damage)
+    for argv in (_train_argv(di_sets, run),
+                 ("evaluate", "--run", run, "--data", di_sets["test"], "--out", tmp_path / "ev", "--rollouts", 4,
+                  "--open-loop-points", 4, "--expert-rollouts", 0, "--no-figures", "--quiet")):
+        line = cli_error_line(capsys, *argv)
+        assert f"{run / 'run.json'} is damaged" in line, line
+    assert not (tmp_path / "ev").exists()
+
+
+def test_resume_says_it_rewrites_damaged_weights(di_sets, di_run, tmp_path, capsys):
+    from seqampc import policies
+
+    run = _copy_run(di_run, tmp_path)
+    rc = cli.main([str(a) for a in _train_argv(di_sets, run)])
+    err = capsys.readouterr().err
+    assert rc == 0 and "nothing to do" in err and "rewriting" not in err  # intact: nothing to do, nothing said
+    want = (run / "policy.safetensors").read_bytes()
+    (run / "policy.safetensors").write_bytes(want[: len(want) // 2])
+    rc = cli.main([str(a) for a in _train_argv(di_sets, run)])
+    err = capsys.readouterr().err
+    assert rc == 0 and "nothing to do" not in err, err
+    assert "policy.safetensors" in err and "rewriting the policy from the best weights" in err
+    assert (run / "policy.safetensors").read_bytes() == want
+    policies.load(run)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 7. every array the dataset claims is covered by the integrity check
+# ----------------------------------------------------------------------------------------------------------
+def test_a_deleted_status_or_iterations_chunk_is_detected(di_sets, tmp_path, capsys):
+    import shutil
+
+    src = di_sets["train"]
+    ds = data.open_dataset(src)
+    assert ds.attrs["chunks_stored"] == "all"
+    names = ["status", "iterations", "solve_time", "x0"] + (["rejected/status", "rejected/iterations",
+                                                             "rejected/solve_time"] if ds.n_rejected else [])
+    for name in names:
+        ndim = len(json.loads((src / name / "zarr.json").read_text())["shape"])
+        key = Path("c", *["0"] * ndim)  # the first chunk's file
+        assert (src / name / key).is_file(), name  # all-zero chunks are stored too
+        bad = tmp_path / name.replace("/", "_")
+        shutil.copytree(src, bad)
+        (bad / name / key).unlink()
+        line = cli_error_line(capsys, "inspect", bad)
+        assert f"array {name}, chunk file {bad / name / key}" in line and "is missing" in line, line
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 13. runs and evaluations record the content identity of their datasets and design; inspect shows them
+# ----------------------------------------------------------------------------------------------------------
+def test_runs_and_evaluations_record_what_they_were_made_from(di_sets, di_run, tmp_path, capsys):
+    import shutil
+
+    from seqampc.training import run_identity
+
+    run_json = json.loads((di_run / "run.json").read_text())
+    c = run_json["content"]
+    tr, va = data.open_dataset(di_sets["train"]), data.open_dataset(di_sets["val"])
+    assert c["design_hash"] == tr.attrs["design_hash"]
+    assert [r["content_hash"] for r in c["train"]] == [tr.content_hash()]
+    assert [r["content_hash"] for r in c["val"]] == [va.content_hash()] and tr.content_hash() != va.content_hash()
+    assert c["train"][0]["hash"] == run_json["identity"]["train"]  # the manifest hash the identity holds
+    # provenance, not identity: the run identity of these settings is what it always was (no content key)
+    assert "content" not in run_json["identity"] and not any("content" in k for k in run_json["identity"])
+    # the same settings, other content (what a changed expert would give): the manifests agree, the content not
+    other = tmp_path / "train"
+    shutil.copytree(di_sets["train"], other)
+    import zarr
+
+    g = zarr.open_group(str(other), mode="r+")
+    g["cost"][0] = g["cost"][0] * (1 + 1e-9)
+    assert data.open_dataset(other).manifest()["hash"] == tr.manifest()["hash"]
+    assert data.open_dataset(other).content_hash() != tr.content_hash()
+    from seqampc.training.loop import TrainConfig
+
+    cfg = TrainConfig(policy="mlp", epochs=1, batch_size=16, device="cpu", progress=False)
+    assert run_identity(cfg, other, di_sets["val"]) == run_identity(cfg, di_sets["train"], di_sets["val"])
+
+    ev = tmp_path / "ev"
+    assert cli.main(["evaluate", "--run", str(di_run), "--data", str(di_sets["test"]), "--out", str(ev),
+                     "--rollouts", "4", "--open-loop-points", "4", "--expert-rollouts", "0", "--no-figures",
+                     "--quiet"]) == 0
+    m = json.loads((ev / "metrics.json").read_text())
+    te = data.open_dataset(di_sets["test"])
+    assert m["content"]["test"][0]["content_hash"] == te.content_hash() and m["content"]["run"] == c
+    assert m["content"]["design_hash"] == c["design_hash"]
+    capsys.readouterr()
+    for folder, wants in ((di_run, [tr.content_hash(), va.content_hash(), c["design_hash"]]),
+                          (ev, [te.content_hash(), tr.content_hash(), c["design_hash"]]),
+                          (di_sets["train"], [tr.content_hash()])):
+        assert cli.main(["inspect", str(folder)]) == 0
+        out = capsys.readouterr().out
+        assert all(w in out for w in wants), out

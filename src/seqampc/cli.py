@@ -6,7 +6,8 @@
     seqampc solve  --system NAME            a few closed-loop steps of the robust NMPC expert
     seqampc run                             the main job on a small default: design + closed loop for every system
     seqampc generate --system NAME --samples M --out DIR   a verified, resumable dataset of expert solutions
-    seqampc inspect DIR                     size, config, acceptance, solve times; re-verifies samples
+    seqampc inspect DIR                     size, config, acceptance, solve times; re-verifies samples (a run or
+                                            evaluation folder: the design and datasets it was made from)
     seqampc augment --data DIR --out DIR2 [--copies K --tube-scale S --stages 0|all]   tube-guided augmentation
     seqampc train --data DIR [--data DIR2] --val DIR --policy mlp|rnn --out RUN   train AMPC / Seq-AMPC
     seqampc aggregate --run RUN --data D --val V --out DIR [--rounds K]   DAgger: label visited states, retrain
@@ -270,9 +271,56 @@ def _add_augment_parser(sub) -> None:
     p.set_defaults(func=cmd_augment)
 
 
+def _content_lines(content: dict | None, indent: str = "  ") -> list[str]:
+    """The ``content`` record of a run or evaluation (design hash, datasets' manifest and content hashes)."""
+    if not content:
+        return [f"{indent}content identity: not recorded (written before seqampc recorded it; retrain or "
+                f"re-evaluate to record it)"]
+    out = [f"{indent}design {content.get('design_hash')}"]
+    for split in ("train", "val", "test"):
+        for rec in content.get(split) or ():
+            out.append(f"{indent}{split} data {rec.get('path')}: {rec.get('n_samples')} samples, manifest "
+                       f"{rec.get('hash')}, content {rec.get('content_hash')}")
+    return out
+
+
+def _inspect_record(path) -> int:
+    """``seqampc inspect`` of a run folder (``run.json``) or an evaluation folder (``metrics.json``): what it was
+    made from (design, datasets with their content hashes) and the code that made it."""
+    from pathlib import Path
+
+    from seqampc.utils.io import read_json
+
+    path = Path(path)
+    if (path / "run.json").is_file():
+        r = read_json(path / "run.json", f"retrain {path} (or restore its run.json)")
+        prov = r.get("provenance") or {}
+        print(f"{path}: training run, {r.get('system')}, policy {(r.get('train_config') or {}).get('policy')}, "
+              f"status {r.get('status')}, best epoch {r.get('best_epoch', '?')} of {r.get('epochs_run', '?')}")
+        lines = _content_lines(r.get("content"))
+    else:
+        m = read_json(path / "metrics.json", f"rerun the `seqampc evaluate` command that wrote {path}")
+        prov = m.get("provenance") or {}
+        print(f"{path}: evaluation of {m.get('run')} ({m.get('system')}, {m.get('policy_label')}) on {m.get('data')}")
+        c = m.get("content")
+        lines = _content_lines(c) if c else _content_lines(None)
+        if c:
+            lines += ["  the run was trained on:"] + _content_lines(c.get("run"), "    ")
+    for ln in lines:
+        print(ln)
+    print(f"  created {prov.get('date', '?')} on {prov.get('machine', '?')}, git {prov.get('git_commit', '?')}"
+          + (f" (local changes {prov['git_diff_hash']})" if prov.get("git_diff_hash") else ""))
+    return 0
+
+
 def cmd_inspect(args) -> int:
+    from pathlib import Path
+
     from seqampc import data
 
+    d = Path(args.dir)
+    if not (d / "zarr.json").exists() and ((d / "run.json").is_file() or (d / "metrics.json").is_file()):
+        return _inspect_record(d)
     ds = data.open_dataset(args.dir)
     ds.check_integrity()  # every chunk of every array decodes (a missing or truncated file is one line, exit 2)
     a = ds.attrs
@@ -302,6 +350,8 @@ def cmd_inspect(args) -> int:
     print(f"  design {a['design_hash']}: rho={dz['rho']:.6f}, w_bar={dz['w_bar']:.3e}, alpha={dz['alpha']:.4e}")
     prov = a.get("provenance", {})
     print(f"  created {prov.get('date', '?')} on {prov.get('machine', '?')}, git {prov.get('git_commit', '?')}")
+    print(f"  content {ds.content_hash()} (SHA-256 of the {n} samples' arrays; runs and evaluations record it), "
+          f"manifest {ds.manifest()['hash']}")
     if n:
         t = np.asarray(ds.solve_time[:]) * 1e3
         it = np.asarray(ds.iterations[:])
@@ -405,7 +455,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_parsers(sub)
     add_study_parsers(sub)
 
-    p = sub.add_parser("inspect", help="summarise a dataset and re-verify a random subset of its samples")
+    p = sub.add_parser("inspect", help="summarise a dataset and re-verify a random subset of its samples; of a run "
+                                       "or evaluation folder: the design and datasets (content hashes) it was made from")
     p.add_argument("dir", metavar="DIR")
     p.add_argument("--all", action="store_true", help="re-verify every sample")
     p.add_argument("--n", default="100", help="size of the random subset to re-verify (default 100)")

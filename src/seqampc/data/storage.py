@@ -36,6 +36,7 @@ one line naming the damaged file.
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import os
 import shutil
@@ -176,10 +177,11 @@ _REQUIRED_ATTRS: dict[str, type | tuple[type, ...]] = {
 """Group attributes every reader relies on, with their JSON types (``bool`` does not count as ``int``)."""
 
 _MAY_LACK_CHUNKS = frozenset({"status", "iterations", "rejected/iterations", "rejected/solve_time", "origin", "stage"})
-"""Arrays whose chunks may legitimately be absent below ``n_samples``: Zarr does not store a chunk that holds only
-the fill value 0, and 0 is real content there (status ``success``, 0 iterations, 0 s for a refusal without a
-solve). Every other array holds continuous data that is never all zero over a whole chunk: a missing chunk is lost
-data."""
+"""Arrays whose chunks may legitimately be absent below ``n_samples`` in a dataset written before every chunk was
+stored (no ``attrs["chunks_stored"] == "all"``): Zarr then did not store a chunk that holds only the fill value 0,
+and 0 is real content there (status ``success``, 0 iterations, 0 s for a refusal without a solve). Every other
+array holds continuous data that is never all zero over a whole chunk: a missing chunk is lost data. Datasets
+written now store every chunk, so there every array's missing chunk is detected."""
 
 
 def _type_ok(v, t) -> bool:
@@ -307,12 +309,36 @@ class Dataset:
         Not detected: bit flips that still decode (Zarr's zstd codec stores no checksum); :meth:`verify`
         re-checks the content of the samples.
         """
+        digests = {}
         for prefix, names, n in (("", SAMPLE_ARRAYS + self.optional_arrays, self.n_samples),
                                  ("rejected/", REJECTED_ARRAYS, self.n_rejected)):
             for name in names:
-                self._check_array(prefix + name, self._arrays[prefix + name], n, block_bytes)
+                h = hashlib.sha256() if not prefix else None
+                self._check_array(prefix + name, self._arrays[prefix + name], n, block_bytes, h)
+                if h is not None:
+                    arr = self._arrays[name]
+                    digests[name] = [str(arr.dtype), [n, *arr.shape[1:]], h.hexdigest()]
+        self._content_hash = stable_hash(digests, 16)
 
-    def _check_array(self, name: str, arr, n: int, block_bytes: int) -> None:
+    def content_hash(self) -> str:
+        """16 hex digits of SHA-256 over what the dataset holds: every sample array's rows ``< n_samples``
+        (:data:`SAMPLE_ARRAYS` and its optional arrays; name, dtype, shape and bytes), not the rejected attempts.
+        Unlike the manifest hash (the settings that generated it, and its size), it tells apart two datasets
+        generated with the same settings by different code; runs and evaluations record it (``content`` in
+        ``run.json`` and ``metrics.json``; ``seqampc inspect``). Computed by :meth:`check_integrity` (which
+        decodes every chunk anyway), or here if it has not run."""
+        if getattr(self, "_content_hash", None) is None:
+            self.check_integrity()
+        return self._content_hash
+
+    def content_record(self) -> list[dict]:
+        """``[{"path", "hash", "content_hash", "n_samples"}]``: the dataset's manifest hash, content hash
+        (:meth:`content_hash`) and size, as runs and evaluations record them (one entry; a union lists its
+        parts)."""
+        return [{"path": str(self.path.resolve()), "hash": self.manifest()["hash"], "content_hash": self.content_hash(),
+                 "n_samples": len(self)}]
+
+    def _check_array(self, name: str, arr, n: int, block_bytes: int, digest=None) -> None:
         import itertools
         import math
 
@@ -327,7 +353,7 @@ class Dataset:
             last = min(n, (j + 1) * rows) - 1
             return f"{self.path}: array {name}, chunk file {self.path / name / key} (rows {j * rows}-{last})"
 
-        if name not in _MAY_LACK_CHUNKS:
+        if name not in _MAY_LACK_CHUNKS or self.attrs.get("chunks_stored") == "all":
             tails = list(itertools.product(*(range(math.ceil(s / g)) for s, g in zip(arr.shape[1:], grid[1:]))))
             for j in range(n_obj):
                 for t in tails:
@@ -337,7 +363,9 @@ class Dataset:
         step = max(1, block_bytes // max(1, rows * row_bytes)) * rows
         for s in range(0, n, step):
             try:
-                arr[s: min(n, s + step)]
+                block = arr[s: min(n, s + step)]
+                if digest is not None:
+                    digest.update(np.ascontiguousarray(block).tobytes())
                 continue
             except Exception:  # noqa: BLE001 -- find the chunk that fails and report it
                 pass
@@ -459,11 +487,20 @@ def _empty_counts(names) -> dict:
     return {"attempts": 0, "accepted": 0, "surplus": 0, "rejected": {n: 0 for n in names}}
 
 
+_STORE_ALL = {"write_empty_chunks": True}
+"""Zarr array config of the writer: every chunk is stored, all-zero ones included, so that a missing chunk file
+is always lost data (``attrs["chunks_stored"] == "all"``; :meth:`Dataset.check_integrity`)."""
+
+
 def _array(grp, name):
-    """``grp[name]``, opened once per group object (opening reads its metadata: ~0.5 ms per array)."""
+    """``grp[name]``, opened once per group object (opening reads its metadata: ~0.5 ms per array); arrays with
+    the writer's config (:data:`_STORE_ALL`)."""
+    import zarr
+
     cache = grp.__dict__.setdefault("_seqampc_arrays", {})
     if name not in cache:
-        cache[name] = grp[name]
+        obj = grp[name]
+        cache[name] = obj.with_config(_STORE_ALL) if isinstance(obj, zarr.Array) else obj
     return cache[name]
 
 
@@ -509,7 +546,8 @@ class DatasetWriter:
         if attrs is None:
             self.path.mkdir(parents=True, exist_ok=True)
             attrs = {"format": FORMAT, **identity, **meta, "n_samples": 0, "n_rejected": 0, "committed_chunks": 0,
-                     "counts": _empty_counts(meta["status_names"]), "last_chunk": None, "complete": False}
+                     "counts": _empty_counts(meta["status_names"]), "last_chunk": None, "complete": False,
+                     "chunks_stored": "all"}
             attrs = _jsonable(attrs)
             # "a", not "w-": the folder may hold its writer's lock file (seqampc.utils.lock), and existing() has
             # just found no group in it
@@ -526,7 +564,7 @@ class DatasetWriter:
                 if name not in grp:
                     tr = shapes[name]
                     grp.create_array(name, shape=(0,) + tr, chunks=(rows,) + tuple(max(1, t) for t in tr),
-                                     dtype=_DTYPES.get(name, "float64"), fill_value=0)
+                                     dtype=_DTYPES.get(name, "float64"), fill_value=0, config=_STORE_ALL)
 
     # --- state ------------------------------------------------------------------------------------------
     @property

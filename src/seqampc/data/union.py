@@ -135,6 +135,10 @@ class DatasetUnion:
     def __len__(self) -> int:
         return self.n_samples
 
+    def content_record(self) -> list[dict]:
+        """The parts' :meth:`Dataset.content_record` entries, in order."""
+        return [r for ds in self.parts for r in ds.content_record()]
+
     def check_integrity(self) -> None:
         for ds in self.parts:
             ds.check_integrity()

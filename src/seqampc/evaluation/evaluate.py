@@ -56,7 +56,7 @@ from seqampc.safety.wrapper import GATES, check_gate
 from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL
 from seqampc.systems.base import CONSTRAINT_KINDS
-from seqampc.utils.io import atomic_write_text
+from seqampc.utils.io import atomic_write_text, read_json
 from seqampc.utils.log import renamed_keywords
 from seqampc.utils.provenance import provenance
 
@@ -218,6 +218,8 @@ def _load(run_dir, data_dir):
     run_dir, data_dir = Path(run_dir), Path(data_dir)
     if not run_dir.is_dir():
         raise SeqampcError(f"run {run_dir} does not exist; pass the --out folder of `seqampc train`")
+    if (run_dir / "run.json").exists():  # read again for metrics.json: a damaged one fails now, not after the work
+        read_json(run_dir / "run.json", f"retrain {run_dir} (or restore its run.json)")
     policy = policies.load(run_dir)
     ds = sdata.open_dataset(data_dir)
     s = policy.system
@@ -497,7 +499,7 @@ def _metrics(cfg: EvalConfig, policy, run_dir, data_dir, ds, ol: dict, metrics_c
     s = policy.system
     meta = policy.meta
     run_json = Path(run_dir) / "run.json"
-    run_info = json.loads(run_json.read_text()) if run_json.exists() else {}
+    run_info = read_json(run_json, f"retrain {run_dir} (or restore its run.json)") if run_json.exists() else {}
     return {
         "schema": 1, "system": s.name, "system_config": s.config_dict(), "system_hash": s.config_hash(),
         "policy": policy.kind, "policy_label": POLICY_LABELS.get(policy.kind, policy.kind),
@@ -509,6 +511,8 @@ def _metrics(cfg: EvalConfig, policy, run_dir, data_dir, ds, ol: dict, metrics_c
                      "wall_s": float(run_info.get("wall_time", math.nan)),
                      "device": run_info.get("device"), **_dagger_rounds(meta)},
         "test_data": {"n": int(len(ds)), "manifest": _manifest(ds)},
+        "content": {"design_hash": ds.manifest()["design_hash"], "test": ds.content_record(),
+                    "run": run_info.get("content")},
         "open_loop": ol, **metrics_cl,
         "eval_config": dataclasses.asdict(cfg) | {"steps": steps, "target_tolerance": tol,
                                                   "disturbance_bound": float(eps)},

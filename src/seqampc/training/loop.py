@@ -45,6 +45,7 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 from seqampc.utils.identity import require_same
+from seqampc.utils.io import read_json
 from seqampc.utils.log import renamed_keywords
 
 __all__ = ["LOSSES", "LR_SCHEDULES", "PAPER_BATCH", "RECIPES", "TrainConfig", "TrainResult", "dataset_manifest",
@@ -469,6 +470,17 @@ def _identity(cfg: TrainConfig, data_dir, val_dir):
     return tr_ds, va_ds, manifests, json.loads(json.dumps(identity))
 
 
+def content_identity(tr_ds, va_ds) -> dict:
+    """What ``run.json["content"]`` records (provenance, not part of the run identity, so the identities of
+    existing runs stay valid): ``design_hash`` (the content hash of the robust design the data was generated with)
+    and per split the :meth:`~seqampc.data.Dataset.content_record` entries (path, manifest hash, content hash of
+    the arrays, size) of its datasets."""
+    from seqampc.data.storage import design_hash
+
+    return {"design_hash": design_hash(tr_ds.design.to_dict()), "train": tr_ds.content_record(),
+            "val": va_ds.content_record()}
+
+
 def run_identity(cfg: TrainConfig, data_dir, val_dir) -> dict:
     """What a run of ``cfg`` on these datasets records as ``run.json["identity"]`` (a resumable run must match)."""
     return _identity(cfg, data_dir, val_dir)[3]
@@ -500,7 +512,7 @@ def _open_run(out, system, identity: dict):
     run = Path(out)
     state = None
     if (run / _RUN).exists():
-        old = json.loads((run / _RUN).read_text())
+        old = read_json(run / _RUN, f"delete {run} to train it afresh (or restore its run.json)")
         found = {k: old[k] for k in ("system",) if k in old} | (old.get("identity") or {})
         require_same("training run", {"system": system.name, **identity}, found, f"--out {run}",
                      f"choose another --out or delete {run}", optional=("system",))
@@ -594,7 +606,12 @@ def _start(cfg: TrainConfig, state, net, opt, plateau, train_src: _Source, val_s
         prog = _Progress(rows=state["rows"], epoch=int(state["epoch"]), best=dict(state["best"]),
                          best_state=state["best_model"], wall=float(state["wall_time"]), stopped=state.get("stopped"))
         if prog.stopped == "early_stopping" or prog.epoch >= cfg.epochs:
-            say(f"{run}: already finished at epoch {prog.epoch}; nothing to do")
+            damage = _policy_damage(run, prog.best_state)
+            if damage is None:
+                say(f"{run}: already finished at epoch {prog.epoch}; nothing to do")
+            else:  # the policy is written again below: say so, never silently
+                say(f"{run}: already finished at epoch {prog.epoch}, but {damage}; rewriting the policy from the best "
+                    f"weights of its resume checkpoint {run / _STATE} (epoch {prog.best['epoch']})")
         else:
             say(f"{run}: resuming after epoch {prog.epoch}")
     else:
@@ -611,6 +628,25 @@ def _start(cfg: TrainConfig, state, net, opt, plateau, train_src: _Source, val_s
     elif prog.stopped == "max_epochs":
         prog.stopped = None  # more epochs were asked for: continue
     return prog
+
+
+def _policy_damage(run: Path, best_state: dict) -> str | None:
+    """Why the finished run's ``policy.json`` / ``policy.safetensors`` are not the resume checkpoint's best weights
+    (missing, unreadable or other values), or None when they are."""
+    import torch
+    from safetensors.torch import load_file
+
+    from seqampc.policies.checkpoint import META, WEIGHTS, read_meta
+
+    try:
+        read_meta(run)
+        stored = load_file(str(run / WEIGHTS))
+    except Exception as exc:  # noqa: BLE001 -- any unreadable file is damage to report
+        return f"its policy files ({WEIGHTS}, {META}) cannot be read ({' '.join(str(exc).split())[:120]})"
+    if set(stored) != set(best_state) or not all(torch.equal(stored[k], best_state[k].to(stored[k].dtype))
+                                                 for k in stored):
+        return f"{run / WEIGHTS} holds other weights than the checkpoint's best ones"
+    return None
 
 
 def _train_epoch(cfg: TrainConfig, net, opt, plateau, train_src: _Source, epoch: int,
@@ -735,7 +771,8 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
 
     meta_run = {"format": "seqampc-run", "system": system.name, "identity": identity, "train_config":
                 dataclasses.asdict(cfg), "datasets": manifests, "n_train": train_src.n, "n_val": val_src.n,
-                "in_memory": in_memory, "device": str(device), "provenance": provenance(cfg.seed)}
+                "in_memory": in_memory, "device": str(device), "provenance": provenance(cfg.seed),
+                "content": content_identity(tr_ds, va_ds)}
 
     def write_run(status: str, **kw) -> None:
         atomic_write_text(run / _RUN, json.dumps({**meta_run, "status": status, **kw}, indent=1, default=str))

@@ -57,3 +57,22 @@ def check_writable(path: str | os.PathLike, option: str = "--out", kind: str = "
     if not os.access(anc, os.W_OK | os.X_OK):
         raise SeqampcError(f"{option} {p}: {anc} is not writable; choose another {option}")
     return p
+
+
+def read_json(path: str | os.PathLike, fix: str) -> dict:
+    """The JSON object stored in ``path``; a file that cannot be read, does not parse (truncated, edited) or holds
+    no JSON object raises :class:`~seqampc.errors.SeqampcError` with one line naming it, the error and ``fix``
+    (what to do)."""
+    import json
+
+    from seqampc.errors import SeqampcError
+
+    p = Path(path)
+    try:
+        obj = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        why = " ".join(f"{type(exc).__name__}: {exc}".split())[:120]
+        raise SeqampcError(f"{p} is damaged ({why}); {fix}") from None
+    if not isinstance(obj, dict):
+        raise SeqampcError(f"{p} is damaged (holds a JSON {type(obj).__name__}, not an object); {fix}")
+    return obj

@@ -27,6 +27,23 @@ def git_commit() -> str:
         return "unknown"
 
 
+@lru_cache(maxsize=1)
+def git_diff_hash() -> str | None:
+    """16 hex digits of SHA-256 of ``git diff HEAD`` (the local changes to tracked files) when the source tree is
+    dirty, else None: two runs at ``<commit>+dirty`` with the same value ran the same code."""
+    import hashlib
+
+    here = Path(__file__).resolve().parent
+    try:
+        diff = subprocess.run(["git", "diff", "HEAD", "--no-color", "--no-ext-diff"], cwd=here, capture_output=True,
+                              timeout=10, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if diff.returncode != 0 or not diff.stdout.strip():
+        return None
+    return hashlib.sha256(diff.stdout).hexdigest()[:16]
+
+
 def versions() -> dict:
     out = {"python": platform.python_version()}
     for p in _PACKAGES:
@@ -44,13 +61,16 @@ def machine() -> str:
 
 
 def provenance(seed: int | None = None) -> dict:
-    """A provenance record: date, machine, versions, git commit (and seed if given)."""
+    """A provenance record: date, machine, versions, git commit (with ``git_diff_hash`` when the tree is dirty),
+    and seed if given."""
     rec = {
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "machine": machine(),
         "versions": versions(),
         "git_commit": git_commit(),
     }
+    if rec["git_commit"].endswith("+dirty"):
+        rec["git_diff_hash"] = git_diff_hash()  # which local changes (absent at a clean commit)
     if seed is not None:
         rec["seed"] = seed
     return rec
