@@ -289,7 +289,11 @@ def test_resume_says_it_rewrites_damaged_weights(di_sets, di_run, tmp_path, caps
     err = capsys.readouterr().err
     assert rc == 0 and "nothing to do" not in err, err
     assert "policy.safetensors" in err and "rewriting the policy from the best weights" in err
-    assert (run / "policy.safetensors").read_bytes() == want
+    from safetensors.torch import load as load_bytes
+    from safetensors.torch import load_file
+
+    got, ref = load_file(str(run / "policy.safetensors")), load_bytes(want)
+    assert set(got) == set(ref) and all((got[k] == ref[k]).all() for k in ref)  # the same best weights again
     policies.load(run)
 
 
@@ -345,6 +349,12 @@ def test_runs_and_evaluations_record_what_they_were_made_from(di_sets, di_run, t
 
     cfg = TrainConfig(policy="mlp", epochs=1, batch_size=16, device="cpu", progress=False)
     assert run_identity(cfg, other, di_sets["val"]) == run_identity(cfg, di_sets["train"], di_sets["val"])
+
+    # resuming the run on the other content is refused: it would mix data and misrecord what it was trained on
+    run = _copy_run(di_run, tmp_path)
+    line = cli_error_line(capsys, "train", "--data", other, "--val", di_sets["val"], "--policy", "mlp", "--out", run,
+                          "--epochs", 1, "--batch-size", 16, "--device", "cpu", "--quiet")
+    assert "trained on other train data" in line and tr.content_hash() in line
 
     ev = tmp_path / "ev"
     assert cli.main(["evaluate", "--run", str(di_run), "--data", str(di_sets["test"]), "--out", str(ev),
