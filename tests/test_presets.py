@@ -17,7 +17,7 @@ from seqampc.study.runner import run_name
 from seqampc.training import TrainConfig
 
 _QUAD_CI = dict(epochs=3, patience=3)
-STACKED = {"policy_config": {"topology": "stacked"}}  # full: the Seq-AMPC of the committed results/
+STACKED = {"policy_config": {"topology": "stacked"}}  # full and ci: the Seq-AMPC of results/ and of the CI fixture
 EXPECTED = {
     "demo": {
         "kinematic_vehicle": dict(
@@ -29,15 +29,15 @@ EXPECTED = {
     "ci": {
         "quadcopter": dict(
             sizes=(120, 30, 30), expert=dict(max_iter=80), seeds=(0,), fractions=(1.0, 0.25),
-            train={"mlp": _QUAD_CI, "rnn": _QUAD_CI},
+            train={"mlp": _QUAD_CI, "rnn": dict(_QUAD_CI, **STACKED)},
             eval={0: dict(rollouts=20, open_loop_points=30, expert_rollouts=2, disturbance=True)}),
         "kinematic_vehicle": dict(
             sizes=(120, 30, 30), expert={}, seeds=(0,), fractions=(1.0,),
-            train={"mlp": dict(epochs=3, patience=3), "rnn": dict(epochs=3, patience=3)},
+            train={"mlp": dict(epochs=3, patience=3), "rnn": dict(epochs=3, patience=3, **STACKED)},
             eval={0: dict(rollouts=20, open_loop_points=30, expert_rollouts=2, disturbance=True)}),
         "dynamic_vehicle": dict(
             sizes=(24, 8, 8), expert=dict(max_iter=60), seeds=(0,), fractions=(1.0,),
-            train={"mlp": dict(epochs=2, patience=2), "rnn": dict(epochs=2, patience=2)},
+            train={"mlp": dict(epochs=2, patience=2), "rnn": dict(epochs=2, patience=2, **STACKED)},
             eval={0: dict(rollouts=4, open_loop_points=8, expert_rollouts=0, disturbance=True)}),
     },
     "full": {
@@ -120,8 +120,8 @@ def test_override_dicts_are_copied():
 def test_second_preset_trains_the_papers_seq_ampc():
     """second: Seq-AMPC is the paper's network with the paper's recipe (MAE, constant lr 1e-3, batch 6,250 / 1,000)
     at the preset's epoch limit and patience; AMPC keeps the defaults; every Seq-AMPC run of the preset (data
-    fractions, the improved runs) is the paper topology. The CI and demo presets train the default (paper)
-    network at their old sizes."""
+    fractions, the improved runs) is the paper topology. The demo preset trains the default (paper) network; CI
+    keeps the stacked one (its metrics fixture; the same run identities as before the topology field)."""
     from seqampc.policies import RNNConfig
 
     for st in PRESETS["second"].systems:
@@ -136,6 +136,8 @@ def test_second_preset_trains_the_papers_seq_ampc():
             assert st.train_config("rnn", frac, 1).policy_config == {"topology": "paper"}
         if st.improved_trains:
             assert st.train_config("rnn", 1.0, 0, improved=True).policy_config == {"topology": "paper"}
-    for name in ("ci", "demo"):
+    for name, topology in (("ci", "stacked"), ("demo", "paper"), ("full", "stacked")):
         for st in PRESETS[name].systems:
-            assert RNNConfig(**st.train_config("rnn").policy_config).topology == "paper"
+            assert RNNConfig(**st.train_config("rnn").policy_config).topology == topology
+    ci = [st.train_config("rnn").identity()["policy_config"] for st in PRESETS["ci"].systems]
+    assert ci == [{}, {}, {}]  # the identities of the runs the fixture was made with

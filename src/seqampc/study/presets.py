@@ -275,18 +275,22 @@ PRESETS: dict[str, StudyConfig] = {
                              evaluate={"rollouts": 200, "open_loop_points": 300, "expert_rollouts": 8,
                                        "disturbance": True}),),
     ),
-    # CI: every stage on every system, tiny sizes (minutes on 2 cores)
+    # CI: every stage on every system, tiny sizes (minutes on 2 cores); the stacked Seq-AMPC, whose metrics the
+    # committed fixture tests/data/ci_study_metrics.json holds (the paper's network runs through the study runner
+    # in tests/test_study_second.py; switch CI to it when that fixture is next regenerated)
     "ci": StudyConfig(
         name="ci",
         description="all three systems end to end with tiny sizes (CI's smoke test of the study)",
         systems=(
             SystemStudy("quadcopter", n_train=120, n_val=30, n_test=30, train={"epochs": 3, "patience": 3},
-                        fractions=(1.0, 0.25), evaluate={"rollouts": 20, "open_loop_points": 30, "expert_rollouts": 2},
+                        rnn=_STACKED, fractions=(1.0, 0.25),
+                        evaluate={"rollouts": 20, "open_loop_points": 30, "expert_rollouts": 2},
                         preset="compact", expert={"max_iter": 80}),
             SystemStudy("kinematic_vehicle", n_train=120, n_val=30, n_test=30, train={"epochs": 3, "patience": 3},
-                        evaluate={"rollouts": 20, "open_loop_points": 30, "expert_rollouts": 2}),
+                        rnn=_STACKED, evaluate={"rollouts": 20, "open_loop_points": 30, "expert_rollouts": 2}),
             SystemStudy("dynamic_vehicle", n_train=24, n_val=8, n_test=8, train={"epochs": 2, "patience": 2},
-                        evaluate={"rollouts": 4, "open_loop_points": 8, "expert_rollouts": 0}, expert={"max_iter": 60}),
+                        rnn=_STACKED, evaluate={"rollouts": 4, "open_loop_points": 8, "expert_rollouts": 0},
+                        expert={"max_iter": 60}),
         ),
     ),
     # the committed results/: about five hours on a 2-core CPU machine (results/REPORT.md has the wall
