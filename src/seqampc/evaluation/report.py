@@ -524,7 +524,8 @@ def _closed_loop_rows(groups, plant: str, with_paper: bool):
             row = _head(s, p, f, ents)
             if plant != "nominal":
                 row.append(f"{eps:g}")
-            row += [_DASH if n is None else str(n), _agg(ents, _pct(cl, "naive_safe_pct")).cell()]
+            row += [_DASH if n is None else str(n), _task_cell(ents, by_id),
+                    _agg(ents, _pct(cl, "naive_safe_pct")).cell()]
             if with_paper:
                 row.append(_paper(pap.get("safe_pct")))
             row += [_agg(ents, _pct(cl, "wrapped_safe_pct")).cell(),
@@ -538,7 +539,8 @@ def _closed_loop_rows(groups, plant: str, with_paper: bool):
                     cost.cell(2, row_n=n), med.cell(2, row_n=n), _src(ents)]
             rows.append(row)
             keys.append((s, p, f, eps))
-    header = list(_HEAD) + (["eps"] if plant != "nominal" else []) + ["n rollouts", "Naive safe [%]"]
+    header = list(_HEAD) + (["eps"] if plant != "nominal" else []) + ["n rollouts", "Task, duration [s]",
+                                                                      "Naive safe [%]"]
     header += (["paper Safe [%]"] if with_paper else []) + ["Wrapped safe [%]", "Interv. rollouts [%]"]
     header += (["paper Interv. [%]"] if with_paper else []) + [
         "Interv. steps [%]", "Target reached, wrapped [%]", "Target reached, naive [%]",
@@ -546,15 +548,41 @@ def _closed_loop_rows(groups, plant: str, with_paper: bool):
     return header, rows, keys
 
 
+def _task_name(e: EvalEntry) -> str:
+    """The task preset of ``e``'s system config (:func:`seqampc.systems.task_preset`; ``custom`` for a config no
+    registered system rebuilds)."""
+    from seqampc import systems
+
+    cfg = e.metrics.get("system_config")
+    if not isinstance(cfg, dict):
+        return "custom"
+    try:
+        return systems.task_preset(systems.from_config(cfg))
+    except SeqampcError:
+        return "custom"
+
+
+def _task_cell(entries, by_id: dict) -> str:
+    """``task, duration`` of a closed-loop row, e.g. ``reach, 6``: the task preset of its runs' system config and
+    the closed-loop duration of its sections (several values joined by ``/``)."""
+    tasks = list(dict.fromkeys(_task_name(e) for e in entries))
+    durs = list(dict.fromkeys(f"{float(by_id[e.id]['duration_s']):g}" for e in entries
+                              if _finite((by_id.get(e.id) or {}).get("duration_s"))))
+    return f"{' / '.join(tasks)}, {' / '.join(durs) if durs else _DASH}"
+
+
 _CL_TEXT = ("Rollouts of the naive policy alone and of the policy under the safety wrapper from the same start. "
             "*Naive safe*: % of naive rollouts satisfying all constraints at every step (the paper's *Safe*). "
             "*Wrapped safe*: the same for the wrapped policy. *Interv. rollouts*: % of wrapped rollouts in which "
             "the safe candidate was applied at least once (the paper's *Interv.*); *Interv. steps*: % of all "
             "wrapped steps (n rollouts x steps). *Target reached*: wrapped, naive and expert (the robust NMPC) "
-            "closed loop. *Cost ratio*: closed-loop cost of the wrapped policy / that of the expert from the same "
-            "start. A cell marked *(n = k)* comes from k rollouts, not the row's *n rollouts*: the expert runs "
-            "only on the first rollouts (`seqampc evaluate --expert-rollouts`), and the cost ratio counts those in "
-            "which both the wrapped policy and the expert stayed safe.")
+            "closed loop. *Task, duration*: the system preset whose task the runs' system config poses (`arena`: "
+            "the vehicles' default task; `reach`: a task the expert finishes, `seqampc.systems.REACH`; `default`, "
+            "`custom`) and the closed-loop length in seconds (the task's `eval_duration` unless "
+            "`seqampc evaluate --duration` set another). *Cost ratio*: closed-loop cost of the wrapped policy / "
+            "that of the expert from the same start. A cell marked *(n = k)* comes from k rollouts, not the row's "
+            "*n rollouts*: the expert runs only on the first rollouts (`seqampc evaluate --expert-rollouts`), and "
+            "the cost ratio counts those in which both the wrapped policy and the expert stayed safe.")
 
 _SAME_COLUMNS_SKIP = {"src", "eps", "n rollouts"} | set(_HEAD)
 _SMALL_EPS = 0.05

@@ -336,13 +336,15 @@ PRESETS: dict[str, StudyConfig] = {
                         # intervention steps in the ablation, against 45% with the gate alone); no training levers
                         # (they all raised the intervention steps with the gate)
                         improved={"dagger": dict(_DAGGER), "gate": "decrease", "gamma": 0.1}),
-            SystemStudy("kinematic_vehicle", n_train=55000, n_val=2000, n_test=1000,
+            # the vehicles on the task the expert finishes (system preset "reach", issue #23; the default task
+            # stays available as preset "arena"): the ablation's levers were chosen on the arena task
+            SystemStudy("kinematic_vehicle", n_train=55000, n_val=2000, n_test=1000, preset="reach",
                         train={"epochs": 50, "patience": 30}, rnn=_paper_rnn("kinematic_vehicle"),
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},
                         anchor_protocol=True,
                         # the ablation's best: the feasibility-aware loss alone (results/ABLATION.md)
                         improved=dict(_FEASIBILITY_LOSS)),
-            SystemStudy("dynamic_vehicle", n_train=116000, n_val=2000, n_test=1000,
+            SystemStudy("dynamic_vehicle", n_train=116000, n_val=2000, n_test=1000, preset="reach",
                         train={"epochs": 20, "patience": 10}, rnn=_paper_rnn("dynamic_vehicle"),
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
                         disturbance_seeds=(0,), expert={"max_iter": 60}, anchor_protocol=True,

@@ -25,9 +25,11 @@ from seqampc.systems.quadcopter import Quadcopter
 
 __all__ = [
     "CASADI",
+    "ARENA",
     "ENTRY_POINT_GROUP",
     "NUMPY",
     "PRESETS",
+    "REACH",
     "TORCH",
     "DynamicVehicle",
     "KinematicVehicle",
@@ -41,10 +43,48 @@ __all__ = [
     "modules_for",
     "names",
     "register",
+    "task_preset",
     "user_modules",
 ]
 
 _REGISTRY: dict[str, Callable[..., System]] = {}
+
+ARENA: dict = {"N": 40, "Ts": 0.05, "r_safe": 1.0, "obstacle_counts": (), "obstacle_active_prob": 0.8,
+               "sample_region": "arena", "eval_duration": 8.0}
+"""The vehicle task of system preset ``arena``: the defaults of both vehicles (today's task)."""
+
+REACH: dict[str, dict] = {
+    "kinematic_vehicle": {"N": 25, "Ts": 0.16, "r_safe": 0.5, "obstacle_counts": (0.2, 0.4, 0.4),
+                          "sample_region": "toward_target", "start": (0.0, 0.2, 0.54, 0.5),
+                          "start_window": (0.3, 0.3, 0.35, 0.5), "reverse_weight": 1000.0, "eval_duration": 6.0},
+    "dynamic_vehicle": {"N": 40, "Ts": 0.1, "r_safe": 1.2, "obstacle_counts": (0.2, 0.4, 0.4),
+                        "sample_region": "toward_target", "start": (0.0, 0.2, 0.54, 0.5),
+                        "start_window": (0.3, 0.3, 0.35, 0.5), "obstacle_clearance": 0.8,
+                        "reverse_weight": 1000.0, "eval_duration": 8.0},
+}
+"""The vehicle task of system preset ``reach`` (issue #23): a task the expert finishes. Where the paper's text is
+silent or contradicts itself it follows the paper's code (REFERENCE.md section 4); each choice and why:
+
+* **Horizon 4 s**: kinematic ``N = 25``, ``Ts = 0.16 s``; dynamic ``N = 40``, ``Ts = 0.1 s`` (the paper's code;
+  its text says ``Ts = 0.01 s``, ``N = 40``, a 0.4 s horizon in which no car sees past an obstacle, preset
+  ``paper``). The yaw rate is capped (kinematic: ``delta_max = 25 deg/s``), so the heading a plan can change is
+  ``4 s * 0.436 rad/s = 100 deg`` against 50 deg with our 2 s default. The dynamic vehicle keeps 8 RK4
+  sub-steps: h = 12.5 ms, h |lambda|max = 1.8, inside RK4's stability interval (2.79; ``substeps``).
+* **Starts around the start pose** (the paper's text: "sampled from p_x, p_y windows around the start"):
+  position ``(0, 0.2) +- 0.3 m`` (the paper's figure starts at (0, 0.2)), speed ``0.5 +- 0.5 m/s``, heading
+  within ``+- 0.35 rad`` (20 deg) of the bearing to the target (``sample_region = "toward_target"``; the paper's
+  code draws its dynamic vehicle's heading as that bearing + N(0, 20 deg)). ``start[2] = 0.54 rad`` is the
+  bearing from (0, 0.2) to the target (3, 2) (``default_initial_state``).
+* **Obstacles**: 0 / 1 / 2 active in 20 / 40 / 40 % of scenarios (``obstacle_counts``, the paper's code and the
+  ``anchor`` preset), centres uniform in the arena clear of the start window and the target (ours: the paper's
+  code places them along the start-goal line in a +-20 m arena; in our 5.7 m x 4.1 m arena an obstacle of
+  r_safe 1.2 m cannot sit between the start window and the target with the clearance every obstacle keeps).
+* **r_safe** 0.5 m (kinematic), 1.2 m (dynamic): the paper's code's ``r_safe_value`` (its text leaves it open).
+* **Evaluation duration** ``eval_duration``: measured so that the expert reaches the target (0.2 m) in at least
+  90% of the feasible test starts on the nominal plant (``benchmarks/vehicle_task.py``).
+* Kept from the default task: the arena, the target (3, 2) at rest, ``v_max``, the cost weights (the paper's),
+  the safe-stop terminal set, the input disturbance.
+"""
 
 PRESETS: dict[str, dict[str, dict]] = {
     # the paper's literal sampling time and horizon for the vehicles (0.4 s horizon); v_max lowered so that a
@@ -55,6 +95,12 @@ PRESETS: dict[str, dict[str, dict]] = {
         "kinematic_vehicle": {"Ts": 0.01, "N": 40, "v_max": 2.0},
         "dynamic_vehicle": {"Ts": 0.01, "N": 40, "v_max": 1.4, "substeps": 4},
     },
+    # today's vehicle task by name (the defaults, spelt out so that the name keeps meaning this task): starts
+    # anywhere in the arena with any heading, 2 s horizons, r_safe 1 m, each obstacle active with probability 0.8,
+    # 8 s evaluations (the expert finishes 16% of them; benchmarks/results/vehicle_task.md)
+    "arena": {name: dict(ARENA) for name in ("kinematic_vehicle", "dynamic_vehicle")},
+    # a vehicle task the expert can finish (issue #23; the choices and why: REACH below)
+    "reach": {name: dict(REACH[name]) for name in ("kinematic_vehicle", "dynamic_vehicle")},
     "wall": {"quadcopter": {"wall": 0.145}},
     # the anchor implementation's test scenarios (`seqampc evaluate --protocol anchor`): 0 / 1 / 2 obstacles in
     # 20 / 40 / 40 %; the obstacle-count distribution is a sampling field, so the system hash (and the design)
@@ -237,6 +283,28 @@ def make(name: str, preset: str | None = None, **overrides) -> System:
     if isinstance(system, System):
         _check_instance(system)
     return system
+
+
+def task_preset(system: System) -> str:
+    """The task ``system`` poses, by name: the :data:`PRESETS` entry that sets fields for ``system.name`` and
+    builds exactly its config (e.g. ``"reach"``, ``"arena"`` for the vehicles' defaults, ``"compact"``), else
+    ``"default"`` (our defaults of a system no preset names) or ``"custom"`` (any other config). Evaluation reports
+    name the task of every row with it."""
+    cfg = system.config_dict()
+    if system.name not in _REGISTRY:
+        return "custom"
+    found = []
+    for preset in sorted(PRESETS):
+        fields = PRESETS[preset].get(system.name)
+        if fields and make(system.name, preset=preset).config_dict() == cfg:
+            found.append(preset)
+    if found:
+        return "/".join(found)
+    try:
+        default = make(system.name).config_dict()
+    except SeqampcError:
+        return "custom"
+    return "default" if default == cfg else "custom"
 
 
 def from_config(config: dict, modules: Iterable[str] = ()) -> System:

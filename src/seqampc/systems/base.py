@@ -42,11 +42,16 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.utils.config import check_fields
 
-__all__ = ["CASADI", "CONSTRAINT_KINDS", "NUMPY", "SAMPLING_FIELD", "TORCH", "CasadiOps", "ComponentModel",
-           "NumpyModel", "Ops", "System"]
+__all__ = ["CASADI", "CONSTRAINT_KINDS", "NUMPY", "OMIT_DEFAULT_FIELD", "SAMPLING_FIELD", "TORCH", "CasadiOps",
+           "ComponentModel", "NumpyModel", "Ops", "System"]
 
 CONSTRAINT_KINDS = ("input", "state", "scenario")
 """The kinds of constraint rows (:attr:`System.constraint_kinds`)."""
+OMIT_DEFAULT_FIELD = {"omit_default": True}
+"""``dataclasses.field(metadata=OMIT_DEFAULT_FIELD)``: a model field added after artefacts were made with the field
+absent. It is left out of :meth:`System.config_dict` (and so of :meth:`System.config_hash`) at its default, so
+every config that leaves it there keeps its hash and its cached designs and datasets; any other value is part of
+both."""
 SAMPLING_FIELD = {"sampling": True}
 """``dataclasses.field(metadata=SAMPLING_FIELD)``: a config field that only changes how datasets draw states or
 scenarios (not the model, the constraints or the design). It is left out of :meth:`System.config_hash`, and out
@@ -338,7 +343,7 @@ class System:
         d = {"system": self.name, "model_version": self.version}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.metadata.get("sampling") and v == f.default:
+            if (f.metadata.get("sampling") or f.metadata.get("omit_default")) and v == f.default:
                 continue
             if isinstance(v, (int, np.integer)) and not isinstance(v, bool) and str(f.type).startswith("float"):
                 v = float(v)  # Ts=1 and Ts=1.0 are the same config

@@ -12,10 +12,17 @@ our choices, and why:
 * **Target** ``(3, 2)`` at rest, heading ``0``; it is a scenario parameter too.
 * **Speed** ``v in [v_min, v_max]`` with ``v_max = 3 m/s``: the terminal set is a *safe stop* (``v = 0``), which
   the car must be able to reach within the horizon from any admissible speed; braking at 6 m/s^2 from 3 m/s
-  takes 0.5 s, a quarter of the default 2 s horizon. ``v_min = -0.05 m/s`` instead of the paper's 0: the
-  nominal plan never reverses, but under the input disturbance the true speed may drift below the nominal one
-  by the tube's extent in ``v`` (about 1e-3 m/s); the tightened lower bound must stay <= 0 for the stopped
-  terminal state to be admissible, so the original bound has to allow that tiny creep.
+  takes 0.5 s, a quarter of the default 2 s horizon. ``v_min = -0.05 m/s`` instead of the paper's 0: under the
+  input disturbance the true speed may drift below the nominal one by the tube's extent in ``v``; the tightened
+  lower bound must stay <= 0 for the stopped terminal state to be admissible, so the original bound has to allow
+  some creep. The nominal plan may use that bound too, and on the default task it does: the expert backs up at
+  ``v_min`` in 52% of its steps (40 closed loops of 8 s), in every such step with the target behind the car
+  (median 157 deg off its heading, 1.7 m away). Within any horizon here a forward plan towards a target behind
+  ends farther from it than backing up (a U-turn takes ``pi / delta_max = 7.2 s`` in the kinematic model; with
+  a 4 s horizon the share is the same), whatever the heading weight (55% with ``q_psi = 0``). The fix is in the
+  task and the cost: ``reverse_weight`` prices reversing, and the ``reach`` task
+  (:data:`seqampc.systems.REACH`) starts heading for the target; ``benchmarks/results/vehicle_task.md`` has the
+  numbers.
 * **Horizon**: defaults ``Ts = 0.05 s``, ``N = 40`` (2 s). With the paper's ``Ts = 0.01 s``, ``N = 40`` (0.4 s,
   preset ``"paper"``) the car cannot see past the first obstacle and stalls in front of it; see
   ``benchmarks/vehicle_horizon.py`` for the measured feasible fractions and closed-loop target rates.
@@ -31,7 +38,10 @@ from typing import ClassVar
 import numpy as np
 
 from seqampc.errors import SeqampcError
-from seqampc.systems.base import SAMPLING_FIELD
+from seqampc.systems.base import OMIT_DEFAULT_FIELD, SAMPLING_FIELD
+
+SAMPLE_REGIONS = ("arena", "start", "toward_target")
+"""Values of ``sample_region`` (where dataset initial states are drawn; see the field)."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +66,13 @@ class VehicleScenarioMixin:
     """Upper speed bound [m/s]."""
     v_min: float = -0.05
     """Lower speed bound [m/s] (see module docstring for why it is not exactly 0)."""
+    reverse_weight: float = field(default=0.0, metadata=OMIT_DEFAULT_FIELD)
+    """Stage-cost weight [1 / (m/s)^2] on reversing: ``l(x, u) + reverse_weight * min(v, 0)^2``. ``v_min < 0``
+    exists for the tube (module docstring), not as a way to drive; without this term the nominal plan uses it
+    whenever backing up lowers the cost within the horizon, i.e. whenever the target is behind the car (a U-turn
+    of the kinematic model takes pi / delta_max = 7.2 s, longer than any horizon here). 0 (default, the ``arena``
+    task as it always was; not part of the config at 0, so its hash is unchanged); see
+    :data:`seqampc.systems.REACH` for the ``reach`` task's value and ``benchmarks/results/vehicle_task.md``."""
     a_min: float = -6.0
     a_max: float = 3.2
     """Longitudinal acceleration bounds [m/s^2] (paper)."""
@@ -70,10 +87,22 @@ class VehicleScenarioMixin:
     sample_region: str = "arena"
     """Where dataset initial states are drawn: ``"arena"`` (default) -- position uniform over the arena shrunk
     by ``sample_margin`` and outside every obstacle, heading uniform in ``[-pi, pi)``, speed uniform in
-    ``[0, v_max]`` -- or ``"start"``, the start window ``start +- start_window``. The paper samples "around the
-    start state" with open window sizes; a learned policy must have seen the states its own closed loop visits
-    (all the way to the target), and a 0.2 m start window covers none of them: policies trained on it leave the
-    data within a second (measured: 100% of naive rollouts left the arena). Hence the arena."""
+    ``[0, v_max]`` --, ``"start"``, the start window ``start +- start_window``, or ``"toward_target"`` (system
+    preset ``reach``), position and speed from the start window and the heading within ``+- start_window[2]``
+    of the bearing from the drawn position to the target (the paper's code draws the heading of its dynamic
+    vehicle as that bearing plus N(0, 20 deg)). The paper samples "around the start state" with open window
+    sizes; a learned policy must have seen the states its own closed loop visits (all the way to the target),
+    and a 0.2 m start window covers none of them: policies trained on it leave the data within a second
+    (measured: 100% of naive rollouts left the arena). Hence the arena for the default task; the ``reach`` task
+    samples around the start pose because there an expert can finish every start (``benchmarks/
+    vehicle_task.py``), a start anywhere with any heading cannot be finished in any fixed time (a U-turn of the
+    kinematic model takes pi / delta_max = 7.2 s)."""
+    eval_duration: float = field(default=8.0, metadata=SAMPLING_FIELD)
+    """Closed-loop evaluation length [s] (``seqampc evaluate`` without ``--duration``): part of the task, not of
+    the model, so, like the sampling fields, not part of the system hash (a policy evaluates the same on a task
+    that differs only in it). Default 8 s (the default task: the expert reaches the target in ~3.5-5.5 s when
+    it gets there, in 16% of rollouts); the ``reach`` preset's value is measured so that the expert reaches the
+    target in at least 90% of feasible test starts on the nominal plant (``benchmarks/vehicle_task.py``)."""
     sample_margin: float = 0.1
     """``sample_region = "arena"``: distance [m] of sampled positions from the arena border."""
 
@@ -101,11 +130,18 @@ class VehicleScenarioMixin:
             raise SeqampcError(f"{n}: start and start_window need 4 entries (p_x, p_y, psi, v), windows >= 0")
         if not (0 <= self.disturbance < 1):
             raise SeqampcError(f"{n}: disturbance must be in [0, 1); got {self.disturbance!r}")
-        if self.sample_region not in ("arena", "start"):
-            raise SeqampcError(f"{n}: sample_region must be 'arena' or 'start'; got {self.sample_region!r}")
+        if self.sample_region not in SAMPLE_REGIONS:
+            raise SeqampcError(f"{n}: sample_region must be one of {', '.join(SAMPLE_REGIONS)}; got "
+                               f"{self.sample_region!r}")
+        if not (isinstance(self.eval_duration, (int, float)) and np.isfinite(self.eval_duration)
+                and self.eval_duration > 0):
+            raise SeqampcError(f"{n}: eval_duration must be a positive number of seconds; got {self.eval_duration!r}")
         if not (0 <= self.sample_margin < min(x1 - x0, y1 - y0) / 2):
             raise SeqampcError(f"{n}: sample_margin must be >= 0 m and leave part of the arena; got "
                                f"{self.sample_margin!r}")
+        if not (isinstance(self.reverse_weight, (int, float)) and np.isfinite(self.reverse_weight)
+                and self.reverse_weight >= 0):
+            raise SeqampcError(f"{n}: reverse_weight must be a number >= 0; got {self.reverse_weight!r}")
         if not (0 <= self.obstacle_active_prob <= 1) or self.obstacle_clearance < 0:
             raise SeqampcError(f"{n}: need 0 <= obstacle_active_prob <= 1 and obstacle_clearance >= 0")
         oc = self.obstacle_counts
@@ -118,6 +154,15 @@ class VehicleScenarioMixin:
             raise SeqampcError(f"{n}: braking from v_max={self.v_max} m/s at a_min={self.a_min} m/s^2 takes "
                                f"{stop_time:.2f} s, longer than the horizon N*Ts={horizon:.2f} s; lower v_max "
                                f"or lengthen the horizon")
+
+    def _stage_cost(self, x, u, p, ops):
+        """The quadratic tracking cost about the target (``Q``, ``R``) plus ``reverse_weight * min(v, 0)^2``
+        (``v = x[3]``; the term is left out at ``reverse_weight = 0``)."""
+        cost = super()._stage_cost(x, u, p, ops)  # type: ignore[misc]
+        if self.reverse_weight:
+            back = ops.fmin(x[3], 0.0)
+            cost = cost + self.reverse_weight * back * back
+        return cost
 
     def stop_time(self) -> float:
         """Time [s] to brake from ``v_max`` to the stopped state (must be shorter than the horizon)."""
@@ -151,8 +196,6 @@ class VehicleScenarioMixin:
     position_indices: ClassVar[tuple[int, ...]] = (0, 1)
     """``(p_x, p_y)``: a stopped car held by the terminal controller must not move (its heading may turn)."""
     no_contraction_reason: ClassVar[str] = "at standstill the lateral position cannot be influenced"
-    eval_duration: ClassVar[float] = 8.0
-    """Closed-loop evaluation length [s]: the expert reaches the target in ~3.5-5.5 s when it gets there."""
     target_tolerance: ClassVar[float] = 0.2
     """Target reached: position within 0.2 m of the target (a fifth of the obstacle radius)."""
     anchor_check_kinds: ClassVar[tuple[str, ...]] = ("input",)
@@ -247,14 +290,21 @@ class VehicleScenarioMixin:
 
     def sample_initial_states(self, rng: np.random.Generator, n: int, p: np.ndarray | None = None) -> np.ndarray:
         """``n`` initial states ``[n, nx]`` by ``sample_region``: uniform over the arena (outside the obstacles of
-        scenario(s) ``p [n_p]`` or ``[n, n_p]``, heading in ``[-pi, pi)``, speed in ``[0, v_max]``) or uniform in
-        the start window ``start +- start_window`` (speed clipped to ``[0, v_max]``). The remaining states of the
-        dynamic model start consistently at rest values (r = beta = vdot = delta = 0)."""
+        scenario(s) ``p [n_p]`` or ``[n, n_p]``, heading in ``[-pi, pi)``, speed in ``[0, v_max]``), uniform in
+        the start window ``start +- start_window`` (speed clipped to ``[0, v_max]``) or, ``"toward_target"``, the
+        same window with the heading ``bearing to the target of p + U(-start_window[2], start_window[2])``. The
+        remaining states of the dynamic model start consistently at rest values (r = beta = vdot = delta = 0)."""
         x = np.zeros((n, self.nx))
-        if self.sample_region == "start":
+        if self.sample_region in ("start", "toward_target"):
             c, w = np.array(self.start), np.array(self.start_window)
             x[:, :4] = rng.uniform(c - w, c + w, size=(n, 4))
             x[:, 3] = np.clip(x[:, 3], 0.0, self.v_max)
+            if self.sample_region == "toward_target":  # the window's heading offset about the bearing to the target
+                pp = np.broadcast_to(np.asarray(self.default_params() if p is None else p, dtype=float),
+                                     (n, self.n_p))
+                t = self.target_position(pp)
+                bearing = np.arctan2(t[:, 1] - x[:, 1], t[:, 0] - x[:, 0])
+                x[:, 2] = bearing + (x[:, 2] - c[2])
             return x
         x0, x1, y0, y1 = self.arena
         m = self.sample_margin
