@@ -233,7 +233,8 @@ def render(rates: list[dict], rows: list[dict], online: dict, comps: dict, budge
                 cells.append("–" if r is None else
                              f"{r['diff']:+.1f} [{r['ci95'][0]:+.1f}, {r['ci95'][1]:+.1f}] ({r['verdict']})")
             verdicts = [c[m]["verdict"] for m in METRICS if m in c]
-            holds = ("yes" if verdicts and all(x == "Seq-AMPC better" for x in verdicts) else
+            holds = ("not judged (1 seed)" if any(x.startswith("not judged") for x in verdicts) else
+                     "yes" if verdicts and all(x == "Seq-AMPC better" for x in verdicts) else
                      "no (worse on " + ", ".join(m for m in METRICS if c.get(m, {}).get("verdict") == "Seq-AMPC worse")
                      + ")" if any(x == "Seq-AMPC worse" for x in verdicts) else
                      "not resolved" if verdicts else "–")
@@ -244,8 +245,10 @@ def render(rates: list[dict], rows: list[dict], online: dict, comps: dict, budge
                           f"{v['train']}, EvalConfig {v['evaluate']}" for k, v in budget.items())
               + ". All three policies train with these settings (MSE, batch 256, the plateau schedule) on the same "
                 "datasets; evaluation seed 0 (the same starts and disturbances for every run). Training samples/s: "
-                "n_train x epochs run / training wall time (includes the validation pass and checkpoints; CPU, the "
-                "trainer's threads on a 2-core machine shared with other work: compare within a system). "
+                "n_train x epochs run / training wall time (includes the validation pass and checkpoints; CPU, one "
+                "thread, on a 2-core machine shared with other work, so runs that overlapped other jobs are slower: "
+                "part 1's interleaved ratio is the rate comparison). Online step: one state, medians of "
+                "timed calls while other jobs ran (compare with benchmarks/results/online_step.md). "
                 "Intervention steps: nominal plant. Seq-AMPC >= AMPC: 'yes' where both intervals exclude 0 on "
                 "Seq-AMPC's side, 'no' where one excludes 0 on AMPC's side, else 'not resolved'.",
               f"Wall time of this run {wall:.0f} s."]
