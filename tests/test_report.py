@@ -257,7 +257,8 @@ def _tables(text):
 def test_every_table_says_training_size_epochs_and_seeds(evals):
     _root, _dirs, _out, text = evals
     tables = {h: t for h, t in _tables(text).items() if h.startswith("Table")}
-    assert len(tables) == 5  # 1, 2, 2b, 3, 4 (the fabricated metrics have no naive_violations_pct: no Table 5)
+    assert len(tables) == 5  # 1, 2, 2b, 3, 4 (the fabricated metrics have no naive_violations_pct: no Table 5, and
+    # no split of the interventions: Table 4b is a note)
     for heading, (header, rows) in tables.items():
         assert header[:5] == ["System", "Policy", "Train samples", "Epochs", "Seeds"], heading
         assert len(set(header)) == len(header), f"{heading}: duplicate column names {header}"
@@ -312,6 +313,7 @@ def test_disturbed_table_says_which_cells_equal_the_nominal_and_why(evals, tmp_p
     t2b = build_report([d], tmp_path / "r.md").path.read_text().split("## Table 2b")[1].split("## Table 3")[0]
     assert "Identical to the nominal row in every column: ST-Vehicle Kinematic / AMPC (MLP) / 1x" in t2b
     assert "simulated separately" not in t2b
+    assert "Expected at this eps" not in t2b and "even at this small eps" in t2b  # flagged, not contradicted
 
 
 def _double_integrator():

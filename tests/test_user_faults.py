@@ -371,3 +371,66 @@ def test_runs_and_evaluations_record_what_they_were_made_from(di_sets, di_run, t
         assert cli.main(["inspect", str(folder)]) == 0
         out = capsys.readouterr().out
         assert all(w in out for w in wants), out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 14. the report splits the interventions into safety-driven and cost-only ones, beside the cost ratio
+# 11. its title and notes do not assume the paper's systems
+# ----------------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def di_eval(di_sets, di_run, tmp_path_factory):
+    ev = tmp_path_factory.mktemp("di_eval") / "ev"
+    assert cli.main(["evaluate", "--run", str(di_run), "--data", str(di_sets["test"]), "--out", str(ev),
+                     "--rollouts", "6", "--open-loop-points", "6", "--expert-rollouts", "3", "--disturbance",
+                     "--no-figures", "--quiet"]) == 0
+    return ev
+
+
+def test_interventions_are_split_into_safety_driven_and_cost_only(di_eval, tmp_path):
+    from seqampc.evaluation.report import build_report
+
+    m = json.loads((di_eval / "metrics.json").read_text())
+    for block in ("closed_loop", "closed_loop_disturbed"):
+        c = m[block]
+        assert c["safety_intervention_steps_pct"] + c["cost_only_intervention_steps_pct"] == pytest.approx(
+            c["intervention_steps_pct"])
+        assert c["safety_intervention_rollouts_pct"] + c["cost_only_intervention_rollouts_pct"] == pytest.approx(
+            c["intervention_rollouts_pct"])
+        # a step counted as safety-driven failed State or Term.: at most the share those reasons have
+        n_steps = c["n_steps"]
+        k_safe = round(c["safety_intervention_steps_pct"] * n_steps / 100)
+        r = c["reasons_pct"]
+        assert k_safe <= round((r["state"] + r["terminal"]) * r["n"] / 100) + 1
+    text = build_report([di_eval], tmp_path / "R.md").path.read_text()
+    assert text.startswith("# Safe Seq-AMPC evaluation report: ") and "reproduction" not in text.splitlines()[0]
+    t4b = text.split("## Table 4b: safety-driven and cost-only interventions")[1].split("\n## ")[0]
+    lines = [ln for ln in t4b.splitlines() if ln.startswith("|")]
+    header = [h.strip() for h in lines[0].strip("|").split("|")]
+    rows = [dict(zip(header, (c.strip() for c in ln.strip("|").split("|")))) for ln in lines[2:]]
+    assert [r["Plant"] for r in rows] == ["nominal", f"disturbed (eps {m['closed_loop_disturbed']['disturbance']:g})"]
+    nom = rows[0]
+    c = m["closed_loop"]
+    assert nom["Safety-driven [% steps]"].startswith(f"{c['safety_intervention_steps_pct']:.1f}")
+    assert nom["Cost-only [% steps]"].startswith(f"{c['cost_only_intervention_steps_pct']:.1f}")
+    assert nom["Cost ratio (mean)"].startswith(f"{c['cost_ratio']['mean']:.2f}") or c["cost_ratio"]["n"] == 0
+    # the paper's tables keep their columns
+    assert "| State [% steps] | Term. [% steps] | Cost [% steps] |" in text.replace("  ", " ")
+
+
+def test_evaluations_without_the_split_show_dashes_or_a_note(di_eval, tmp_path):
+    import shutil
+
+    from seqampc.evaluation.report import build_report
+
+    old = tmp_path / "old"
+    shutil.copytree(di_eval, old)
+    m = json.loads((old / "metrics.json").read_text())
+    m["seed"] = 1  # another seed of the same group: one row, one seed with the split and one without
+    for block in ("closed_loop", "closed_loop_disturbed"):
+        for k in [k for k in m[block] if k.startswith(("safety_", "cost_only_"))]:
+            del m[block][k]
+    (old / "metrics.json").write_text(json.dumps(m))
+    t4b = build_report([old], tmp_path / "R.md").path.read_text().split("## Table 4b")[1].split("\n## ")[0]
+    assert "Not shown: none of these evaluations records" in t4b and "|" not in t4b
+    t4b = build_report([old, di_eval], tmp_path / "R2.md").path.read_text().split("## Table 4b")[1].split("\n## ")[0]
+    assert t4b.count("| nominal |") == 1 and "rerun `seqampc evaluate`" in t4b  # the seed that has it

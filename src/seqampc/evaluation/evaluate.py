@@ -22,7 +22,11 @@ policy trained on DAgger-labelled data}, ``open_loop`` {``n``,
 ``feasible_pct``, ``successor_feasible_pct``, ``state_fail_pct``, ``terminal_fail_pct``}, ``closed_loop`` (and
 ``closed_loop_disturbed`` with ``--disturbance``) {``plant``, ``disturbance``, ``n``, ``steps``, ``duration_s``,
 ``naive_safe_pct``, ``wrapped_safe_pct``, ``intervention_rollouts_pct``, ``intervention_steps_pct``,
-``target_reached_pct``, ``naive_target_reached_pct``, ``candidate_ok_steps_pct``, ``reasons_pct`` {``n`` =
+``target_reached_pct``, ``naive_target_reached_pct``, ``candidate_ok_steps_pct``, ``safety_intervention_steps_pct``
+and ``cost_only_intervention_steps_pct`` (% of all steps with an intervention whose proposal failed State or Term.,
+resp. passed both and failed only the cost test), ``safety_intervention_rollouts_pct`` (rollouts with a
+safety-driven intervention) and ``cost_only_intervention_rollouts_pct`` (rollouts with interventions, all of them
+cost-only), ``reasons_pct`` {``n`` =
 intervention steps, ``state``, ``terminal``, ``cost``}, ``reasons_rollouts_pct`` {``n`` = rollouts with an
 intervention; share of them in which the reason occurred}, ``cost_ratio`` {``n``, ``mean``, ``mean_ci95``,
 ``median``} (wrapped policy's closed-loop cost over the expert's from the same start and disturbance),
@@ -30,7 +34,9 @@ intervention; share of them in which the reason occurred}, ``cost_ratio`` {``n``
 intervention key the protocol reports: ``intervention_rollouts_pct`` for ``paper``, ``intervention_steps_pct``,
 the per-step rate, for ``anchor``)}, ``protocol`` {``name`` (``paper``/``anchor``), ``gate``, ``tol``, ``check``
 (``tightened``/``untightened``), ``check_kinds``, ``first_candidate``, ``intervention``, ``test_preset``}
-(:func:`protocol_settings`; a metrics file without it is ``paper``).
+(:func:`protocol_settings`; a metrics file without it is ``paper``), ``content`` {``design_hash``, ``test`` (the test
+set's ``Dataset.content_record()``: path, manifest hash, content hash, size), ``run`` (the run's ``run.json``
+``content``: its design and training/validation data, None for runs trained before it was recorded)}.
 """
 
 from __future__ import annotations
@@ -272,6 +278,13 @@ def _closed_loop_block(s, res: dict, expert: dict | None, p, cfg_tol: float, ste
     put_pct(out, "target_reached_pct", reached_w)
     put_pct(out, "naive_target_reached_pct", reached_n)
     put_pct(out, "candidate_ok_steps_pct", wr.flags["candidate_ok"])
+    # why the safe candidate was applied: a proposal failing a safety check (State or Term.) or one that passed
+    # every safety check and only lost the cost test (the gate's choice, not the network's unsafety)
+    unsafe = interv & (wr.flags["state_fail"] | wr.flags["terminal_fail"])
+    put_pct(out, "safety_intervention_steps_pct", unsafe)
+    put_pct(out, "cost_only_intervention_steps_pct", interv & ~unsafe)
+    put_pct(out, "safety_intervention_rollouts_pct", unsafe.any(axis=1))
+    put_pct(out, "cost_only_intervention_rollouts_pct", interv.any(axis=1) & ~unsafe.any(axis=1))
     out["_outcomes"] = {"naive_safe": nv.safe, "wrapped_safe": wr.safe, "intervention_rollouts": interv.any(axis=1),
                         "intervention_steps": interv.mean(axis=1), "target_reached": reached_w,
                         "naive_target_reached": reached_n, "cost_ratio": np.zeros(0)}
@@ -588,10 +601,13 @@ def _figures(s, out: Path, rows, metrics, examples, say) -> dict:
 
 def _summary_line(key: str, m: dict) -> str:
     r = m["reasons_pct"]
+    ratio = m.get("cost_ratio", {}).get("mean")
     return (f"{key}: naive safe {m['naive_safe_pct']:.1f}%, wrapped safe {m['wrapped_safe_pct']:.1f}%, "
             f"interventions {m['intervention_rollouts_pct']:.1f}% of rollouts / {m['intervention_steps_pct']:.1f}% "
-            f"of steps (state {r['state']:.0f}%, term. {r['terminal']:.0f}%, cost {r['cost']:.0f}%), target "
-            f"reached {m['target_reached_pct']:.1f}%")
+            f"of steps (state {r['state']:.0f}%, term. {r['terminal']:.0f}%, cost {r['cost']:.0f}%; safety-driven "
+            f"{m['safety_intervention_steps_pct']:.1f}% / cost-only {m['cost_only_intervention_steps_pct']:.1f}% of "
+            f"steps), target reached {m['target_reached_pct']:.1f}%"
+            + (f", cost ratio {ratio:.3f}" if isinstance(ratio, float) and math.isfinite(ratio) else ""))
 
 
 def _json_default(v):

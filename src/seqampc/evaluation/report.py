@@ -9,7 +9,9 @@ them by ``(system, policy, training.fraction)`` (and the closed-loop plant), and
   interventions (rollouts and steps), target reached (wrapped, naive, expert), cost ratio;
 * Table 3, data scaling (training fraction < 1; the paper's is the quadcopter Seq-AMPC), or a line saying why
   it is missing;
-* Table 4, reasons for applying the safe candidate, per intervention step and per intervention rollout;
+* Table 4, reasons for applying the safe candidate, per intervention step and per intervention rollout; Table 4b,
+  the interventions split into safety-driven (State or Term. failed) and cost-only ones, beside the cost ratio
+  (:mod:`seqampc.evaluation.interventions`);
 * Table 5, the constraints the naive rollouts violated;
 * "Seq-AMPC vs AMPC: differences with 95% intervals" (:func:`_significance_section`): per system, plant and
   metric the difference with a two-level bootstrap interval over seeds and test points
@@ -634,26 +636,27 @@ def _disturbed_note(groups, nominal, disturbed) -> list[str]:
     if not compared or not listed:
         return []
     out = [f"**Cells equal to Table 2** (rows on the same seeds, to the digits shown): {', '.join(listed)}."]
-    if not all_same:
-        out.append("Every row differs from its Table 2 row in some column, so the disturbed rollouts were "
-                   "simulated separately.")
-    else:
+    known = len(eps_rel) == len(systems)  # eps relative to the input ranges of every system compared
+    small = known and max(eps_rel.values()) <= _SMALL_EPS
+    rel = ", ".join(f"{_sys_name(s)} {100 * v:.2g} %" for s, v in eps_rel.items())
+    size = f"of the narrowest input range (u_hi - u_lo of the operating box: {rel})"
+    if all_same:  # flagged, never explained away
         out.append(f"Identical to the nominal row in every column: {'; '.join(all_same)}. That is not expected of "
-                   f"a separately simulated disturbed plant: check that `closed_loop_disturbed.disturbance` in the "
-                   f"metrics is the eps you asked for.")
-    if len(eps_rel) == len(systems):
-        rel = ", ".join(f"{_sys_name(s)} {100 * v:.2g} %" for s, v in eps_rel.items())
-        if max(eps_rel.values()) <= _SMALL_EPS:
-            out.append(f"Expected at this eps: the disturbance bound is a small share of the narrowest input range "
-                       f"(u_hi - u_lo of the operating box: {rel}), so it flips the outcome only of rollouts that "
-                       f"pass very close to a constraint boundary: rates at 0 or 100 % and rates over the "
-                       f"expert's few rollouts rarely move.")
-        else:
-            out.append(f"Not expected from the size of eps alone ({rel} of the narrowest input range): equal cells "
-                       f"mean the outcomes are insensitive to this disturbance.")
+                   f"a separately simulated disturbed plant" + (f", even at this small eps ({size})" if small else "")
+                   + ": check that `closed_loop_disturbed.disturbance` in the metrics is the eps you asked for.")
+    elif small:
+        out.append(f"Every row differs from its Table 2 row in some column, so the disturbed rollouts were "
+                   f"simulated separately. Expected at this eps: the disturbance bound is a small share {size}, so "
+                   f"it flips the outcome only of rollouts that pass very close to a constraint boundary: rates at "
+                   f"0 or 100 % and rates over the expert's few rollouts rarely move.")
+    elif known:
+        out.append(f"Every row differs from its Table 2 row in some column, so the disturbed rollouts were "
+                   f"simulated separately. eps is not a small share {size}, so the equal cells are outcomes this "
+                   f"disturbance did not change (typically rates at 0 or 100 %).")
     else:
-        out.append("Whether this is expected depends on eps relative to the input ranges, which this report could "
-                   "not read for every system (its `system_config` did not rebuild here).")
+        out.append("Every row differs from its Table 2 row in some column, so the disturbed rollouts were simulated "
+                   "separately; whether the equal cells are expected depends on eps relative to the input ranges, "
+                   "which this report could not read for every system (its `system_config` did not rebuild here).")
     return [" ".join(out), ""]
 
 
@@ -1313,7 +1316,7 @@ class ReportResult:
     """The report's notes (what the evaluations cover, figures left out)."""
 
 
-def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: evaluation report") -> ReportResult:
+def build_report(eval_dirs, out_md, title: str | None = None) -> ReportResult:
     """Write a Markdown report of the EVAL directories ``eval_dirs`` to ``out_md`` (figures in ``figures/`` next
     to it); returns a :class:`ReportResult` (``.path``: the report).
 
@@ -1322,11 +1325,13 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
             file itself is accepted too). Directories of one (system, policy, training fraction) with different
             seeds are aggregated as seeds (mean ± std over seeds, pooled n).
         out_md: the Markdown file to write (its folder is created).
-        title: the report's heading.
+        title: the report's heading (default: "Safe Seq-AMPC reproduction: evaluation report" when the paper's
+            systems are among the evaluations, else "Safe Seq-AMPC evaluation report: <the systems>").
 
     Raises:
         SeqampcError: no directories given, or a directory without a readable ``metrics.json``.
     """
+    from seqampc.evaluation.interventions import intervention_split_section
     from seqampc.utils.io import atomic_write_text
     from seqampc.utils.provenance import provenance
 
@@ -1353,10 +1358,15 @@ def build_report(eval_dirs, out_md, title: str = "Safe Seq-AMPC reproduction: ev
     t2, t2b = _table2(groups)
     t3 = _table3(groups, notes)
     t4 = _table4(groups)
+    t4 += intervention_split_section(groups)  # Table 4b: safety-driven vs cost-only, beside the cost ratio
     t5 = _table5(groups)
     sig = _significance_section(groups)  # Seq-AMPC vs AMPC with intervals over seeds and test points
     figs = _figures(groups, report_dir / "figures", report_dir, notes)
 
+    if title is None:
+        names = ", ".join(dict.fromkeys(_sys_name(s) for (s, _p, _f) in groups))
+        title = ("Safe Seq-AMPC reproduction: evaluation report" if _with_paper(groups)
+                 else f"Safe Seq-AMPC evaluation report: {names}")
     prov = provenance()
     lines = [f"# {title}", "",
              (f"Generated {prov['date']} by seqampc {prov['versions'].get('seqampc')} (git {prov['git_commit']}) from "
