@@ -227,6 +227,11 @@ def test_objects_that_never_load_are_one_line_naming_the_cache(di, tmp_path, mon
     line = _error(capsys, *MOD, "solve", "--system", "double_integrator", "--steps", 1)
     assert "fail to build even after their objects were compiled afresh" in line
     assert str(cache / "expert") in line and "SEQAMPC_EXPERT_CODEGEN=0" in line
+    # generate: the same line, and no empty dataset folder left behind (8.)
+    out = tmp_path / "never_built"
+    line = _error(capsys, *MOD, "generate", "--system", "double_integrator", "--samples", 8, "--out", out,
+                  "--workers", 1, "--quiet")
+    assert "fail to build even after" in line and not out.exists()
 
 
 def test_an_unwritable_cache_is_one_line(di, tmp_path, monkeypatch, capsys):
@@ -434,3 +439,61 @@ def test_evaluations_without_the_split_show_dashes_or_a_note(di_eval, tmp_path):
     assert "Not shown: none of these evaluations records" in t4b and "|" not in t4b
     t4b = build_report([old, di_eval], tmp_path / "R2.md").path.read_text().split("## Table 4b")[1].split("\n## ")[0]
     assert t4b.count("| nominal |") == 1 and "rerun `seqampc evaluate`" in t4b  # the seed that has it
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 3. `seqampc run` reports every system; 11. the error column's unit is the system's
+# ----------------------------------------------------------------------------------------------------------
+def test_run_reports_each_system_past_a_failing_one(di, capsys):
+    rc = cli.main([*MOD, "run", "--systems", "no_such_system", "double_integrator", "--steps", "2"])
+    out, err = capsys.readouterr()
+    assert rc == 2 and err.strip().splitlines()[-1].startswith("error: 1 of 2 systems failed: no_such_system"), err
+    assert "Traceback" not in err
+    table = out.split("last status")[1]
+    bad = next(ln for ln in table.splitlines() if ln.startswith("no_such_system"))
+    good = next(ln for ln in table.splitlines() if ln.startswith("double_integrator"))
+    assert "FAILED: unknown system 'no_such_system'" in bad
+    assert " ||x-x_ref|| " in good and "[m]" not in out  # the example's error is ||x - x_ref||, not metres
+
+
+def test_the_error_unit_is_the_systems(di):
+    from seqampc.cli import _target_unit
+
+    assert _target_unit(systems.make("kinematic_vehicle")) == "m"  # the benchmarks' position error
+    assert _target_unit(systems.make("double_integrator")) == "||x-x_ref||"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 8. failed commands leave no empty --out folder; an interrupted evaluate says nothing was written
+# ----------------------------------------------------------------------------------------------------------
+def test_a_failed_train_leaves_no_empty_run_folder(di_sets, tmp_path, capsys, monkeypatch):
+    from seqampc.training import loop
+
+    def fail(*a, **k):
+        raise SeqampcError("simulated failure after the run folder was made")
+
+    monkeypatch.setattr(loop, "_splits", fail)
+    run = tmp_path / "runs" / "r1"
+    assert "simulated failure" in cli_error_line(capsys, *_train_argv(di_sets, run))
+    assert not run.exists()
+    existing = tmp_path / "mine"
+    existing.mkdir()  # a folder the user made is theirs: kept even when empty
+    cli_error_line(capsys, *_train_argv(di_sets, existing))
+    assert existing.is_dir()
+
+
+def test_an_interrupted_evaluate_says_nothing_was_written(di_sets, di_run, tmp_path, capsys, monkeypatch):
+    import importlib
+
+    ev_mod = importlib.import_module("seqampc.evaluation.evaluate")
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ev_mod, "_closed_loops", interrupt)
+    out = tmp_path / "ev"
+    rc = cli.main(["evaluate", "--run", str(di_run), "--data", str(di_sets["test"]), "--out", str(out), "--rollouts",
+                   "4", "--open-loop-points", "4", "--expert-rollouts", "0", "--no-figures", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 130 and err[-1].startswith("interrupted; evaluate writes its results only when it ends")
+    assert "finished work is saved" not in err[-1] and not out.exists()

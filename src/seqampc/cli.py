@@ -133,18 +133,33 @@ def _closed_loop(s, d, backend, steps, quiet=False):
     return x0, p, results
 
 
+def _target_unit(s) -> str:
+    """The unit of ``s.target_error``: the system's ``target_error_unit`` if it declares one; ``m`` for the
+    benchmarks (their position error); ``||x-x_ref||`` (no single unit) for the default error of a user system;
+    "" for a user system's own error without a declared unit."""
+    from seqampc.systems.base import System
+
+    declared = getattr(s, "target_error_unit", None)
+    if isinstance(declared, str):
+        return declared
+    if type(s).target_error is System.target_error:
+        return "||x-x_ref||"
+    return "m" if type(s).__module__.startswith("seqampc.systems") else ""
+
+
 def _summary_row(s, x0, p, results):
     times = np.array([r.solve_time for r in results]) * 1e3
     feas = sum(r.feasible for r in results)
     last = results[-1]
     x_end = last.X[1] if last.feasible else last.x0
     dist0, dist1 = (float(s.target_error(x, p)) for x in (x0, x_end))  # position error, or ||x - x_ref||
+    unit = _target_unit(s)
     return (f"{s.name:<18s} {len(results):>5d} {feas:>8d} {np.median(times):>10.2f} {times.max():>9.2f} "
-            f"{results[0].cost:>11.3f} {dist0:>8.3f} -> {dist1:<8.3f} {results[-1].status}")
+            f"{results[0].cost:>11.3f} {dist0:>8.3f} -> {dist1:<8.3f} {unit:<11s} {results[-1].status}")
 
 
 HEADER = (f"{'system':<18s} {'steps':>5s} {'feasible':>8s} {'median ms':>10s} {'max ms':>9s} {'first cost':>11s} "
-          f"{'dist. to target [m]':>20s} last status")
+          f"{'dist. to target':>20s} {'unit':<11s} last status")
 
 
 def cmd_solve(args) -> int:
@@ -160,11 +175,17 @@ def cmd_run(args) -> int:
     from seqampc import systems
 
     t0 = time.perf_counter()
-    rows = []
+    rows, failed = [], []
     for name in args.systems or systems.names():
-        s = systems.make(name, preset=args.preset)
-        d, _ = _design(s, args)
-        x0, p, results = _closed_loop(s, d, args.backend, args.steps)
+        try:  # one system's failure is its row: the others are still tried
+            s = systems.make(name, preset=args.preset)
+            d, _ = _design(s, args)
+            x0, p, results = _closed_loop(s, d, args.backend, args.steps)
+        except SeqampcError as exc:
+            failed.append(name)
+            rows.append(f"{name:<18s} FAILED: {exc}")
+            print(f"  {name}: failed ({exc})", flush=True)
+            continue
         rows.append(_summary_row(s, x0, p, results))
         print(f"  {name}: rho={d.rho:.4f}, w_bar={d.w_bar:.2e}, max tightening c*s_N={float(np.max(d.c * d.s[-1])):.3e}",
               flush=True)
@@ -174,6 +195,8 @@ def cmd_run(args) -> int:
     for r in rows:
         print(r)
     print(f"total {time.perf_counter() - t0:.1f} s")
+    if failed:
+        raise SeqampcError(f"{len(failed)} of {len(rows)} systems failed: {', '.join(failed)} (their rows say why)")
     return 0
 
 
@@ -517,6 +540,32 @@ def _cache_write_error(exc: OSError) -> str | None:
     return None
 
 
+_RESUMABLE = frozenset({"generate", "augment", "train", "aggregate", "study", "demo"})
+"""Commands whose finished work survives an interrupt and that a rerun continues."""
+
+
+def _interrupted(command: str | None) -> str:
+    """The line printed on Ctrl-C (or SIGTERM): what the interrupted command kept."""
+    if command in _RESUMABLE:
+        return "interrupted; finished work is saved, rerun the same command to resume"
+    if command == "evaluate":
+        return ("interrupted; evaluate writes its results only when it ends, so nothing was written to --out (expert "
+                "closed loops already simulated are cached); rerun the same command")
+    return "interrupted; nothing was written"
+
+
+def _remove_if_left_empty(out: str) -> None:
+    """Remove the folder ``out`` (created by the failed call) if it holds nothing but, at most, a lock file."""
+    from seqampc.utils.lock import LOCK_NAME, only_lock_left
+
+    with contextlib.suppress(OSError):
+        if only_lock_left(out):
+            for name in os.listdir(out):
+                if name == LOCK_NAME:
+                    os.unlink(os.path.join(out, name))
+            os.rmdir(out)
+
+
 def _terminate(signum, frame):
     raise KeyboardInterrupt  # a scheduler's SIGTERM unwinds like Ctrl-C: finished work is saved, workers are stopped
 
@@ -529,15 +578,21 @@ def main(argv: list[str] | None = None) -> int:
     previous = None
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _terminate)
+    args = None
+    new_out = None  # an --out folder this call creates: removed again if the call fails leaving it empty
     try:
         args = parser.parse_args(argv)
+        out = getattr(args, "out", None)
+        new_out = out if isinstance(out, str) and not os.path.lexists(out) else None
         load_user_modules(args)
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        new_out = None
+        return rc
     except SeqampcError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted; finished work is saved, rerun the same command to resume", file=sys.stderr)
+        print(_interrupted(getattr(args, "command", None)), file=sys.stderr)
         return 130
     except BrokenPipeError:  # the reader went away (`seqampc inspect D | head`): stop quietly, like other tools
         with contextlib.suppress(OSError, ValueError):
@@ -550,6 +605,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {line}", file=sys.stderr)
         return 2
     finally:
+        if new_out is not None:
+            _remove_if_left_empty(new_out)
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
 
