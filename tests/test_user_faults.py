@@ -497,3 +497,18 @@ def test_an_interrupted_evaluate_says_nothing_was_written(di_sets, di_run, tmp_p
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 130 and err[-1].startswith("interrupted; evaluate writes its results only when it ends")
     assert "finished work is saved" not in err[-1] and not out.exists()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 9. "another system config" names the fields that differ
+# ----------------------------------------------------------------------------------------------------------
+def test_another_system_config_names_the_differing_fields(di, di_sets, capsys):
+    from seqampc.utils.identity import require_same
+
+    line = _error(capsys, *MOD, "generate", "--system", "double_integrator", "--set", "p_max=1.5", "--samples", 40,
+                  "--out", di_sets["train"], "--quiet")
+    assert "for another system config (double_integrator " in line and ": different p_max)" in line, line
+    a, b = di.config_dict(), di.replace(v_max=0.5, a_max=2.0).config_dict()
+    with pytest.raises(SeqampcError, match=r"!= double_integrator h1: different v_max, a_max\); fix"):
+        require_same("dataset", {"system": "double_integrator", "system_hash": "h1", "system_config": a},
+                     {"system": "double_integrator", "system_hash": "h2", "system_config": b}, "D", "fix")

@@ -476,6 +476,8 @@ def require_complete(path: str | os.PathLike, option: str, allow: bool = False) 
 def check_compatible(a: Dataset, b: Dataset) -> None:
     """Raise :class:`SeqampcError` unless ``a`` and ``b`` come from the same system config and design."""
     want = {k: a.attrs.get(k) for k in ("system", "system_hash", "design_hash")}
+    if a.attrs.get("system_hash") != b.attrs.get("system_hash"):
+        want["system_config"] = a.attrs.get("system_config")  # so the one line names the differing fields
     require_same("dataset", want, b.attrs, f"dataset {b.path}", f"regenerate it or {a.path} with the other's system "
                  f"config and robust design")
 

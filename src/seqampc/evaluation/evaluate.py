@@ -229,9 +229,12 @@ def _load(run_dir, data_dir):
     policy = policies.load(run_dir)
     ds = sdata.open_dataset(data_dir)
     s = policy.system
-    want = {"system": s.name, "system_hash": s.config_hash()}  # the policy's; design_hash where it records one
+    want = {"system": s.name, "system_hash": s.config_hash(),  # the policy's; design_hash where it records one
+            "system_config": s.config_dict()}  # compared so that a mismatch names the differing fields
     found = {"system": ds.system.name, "system_hash": ds.system.config_hash(),
-             "design_hash": sdata.design_hash(ds.attrs["design"])}
+             "design_hash": sdata.design_hash(ds.attrs["design"]), "system_config": ds.system.config_dict()}
+    if want["system_hash"] == found["system_hash"]:
+        del want["system_config"]  # sampling-only fields (outside the hash) may differ: not a mismatch
     require_same("test dataset", want, found, str(data_dir), f"{run_dir} was trained for {s.name}: evaluate on "
                  f"test data of the same system config")
     if policy.meta.get("design_hash") is not None:

@@ -158,8 +158,9 @@ def require_same(kind: str, expected: dict, found: dict, where: str, fix: str | 
                  optional: tuple[str, ...] = ()) -> None:
     """Raise one :class:`SeqampcError` line unless ``found`` (what ``where`` holds) matches ``expected``.
 
-    A differing ``system_hash`` is named as "for another system config (found != expected)" (with the system
-    names where the dicts have ``system``); other differences as "with other settings (different a, b.c)".
+    A differing ``system_hash`` is named as "for another system config (found != expected: different f, g)"
+    (with the system names where the dicts have ``system``, and the differing config fields where both have
+    ``system_config``); other differences as "with other settings (different a, b.c)".
     ``fix`` says what to do (default: choose another --out or delete ``where``).
     """
     diff = differing_fields(expected, found, optional)
@@ -171,8 +172,10 @@ def require_same(kind: str, expected: dict, found: dict, where: str, fix: str | 
             sys_name = d.get("system") or (d.get("system_config") or {}).get("system")
             return f"{sys_name} {d.get('system_hash')}" if sys_name else str(d.get("system_hash"))
 
-        raise SeqampcError(f"{where} is a {kind} for another system config ({name(found)} != {name(expected)}); "
-                           f"{fix}")
+        fields = [d.split(".", 1)[1] for d in diff if d.startswith("system_config.")]  # where both have it
+        which = f": different {', '.join(fields)}" if fields else ""
+        raise SeqampcError(f"{where} is a {kind} for another system config ({name(found)} != {name(expected)}"
+                           f"{which}); {fix}")
     raise SeqampcError(f"{where} is a {kind} with other settings (different {', '.join(diff)}); {fix}")
 
 
