@@ -512,3 +512,22 @@ def test_another_system_config_names_the_differing_fields(di, di_sets, capsys):
     with pytest.raises(SeqampcError, match=r"!= double_integrator h1: different v_max, a_max\); fix"):
         require_same("dataset", {"system": "double_integrator", "system_hash": "h1", "system_config": a},
                      {"system": "double_integrator", "system_hash": "h2", "system_config": b}, "D", "fix")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 10. evaluate fits its defaults to the test set, with a note; an explicit --rollouts above it is one line
+# ----------------------------------------------------------------------------------------------------------
+def test_evaluate_defaults_to_what_the_test_set_holds(di_sets, di_run, tmp_path, capsys):
+    out = tmp_path / "ev"
+    rc = cli.main(["evaluate", "--run", str(di_run), "--data", str(di_sets["test"]), "--out", str(out),
+                   "--open-loop-points", "500", "--expert-rollouts", "0", "--no-figures", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    note = next(ln for ln in err.splitlines() if ln.startswith("note: "))
+    assert "holds 24 test points: evaluating 24 closed-loop rollouts (the default is 1000" in note
+    assert "24 open-loop points (--open-loop-points 500 is more than it holds)" in note
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["eval_config"]["rollouts"] == 24 and m["closed_loop"]["n"] == 24 and m["open_loop"]["n"] == 24
+    line = cli_error_line(capsys, "evaluate", "--run", di_run, "--data", di_sets["test"], "--out", tmp_path / "ev2",
+                          "--rollouts", 100)
+    assert "has 24 test points, fewer than the 100 rollouts requested" in line

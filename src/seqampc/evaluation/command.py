@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 from seqampc.utils.cli_fields import add_field_options, field_values, option_errors
+from seqampc.utils.log import to_stderr
 
 EVAL_CONFIG = "seqampc.evaluation.evaluate:EvalConfig"
 EVAL_FIELDS = ("rollouts", "open_loop_points", "duration", "disturbance", "disturbance_bound", "expert_rollouts",
@@ -32,6 +33,7 @@ def cmd_evaluate(args) -> int:
     from seqampc.data.storage import require_complete
 
     require_complete(args.data, "--data", args.allow_incomplete)
+    cfg = fit_to_test_set(cfg, args, log=to_stderr)
     with limit_threads(threads):
         res = evaluate(args.run, args.data, args.out, cfg, log=print)
     ol = res.open_loop
@@ -39,6 +41,45 @@ def cmd_evaluate(args) -> int:
           f"{ol['successor_feasible_pct']:.1f}% at the successor")
     print(f"wrote {args.out}/metrics.json" + "".join(f", {args.out}/{f}" for f in res.figures.values()))
     return 0
+
+
+def fit_to_test_set(cfg, args, log=print):
+    """``cfg`` with what the options left at their defaults fitted to the test set ``args.data`` (``M`` points):
+    ``rollouts`` (default 1000) and ``expert_rollouts`` become at most ``M``, and ``open_loop_points`` at most
+    ``M`` (given or not), each with a note to ``log``. An explicit ``--rollouts`` above ``M`` is one
+    :class:`SeqampcError` line; an unreadable test set is left to :func:`~seqampc.evaluation.evaluate` to report."""
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    try:
+        M = int(json.loads((Path(args.data) / "zarr.json").read_text())["attributes"]["n_samples"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return cfg
+    if M < 1:
+        return cfg
+    given = field_values(args, EVAL_CONFIG, ("rollouts", "open_loop_points", "expert_rollouts"), flags=EVAL_FLAGS)
+    if given.get("rollouts", 0) > M:  # asked for explicitly: refused before any note
+        from seqampc.errors import SeqampcError
+
+        raise SeqampcError(f"{args.data} has {M} test points, fewer than the {given['rollouts']} rollouts requested; "
+                           f"generate more test data or lower --rollouts")
+    notes, change = [], {}
+    if "rollouts" not in given and cfg.rollouts > M:
+        change["rollouts"] = M
+        notes.append(f"{M} closed-loop rollouts (the default is {cfg.rollouts}; --rollouts sets another number)")
+    if cfg.expert_rollouts > change.get("rollouts", cfg.rollouts):
+        change["expert_rollouts"] = change.get("rollouts", cfg.rollouts)
+        notes.append(f"{change['expert_rollouts']} expert rollouts")
+    if cfg.open_loop_points > M:
+        change["open_loop_points"] = M
+        what = "--open-loop-points " if "open_loop_points" in given else "the default "
+        notes.append(f"{M} open-loop points ({what}{cfg.open_loop_points} is more than it holds)")
+    if not change:
+        return cfg
+    log(f"note: {args.data} holds {M} test points: evaluating {', '.join(notes)}")
+    with option_errors(EVAL_FIELDS, flags=EVAL_FLAGS):
+        return dataclasses.replace(cfg, **change)
 
 
 def config_from_args(args):
