@@ -230,8 +230,14 @@ def main() -> None:
                          "configuration at the same budget) instead of training it again")
     args = ap.parse_args()
     out = Path(args.out)
-    state = out / "vehicle_task_rows.json"  # what finished so far (this script's own resume file)
-    rows = json.loads(state.read_text()) if state.exists() else {}
+    state = out / "rows"  # what finished so far, one file per system and preset (several invocations may share OUT)
+    state.mkdir(parents=True, exist_ok=True)
+    rows = {f.stem.replace("__", "/"): json.loads(f.read_text()) for f in sorted(state.glob("*.json"))}
+    cmd = "python " + " ".join([str(Path(sys.argv[0]).resolve().relative_to(ROOT))] + sys.argv[1:])
+
+    def save(key: str) -> None:
+        (state / f"{key.replace('/', '__')}.json").write_text(json.dumps(rows[key], indent=1))
+
     from seqampc.data import design_hash
 
     t0 = time.time()
@@ -242,27 +248,30 @@ def main() -> None:
             ab, b = _ablation(system, preset, out, seeds, args.dynamic_train if dyn else None)
             key = f"{system}/{preset}"
             row = rows.setdefault(key, {})
+            row["command"] = cmd
             row["budget"] = {"n_train": b.n_train, "n_val": b.n_val, "n_test": b.n_test, "seeds": list(seeds),
                              "train": b.train, "evaluate": b.evaluate, "system_hash": ab.system.config_hash(),
                              "design_hash": design_hash(ab.design.to_dict())}
             if "expert" in args.parts:
                 row["expert"] = expert_part(ab, args.dynamic_expert_starts if dyn else args.expert_starts,
                                             args.arena_expert_time if preset == "arena" else args.expert_time)
-                state.parent.mkdir(parents=True, exist_ok=True)
-                state.write_text(json.dumps(rows, indent=1))
+                save(key)
             if "policies" in args.parts and preset == "arena" and args.arena_from_ablation:
                 row["policies"] = committed_policy_part(system, Path(args.arena_from_ablation).resolve())
-                state.write_text(json.dumps(rows, indent=1))
+                save(key)
             elif "policies" in args.parts:
                 done = {r["seed"]: r for r in row.get("policies", [])}
                 for seed in seeds:
                     done[seed] = policy_part(ab, seed)
                     row["policies"] = [done[k] for k in sorted(done)]
-                    state.write_text(json.dumps(rows, indent=1))
-    table = render(rows) + (f"\nBudget: studies/ablation.py BUDGET (baseline configuration), the dynamic vehicle with "
-                            f"training seeds {args.dynamic_seeds} and {args.dynamic_train or 'the ablation s'} "
-                            f"training samples; this invocation's wall time {time.time() - t0:.0f} s (2-core machine "
-                            f"shared with other jobs).\n")
+                    save(key)
+    rows = {f.stem.replace("__", "/"): json.loads(f.read_text()) for f in sorted(state.glob("*.json"))}
+    budgets = "; ".join(f"{k}: n_train {r['budget']['n_train']}, seeds {r['budget']['seeds']}"
+                        for k, r in sorted(rows.items()) if "budget" in r)
+    commands = "\n".join(sorted({f"- `{r['command']}`" for r in rows.values() if "command" in r}))
+    table = render(rows) + (f"\nBudget: studies/ablation.py BUDGET, baseline configuration ({budgets}). The rows "
+                            f"come from these invocations (one --out; the last one's wall time "
+                            f"{time.time() - t0:.0f} s, a 2-core machine shared with other jobs):\n\n{commands}\n")
     print(table)
     md, js = write_results("vehicle_task", table, {"rows": rows, "reach_share_pct": REACH_SHARE})
     print(f"wrote {md} and {js}")

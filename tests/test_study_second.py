@@ -167,7 +167,9 @@ def test_wall_time_estimate_reproduces_the_full_study_it_is_scaled_from():
     assert full["total_sped_up"] < full["total"]
     second = est_mod.estimate(PRESETS["second"], results)
     kin_full, kin_second = full["kinematic_vehicle"], second["kinematic_vehicle"]
-    assert np.isclose(kin_second["generate"] / kin_full["generate"], (55000 + 2000 + 2 * 1000) / (3000 + 400 + 1000))
+    # the second edition's vehicles run the reach task, whose test set already has the anchor protocol's
+    # 0/1/2 obstacles in 20/40/40 %: no second test set (full: the arena task, which needs one)
+    assert np.isclose(kin_second["generate"] / kin_full["generate"], (55000 + 2000 + 1000) / (3000 + 400 + 1000))
     assert second["total"] > full["total"]
 
 

@@ -60,7 +60,7 @@ REACH: dict[str, dict] = {
     "dynamic_vehicle": {"N": 40, "Ts": 0.1, "r_safe": 1.2, "obstacle_counts": (0.2, 0.4, 0.4),
                         "sample_region": "toward_target", "start": (0.0, 0.2, 0.54, 0.5),
                         "start_window": (0.3, 0.3, 0.35, 0.5), "obstacle_clearance": 0.8,
-                        "reverse_weight": 1000.0, "eval_duration": 8.0},
+                        "reverse_weight": 1000.0, "eval_duration": 6.0},
 }
 """The vehicle task of system preset ``reach`` (issue #23): a task the expert finishes. Where the paper's text is
 silent or contradicts itself it follows the paper's code (REFERENCE.md section 4); each choice and why:
@@ -80,8 +80,19 @@ silent or contradicts itself it follows the paper's code (REFERENCE.md section 4
   code places them along the start-goal line in a +-20 m arena; in our 5.7 m x 4.1 m arena an obstacle of
   r_safe 1.2 m cannot sit between the start window and the target with the clearance every obstacle keeps).
 * **r_safe** 0.5 m (kinematic), 1.2 m (dynamic): the paper's code's ``r_safe_value`` (its text leaves it open).
-* **Evaluation duration** ``eval_duration``: measured so that the expert reaches the target (0.2 m) in at least
-  90% of the feasible test starts on the nominal plant (``benchmarks/vehicle_task.py``).
+* **Obstacle clearance** (dynamic: ``obstacle_clearance = 0.8`` m, so centres keep r_safe + 0.8 = 2 m from the
+  start window and the target; kinematic: the default 0.3 m): the car's turning radius at full steer is
+  ``(l_f + l_r) / tan(25 deg) = 5.5 m``, so an obstacle of 1.2 m close to the start traps it: with 0.3 m, 3 of 16
+  expert rollouts stopped 0.12-0.14 m in front of an obstacle within 0.8 m of the start and never reached the
+  target (81% reached); with 0.8 m, 16 of 16 by 3 s. (The paper's code keeps obstacles 3 m from the start.)
+* **reverse_weight = 1000** [1/(m/s)^2]: reversing priced in the stage cost (the field's docstring). Without it
+  the dynamic expert overshoots the target by ~0.12 m (the 0.1 s acceleration lag) and backs up at ``v_min`` (9%
+  of its steps); with it, it settles at less than 0.004 m/s within 0.08 m of the target and never reaches the
+  bound; the kinematic expert reverses in 9% instead of 27% of its steps, all within 0.09 m of the target.
+* **Evaluation duration** ``eval_duration = 6 s`` for both: twice the time after which the expert is within the
+  target tolerance (0.2 m) from 90% of the feasible test starts on the nominal plant (kinematic 2.9 s, dynamic
+  2.6 s), rounded up to a second, so that a policy half as fast as the expert still counts; the expert itself is
+  there from 100% of them (``benchmarks/results/vehicle_task.md``).
 * Kept from the default task: the arena, the target (3, 2) at rest, ``v_max``, the cost weights (the paper's),
   the safe-stop terminal set, the input disturbance.
 """

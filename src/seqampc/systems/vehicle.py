@@ -101,8 +101,9 @@ class VehicleScenarioMixin:
     """Closed-loop evaluation length [s] (``seqampc evaluate`` without ``--duration``): part of the task, not of
     the model, so, like the sampling fields, not part of the system hash (a policy evaluates the same on a task
     that differs only in it). Default 8 s (the default task: the expert reaches the target in ~3.5-5.5 s when
-    it gets there, in 16% of rollouts); the ``reach`` preset's value is measured so that the expert reaches the
-    target in at least 90% of feasible test starts on the nominal plant (``benchmarks/vehicle_task.py``)."""
+    it gets there, in 16% of rollouts); the ``reach`` preset's 6 s is twice the measured time after which the
+    expert is at the target from 90% of the feasible test starts on the nominal plant (:data:`seqampc.systems.
+    REACH`, ``benchmarks/results/vehicle_task.md``)."""
     sample_margin: float = 0.1
     """``sample_region = "arena"``: distance [m] of sampled positions from the arena border."""
 
@@ -135,7 +136,8 @@ class VehicleScenarioMixin:
                                f"{self.sample_region!r}")
         if not (isinstance(self.eval_duration, (int, float)) and np.isfinite(self.eval_duration)
                 and self.eval_duration > 0):
-            raise SeqampcError(f"{n}: eval_duration must be a positive number of seconds; got {self.eval_duration!r}")
+            raise SeqampcError(f"{n}: eval_duration must be a positive number of seconds; got "
+                               f"{self.eval_duration!r}")
         if not (0 <= self.sample_margin < min(x1 - x0, y1 - y0) / 2):
             raise SeqampcError(f"{n}: sample_margin must be >= 0 m and leave part of the arena; got "
                                f"{self.sample_margin!r}")
