@@ -71,7 +71,8 @@ def test_generation_stops_when_nothing_is_feasible_and_keeps_its_work(di, tmp_pa
     argv = (*MOD, "generate", "--system", "double_integrator", *INFEASIBLE, "--samples", 50, "--out", out,
             "--workers", 1, "--chunk-size", 8, "--check-after", 16, "--quiet")
     line = _error(capsys, *argv)
-    assert "generation stopped" in line and "--min-acceptance 0" in line and str(out) in line, line
+    assert "generation stopped" in line and "pass --min-acceptance 0 to go on" in line and str(out) in line, line
+    assert "< --min-acceptance 0.002 after 16 attempts" in line
     ds = data.open_dataset(out)
     c = ds.attrs["counts"]
     assert c["attempts"] == 16 and ds.attrs["complete"] is False  # stopped after the chunk that reached 16

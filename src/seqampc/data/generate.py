@@ -54,12 +54,12 @@ class AttemptBudget:
     samples a dataset holds. The check runs after every committed chunk, in chunk order, on the dataset's counts
     (resumes included), so where a run stops does not depend on the number of workers."""
 
-    min_acceptance: float = 0.01
+    min_acceptance: float = 0.002
     """Least share of accepted attempts (surplus included) once check_after attempts are committed; below it
     generation stops with one line, keeping the committed samples (0 never stops)."""
-    check_after: int = 1000
-    """Committed attempts after which the acceptance is checked (the benchmarks accept 24-84%: a real dataset
-    passes by far)."""
+    check_after: int = 2000
+    """Committed attempts after which the acceptance is checked (the lowest acceptance measured, the quadcopter's
+    default box, is 1.7%: 34 expected of 2000 attempts against the 4 the default demands)."""
 
     def __post_init__(self) -> None:
         v = self.min_acceptance
