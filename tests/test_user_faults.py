@@ -532,3 +532,12 @@ def test_evaluate_defaults_to_what_the_test_set_holds(di_sets, di_run, tmp_path,
     line = cli_error_line(capsys, "evaluate", "--run", di_run, "--data", di_sets["test"], "--out", tmp_path / "ev2",
                           "--rollouts", 100)
     assert "has 24 test points, fewer than the 100 rollouts requested" in line
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 12. the README says how to call seqampc after `make run`
+# ----------------------------------------------------------------------------------------------------------
+def test_readme_says_how_to_call_seqampc_after_make_run():
+    readme = (ROOT / "README.md").read_text()
+    quick = readme.split("## Quick start")[1].split("\n## ")[0]
+    assert "`.venv/bin/seqampc`" in quick and "source .venv/bin/activate" in quick

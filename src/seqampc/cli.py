@@ -278,6 +278,31 @@ def cmd_augment(args) -> int:
     return 0
 
 
+def _add_generate_parser(sub, add_system) -> None:
+    """Register ``generate`` (the expert's and the attempt budget's options from their dataclasses)."""
+    from seqampc.utils.cli_fields import add_field_options
+
+    p = sub.add_parser("generate", help="generate a verified dataset of expert solutions (parallel, resumable)")
+    add_system(p)
+    p.add_argument("--samples", required=True, metavar="M", help="number of verified-feasible samples")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset directory (Zarr v3 group)")
+    p.add_argument("--workers", default=None, metavar="K", help="worker processes / Ray CPUs (default: all cores)")
+    p.add_argument("--executor", default="local", choices=["local", "ray"])
+    p.add_argument("--ray-address", default=None, metavar="ADDR", help="running Ray cluster (HOST:PORT or auto)")
+    p.add_argument("--seed", default="0", metavar="S")
+    p.add_argument("--split", default="train", choices=["train", "val", "test"])
+    p.add_argument("--chunk-size", default=str(DEFAULT_CHUNK_SIZE), metavar="C", help="attempts per chunk")
+    add_field_options(p, EXPERT_CONFIG, EXPERT_FIELDS, metavars={"backend": "auto|fatrop|ipopt", "max_iter": "I",
+                                                                 "hessian": "auto|exact|gauss_newton",
+                                                                 "fallback": "none|fatrop|ipopt", "tol": "TOL",
+                                                                 "stage_margin": "F", "terminal_eta": "ETA"},
+                      helps={"max_iter": "; infeasible attempts run to it, so a limit just above what accepted "
+                                         "solves need (see `seqampc inspect`) cuts their cost"})
+    add_field_options(p, BUDGET_CONFIG, BUDGET_FIELDS, metavars={"min_acceptance": "F", "check_after": "K"})
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_generate)
+
+
 def _add_augment_parser(sub) -> None:
     """Register ``augment`` (options from :class:`seqampc.data.augment.AugmentConfig`, read without importing it)."""
     from seqampc.utils.cli_fields import add_field_options
@@ -443,27 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default="auto", choices=["auto", "fatrop", "ipopt"])
     p.set_defaults(func=cmd_run, set=None)
 
-    p = sub.add_parser("generate", help="generate a verified dataset of expert solutions (parallel, resumable)")
-    add_system(p)
-    p.add_argument("--samples", required=True, metavar="M", help="number of verified-feasible samples")
-    p.add_argument("--out", required=True, metavar="DIR", help="dataset directory (Zarr v3 group)")
-    p.add_argument("--workers", default=None, metavar="K", help="worker processes / Ray CPUs (default: all cores)")
-    p.add_argument("--executor", default="local", choices=["local", "ray"])
-    p.add_argument("--ray-address", default=None, metavar="ADDR", help="running Ray cluster (HOST:PORT or auto)")
-    p.add_argument("--seed", default="0", metavar="S")
-    p.add_argument("--split", default="train", choices=["train", "val", "test"])
-    p.add_argument("--chunk-size", default=str(DEFAULT_CHUNK_SIZE), metavar="C", help="attempts per chunk")
-    from seqampc.utils.cli_fields import add_field_options
-
-    add_field_options(p, EXPERT_CONFIG, EXPERT_FIELDS, metavars={"backend": "auto|fatrop|ipopt", "max_iter": "I",
-                                                                 "hessian": "auto|exact|gauss_newton",
-                                                                 "fallback": "none|fatrop|ipopt", "tol": "TOL",
-                                                                 "stage_margin": "F", "terminal_eta": "ETA"},
-                      helps={"max_iter": "; infeasible attempts run to it, so a limit just above what accepted "
-                                         "solves need (see `seqampc inspect`) cuts their cost"})
-    add_field_options(p, BUDGET_CONFIG, BUDGET_FIELDS, metavars={"min_acceptance": "F", "check_after": "K"})
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_generate)
+    _add_generate_parser(sub, add_system)
     _add_augment_parser(sub)
 
     from seqampc.aggregation.command import add_parser as add_aggregate_parser
@@ -478,8 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_parsers(sub)
     add_study_parsers(sub)
 
-    p = sub.add_parser("inspect", help="summarise a dataset and re-verify a random subset of its samples; of a run "
-                                       "or evaluation folder: the design and datasets (content hashes) it was made from")
+    p = sub.add_parser("inspect", help="summarise a dataset and re-verify a random subset of its samples; of a "
+                                       "run or evaluation folder: the design and datasets (content hashes) it was "
+                                       "made from")
     p.add_argument("dir", metavar="DIR")
     p.add_argument("--all", action="store_true", help="re-verify every sample")
     p.add_argument("--n", default="100", help="size of the random subset to re-verify (default 100)")

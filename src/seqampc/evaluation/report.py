@@ -10,8 +10,7 @@ them by ``(system, policy, training.fraction)`` (and the closed-loop plant), and
 * Table 3, data scaling (training fraction < 1; the paper's is the quadcopter Seq-AMPC), or a line saying why
   it is missing;
 * Table 4, reasons for applying the safe candidate, per intervention step and per intervention rollout; Table 4b,
-  the interventions split into safety-driven (State or Term. failed) and cost-only ones, beside the cost ratio
-  (:mod:`seqampc.evaluation.interventions`);
+  the interventions split into safety-driven (State or Term. failed) and cost-only ones, beside the cost ratio;
 * Table 5, the constraints the naive rollouts violated;
 * "Seq-AMPC vs AMPC: differences with 95% intervals" (:func:`_significance_section`): per system, plant and
   metric the difference with a two-level bootstrap interval over seeds and test points
@@ -755,6 +754,58 @@ def _table4(groups) -> list[str]:
             + _table(header, rows) + [""])
 
 
+_SPLIT_KEYS = ("safety_intervention_steps_pct", "cost_only_intervention_steps_pct", "safety_intervention_rollouts_pct",
+              "cost_only_intervention_rollouts_pct")
+"""The closed-loop keys of the split (evaluations written before them show a dash)."""
+
+_T4B_TEXT = ("The interventions of Tables 2 and 4 split by why the safe candidate was applied. *Safety-driven*: the "
+             "proposal failed *State* or *Term.* (applying it could have broken a constraint or left the terminal "
+             "set); *cost-only*: it passed both and lost only the cost test against the candidate (an admissible "
+             "proposal that is dearer; the gate's choice, not the network's unsafety). *% steps*: of all wrapped steps"
+             " (the two add up to *Interv. steps*). *% rollouts*: rollouts with at least one safety-driven "
+             "intervention, and rollouts whose interventions were all cost-only. *Cost ratio*: the wrapped policy's "
+             "closed-loop cost over the expert's from the same start (as in Table 2): near 1, the cost-only fallbacks "
+             "cost little. A dash: the evaluation was written before the split was recorded (rerun `seqampc "
+             "evaluate`).")
+
+
+def _table4b(groups) -> list[str]:
+    """Table 4b: the interventions split into safety-driven (State or Term. failed) and cost-only ones (an
+    admissible proposal that lost only the cost test), in % of steps and of rollouts, beside naive safe and the
+    cost ratio (the paper's intervention columns count both alike, so a policy whose own closed loop is safe can
+    show ~100 % interventions under the strict gate); one row per group and plant, [] without closed-loop
+    evaluations, a note when none records the split."""
+    rows = []
+    for (s, p, f), es in groups.items():
+        plants = sorted({k for e in es for k in e.closed_loop_sections()}, key=lambda k: (k[0] != "nominal", k))
+        for plant, eps in plants:
+            pairs = [(e, e.closed_loop_sections()[(plant, eps)]) for e in es
+                     if (plant, eps) in e.closed_loop_sections()]
+            ents = [e for e, _ in pairs]
+            by_id = {e.id: sec for e, sec in pairs}
+            cl = _lookup(by_id)
+            n = _n_total(ents, cl)
+            cost = _agg(ents, _value(_lookup(by_id, "cost_ratio"), "mean", "mean_ci95", "n"))
+            pl_name = plant if plant == "nominal" else f"{plant} (eps {eps:g})"
+            row = _head(s, p, f, ents) + [pl_name, _DASH if n is None else str(n)]
+            row += [_agg(ents, _pct(cl, k)).cell() for k in ("intervention_steps_pct",) + _SPLIT_KEYS[:2]]
+            row += [_agg(ents, _pct(cl, k)).cell() for k in ("intervention_rollouts_pct",) + _SPLIT_KEYS[2:]]
+            row += [_agg(ents, _pct(cl, "naive_safe_pct")).cell(), cost.cell(2, row_n=n), _src(ents)]
+            rows.append(row)
+    if not rows:
+        return []
+    title = ["## Table 4b: safety-driven and cost-only interventions", ""]
+    if not any(k in sec for es in groups.values() for e in es for sec in e.closed_loop_sections().values()
+               for k in _SPLIT_KEYS):
+        return title + ["Not shown: none of these evaluations records why the safe candidate was applied "
+                        "(safety-driven or cost-only; they were written before seqampc recorded it): rerun "
+                        "`seqampc evaluate` on their runs.", ""]
+    header = list(_HEAD) + ["Plant", "n rollouts", "Interv. [% steps]", "Safety-driven [% steps]",
+                            "Cost-only [% steps]", "Interv. [% rollouts]", "Safety-driven [% rollouts]",
+                            "Only cost-only [% rollouts]", "Naive safe [%]", "Cost ratio (mean)", "src"]
+    return title + [_T4B_TEXT, ""] + _table(header, rows) + [""]
+
+
 def _table5(groups) -> list[str]:
     """Which constraints the naive (unwrapped) rollouts violated, nominal plant (% of rollouts, seed mean)."""
     rows = []
@@ -1331,7 +1382,6 @@ def build_report(eval_dirs, out_md, title: str | None = None) -> ReportResult:
     Raises:
         SeqampcError: no directories given, or a directory without a readable ``metrics.json``.
     """
-    from seqampc.evaluation.interventions import intervention_split_section
     from seqampc.utils.io import atomic_write_text
     from seqampc.utils.provenance import provenance
 
@@ -1358,7 +1408,7 @@ def build_report(eval_dirs, out_md, title: str | None = None) -> ReportResult:
     t2, t2b = _table2(groups)
     t3 = _table3(groups, notes)
     t4 = _table4(groups)
-    t4 += intervention_split_section(groups)  # Table 4b: safety-driven vs cost-only, beside the cost ratio
+    t4 += _table4b(groups)  # safety-driven vs cost-only interventions, beside the cost ratio
     t5 = _table5(groups)
     sig = _significance_section(groups)  # Seq-AMPC vs AMPC with intervals over seeds and test points
     figs = _figures(groups, report_dir / "figures", report_dir, notes)
