@@ -228,11 +228,14 @@ def test_objects_that_never_load_are_one_line_naming_the_cache(di, tmp_path, mon
     line = _error(capsys, *MOD, "solve", "--system", "double_integrator", "--steps", 1)
     assert "fail to build even after their objects were compiled afresh" in line
     assert str(cache / "expert") in line and "SEQAMPC_EXPERT_CODEGEN=0" in line
-    # generate: the same line, and no empty dataset folder left behind (8.)
+    # generate, in a fresh process (this one keeps the experts it built): the same line, no folder left (8.)
     out = tmp_path / "never_built"
-    line = _error(capsys, *MOD, "generate", "--system", "double_integrator", "--samples", 8, "--out", out,
-                  "--workers", 1, "--quiet")
-    assert "fail to build even after" in line and not out.exists()
+    r = subprocess.run(_cmd(*MOD, "generate", "--system", "double_integrator", "--samples", 8, "--out", out,
+                            "--workers", 1, "--quiet"), capture_output=True, text=True, env=os.environ.copy(),
+                       timeout=300)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and lines[-1].startswith("error: ") and "Traceback" not in r.stderr, r.stderr
+    assert "fail to build even after" in lines[-1] and not out.exists()
 
 
 def test_an_unwritable_cache_is_one_line(di, tmp_path, monkeypatch, capsys):
@@ -240,7 +243,7 @@ def test_an_unwritable_cache_is_one_line(di, tmp_path, monkeypatch, capsys):
     blocker.write_text("not a folder")
     monkeypatch.setenv("SEQAMPC_CACHE", str(blocker / "cache"))
     line = _error(capsys, *MOD, "design", "--system", "double_integrator")
-    assert "cannot write the cache" in line and "SEQAMPC_CACHE" in line
+    assert "cannot write" in line and "SEQAMPC_CACHE" in line and str(blocker) in line
     from seqampc.expert.codegen import jit_options_in
 
     with pytest.raises(SeqampcError, match="cannot write the compiled-code cache"):
