@@ -412,6 +412,8 @@ def test_interventions_are_split_into_safety_driven_and_cost_only(di_eval, tmp_p
         assert k_safe <= round((r["state"] + r["terminal"]) * r["n"] / 100) + 1
     text = build_report([di_eval], tmp_path / "R.md").path.read_text()
     assert text.startswith("# Safe Seq-AMPC evaluation report: ") and "reproduction" not in text.splitlines()[0]
+    assert "Paper numbers" not in text and "the paper's in the same unit" not in text  # no paper columns here
+    assert f"M1 content: design {m['content']['design_hash']}, test {m['content']['test'][0]['content_hash']}" in text
     t4b = text.split("## Table 4b: safety-driven and cost-only interventions")[1].split("\n## ")[0]
     lines = [ln for ln in t4b.splitlines() if ln.startswith("|")]
     header = [h.strip() for h in lines[0].strip("|").split("|")]

@@ -496,8 +496,8 @@ def _table1(groups) -> list[str]:
              "reached by applying the policy's first input at the feasible test state"
              + (", so compare the paper column with *Feas. successor*" if with_paper else "") + ". "
              "*Feas. test state* predicts at the test state itself. *Epochs*: "
-             "epochs run until early stopping or the epoch limit (`training.epochs`; the paper's in the same "
-             "unit). State / Term. fail: % of test points whose prediction violates the state/input constraints / "
+             "epochs run until early stopping or the epoch limit (`training.epochs`"
+             + ("; the paper's in the same unit" if with_paper else "") + "). State / Term. fail: % of test points whose prediction violates the state/input constraints / "
              "misses the terminal set."),
              ""] + _table(header, rows) + [""])
 
@@ -1162,11 +1162,18 @@ def _sources(entries: list[EvalEntry], report_dir: Path) -> list[str]:
         vers = prov.get("versions")
         if vers:
             details.append(f"- {e.id} versions: " + ", ".join(f"{k} {v}" for k, v in vers.items()))
+        content = m.get("content")  # the content identity of its data and design (evaluations since #25)
+        if isinstance(content, dict):
+            data = [f"{split} {r.get('content_hash')}" for split, recs in
+                    (("test", content.get("test")), ("train", (content.get("run") or {}).get("train")))
+                    for r in (recs or [])]
+            details.append(f"- {e.id} content: design {content.get('design_hash')}, " + ", ".join(data))
     header = ["id", "metrics file", "system", "policy", "seed", "data", "run", "test data", "git commit", "date",
               "machine", "command"]
     return (["## Sources", "",
              ("Every number above comes from these files (column *src* of the tables; paths relative to this "
-             "report). Paper numbers: `seqampc.evaluation.report.PAPER`."), ""]
+             "report)." + (" Paper numbers: `seqampc.evaluation.report.PAPER`."
+                          if any(_is_paper_system(e.system) for e in entries) else "")), ""]
             + _table(header, rows) + [""] + details + [""])
 
 
