@@ -84,6 +84,9 @@ def expert_part(ab, n_starts: int, horizon_s: float) -> dict:
         at = err <= s.target_tolerance
         v = r.X[:, :-1, 3]
         rev, bound = v < -REVERSE, v <= s.v_min + AT_BOUND
+        t = s.target_position(P)[:, None]  # where the target is seen from the car: behind means > 90 deg off
+        off = np.abs(np.angle(np.exp(1j * (np.arctan2(t[..., 1] - r.X[:, :-1, 1], t[..., 0] - r.X[:, :-1, 0])
+                                           - r.X[:, :-1, 2]))))
         k_eval = int(round(s.eval_duration / s.Ts))
         curve = {f"{t:g}": 100.0 * float(at[:, int(round(t / s.Ts))].mean())
                  for t in np.arange(1.0, horizon_s + 1e-9, 1.0)}
@@ -101,6 +104,10 @@ def expert_part(ab, n_starts: int, horizon_s: float) -> dict:
             "reverse_steps_far_pct": 100.0 * float((rev & (err[:, :-1] > s.target_tolerance))[:, :k_eval].mean()),
             "reverse_max_distance_m": float(err[:, :-1][rev].max()) if rev.any() else None,
             "at_bound_steps_pct": 100.0 * float(bound[:, :k_eval].mean()),
+            "at_bound_target_behind_pct": (100.0 * float((off[:, :k_eval] > np.pi / 2)[bound[:, :k_eval]].mean())
+                                           if bound[:, :k_eval].any() else None),
+            "at_bound_median_target_off_deg": (float(np.degrees(np.median(off[:, :k_eval][bound[:, :k_eval]])))
+                                               if bound[:, :k_eval].any() else None),
             "min_speed": float(v.min()),
             "wall_s": time.perf_counter() - t0,
         }
@@ -170,7 +177,8 @@ def render(rows: dict) -> str:
              "Wrapped expert from the first feasible test starts (the evaluation's start and first candidate), "
              "0.2 m target tolerance. *90% at*: the first time at which at least 90% of the rollouts are within it.",
              "", "| system | preset | horizon | plant | n | reached at 2 / 4 / 6 / 8 / 12 s [%] | 90% at [s] | "
-             "reached at eval_duration [%] | reverse steps [%] (far from target) | at reverse bound [%] | safe [%] |",
+             "reached at eval_duration [%] | reverse steps [%] (far from target) | at reverse bound [%] (of them with "
+             "the target behind) | safe [%] |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, r in sorted(rows.items()):
         e = r.get("expert")
@@ -183,10 +191,12 @@ def render(rows: dict) -> str:
             curve = " / ".join(f"{c[t]:.0f}" if t in c else "-" for t in ("2", "4", "6", "8", "12"))
             t90 = "-" if p["first_s_with_90pct"] is None else f"{p['first_s_with_90pct']:.2f}"
             at_eval = "-" if p["reached_at_eval_duration_pct"] is None else f"{p['reached_at_eval_duration_pct']:.1f}"
+            behind = "" if p.get("at_bound_target_behind_pct") is None else (
+                f" ({p['at_bound_target_behind_pct']:.0f}%, median {p['at_bound_median_target_off_deg']:.0f} deg)")
             lines.append(f"| {sysname} | {preset} | N {e['N']}, Ts {e['Ts']} ({e['horizon_s']:.1f} s) | {plant} | "
                          f"{e['n']} | {curve} | {t90} | {at_eval} ({e['eval_duration_s']:g} s) | "
                          f"{p['reverse_steps_pct']:.1f} ({p['reverse_steps_far_pct']:.1f}) | "
-                         f"{p['at_bound_steps_pct']:.1f} | {p['safe_pct']:.1f} |")
+                         f"{p['at_bound_steps_pct']:.1f}{behind} | {p['safe_pct']:.1f} |")
     lines += ["", "## The learned policies (the ablation's baseline configuration, Seq-AMPC)", "",
               "Mean +- standard deviation over the training seeds; each evaluation over the preset's eval_duration.",
               "", "| system | preset | plant | seeds | duration [s] | expert reached [%] | wrapped reached [%] | "

@@ -91,8 +91,9 @@ silent or contradicts itself it follows the paper's code (REFERENCE.md section 4
   bound; the kinematic expert reverses in 9% instead of 27% of its steps, all within 0.09 m of the target.
 * **Evaluation duration** ``eval_duration = 6 s`` for both: twice the time after which the expert is within the
   target tolerance (0.2 m) from 90% of the feasible test starts on the nominal plant (kinematic 2.9 s, dynamic
-  2.6 s), rounded up to a second, so that a policy half as fast as the expert still counts; the expert itself is
-  there from 100% of them (``benchmarks/results/vehicle_task.md``).
+  2.6 s), rounded up to a second, so that a policy half as fast as the expert still counts (the kinematic
+  vehicle's 6 s are 38 steps of 0.16 s, 6.08 s); the expert itself is there from 100% of them
+  (``benchmarks/results/vehicle_task.md``).
 * Kept from the default task: the arena, the target (3, 2) at rest, ``v_max``, the cost weights (the paper's),
   the safe-stop terminal set, the input disturbance.
 """

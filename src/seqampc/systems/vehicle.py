@@ -15,14 +15,15 @@ our choices, and why:
   takes 0.5 s, a quarter of the default 2 s horizon. ``v_min = -0.05 m/s`` instead of the paper's 0: under the
   input disturbance the true speed may drift below the nominal one by the tube's extent in ``v``; the tightened
   lower bound must stay <= 0 for the stopped terminal state to be admissible, so the original bound has to allow
-  some creep. The nominal plan may use that bound too, and on the default task it does: the expert backs up at
-  ``v_min`` in 52% of its steps (40 closed loops of 8 s), in every such step with the target behind the car
-  (median 157 deg off its heading, 1.7 m away). Within any horizon here a forward plan towards a target behind
-  ends farther from it than backing up (a U-turn takes ``pi / delta_max = 7.2 s`` in the kinematic model; with
-  a 4 s horizon the share is the same), whatever the heading weight (55% with ``q_psi = 0``). The fix is in the
-  task and the cost: ``reverse_weight`` prices reversing, and the ``reach`` task
-  (:data:`seqampc.systems.REACH`) starts heading for the target; ``benchmarks/results/vehicle_task.md`` has the
-  numbers.
+  some creep. The nominal plan may use that bound too, and on the default task it does: the kinematic expert
+  backs up at ``v_min`` in 64% of its steps (40 test starts, 8 s; the dynamic one in 63%), in every such step
+  with the target behind the car (median 158 deg off its heading; ``benchmarks/results/vehicle_task.md``).
+  Within any horizon here a forward plan towards a target behind ends farther from it than backing up (a U-turn
+  takes ``pi / delta_max = 7.2 s`` in the kinematic model), whatever the heading weight or the horizon (on 40
+  other starts: 52% at the bound, 55% with ``q_psi = 0``, 52% with a 4 s horizon). The fix is in the task and the
+  cost: ``reverse_weight`` prices reversing, and the ``reach`` task (:data:`seqampc.systems.REACH`) starts
+  heading for the target; there neither expert reaches the bound, and both reverse only within 0.09 m of the
+  target.
 * **Horizon**: defaults ``Ts = 0.05 s``, ``N = 40`` (2 s). With the paper's ``Ts = 0.01 s``, ``N = 40`` (0.4 s,
   preset ``"paper"``) the car cannot see past the first obstacle and stalls in front of it; see
   ``benchmarks/vehicle_horizon.py`` for the measured feasible fractions and closed-loop target rates.
