@@ -268,7 +268,7 @@ def test_ci_study_metrics_match_the_committed_fixture(ci_study):
     got, want = ci_metrics(out), json.loads(CI_METRICS_FIXTURE.read_text())
     assert sorted(got) == sorted(want)
     for run, ref in want.items():
-        assert sorted(got[run]) == sorted(ref), run
+        assert set(ref) <= set(got[run]), (run, sorted(set(ref) - set(got[run])))  # metrics added later may be new
         for key, v in ref.items():
             g = got[run][key]
             assert (np.isnan(g) and np.isnan(v)) or abs(g - v) <= 1e-9 * max(1.0, abs(v)), (run, key, g, v)

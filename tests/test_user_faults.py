@@ -515,6 +515,11 @@ def test_another_system_config_names_the_differing_fields(di, di_sets, capsys):
                   "--out", di_sets["train"], "--quiet")
     assert "for another system config (double_integrator " in line and ": different p_max)" in line, line
     a, b = di.config_dict(), di.replace(v_max=0.5, a_max=2.0).config_dict()
+    other = {"system": "kinematic_vehicle", "system_hash": "h3", "system_config": systems.make("kinematic_vehicle")
+             .config_dict()}
+    with pytest.raises(SeqampcError, match=r"\(kinematic_vehicle h3 != double_integrator h1\); fix"):  # no field list
+        require_same("dataset", {"system": "double_integrator", "system_hash": "h1", "system_config": a}, other, "D",
+                     "fix")
     with pytest.raises(SeqampcError, match=r"!= double_integrator h1: different v_max, a_max\); fix"):
         require_same("dataset", {"system": "double_integrator", "system_hash": "h1", "system_config": a},
                      {"system": "double_integrator", "system_hash": "h2", "system_config": b}, "D", "fix")
@@ -537,6 +542,10 @@ def test_evaluate_defaults_to_what_the_test_set_holds(di_sets, di_run, tmp_path,
     line = cli_error_line(capsys, "evaluate", "--run", di_run, "--data", di_sets["test"], "--out", tmp_path / "ev2",
                           "--rollouts", 100)
     assert "has 24 test points, fewer than the 100 rollouts requested" in line
+    # the notes come only once evaluate accepted run and data: a refusal is still exactly one line
+    line = cli_error_line(capsys, "evaluate", "--run", tmp_path / "missing", "--data", di_sets["test"], "--out",
+                          tmp_path / "ev3")
+    assert "does not exist" in line
 
 
 # ----------------------------------------------------------------------------------------------------------

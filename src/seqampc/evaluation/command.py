@@ -33,9 +33,16 @@ def cmd_evaluate(args) -> int:
     from seqampc.data.storage import require_complete
 
     require_complete(args.data, "--data", args.allow_incomplete)
-    cfg = fit_to_test_set(cfg, args, log=to_stderr)
+    notes: list[str] = []
+    cfg = fit_to_test_set(cfg, args, log=notes.append)
+
+    def log(message: str) -> None:  # the notes once evaluate has accepted run and data (before its first line)
+        while notes:
+            to_stderr(notes.pop(0))
+        print(message)
+
     with limit_threads(threads):
-        res = evaluate(args.run, args.data, args.out, cfg, log=print)
+        res = evaluate(args.run, args.data, args.out, cfg, log=log)
     ol = res.open_loop
     print(f"open loop ({ol['n']} points): feasible {ol['feasible_pct']:.1f}% at the test state, "
           f"{ol['successor_feasible_pct']:.1f}% at the successor")

@@ -173,7 +173,10 @@ def require_same(kind: str, expected: dict, found: dict, where: str, fix: str | 
             return f"{sys_name} {d.get('system_hash')}" if sys_name else str(d.get("system_hash"))
 
         fields = [d.split(".", 1)[1] for d in diff if d.startswith("system_config.")]  # where both have it
-        which = f": different {', '.join(fields)}" if fields else ""
+        if "system" in fields:  # another system altogether: its name says it, not a list of all its fields
+            fields = []
+        more = f" and {len(fields) - 6} more" if len(fields) > 6 else ""
+        which = f": different {', '.join(fields[:6])}{more}" if fields else ""
         raise SeqampcError(f"{where} is a {kind} for another system config ({name(found)} != {name(expected)}"
                            f"{which}); {fix}")
     raise SeqampcError(f"{where} is a {kind} with other settings (different {', '.join(diff)}); {fix}")
