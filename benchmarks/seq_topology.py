@@ -19,7 +19,8 @@ Two parts, one run:
    loop, as ``benchmarks/online_step.py``). For each topology the paper's claim Seq-AMPC >= AMPC is judged on
    successor feasibility (higher is better) and intervention steps (lower is better) by the report's two-level
    bootstrap (:func:`seqampc.evaluation.stats.bootstrap_difference`, 2,000 replicates, seed 0) over the seeds
-   and the per-point outcomes in each evaluation's ``outcomes.npz``.
+   and the per-point outcomes in each evaluation's ``outcomes.npz``; a last row per system compares the topologies
+   (paper - stacked) the same way.
 
 The training settings are the ablation's (MSE, batch 256, plateau schedule, its epochs), not the paper recipe
 (``seqampc.training.RECIPES["paper"]``): with 3,000-5,000 training samples a batch of 1,000-6,250 leaves a few
@@ -54,6 +55,8 @@ LABELS = {"mlp": "AMPC (mlp)", "paper": "Seq-AMPC paper", "stacked": "Seq-AMPC s
 METRICS = {"successor_feasible": ("open_loop", "successor_feasible_pct", "successor_feasible", "max"),
            "intervention_steps": ("closed_loop", "intervention_steps_pct", "intervention_steps", "min")}
 """name -> (metrics.json block, key, outcomes.npz name, better)."""
+PAPER_VS_STACKED = "paper − stacked"
+"""The row of section 3 that compares the topologies directly."""
 RATE_SYSTEMS = ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
 """Systems of part 1 (untrained networks on random inputs: cheap, so all three horizons N)."""
 
@@ -159,8 +162,9 @@ def online_step(ab, rows: list[dict], repeats: int, max_seconds: float) -> dict:
     return out
 
 
-def comparison(rows: list[dict], system: str, variant: str) -> dict:
-    """Seq-AMPC ``variant`` - AMPC per metric with the report's bootstrap interval, and the verdict."""
+def comparison(rows: list[dict], system: str, variant: str, base: str = "mlp") -> dict:
+    """``variant - base`` per metric (Seq-AMPC - AMPC by default) with the report's bootstrap interval, and the
+    verdict ("Seq-AMPC better" / "worse" / "not resolved"; against another topology: "paper better" ...)."""
     from seqampc.evaluation.report import SIG_BOOTSTRAP
     from seqampc.evaluation.stats import bootstrap_difference
 
@@ -174,16 +178,24 @@ def comparison(rows: list[dict], system: str, variant: str) -> dict:
 
     out = {}
     for metric, (block, _, name, better) in METRICS.items():
-        a, bb = outcomes("mlp", block, name), outcomes(variant, block, name)
+        a, bb = outcomes(base, block, name), outcomes(variant, block, name)
         if not a or not bb:
             continue
         res = bootstrap_difference(a, bb, **SIG_BOOTSTRAP)
         lo, hi = res["ci95"]
         good = (lo > 0) if better == "max" else (hi < 0)
         bad = (hi < 0) if better == "max" else (lo > 0)
+        who = "Seq-AMPC" if base == "mlp" else variant
         res["verdict"] = ("not judged (1 seed)" if min(res["n_seeds"]) < 2 else
-                          "Seq-AMPC better" if good else "Seq-AMPC worse" if bad else "not resolved")
+                          f"{who} better" if good else f"{who} worse" if bad else "not resolved")
         out[metric] = res
+    return out
+
+
+def system_comparisons(rows: list[dict], system: str) -> dict:
+    """Section 3 of one system: each topology against AMPC, and paper against stacked."""
+    out = {v: comparison(rows, system, v) for v in ("paper", "stacked")}
+    out[PAPER_VS_STACKED] = comparison(rows, system, "paper", base="stacked")
     return out
 
 
@@ -222,7 +234,8 @@ def render(rates: list[dict], rows: list[dict], online: dict, comps: dict, budge
                          f"{_ms([r['best_val_loss'] for r in rs])} | {_ms([r['epochs_run'] for r in rs])} | "
                          f"{_ms([r['successor_feasible'] for r in rs])} | {_ms([r['intervention_steps'] for r in rs])} | "
                          f"{_ms([r['intervention_steps_disturbed'] for r in rs])} | {oc} |")
-    lines += ["", "## 3. Seq-AMPC − AMPC with 95 % bootstrap intervals (the report's two-level bootstrap)", "",
+    lines += ["", "## 3. Seq-AMPC − AMPC (and paper − stacked) with 95 % bootstrap intervals (the report's "
+              "two-level bootstrap)", "",
               "| system | topology | successor feasible [pp] | intervention steps [pp] | Seq-AMPC >= AMPC? |",
               "|---|---|---|---|---|"]
     for system, per in comps.items():
@@ -238,6 +251,8 @@ def render(rates: list[dict], rows: list[dict], online: dict, comps: dict, budge
                      "no (worse on " + ", ".join(m for m in METRICS if c.get(m, {}).get("verdict") == "Seq-AMPC worse")
                      + ")" if any(x == "Seq-AMPC worse" for x in verdicts) else
                      "not resolved" if verdicts else "–")
+            if v == PAPER_VS_STACKED:
+                holds = "(the topologies compared)"
             lines.append(f"| {system} | {v} | {cells[0]} | {cells[1]} | {holds} |")
     lines += ["", f"Budget per system (studies/ablation.py BUDGET; seeds: the tables' column; last run's seeds: "
                   f"{', '.join(map(str, seeds))}): "
@@ -306,6 +321,9 @@ def main():
     parts.append({"systems": list(abs_), "git_commit": provenance()["git_commit"], "date": provenance()["date"]})
     budget = other(prev.get("budget")) | {n: {"n_train": a.b.n_train, "n_val": a.b.n_val, "n_test": a.b.n_test, "train": a.b.train,
                   "evaluate": a.b.evaluate, "preset": a.b.preset, "expert": a.b.expert} for n, a in abs_.items()}
+    for name in dict.fromkeys(r["system"] for r in kept):  # kept systems: recomputed where their outcomes exist
+        if all((Path(r["eval"]) / "outcomes.npz").is_file() for r in kept if r["system"] == name):
+            comps[name] = system_comparisons(kept, name)
     for seed in seeds:
         for name, ab in abs_.items():
             for v in VARIANTS:
@@ -315,7 +333,7 @@ def main():
             if name not in online:
                 online[name] = online_step(ab, [r for r in rows if r["system"] == name], args.repeats,
                                            args.max_seconds)
-            comps[name] = {v: comparison(rows, name, v) for v in ("paper", "stacked")}
+            comps[name] = system_comparisons(rows, name)
         done_seeds.append(seed)
         text = render(rates, kept + rows, online, comps, budget, done_seeds, time.time() - t0)
         if len(parts) > 1:
