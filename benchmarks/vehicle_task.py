@@ -258,7 +258,9 @@ def main() -> None:
             ab, b = _ablation(system, preset, out, seeds, args.dynamic_train if dyn else None)
             key = f"{system}/{preset}"
             row = rows.setdefault(key, {})
-            row["command"] = cmd
+            row["commands"] = list(dict.fromkeys(row.get("commands", [row["command"]] if "command" in row else [])
+                                                 + [cmd]))  # every invocation that wrote a part of this row
+            row.pop("command", None)
             row["budget"] = {"n_train": b.n_train, "n_val": b.n_val, "n_test": b.n_test, "seeds": list(seeds),
                              "train": b.train, "evaluate": b.evaluate, "system_hash": ab.system.config_hash(),
                              "design_hash": design_hash(ab.design.to_dict())}
@@ -278,8 +280,10 @@ def main() -> None:
     rows = {f.stem.replace("__", "/"): json.loads(f.read_text()) for f in sorted(state.glob("*.json"))}
     budgets = "; ".join(f"{k}: n_train {r['budget']['n_train']}, seeds {r['budget']['seeds']}"
                         for k, r in sorted(rows.items()) if "budget" in r)
-    commands = "\n".join(sorted({f"- `{r['command']}`" for r in rows.values() if "command" in r}))
-    table = render(rows) + (f"\nBudget: studies/ablation.py BUDGET, baseline configuration ({budgets}). The rows "
+    commands = "\n".join(sorted({f"- `{c}`" for r in rows.values() for c in r.get("commands", [])}))
+    table = render(rows) + (f"\nBudget: studies/ablation.py BUDGET, baseline configuration ({budgets}); the dynamic "
+                            f"vehicle with fewer training seeds and expert starts than the kinematic one (its expert "
+                            f"costs ~10x per solve). The rows "
                             f"come from these invocations (one --out; the last one's wall time "
                             f"{time.time() - t0:.0f} s, a 2-core machine shared with other jobs):\n\n{commands}\n")
     print(table)
