@@ -255,6 +255,9 @@ class System:
     anchor_preset: ClassVar[str] = ""
     """The system preset (:data:`seqampc.systems.PRESETS`) of the anchor implementation's test scenarios ("":
     the system's own config)."""
+    anchor_batch_size: ClassVar[int] = 1000
+    """Minibatch of the anchor implementation's Seq-AMPC training for this system (the paper's code: 1,000 for
+    the vehicles; ``seqampc.training.paper_recipe``)."""
 
     # --- sizes ----------------------------------------------------------------------------------------------
     @property

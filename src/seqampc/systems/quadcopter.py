@@ -39,6 +39,7 @@ class Quadcopter(System):
     integrator: ClassVar[str] = "rk4"
     position_indices: ClassVar[tuple[int, ...]] = (0, 1, 2)  # x1, x2, x3 [m]
     eval_duration: ClassVar[float] = 6.0
+    anchor_batch_size: ClassVar[int] = 6250  # the paper's code trains the quadcopter's Seq-AMPC at batch 6,250
     """Closed-loop evaluation length [s]: the expert settles within ~4 s from the sampling box."""
     target_tolerance: ClassVar[float] = 0.1
     """Target reached: position within 0.1 m of the set point (the origin)."""

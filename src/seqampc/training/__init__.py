@@ -12,7 +12,7 @@ The loop: :mod:`seqampc.training.loop`; the ``seqampc train`` command: :mod:`seq
 
 from seqampc.training.loop import (
                                    LR_SCHEDULES,
-                                   PAPER_BATCH,
+                                   paper_batch,
                                    RECIPES,
                                    TrainConfig,
                                    TrainResult,
@@ -24,5 +24,5 @@ from seqampc.training.loop import (
                                    train,
 )
 
-__all__ = ["LR_SCHEDULES", "PAPER_BATCH", "RECIPES", "TrainConfig", "TrainResult", "dataset_manifest", "paper_recipe",
-           "plot_curves", "recipe", "run_identity", "train"]
+__all__ = ["LR_SCHEDULES", "RECIPES", "TrainConfig", "TrainResult", "dataset_manifest", "paper_batch",
+           "paper_recipe", "plot_curves", "recipe", "run_identity", "train"]

@@ -48,7 +48,7 @@ from seqampc.utils.identity import require_same
 from seqampc.utils.io import read_json
 from seqampc.utils.log import renamed_keywords
 
-__all__ = ["LOSSES", "LR_SCHEDULES", "PAPER_BATCH", "RECIPES", "TrainConfig", "TrainResult", "dataset_manifest",
+__all__ = ["LOSSES", "LR_SCHEDULES", "RECIPES", "TrainConfig", "TrainResult", "dataset_manifest", "paper_batch",
            "paper_recipe", "recipe", "resolve_device", "run_identity", "train"]
 
 LR_SCHEDULES = ("plateau", "cosine", "constant")
@@ -185,9 +185,12 @@ class TrainConfig:
         return out
 
 
-PAPER_BATCH = {"quadcopter": 6250}
-"""Minibatch size of the paper's code per system (``../shared/REFERENCE.md`` section 4); 1,000 for every other
-system (the vehicles)."""
+def paper_batch(system: str) -> int:
+    """Minibatch size of the paper's code for ``system`` (``../shared/REFERENCE.md`` section 4): the system's
+    ``anchor_batch_size`` (6,250 for the quadcopter, 1,000 for the vehicles and by default)."""
+    from seqampc import systems
+
+    return int(systems.make(system).anchor_batch_size)
 
 
 def paper_recipe(system: str) -> dict:
@@ -200,7 +203,7 @@ def paper_recipe(system: str) -> dict:
     remainder; streamed blocks hold a whole number of minibatches), so ``epochs``, ``patience`` and
     ``checkpoint_every`` count passes. Note what a large batch means on a small dataset: ``ceil(n_train /
     batch)`` Adam steps per epoch (2 for 9,600 quadcopter samples at 6,250; the paper trained on 9.6M)."""
-    return {"loss": "mae", "lr": 1e-3, "lr_schedule": "constant", "batch_size": PAPER_BATCH.get(system, 1000),
+    return {"loss": "mae", "lr": 1e-3, "lr_schedule": "constant", "batch_size": paper_batch(system),
             "patience": 1000}
 
 
