@@ -155,9 +155,15 @@ def dagger_once(kin, source_run, tmp_path_factory):
     """One uninterrupted round of TINY: ``(out, RoundResult)``."""
     from seqampc.aggregation import AggregateConfig, aggregate
 
+    from seqampc.utils.threads import limit_threads, resolve_threads
+
     tr, va = kin
     out = tmp_path_factory.mktemp("dagger_once") / "dagger"
-    res = aggregate(source_run[1].run_dir, tr, va, out, AggregateConfig(**TINY))
+    # with the PyTorch threads `seqampc aggregate` uses (its default: one): a matrix product's last bits depend on
+    # the thread count (the paper topology's recurrence: 7e-10 apart at two threads), and the resume test below
+    # compares the CLI's run with this one exactly
+    with limit_threads(resolve_threads(None)):
+        res = aggregate(source_run[1].run_dir, tr, va, out, AggregateConfig(**TINY))
     assert res.out_dir == str(out) and res.run_dir == str(out / "round_1" / "run")
     (r1,) = res.rounds
     return out, r1

@@ -104,7 +104,9 @@ def test_penalty_zero_on_expert_labels_positive_with_gradient_when_violated(kin,
     pen = FeasibilityPenalty(s, d, target, (1.0, 1.0, 1.0))
     parts = pen.parts(x0, Y, p, label=Y)
     assert bool(parts["feasible"].all())  # the verified expert labels pass the proxy ...
-    assert float(parts["stage"]) == 0.0 and float(parts["terminal"]) == 0.0  # ... with zero penalty
+    # ... with zero penalty, up to the solver's round-off on constraints the labels hold with equality (the braking
+    # set's speed bound: a hinge of 4e-21 on the target "u" labels of the current design)
+    assert 0.0 <= float(parts["stage"]) < 1e-12 and 0.0 <= float(parts["terminal"]) < 1e-12
     assert abs(float(parts["cost"])) < 1e-12  # the label's own cost relative to itself
     # a margin of a tenth of each constraint's scale makes the labels' active constraints count
     assert float(FeasibilityPenalty(s, d, target, (1.0, 1.0, 0.0), margin=0.1).parts(x0, Y, p)["stage"]) > 0

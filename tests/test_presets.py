@@ -17,7 +17,7 @@ from seqampc.study.runner import run_name
 from seqampc.training import TrainConfig
 
 _QUAD_CI = dict(epochs=3, patience=3)
-STACKED = {"policy_config": {"topology": "stacked"}}  # full and ci: the Seq-AMPC of results/ and of the CI fixture
+STACKED = {"policy_config": {"topology": "stacked"}}  # full: the Seq-AMPC of results/
 EXPECTED = {
     "demo": {
         "kinematic_vehicle": dict(
@@ -29,15 +29,15 @@ EXPECTED = {
     "ci": {
         "quadcopter": dict(
             sizes=(120, 30, 30), expert=dict(max_iter=80), seeds=(0,), fractions=(1.0, 0.25),
-            train={"mlp": _QUAD_CI, "rnn": dict(_QUAD_CI, **STACKED)},
+            train={"mlp": _QUAD_CI, "rnn": dict(_QUAD_CI)},
             eval={0: dict(rollouts=20, open_loop_points=30, expert_rollouts=2, disturbance=True)}),
         "kinematic_vehicle": dict(
             sizes=(120, 30, 30), expert={}, seeds=(0,), fractions=(1.0,),
-            train={"mlp": dict(epochs=3, patience=3), "rnn": dict(epochs=3, patience=3, **STACKED)},
+            train={"mlp": dict(epochs=3, patience=3), "rnn": dict(epochs=3, patience=3)},
             eval={0: dict(rollouts=20, open_loop_points=30, expert_rollouts=2, disturbance=True)}),
         "dynamic_vehicle": dict(
             sizes=(24, 8, 8), expert=dict(max_iter=60), seeds=(0,), fractions=(1.0,),
-            train={"mlp": dict(epochs=2, patience=2), "rnn": dict(epochs=2, patience=2, **STACKED)},
+            train={"mlp": dict(epochs=2, patience=2), "rnn": dict(epochs=2, patience=2)},
             eval={0: dict(rollouts=4, open_loop_points=8, expert_rollouts=0, disturbance=True)}),
     },
     "full": {
@@ -118,14 +118,15 @@ def test_override_dicts_are_copied():
 
 
 def test_second_preset_trains_the_papers_seq_ampc():
-    """second: Seq-AMPC is the paper's network with the paper's recipe (MAE, constant lr 1e-3, batch 6,250 / 1,000)
-    at the preset's epoch limit and patience; AMPC keeps the defaults; every Seq-AMPC run of the preset (data
-    fractions, the improved runs) is the paper topology. The demo preset trains the default (paper) network; CI
-    keeps the stacked one (its metrics fixture; the same run identities as before the topology field)."""
+    """second: Seq-AMPC is the paper's network with the paper's recipe (MAE, constant lr 1e-3) at the preset's
+    epoch limit, patience and minibatch (AMPC's 256: the paper's 6,250 / 1,000 would leave 480 Adam steps for the
+    quadcopter at these epoch limits); AMPC keeps the defaults; every Seq-AMPC run of the preset (data fractions,
+    the improved runs) is the paper topology. The demo and CI presets train the default (paper) network; full
+    keeps the stacked one (the committed results/, the same run identities as before the topology field)."""
     from seqampc.policies import RNNConfig
 
     for st in PRESETS["second"].systems:
-        batch = 6250 if st.system == "quadcopter" else 1000
+        batch = 256
         rnn = st.train_config("rnn", 1.0, 0, device="cpu", progress=False)
         assert (rnn.policy_config, rnn.loss, rnn.lr, rnn.lr_schedule, rnn.batch_size) == \
             ({"topology": "paper"}, "mae", 1e-3, "constant", batch)
@@ -136,8 +137,8 @@ def test_second_preset_trains_the_papers_seq_ampc():
             assert st.train_config("rnn", frac, 1).policy_config == {"topology": "paper"}
         if st.improved_trains:
             assert st.train_config("rnn", 1.0, 0, improved=True).policy_config == {"topology": "paper"}
-    for name, topology in (("ci", "stacked"), ("demo", "paper"), ("full", "stacked")):
+    for name, topology in (("ci", "paper"), ("demo", "paper"), ("full", "stacked")):
         for st in PRESETS[name].systems:
             assert RNNConfig(**st.train_config("rnn").policy_config).topology == topology
     ci = [st.train_config("rnn").identity()["policy_config"] for st in PRESETS["ci"].systems]
-    assert ci == [{}, {}, {}]  # the identities of the runs the fixture was made with
+    assert ci == [{"topology": "paper"}] * 3  # the CI study trains the default network, the paper's

@@ -256,12 +256,20 @@ the paper's network was; the run identities are those of the runs in ``results/`
 
 def _paper_rnn(system: str) -> dict:
     """The paper's Seq-AMPC as ``SystemStudy.rnn`` fields: its network (``RNNConfig`` topology "paper") and its
-    training recipe (:func:`seqampc.training.paper_recipe`: MAE, constant learning rate 1e-3, batch 6,250 for
-    the quadcopter and 1,000 for the vehicles) except the patience, which stays the preset's (the paper's 1,000
-    epochs are beyond every epoch limit here; the best weights are restored either way)."""
+    training recipe (:func:`seqampc.training.paper_recipe`: MAE, constant learning rate 1e-3, early stopping on the
+    validation loss with the best weights restored) except two fields that only make sense with the paper's
+    epoch counts, which stay the preset's:
+
+    * the patience (the paper's 1,000 epochs are beyond every epoch limit here);
+    * the minibatch (the preset's 256, AMPC's too): the paper's 6,250 (quadcopter) / 1,000 (vehicles) go with its
+      9.6M quadcopter samples and 1,000-epoch patience. At this preset's sizes and epoch limits they would leave
+      ``ceil(96,000 / 6,250) * 30 = 480`` Adam steps for the quadcopter (the paper: 1,536 per epoch) and
+      ``55 * 50 = 2,750`` for the kinematic vehicle, against 11,250 and 10,750 at 256; a larger batch is not
+      faster per sample on a CPU either (1.0-1.1x, ``benchmarks/results/seq_topology.md``). The recipe is
+      available whole as ``training.recipe("paper", system)``."""
     from seqampc.training.loop import paper_recipe
 
-    fields = {k: v for k, v in paper_recipe(system).items() if k != "patience"}
+    fields = {k: v for k, v in paper_recipe(system).items() if k not in ("patience", "batch_size")}
     return {"policy_config": {"topology": "paper"}, **fields}
 
 
@@ -275,21 +283,20 @@ PRESETS: dict[str, StudyConfig] = {
                              evaluate={"rollouts": 200, "open_loop_points": 300, "expert_rollouts": 8,
                                        "disturbance": True}),),
     ),
-    # CI: every stage on every system, tiny sizes (minutes on 2 cores); the stacked Seq-AMPC, whose metrics the
-    # committed fixture tests/data/ci_study_metrics.json holds (the paper's network runs through the study runner
-    # in tests/test_study_second.py; switch CI to it when that fixture is next regenerated)
+    # CI: every stage on every system, tiny sizes (minutes on 2 cores), the default (paper) Seq-AMPC; its metrics are
+    # the committed fixture tests/data/ci_study_metrics.json (regenerated with the design fix of issue #21)
     "ci": StudyConfig(
         name="ci",
         description="all three systems end to end with tiny sizes (CI's smoke test of the study)",
         systems=(
             SystemStudy("quadcopter", n_train=120, n_val=30, n_test=30, train={"epochs": 3, "patience": 3},
-                        rnn=_STACKED, fractions=(1.0, 0.25),
+                        fractions=(1.0, 0.25),
                         evaluate={"rollouts": 20, "open_loop_points": 30, "expert_rollouts": 2},
                         preset="compact", expert={"max_iter": 80}),
             SystemStudy("kinematic_vehicle", n_train=120, n_val=30, n_test=30, train={"epochs": 3, "patience": 3},
-                        rnn=_STACKED, evaluate={"rollouts": 20, "open_loop_points": 30, "expert_rollouts": 2}),
+                        evaluate={"rollouts": 20, "open_loop_points": 30, "expert_rollouts": 2}),
             SystemStudy("dynamic_vehicle", n_train=24, n_val=8, n_test=8, train={"epochs": 2, "patience": 2},
-                        rnn=_STACKED, evaluate={"rollouts": 4, "open_loop_points": 8, "expert_rollouts": 0},
+                        evaluate={"rollouts": 4, "open_loop_points": 8, "expert_rollouts": 0},
                         expert={"max_iter": 60}),
         ),
     ),
