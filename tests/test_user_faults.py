@@ -210,6 +210,37 @@ def test_damaged_cached_objects_are_rebuilt_once(di, tmp_path, monkeypatch, dama
 
 
 @needs_cc
+@pytest.mark.parametrize("damage", ["random", "truncated"])
+def test_a_damaged_compiled_safety_filter_is_rebuilt_once(di, tmp_path, damage):
+    """The deployed safety step's cached C library, damaged, is rebuilt once and decides as the SX function does.
+    The library is built in another process (a library loaded here must not be overwritten under its mapping)."""
+    import subprocess
+    import sys
+
+    from seqampc import design
+    from seqampc.deploy import compile_filter
+
+    d = design.get(di)
+    code = ("import sys; from seqampc import systems, design; from seqampc.deploy import compile_filter; "
+            f"systems.load_modules([{str(EXAMPLE)!r}]); s = systems.make('double_integrator'); "
+            f"print(compile_filter(s, design.get(s), directory={str(tmp_path)!r}).library)")
+    lib = Path(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                              env=os.environ.copy()).stdout.strip().splitlines()[-1])
+    assert lib.exists()
+    if damage == "random":
+        lib.write_bytes(np.random.default_rng(0).bytes(300))
+    else:
+        with open(lib, "r+b") as fh:
+            fh.truncate(lib.stat().st_size // 3)
+    f = compile_filter(di, d, directory=tmp_path)  # the damaged file does not load: rebuilt, then used
+    assert f.compiled and f.library == lib and lib.stat().st_size > 1000
+    ref = compile_filter(di, d, codegen=False)
+    x0, V = np.array([0.5, 0.0]), np.zeros((di.N, di.nu))
+    for a_, b_ in zip(ref.raw(x0, V, V), f.raw(x0, V, V)):
+        np.testing.assert_allclose(np.asarray(b_), np.asarray(a_), rtol=1e-12, atol=1e-12)
+
+
+@needs_cc
 def test_objects_that_never_load_are_one_line_naming_the_cache(di, tmp_path, monkeypatch, capsys):
     fake = tmp_path / "fakecc"
     fake.write_text('#!/bin/sh\nwhile [ $# -gt 0 ]; do [ "$1" = "-o" ] && out="$2"; shift; done\n'
@@ -553,5 +584,5 @@ def test_evaluate_defaults_to_what_the_test_set_holds(di_sets, di_run, tmp_path,
 # ----------------------------------------------------------------------------------------------------------
 def test_readme_says_how_to_call_seqampc_after_make_run():
     readme = (ROOT / "README.md").read_text()
-    quick = readme.split("## Quick start")[1].split("\n## ")[0]
+    quick = readme.split("## Two commands")[1].split("\n## ")[0]
     assert "`.venv/bin/seqampc`" in quick and "source .venv/bin/activate" in quick

@@ -61,7 +61,7 @@ from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL
 from seqampc.safety.wrapper import FilterStep, check_gate
 from seqampc.systems.base import CasadiOps, System
-from seqampc.utils.ccompile import compile_library, find_compiler
+from seqampc.utils.ccompile import find_compiler, load_library
 from seqampc.utils.identity import cache_root, design_artefact_hash, require_same
 
 __all__ = [
@@ -382,9 +382,20 @@ def deploy_cache_dir() -> Path:
 
 
 def _compile(fn: ca.Function, directory: Path, compiler: str) -> Path:
-    """Generate C for ``fn`` and compile it into ``directory`` (the cached library when it exists)."""
-    return compile_library([fn], directory, fn.name(), compiler, _CFLAGS,
-                           "compile_filter(..., codegen=False) uses the SX virtual machine instead")
+    """Generate C for ``fn`` and compile it into ``directory`` (the cached library when it exists). A cached
+    library that does not load (truncated, overwritten, built elsewhere) is rebuilt once; a second failure is one
+    line naming it (:func:`seqampc.utils.ccompile.load_library`)."""
+
+    def load(so: Path) -> Path:
+        try:
+            ca.external(fn.name(), str(so))
+            _CtypesCall(so, fn.name(), fn)
+        except AttributeError as exc:  # a library without the function's symbols
+            raise OSError(str(exc)) from None
+        return so
+
+    return load_library([fn], directory, fn.name(), compiler, _CFLAGS,
+                        "compile_filter(..., codegen=False) uses the SX virtual machine instead", load)
 
 
 class _CtypesCall:

@@ -3,7 +3,10 @@
 Used by the compiled safety filter (:func:`seqampc.deploy.compile_filter`) and the expert's compiled model step
 (:func:`seqampc.expert.codegen.compiled_step`). A library is named by the SHA-256 of its generated source, the
 flags and the compiler, so a changed function gives a new library and an existing one is loaded, not rebuilt;
-one process compiles a given library at a time (file lock) and publishes it atomically.
+one process compiles a given library at a time (file lock) and publishes it atomically, with the SHA-256 of its
+bytes beside it (``<library>.sha256``): a cached library whose bytes no longer match (truncated, overwritten, copied
+half-way) is rebuilt before anything loads it. (Loading a truncated shared library is not an error but a crash:
+the loader maps it and the process dies of SIGBUS on the missing pages.)
 """
 
 from __future__ import annotations
@@ -30,11 +33,20 @@ def find_compiler() -> str | None:
     return None
 
 
+def _intact(so: Path) -> bool:
+    """Whether ``so`` matches the SHA-256 recorded beside it when it was built (False without a record)."""
+    try:
+        return Path(str(so) + ".sha256").read_text().strip() == hashlib.sha256(so.read_bytes()).hexdigest()
+    except OSError:
+        return False
+
+
 def compile_library(functions: Sequence, directory: Path, name: str, compiler: str, flags: Sequence[str],
                     fallback: str) -> Path:
     """Generate C for the CasADi ``functions`` (one source ``<name>.c``) and compile it into
     ``directory/<name>-<key>.so``, ``key`` the hash of source, flags and compiler; returns the library's path
-    (an existing library of the same key is returned as is). ``flags`` must make a shared library
+    (an existing library of the same key is returned as is when its bytes match their recorded SHA-256, else it
+    is rebuilt). ``flags`` must make a shared library
     (``-fPIC -shared``). A failed compilation raises :class:`SeqampcError` with the compiler's output and
     ``fallback`` (what to do instead)."""
     import casadi as ca
@@ -57,14 +69,18 @@ def compile_library(functions: Sequence, directory: Path, name: str, compiler: s
                 import fcntl
 
                 fcntl.flock(lock, fcntl.LOCK_EX)
-            if not so.exists():
+            if not (so.exists() and _intact(so)):
                 out = Path(tmp) / so.name
                 proc = subprocess.run([compiler, *flags, str(src), "-o", str(out), "-lm"], check=False,
                                       capture_output=True, text=True)
                 if proc.returncode != 0:
                     raise SeqampcError(f"compiling {src.name} with {compiler} failed ({fallback}):\n"
                                        f"{proc.stderr[-2000:]}")
-                os.replace(out, so)  # atomic
+                digest = hashlib.sha256(out.read_bytes()).hexdigest()
+                os.replace(out, so)  # atomic: a process that has the old file loaded keeps its own copy
+                side = Path(tmp) / (so.name + ".sha256")
+                side.write_text(digest + "\n")
+                os.replace(side, Path(str(so) + ".sha256"))
     return so
 
 
