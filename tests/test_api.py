@@ -103,8 +103,14 @@ def documented_names(text: str) -> set[str]:
     return names
 
 
+def _documentation() -> str:
+    """The README and every page of the documentation site (``docs/``)."""
+    pages = sorted((README.parent / "docs").rglob("*.md"))
+    return "\n".join([README.read_text()] + [p.read_text() for p in pages])
+
+
 def test_documented_names_are_importable():
-    names = documented_names(README.read_text())
+    names = documented_names(_documentation())
     # the README does document these; if one disappears from it the parser is probably broken
     assert {"seqampc.systems.make", "seqampc.design.get", "seqampc.safety.SafetyFilter",
             "seqampc.deploy.DeployedController", "seqampc.data.open_dataset", "seqampc.policies.load"} <= names

@@ -300,7 +300,7 @@ def test_train_option_errors_do_not_import_torch():
 
 
 # ----------------------------------------------------------------------------------------------------------
-# documentation: every command is listed in the README's "Command line" section and in cli.py's docstring
+# documentation: every command is listed on the docs site's "Command line" page (docs/cli.md) and in cli.py's docstring
 # ----------------------------------------------------------------------------------------------------------
 def _commands():
     ap = cli.build_parser()
@@ -311,13 +311,12 @@ def _commands():
 def test_every_command_is_documented():
     cmds = _commands()
     assert len(cmds) >= 11
-    readme = (ROOT / "README.md").read_text()
-    m = re.search(r"^## Command line\n(.*?)^## ", readme, re.S | re.M)
-    assert m, "README has no '## Command line' section"
-    section = m.group(1)
+    page = (ROOT / "docs" / "cli.md").read_text()  # the documentation site's "Command line" page
+    assert page.startswith("# Command line\n"), "docs/cli.md is not the 'Command line' page"
+    section = page
     doc = cli.__doc__
     for c in cmds:
-        assert re.search(rf"^seqampc {c}\b", section, re.M), f"README 'Command line' does not list `seqampc {c}`"
+        assert re.search(rf"^seqampc {c}\b", section, re.M), f"docs/cli.md does not list `seqampc {c}`"
         assert re.search(rf"^\s+seqampc {c}\b", doc, re.M), f"cli.py docstring does not list `seqampc {c}`"
 
 
