@@ -165,6 +165,10 @@ def test_a_lock_held_elsewhere_refuses_the_api_too(di, tmp_path):
         assert holder.stdout.readline().strip() == "held"
         with pytest.raises(SeqampcError, match="being written by another seqampc process"):
             data.generate(di, 8, out, workers=1, chunk_size=8, progress=False)
+        from seqampc.data.label import label  # DAgger's labelled datasets take the same lock
+
+        with pytest.raises(SeqampcError, match="being written by another seqampc process"):
+            label(di, np.array([[0.5, 0.0], [0.2, 0.1]]), None, out, workers=1, chunk_size=2, progress=False)
     finally:
         holder.kill()
         holder.communicate()

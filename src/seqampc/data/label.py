@@ -25,6 +25,7 @@ import numpy as np
 
 from seqampc.data.generate import DEFAULT_CHUNK_SIZE, GenerationSummary, _concat, _describe, _positive_int, _split_chunk
 from seqampc.data.storage import DatasetWriter, trailing_shapes
+from seqampc.utils.lock import folder_lock
 from seqampc.data.verify import expert_problem
 from seqampc.errors import SeqampcError
 from seqampc.utils.identity import stable_hash
@@ -92,25 +93,26 @@ def label(system, x0, p, out, *, round: int = 1, seed: int = 0, chunk_size: int 
     t0 = time.perf_counter()
     old = DatasetWriter.existing(out, identity)
     todo = old is None or int(old["committed_chunks"]) < n_chunks
-    ex = make_executor(executor, workers, ray_address) if todo else None
-    bar = None
-    try:
-        writer = DatasetWriter(out, identity, meta, trailing_shapes(system.nx, system.nu, system.n_p, system.N))
-        start_n = writer.n_samples
-        if writer.committed_chunks < n_chunks:
-            from tqdm import tqdm
+    with folder_lock(out, "--out"):  # one writer per folder, as generate: a second labeller gets one line
+        ex = make_executor(executor, workers, ray_address) if todo else None
+        bar = None
+        try:
+            writer = DatasetWriter(out, identity, meta, trailing_shapes(system.nx, system.nu, system.n_p, system.N))
+            start_n = writer.n_samples
+            if writer.committed_chunks < n_chunks:
+                from tqdm import tqdm
 
-            bar = tqdm(total=n_chunks, initial=writer.committed_chunks, unit="chunk", desc=f"{system.name}/label",
-                       disable=not progress, dynamic_ncols=True)
-            _run(writer, ex, x0, p, identity, meta, d, system, int(round), n_chunks, bar, say)
-        writer.set_attrs(complete=writer.committed_chunks >= n_chunks, target_samples=int(x0.shape[0]))
-        writer.finish()
-    finally:
-        if bar is not None:
-            bar.close()
-        if ex is not None:
-            ex.close()
-    return GenerationSummary.of(writer, out, system, "train", start_n, t0, ex, executor)
+                bar = tqdm(total=n_chunks, initial=writer.committed_chunks, unit="chunk", desc=f"{system.name}/label",
+                           disable=not progress, dynamic_ncols=True)
+                _run(writer, ex, x0, p, identity, meta, d, system, int(round), n_chunks, bar, say)
+            writer.set_attrs(complete=writer.committed_chunks >= n_chunks, target_samples=int(x0.shape[0]))
+            writer.finish()
+        finally:
+            if bar is not None:
+                bar.close()
+            if ex is not None:
+                ex.close()
+        return GenerationSummary.of(writer, out, system, "train", start_n, t0, ex, executor)
 
 
 def _run(writer, ex, x0, p, identity, meta, design, system, rnd: int, n_chunks: int, bar, say) -> None:
