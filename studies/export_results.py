@@ -26,6 +26,7 @@ code or the discussion regenerates the committed report with one command.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -112,6 +113,16 @@ def progress(src: Path, dst: Path) -> str:
         h = sum(rows[n]["wall_s"] + rows[n].get("interrupted_s", 0.0) for n in mine if n in rows) / 3600
         lines.append(f"| {system} | {sum(n in done for n in mine)} | {len(mine)} | {h:.2f} |")
     todo = [n for n in plan if n not in done]
+    for n in todo:  # a dataset being generated: how far it is (its committed samples)
+        m = re.match(r"^(\w+): generate (\S+) \((\d+)\)$", n)
+        z = src / "data" / m.group(1) / m.group(2) / "zarr.json" if m else None
+        if z is not None and z.exists():
+            try:
+                a = json.loads(z.read_text())["attributes"]
+                lines += ["", f"In progress: `{n}`, {int(a['n_samples']):,} of {int(m.group(3)):,} samples committed "
+                          f"({int(a['counts']['attempts']):,} attempts)."]
+            except (ValueError, KeyError, TypeError):
+                pass
     lines += ["", f"Next stages ({len(todo)} to run): " + ", ".join(f"`{n}`" for n in todo[:8])
               + (", ..." if len(todo) > 8 else "")]
     return "\n".join(lines) + "\n"
