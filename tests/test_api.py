@@ -104,8 +104,9 @@ def documented_names(text: str) -> set[str]:
 
 
 def _documentation() -> str:
-    """The README and every page of the documentation site (``docs/``)."""
-    pages = sorted((README.parent / "docs").rglob("*.md"))
+    """The README and every page of the documentation site (``docs/``) but the changelog (which names removed
+    names on purpose)."""
+    pages = sorted(p for p in (README.parent / "docs").rglob("*.md") if p.name != "changelog.md")
     return "\n".join([README.read_text()] + [p.read_text() for p in pages])
 
 

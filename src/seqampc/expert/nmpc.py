@@ -486,8 +486,9 @@ class RobustNMPC:
 
     # ----------------------------------------------------------------------------------------------------
     def _guess_function(self) -> ca.Function:
-        """:meth:`initial_guess` as one SX function ``(x0, p) -> z_init`` in the solver's stage order (one call
-        instead of a NumPy loop over the horizon, and no concatenation)."""
+        """The cold-start guess as one SX function ``(x0, p) -> z_init`` in the solver's stage order: hold the
+        reference input (the hold input for stop sets) with ``v = u - K_delta x`` along a rollout, keeping the last
+        finite state where the rollout leaves the reals."""
         s, cm = self.system, self.system.casadi
         x0, p = ca.SX.sym("x0", s.nx), ca.SX.sym("p", s.n_p)
         K = ca.DM(self.design.K_delta)
@@ -500,25 +501,6 @@ class RobustNMPC:
             finite = xn - xn == 0  # false for NaN and inf
             x = ca.if_else(ca.logic_all(finite), xn, x)  # keep the last finite state, as the NumPy version does
         return ca.Function("initial_guess", [x0, p], [ca.vertcat(*parts, x)], ["x0", "p"], ["z_init"])
-
-    def initial_guess(self, x0: np.ndarray, p: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """A cold-start guess: hold the reference input with ``v = u_ref - K_delta x`` along a rollout."""
-        s, K = self.system, self.design.K_delta
-        pp = p if s.n_p else None
-        _, ur = s.reference(pp)
-        X = np.empty((s.N + 1, s.nx))
-        V = np.empty((s.N, s.nu))
-        X[0] = x0
-        for k in range(s.N):
-            if s.terminal == "stop":
-                u = s.hold_input(X[k], pp)
-            else:
-                u = ur
-            V[k] = u - K @ X[k]
-            X[k + 1] = s.step(X[k], u, pp)
-            if not np.all(np.isfinite(X[k + 1])):
-                X[k + 1] = X[k]
-        return X, V
 
     def _validate(self, x0, p):
         s = self.system

@@ -27,7 +27,6 @@ from seqampc.policies.normalize import Normalization
 from seqampc.policies.rnn import STEP_INPUTS, TOPOLOGIES, RNNConfig, RNNPolicy
 
 __all__ = [
-    "CONFIGS",
     "KINDS",
     "STEP_INPUTS",
     "TARGETS",
@@ -45,7 +44,6 @@ __all__ = [
 ]
 
 KINDS = {"mlp": (MLPConfig, MLPPolicy), "rnn": (RNNConfig, RNNPolicy)}
-CONFIGS = {k: v[0] for k, v in KINDS.items()}
 
 
 def make_config(kind: str, **config):

@@ -178,6 +178,3 @@ def load_torch_state(path) -> dict:
     except (OSError, RuntimeError, EOFError, ValueError) as exc:
         raise SeqampcError(f"resume state {path} is corrupt ({type(exc).__name__}); delete it to start over") from None
 
-
-def as_float_list(a) -> list:
-    return np.asarray(a, dtype=float).tolist()

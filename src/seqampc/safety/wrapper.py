@@ -88,11 +88,6 @@ class FilterStep:
     cost: np.ndarray
     stage_cost: np.ndarray
 
-    @property
-    def intervened(self) -> np.ndarray:
-        """The candidate was applied instead of the proposal ``[...]``."""
-        return ~self.accepted
-
 
 class SafetyFilter:
     """The check-and-select step of Algorithm 1 for ``system`` with its robust ``design`` (NumPy, batched).
