@@ -183,26 +183,8 @@ def test_design_logs_messages_through_log(tmp_path):
     again: list[str] = []
     design.get(s, cfg, directory=tmp_path, log=again.append)
     assert again == []
-    old: list[str] = []  # the keyword it had before still works, with a DeprecationWarning naming log=
-    with pytest.warns(DeprecationWarning, match=r"get\(report=\.\.\.\) is deprecated; pass log="):
-        design.get(s, cfg, directory=tmp_path, recompute=True, report=old.append)
-    assert old == msgs
-
-
-def test_renamed_keywords_maps_old_names_and_refuses_both():
-    from seqampc.utils.log import renamed_keywords
-
-    @renamed_keywords(say="log", report="write_report")
-    def stage(x, *, log=None, write_report=True):
-        return x, log, write_report
-
-    assert stage(1) == (1, None, True)
-    with pytest.warns(DeprecationWarning, match="pass write_report="):
-        assert stage(2, report=False) == (2, None, False)
-    with pytest.warns(DeprecationWarning, match="pass log="):
-        assert stage(3, say=print) == (3, print, True)
-    with pytest.raises(TypeError, match="both say= .deprecated. and log="):
-        stage(4, say=print, log=print)
+    with pytest.raises(TypeError, match="report"):  # the deprecated keyword is gone (docs/changelog.md)
+        design.get(s, cfg, directory=tmp_path, recompute=True, report=print)
 
 
 def _stage_functions():

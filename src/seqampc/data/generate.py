@@ -39,7 +39,6 @@ from seqampc.errors import SeqampcError
 from seqampc.utils.identity import is_current as stage_is_current
 from seqampc.utils.identity import require_same, stable_hash
 from seqampc.utils.lock import LOCK_NAME, folder_lock
-from seqampc.utils.log import renamed_keywords
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "AttemptBudget", "GenerationSummary", "dataset_identity", "generate", "is_current"]
 
@@ -209,7 +208,6 @@ def _describe(system, design, expert_config, seed: int, split: str, chunk_size: 
     return d, identity, meta
 
 
-@renamed_keywords(report="log")
 def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", chunk_size: int = DEFAULT_CHUNK_SIZE,
              workers: int | None = None, executor: str = "local", ray_address: str | None = None,
              expert_config=None, design=None, progress: bool = True,

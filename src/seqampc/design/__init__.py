@@ -34,7 +34,6 @@ from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
 from seqampc.utils.identity import cache_root, design_config_hash, require_same
 from seqampc.utils.io import atomic_write_text
-from seqampc.utils.log import renamed_keywords
 from seqampc.utils.provenance import provenance
 
 __all__ = ["FORMAT_VERSION", "DesignConfig", "RobustDesign", "TubeProblem", "artefact_path", "cache_dir",
@@ -96,7 +95,6 @@ def load(path: str | os.PathLike, system: System | None = None) -> RobustDesign:
     return design
 
 
-@renamed_keywords(report="log")
 def get(system: System, config: DesignConfig | None = None, *, directory: Path | None = None, recompute: bool = False,
         log: Callable[[str], None] | None = None) -> RobustDesign:
     """The verified design of ``system`` (its result: a frozen :class:`RobustDesign`): loaded from the cache, or

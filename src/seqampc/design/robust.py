@@ -62,7 +62,6 @@ import numpy as np
 from seqampc.design.tube import TubeProblem
 from seqampc.errors import DesignInfeasibleError, SeqampcError, VerificationError
 from seqampc.systems.base import System
-from seqampc.utils.log import renamed_keywords
 
 if TYPE_CHECKING:  # cvxpy (~1 s to import) is loaded only where a design is computed, not to load a cached one
     import cvxpy as cp
@@ -816,7 +815,6 @@ def _terminal_ingredients(system: System, cfg: DesignConfig, rng: np.random.Gene
     return P, K_f, alpha, alpha_s
 
 
-@renamed_keywords(report="log")
 def compute_design(system: System, config: DesignConfig | None = None, *,
                    log: Callable[[str], None] | None = None) -> RobustDesign:
     """Compute and verify the robust design of ``system``. Raises on infeasibility or failed verification.

@@ -24,7 +24,6 @@ import numpy as np
 
 from seqampc.safety import SafetyFilter
 from seqampc.systems.base import System
-from seqampc.utils.log import renamed_keywords
 
 __all__ = ["ClosedLoopResult", "constraint_max", "disturbance_sequence", "plant_step", "simulate"]
 
@@ -94,7 +93,6 @@ class ClosedLoopResult:
         return np.where(np.isfinite(J), J, np.inf)
 
 
-@renamed_keywords(progress="on_step")
 def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: np.ndarray, p, steps: int, *,
              disturbance: np.ndarray | None = None, naive: bool = True, wrapped: bool = True,
              saturate: bool = True, on_step: Callable[[int], None] | None = None) -> dict[str, ClosedLoopResult]:

@@ -63,7 +63,6 @@ from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL
 from seqampc.systems.base import CONSTRAINT_KINDS
 from seqampc.utils.io import atomic_write_text, read_json
-from seqampc.utils.log import renamed_keywords
 from seqampc.utils.provenance import provenance
 
 __all__ = ["ANCHOR_TOL", "FIRST_CANDIDATES", "POLICY_LABELS", "PROTOCOLS", "EvalConfig", "EvalResult",
@@ -383,7 +382,6 @@ class EvalResult:
         return self.metrics.get("figures", {})
 
 
-@renamed_keywords(say="log")
 def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
              log: Callable[[str], None] | None = None) -> EvalResult:
     """Evaluate the policy in ``run_dir`` on the test data ``data_dir``; write ``out_dir`` (see module doc).

@@ -33,7 +33,6 @@ from seqampc.expert.codegen import (CFLAGS, FALLBACK, build_cached, codegen_enab
                                     jit_options, problem_key)
 from seqampc.expert.feasibility import check_sequences
 from seqampc.systems.base import System
-from seqampc.utils.log import renamed_keywords
 
 __all__ = ["BACKENDS", "HESSIANS", "IPOPT_MUMPS", "STATUSES", "ExpertConfig", "ExpertResult", "RobustNMPC"]
 
@@ -627,7 +626,6 @@ class RobustNMPC:
         xN1 = s.step(xN, uN, pp)
         return np.vstack([X[1:], xN1[None]]), np.vstack([V[1:], tp.decision(tp.numpy, xN, uN)[None]])
 
-    @renamed_keywords(progress="on_step")
     def closed_loop(self, x0, p=None, steps: int = 10, *, on_step=None) -> list[ExpertResult]:
         """Receding-horizon simulation on the nominal model with warm starts; stops early on failure.
         ``on_step(t, result)`` is called after each solve (e.g. to advance a progress bar)."""

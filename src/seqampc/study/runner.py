@@ -26,7 +26,6 @@ from pathlib import Path
 
 from seqampc.study.presets import StudyConfig, SystemStudy
 from seqampc.utils.io import atomic_write_text
-from seqampc.utils.log import renamed_keywords
 from seqampc.utils.provenance import machine, provenance
 
 __all__ = ["StudyResult", "plan_stages", "run_name", "run_study"]
@@ -108,7 +107,6 @@ def _system(st: SystemStudy):
     return systems.make(st.system, preset=st.preset, **st.overrides)
 
 
-@renamed_keywords(say="log", report="write_report")
 def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = True, write_report: bool = True,
               log: Callable[[str], None] | None = None, threads: int | None = None) -> StudyResult:
     """Run (or continue) the study ``cfg`` in ``out``; returns a :class:`StudyResult`.

@@ -46,7 +46,6 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.utils.identity import require_same
 from seqampc.utils.io import read_json
-from seqampc.utils.log import renamed_keywords
 
 __all__ = ["LOSSES", "LR_SCHEDULES", "RECIPES", "TrainConfig", "TrainResult", "dataset_manifest", "paper_batch",
            "paper_recipe", "recipe", "resolve_device", "run_identity", "train"]
@@ -753,7 +752,6 @@ def _save_best(cfg: TrainConfig, run: Path, net, prog: _Progress, tr_ds, manifes
                                                     f"{prog.best['epoch']}", loss=cfg.loss)
 
 
-@renamed_keywords(report="log")
 def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[dict], None] | None = None,
           log: Callable[[str], None] | None = None) -> TrainResult:
     """Train (or resume training) a policy on ``data_dir``, early-stopping on ``val_dir``; writes ``out``.
