@@ -5,6 +5,8 @@
 # it into results/second/ with its report.
 #   studies/second.sh          # start or resume, niced, in the background; prints the pid
 #   studies/second.sh status   # is it running; stages done of planned
+#   studies/second.sh stop     # stop it cleanly before a session ends (SIGTERM: the stage records its time; a
+#                              # background job ignores SIGINT), then snapshot
 #   studies/second.sh snapshot # copy what is finished to results/second/ (+ PROGRESS.md): commit that before a stop
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,7 +26,13 @@ case "${1:-start}" in
     [ -f "$OUT/study.json" ] && .venv/bin/python -c "
 import sys; sys.path.insert(0, 'studies'); from pathlib import Path; import export_results as e
 print(e.progress(Path('$OUT'), Path('results/second')))" ;;
+  stop)
+    if [ -f "$OUT.pid" ] && kill -0 "$(cat "$OUT.pid")" 2>/dev/null; then
+      pkill -TERM -P "$(cat "$OUT.pid")" || true   # the study process under paper.sh; it stops its workers
+      while kill -0 "$(cat "$OUT.pid")" 2>/dev/null; do sleep 1; done
+      echo "stopped; finished work is kept (studies/second.sh resumes it)"
+    else echo "not running"; fi ;;
   snapshot)
     .venv/bin/python studies/export_results.py --progress "$OUT" results/second ;;
-  *) echo "usage: studies/second.sh [start|status|snapshot]" >&2; exit 2 ;;
+  *) echo "usage: studies/second.sh [start|status|stop|snapshot]" >&2; exit 2 ;;
 esac
