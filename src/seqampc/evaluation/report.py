@@ -719,26 +719,31 @@ def _table3(groups, notes: list[str]) -> list[str]:
     return out + _table(header, rows) + [""]
 
 
-def _table4(groups) -> list[str]:
-    with_paper = _with_paper(groups)
-    rows = []
-    for (s, p, f), es in groups.items():
+def _per_plant(groups):
+    """``((system, policy, fraction), entries, plant, eps, entries with that plant, {entry id: its closed-loop
+    section})`` for every group and every plant its evaluations ran, the nominal plant first (Tables 4, 4b)."""
+    for key, es in groups.items():
         plants = sorted({k for e in es for k in e.closed_loop_sections()}, key=lambda k: (k[0] != "nominal", k))
         for plant, eps in plants:
             pairs = [(e, e.closed_loop_sections()[(plant, eps)]) for e in es
                      if (plant, eps) in e.closed_loop_sections()]
-            ents = [e for e, _ in pairs]
-            by_id = {e.id: sec for e, sec in pairs}
-            st = _lookup(by_id, "reasons_pct")
-            ro = _lookup(by_id, "reasons_rollouts_pct")
-            pap = _paper_row("table4_reasons", s, p, f) if plant == "nominal" else {}
-            pl_name = plant if plant == "nominal" else f"{plant} (eps {eps:g})"
-            row = _head(s, p, f, ents) + [pl_name, _n_cell(ents, st)]
-            row += [_agg(ents, _pct(st, k)).cell() for k in ("state", "terminal", "cost")]
-            row += [_n_cell(ents, ro)] + [_agg(ents, _pct(ro, k)).cell() for k in ("state", "terminal", "cost")]
-            if with_paper:
-                row += [_paper(pap.get(k)) for k in ("state", "terminal", "cost")]
-            rows.append(row + [_src(ents)])
+            yield key, es, plant, eps, [e for e, _ in pairs], {e.id: sec for e, sec in pairs}
+
+
+def _table4(groups) -> list[str]:
+    with_paper = _with_paper(groups)
+    rows = []
+    for (s, p, f), es, plant, eps, ents, by_id in _per_plant(groups):
+        st = _lookup(by_id, "reasons_pct")
+        ro = _lookup(by_id, "reasons_rollouts_pct")
+        pap = _paper_row("table4_reasons", s, p, f) if plant == "nominal" else {}
+        pl_name = plant if plant == "nominal" else f"{plant} (eps {eps:g})"
+        row = _head(s, p, f, ents) + [pl_name, _n_cell(ents, st)]
+        row += [_agg(ents, _pct(st, k)).cell() for k in ("state", "terminal", "cost")]
+        row += [_n_cell(ents, ro)] + [_agg(ents, _pct(ro, k)).cell() for k in ("state", "terminal", "cost")]
+        if with_paper:
+            row += [_paper(pap.get(k)) for k in ("state", "terminal", "cost")]
+        rows.append(row + [_src(ents)])
     if not rows:
         return []
     header = list(_HEAD) + ["Plant", "n steps", "State [% steps]", "Term. [% steps]", "Cost [% steps]",
@@ -776,22 +781,16 @@ def _table4b(groups) -> list[str]:
     show ~100 % interventions under the strict gate); one row per group and plant, [] without closed-loop
     evaluations, a note when none records the split."""
     rows = []
-    for (s, p, f), es in groups.items():
-        plants = sorted({k for e in es for k in e.closed_loop_sections()}, key=lambda k: (k[0] != "nominal", k))
-        for plant, eps in plants:
-            pairs = [(e, e.closed_loop_sections()[(plant, eps)]) for e in es
-                     if (plant, eps) in e.closed_loop_sections()]
-            ents = [e for e, _ in pairs]
-            by_id = {e.id: sec for e, sec in pairs}
-            cl = _lookup(by_id)
-            n = _n_total(ents, cl)
-            cost = _agg(ents, _value(_lookup(by_id, "cost_ratio"), "mean", "mean_ci95", "n"))
-            pl_name = plant if plant == "nominal" else f"{plant} (eps {eps:g})"
-            row = _head(s, p, f, ents) + [pl_name, _DASH if n is None else str(n)]
-            row += [_agg(ents, _pct(cl, k)).cell() for k in ("intervention_steps_pct",) + _SPLIT_KEYS[:2]]
-            row += [_agg(ents, _pct(cl, k)).cell() for k in ("intervention_rollouts_pct",) + _SPLIT_KEYS[2:]]
-            row += [_agg(ents, _pct(cl, "naive_safe_pct")).cell(), cost.cell(2, row_n=n), _src(ents)]
-            rows.append(row)
+    for (s, p, f), es, plant, eps, ents, by_id in _per_plant(groups):
+        cl = _lookup(by_id)
+        n = _n_total(ents, cl)
+        cost = _agg(ents, _value(_lookup(by_id, "cost_ratio"), "mean", "mean_ci95", "n"))
+        pl_name = plant if plant == "nominal" else f"{plant} (eps {eps:g})"
+        row = _head(s, p, f, ents) + [pl_name, _DASH if n is None else str(n)]
+        row += [_agg(ents, _pct(cl, k)).cell() for k in ("intervention_steps_pct",) + _SPLIT_KEYS[:2]]
+        row += [_agg(ents, _pct(cl, k)).cell() for k in ("intervention_rollouts_pct",) + _SPLIT_KEYS[2:]]
+        row += [_agg(ents, _pct(cl, "naive_safe_pct")).cell(), cost.cell(2, row_n=n), _src(ents)]
+        rows.append(row)
     if not rows:
         return []
     title = ["## Table 4b: safety-driven and cost-only interventions", ""]
