@@ -108,10 +108,9 @@ def training_rate(name: str, batch: int, steps: int, rounds: int) -> dict:
 # --------------------------------------------------------------------------------------------------------------
 def train_and_evaluate(ab, variant: str, seed: int) -> dict:
     """Train (or find current) and evaluate one run at the ablation's budget; returns its row."""
-    from ablation import _run_current
+    from seqampc.artefacts import is_current
     from seqampc.evaluation import EvalConfig, evaluate, evaluation_identity
     from seqampc.training import TrainConfig, run_identity, train
-    from seqampc.utils.identity import is_current
 
     b = ab.b
     kind, pc = VARIANTS[variant]
@@ -121,7 +120,7 @@ def train_and_evaluate(ab, variant: str, seed: int) -> dict:
     tcfg = TrainConfig(**{**b.train, "policy": kind, "policy_config": pc}, seed=seed, device="cpu", progress=False)
     run = ab.out / "runs" / b.system / variant / f"s{seed}"
     ab.stages.run(f"{b.system}: train {variant} s{seed}", lambda: train(tcfg, tr, va, run),
-                  skip=_run_current(run, run_identity(tcfg, tr, va)))
+                  skip=is_current("run", run, lambda: run_identity(tcfg, tr, va)))
     rj = json.loads((run / "run.json").read_text())
     ecfg = EvalConfig(**b.evaluate, seed=0, figures=False, progress=False)
     edir = ab.out / "eval" / b.system / variant / f"s{seed}"

@@ -9,7 +9,7 @@ fixed test set, evaluation seed 0 for every configuration, so every configuratio
 disturbances), picks the best combination of levers by :func:`choose_best` (a rule, not by hand), trains and
 evaluates it, and renders ``RESULTS/ABLATION.md``. It drives the public API of the stages (``data.generate``,
 ``training.train``, ``evaluation.evaluate``; ``seqampc augment`` / ``seqampc aggregate`` through the CLI) and skips
-every stage whose artefact is current (``seqampc.utils.identity.is_current``, timed by the study runner's stage
+every stage whose artefact is current (``seqampc.artefacts.is_current``, the study's currency test; timed by its stage
 log), so a rerun after a crash or kill continues where it stopped; ``--systems`` splits the work over processes
 (each system has its own stage log ``OUT/stages_<system>.json``).
 
@@ -353,8 +353,8 @@ class Ablation:
     def __init__(self, b: SystemBudget, out: Path, results: Path, say=print, progress: bool = False,
                  tag: str = "") -> None:
         from seqampc import design, systems
+        from seqampc.artefacts import is_current
         from seqampc.study.runner import _Stages
-        from seqampc.utils.identity import is_current
 
         self.b, self.out, self.results, self.say, self.progress = b, Path(out), Path(results), say, progress
         self.system = systems.make(b.system, preset=b.preset)
@@ -383,8 +383,8 @@ class Ablation:
 
     def dataset(self, split: str, n: int, margin: bool) -> Path:
         from seqampc import data
+        from seqampc.artefacts import is_current
         from seqampc.expert import ExpertConfig
-        from seqampc.utils.identity import is_current
 
         name = split + ("_margin" if margin else "")
         expert = ExpertConfig(**self.b.expert, **(self.b.margin if margin else {}))
@@ -398,12 +398,16 @@ class Ablation:
 
     def augmented(self, base: Path, seed: int) -> Path:
         """``seqampc augment`` of ``base`` (one augmented set per base dataset; seed 0)."""
+        from seqampc.artefacts import is_current
+        from seqampc.data.augment import AugmentConfig, augment_identity
+
         a = self.b.augment
         out = base.with_name(f"{base.name}_aug_c{a['copies']}_s{a['tube_scale']:g}_{a['stages']}")
         cmd = ["augment", "--data", str(base), "--out", str(out), "--copies", str(a["copies"]),
                "--tube-scale", str(a["tube_scale"]), "--stages", a["stages"], "--seed", "0"]
+        cfg = AugmentConfig(copies=a["copies"], tube_scale=a["tube_scale"], stages=a["stages"], seed=0)  # = cmd's
         self.stages.run(f"{self.b.system}: augment {base.name}", lambda: _seqampc(cmd),
-                        skip=_complete_dataset(out))
+                        skip=is_current("dataset", out, lambda: augment_identity(base, cfg)))
         return out
 
     def train_config(self, cfg: Config, seed: int):
@@ -413,6 +417,7 @@ class Ablation:
 
     def run(self, cfg: Config, seed: int) -> Path:
         """Train (or find current) the run of ``cfg`` and ``seed``; returns the run folder."""
+        from seqampc.artefacts import is_current
         from seqampc.training import run_identity, train
 
         b = self.b
@@ -423,13 +428,16 @@ class Ablation:
         tcfg = self.train_config(cfg, seed)
         if cfg.dagger:
             return self.dagger(cfg, seed, data, va, run, tcfg)
-        current = _run_current(run, run_identity(tcfg, data, va))
         self.stages.run(f"{b.system}: train {cfg.folder()} s{seed}", lambda: train(tcfg, data, va, run),
-                        skip=current)
+                        skip=is_current("run", run, lambda: run_identity(tcfg, data, va)))
         return run
 
     def dagger(self, cfg: Config, seed: int, data, va: Path, run: Path, tcfg) -> Path:
         """``seqampc aggregate``: DAgger rounds from the trained run of the same data and loss (warm start)."""
+        from seqampc.aggregation import AggregateConfig
+        from seqampc.artefacts import is_current
+        from seqampc.artefacts.aggregation import aggregation_identity
+
         # the same data and loss without DAgger (and with the strict gate, which training does not see): a run
         base = dataclasses.replace(cfg, dagger=False, gate="strict", gamma=1.0, beyond_rule=False)
         same = next((c for c in single_levers(self.b) if c.signature() == base.signature()), None)
@@ -439,14 +447,15 @@ class Ablation:
         cmd = ["aggregate", "--run", str(start), "--data", str(first), "--val", str(va),
                "--out", str(run), "--seed", str(seed), "--workers", str(self.b.workers),
                *[a for k, v in d.items() for a in (f"--{k.replace('_', '-')}", str(v))]]
-        final = run / f"round_{d['rounds']}"
+        acfg = AggregateConfig(**d, seed=seed, workers=self.b.workers, progress=False)  # what cmd runs
         self.stages.run(f"{self.b.system}: dagger {cfg.folder()} s{seed}", lambda: _seqampc(cmd),
-                        skip=(final / "metrics.json").exists() and _run_done(final / "run"))
-        return final / "run"
+                        skip=is_current("aggregation", run, lambda: aggregation_identity(acfg, start, first, va),
+                                        rounds=acfg.rounds))
+        return run / f"round_{d['rounds']}" / "run"
 
     def evaluate(self, cfg: Config, seed: int, run: Path) -> dict:
+        from seqampc.artefacts import is_current
         from seqampc.evaluation import EvalConfig, evaluate, evaluation_identity
-        from seqampc.utils.identity import is_current
 
         b = self.b
         test = self.dataset("test", b.n_test, False)
@@ -520,30 +529,6 @@ class Ablation:
                                                            "same_as": same.name})
 
 
-def _run_current(run: Path, identity: dict) -> bool:
-    """``identity.is_current("run", ...)``, where a TrainConfig field that the run's recorded config lacks counts as
-    equal if ``identity`` has it at its default (a run trained before the field existed trained with the default:
-    fields added while the ablation ran, e.g. ``loss="mse"``, do not invalidate the finished runs)."""
-    from seqampc.training import TrainConfig
-    from seqampc.utils.identity import is_current
-
-    try:
-        found = json.loads((run / "run.json").read_text()).get("identity") or {}
-    except (OSError, ValueError):
-        return False
-    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
-    have = found.get("config", {})
-    cfg = {k: v for k, v in identity["config"].items() if k in have or defaults.get(k, object()) != v}
-    return is_current("run", run, dict(identity, config=cfg))
-
-
-def _run_done(run: Path) -> bool:
-    try:
-        return json.loads((run / "run.json").read_text()).get("status") == "done"
-    except (OSError, ValueError):
-        return False
-
-
 def _has_command(name: str) -> bool:
     exe = Path(sys.executable).parent / "seqampc"
     return subprocess.run([str(exe), name, "--help"], capture_output=True, check=False).returncode == 0
@@ -554,14 +539,6 @@ def _seqampc(args: list[str]) -> None:
     r = subprocess.run([str(exe), *args, "--quiet"], check=False)
     if r.returncode != 0:
         raise SystemExit(f"error: seqampc {' '.join(args)} failed with status {r.returncode}")
-
-
-def _complete_dataset(path: Path) -> bool:
-    try:
-        attrs = json.loads((path / "zarr.json").read_text())["attributes"]
-    except (OSError, ValueError, KeyError):
-        return False
-    return bool(attrs.get("complete"))
 
 
 def _write(path: Path, obj) -> None:

@@ -1,4 +1,5 @@
-"""seqampc.utils.identity: stable hashes, the cache root, "same config?" and "is this stage current?"."""
+"""seqampc.utils.identity: stable hashes, the cache root, "same config?"; seqampc.artefacts.is_current: "is this stage
+current?"."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from seqampc import design, systems
+from seqampc import artefacts, design, systems
 from seqampc.errors import SeqampcError
 from seqampc.utils import identity as ident
 
@@ -105,18 +106,18 @@ def test_is_current_design(get_design, tmp_path):
     path = design.artefact_path(s)
     want = design.identity(s)
     assert path.name == f"quadcopter-{s.config_hash()}-{want['config_hash']}.json" and path.exists()
-    assert ident.is_current("design", path, want)
-    assert not ident.is_current("design", path, design.identity(s, design.DesignConfig(n_grid=31)))
-    assert not ident.is_current("design", path, design.identity(systems.make("quadcopter", N=11)))
-    assert not ident.is_current("design", tmp_path / "missing.json", want)
+    assert artefacts.is_current("design", path, want)
+    assert not artefacts.is_current("design", path, design.identity(s, design.DesignConfig(n_grid=31)))
+    assert not artefacts.is_current("design", path, design.identity(systems.make("quadcopter", N=11)))
+    assert not artefacts.is_current("design", tmp_path / "missing.json", want)
     (tmp_path / "bad.json").write_text("{not json")
-    assert not ident.is_current("design", tmp_path / "bad.json", want)
+    assert not artefacts.is_current("design", tmp_path / "bad.json", want)
     with pytest.raises(ValueError, match="unknown stage"):
-        ident.is_current("deploy", path, want)
-    with pytest.raises(ValueError, match="samples"):
-        ident.is_current("dataset", tmp_path, {})
-    with pytest.raises(ValueError, match="samples"):
-        ident.is_current("design", path, want, samples=3)
+        artefacts.is_current("deploy", path, want)
+    with pytest.raises(ValueError, match="takes no keyword; got samples"):
+        artefacts.is_current("design", path, want, samples=3)
+    with pytest.raises(ValueError, match="takes samples; got rounds"):
+        artefacts.is_current("dataset", tmp_path, {}, rounds=3)
 
 
 def test_is_current_run_and_evaluation(tmp_path):
@@ -127,25 +128,25 @@ def test_is_current_run_and_evaluation(tmp_path):
     ev.mkdir()
     rid = {"config": {"lr": 0.001}, "system_hash": "h", "train": "t", "val": "v"}
     (run / "run.json").write_text(json.dumps({"status": "done", "identity": rid, "n_train": 8, "best_val_loss": 0.5}))
-    assert ident.is_current("run", run, rid)
-    assert not ident.is_current("run", run, {**rid, "train": "t2"})
-    assert not ident.is_current("run", tmp_path / "none", rid)
+    assert artefacts.is_current("run", run, rid)
+    assert not artefacts.is_current("run", run, {**rid, "train": "t2"})
+    assert not artefacts.is_current("run", tmp_path / "none", rid)
     cfg = EvalConfig(rollouts=4, expert_rollouts=2, progress=False)
     stored = json.loads(json.dumps(dataclasses.asdict(cfg))) | {"steps": 50, "duration": 2.5}
     (ev / "metrics.json").write_text(json.dumps({"eval_config": stored, "run_identity": rid}))
-    assert ident.is_current("evaluation", ev, evaluation_identity(cfg, run))
+    assert artefacts.is_current("evaluation", ev, evaluation_identity(cfg, run))
     other = EvalConfig(rollouts=5, expert_rollouts=2, progress=False)
-    assert not ident.is_current("evaluation", ev, evaluation_identity(other, run))
+    assert not artefacts.is_current("evaluation", ev, evaluation_identity(other, run))
     (run / "run.json").write_text(json.dumps({"status": "done", "identity": {**rid, "train": "t2"}}))
-    assert not ident.is_current("evaluation", ev, evaluation_identity(cfg, run))  # the run was retrained
+    assert not artefacts.is_current("evaluation", ev, evaluation_identity(cfg, run))  # the run was retrained
     # metrics written before run_identity was recorded: the run's n_train and best_val_loss decide
     (run / "run.json").write_text(json.dumps({"status": "done", "identity": rid, "n_train": 8, "best_val_loss": 0.5}))
     (ev / "metrics.json").write_text(json.dumps({"eval_config": stored,
                                                  "training": {"n_train": 8, "best_val_loss": 0.5}}))
-    assert ident.is_current("evaluation", ev, evaluation_identity(cfg, run))
+    assert artefacts.is_current("evaluation", ev, evaluation_identity(cfg, run))
     (run / "run.json").write_text(json.dumps({"status": "done", "identity": rid, "n_train": 9, "best_val_loss": 0.5}))
-    assert not ident.is_current("evaluation", ev, evaluation_identity(cfg, run))
-    assert not ident.is_current("evaluation", ev, evaluation_identity(cfg, tmp_path / "no_run"))
+    assert not artefacts.is_current("evaluation", ev, evaluation_identity(cfg, run))
+    assert not artefacts.is_current("evaluation", ev, evaluation_identity(cfg, tmp_path / "no_run"))
 
 
 @pytest.mark.skipif(not (RESULTS / "eval").is_dir(), reason="no committed results/")
@@ -195,9 +196,9 @@ def test_stage_clis_do_not_import_the_cli_module():
 
 
 def test_study_skips_exactly_the_current_stages(get_design, tmp_path):
-    """run_study asks is_current for every stage: a rerun skips all of them; a changed evaluation setting reruns
-    only the evaluations; a deleted run is retrained, and its evaluation stays current because the retrained run
-    has the same identity (same settings and datasets; training is deterministic on CPU) (tiny sizes, ~10 s)."""
+    """run_study asks artefacts.is_current for every stage: a rerun skips all of them; a changed evaluation setting
+    reruns only the evaluations; a deleted run is retrained, and its evaluation stays current because the retrained
+    run has the same identity (same settings and datasets; training is deterministic on CPU) (tiny sizes, ~10 s)."""
     import shutil
 
     from seqampc.study import run_study
@@ -239,14 +240,14 @@ def test_evaluation_identity_records_the_cost_gate(tmp_path):
     legacy = {k: v for k, v in stored.items() if k not in ("gate", "gamma")}
     for written in (stored, legacy):
         (ev / "metrics.json").write_text(json.dumps({"eval_config": written, "run_identity": rid}))
-        assert ident.is_current("evaluation", ev, evaluation_identity(cfg, run))
+        assert artefacts.is_current("evaluation", ev, evaluation_identity(cfg, run))
         for other in (EvalConfig(rollouts=4, expert_rollouts=2, gate="leq"),
                       EvalConfig(rollouts=4, expert_rollouts=2, gate="decrease", gamma=0.5)):
-            assert not ident.is_current("evaluation", ev, evaluation_identity(other, run))
+            assert not artefacts.is_current("evaluation", ev, evaluation_identity(other, run))
     dec = EvalConfig(rollouts=4, expert_rollouts=2, gate="decrease", gamma=0.5)
     (ev / "metrics.json").write_text(json.dumps({"eval_config": dataclasses.asdict(dec), "run_identity": rid}))
-    assert ident.is_current("evaluation", ev, evaluation_identity(dec, run))
-    assert not ident.is_current("evaluation", ev, evaluation_identity(EvalConfig(
+    assert artefacts.is_current("evaluation", ev, evaluation_identity(dec, run))
+    assert not artefacts.is_current("evaluation", ev, evaluation_identity(EvalConfig(
         rollouts=4, expert_rollouts=2, gate="decrease", gamma=1.0), run))
     with pytest.raises(SeqampcError, match="gate must be one of"):
         EvalConfig(gate="<")

@@ -13,7 +13,7 @@ import pytest
 from conftest import cli_error_line
 from test_deploy import assert_same, proposals, scenario
 
-from seqampc import cli, data, deploy, systems
+from seqampc import artefacts, cli, data, deploy, systems
 from seqampc.design.tube import TubeProblem
 from seqampc.errors import SeqampcError
 from seqampc.evaluation import EvalConfig, evaluate, evaluation_identity
@@ -21,7 +21,6 @@ from seqampc.evaluation.closed_loop import simulate
 from seqampc.evaluation.evaluate import ANCHOR_TOL, _first_candidates, protocol_settings
 from seqampc.expert import RobustNMPC, check_sequences
 from seqampc.safety import SafetyFilter, initial_candidate
-from seqampc.utils import identity as ident
 
 
 def _raw_g(s, x0, U, p):
@@ -273,15 +272,15 @@ def test_paper_and_anchor_evaluations(sets, tmp_path):
                                            for i in range(len(z["index"])))
     # each is current for its own settings only
     for ev, cfg, other in (("paper", paper, anchor), ("anchor", anchor, paper)):
-        assert ident.is_current("evaluation", tmp_path / ev, evaluation_identity(cfg, run))
-        assert not ident.is_current("evaluation", tmp_path / ev, evaluation_identity(other, run))
+        assert artefacts.is_current("evaluation", tmp_path / ev, evaluation_identity(cfg, run))
+        assert not artefacts.is_current("evaluation", tmp_path / ev, evaluation_identity(other, run))
     # a metrics file written before the protocol was recorded is a paper evaluation
     m = json.loads((tmp_path / "paper" / "metrics.json").read_text())
     for k in ("protocol", "first_candidate"):
         m["eval_config"].pop(k)
     (tmp_path / "paper" / "metrics.json").write_text(json.dumps(m))
-    assert ident.is_current("evaluation", tmp_path / "paper", evaluation_identity(paper, run))
-    assert not ident.is_current("evaluation", tmp_path / "paper", evaluation_identity(anchor, run))
+    assert artefacts.is_current("evaluation", tmp_path / "paper", evaluation_identity(paper, run))
+    assert not artefacts.is_current("evaluation", tmp_path / "paper", evaluation_identity(anchor, run))
     # the paper protocol evaluates on the anchor test scenarios too (same system hash), the anchor one refuses ours
     evaluate(run, sets / "test_anchor", tmp_path / "paper2", paper)
     with pytest.raises(SeqampcError, match=r"--preset anchor --split test") as ei:

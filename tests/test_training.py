@@ -65,13 +65,17 @@ def test_overfits_tiny_dataset(kin, tmp_path, kind):
     meta = json.loads((tmp_path / "run" / "policy.json").read_text())
     assert meta["system_hash"] == ds.system.config_hash() and meta["design_hash"] == ds.attrs["design_hash"]
     assert meta["dataset_manifest_hash"] and meta["provenance"]["git_commit"] and meta["normalization"]
+    from seqampc.artefacts import is_current
     from seqampc.training import run_identity
-    from seqampc.utils.identity import is_current
 
     ident = run_identity(cfg, tr, tr)  # the run's identity: in policy.json and run.json, and the run is current
     assert meta["run_identity"] == json.loads((tmp_path / "run" / "run.json").read_text())["identity"] == ident
     assert ident["train"] == ident["val"] == meta["dataset_manifest_hash"] == ds.manifest()["hash"]
     assert is_current("run", tmp_path / "run", ident)
+    from seqampc.artefacts import RunArtefact
+
+    rec = RunArtefact.open(tmp_path / "run")  # the layout train writes now: schema 2, with what it was trained on
+    assert rec.raw["schema"] == RunArtefact.schema == 2 and rec.content["train"][0]["hash"] == ident["train"]
     assert not is_current("run", tmp_path / "run", run_identity(dataclasses.replace(cfg, lr=cfg.lr * 2), tr, tr))
     lines = (tmp_path / "run" / "curves.csv").read_text().splitlines()
     assert lines[0] == "epoch,train_loss,val_loss,lr,wall_time" and len(lines) == r.epochs_run + 2

@@ -7,7 +7,8 @@
 
 The rounds: :mod:`seqampc.aggregation.loop`; labelling given states: :mod:`seqampc.data.label`; the warm start:
 :mod:`seqampc.training.warm`; the ``seqampc aggregate`` command: :mod:`seqampc.aggregation.command`;
-:func:`is_finished` tells whether a rounds folder is complete for a config (the study's skip test).
+:func:`is_finished` tells whether a rounds folder is complete for a config (the currency test of its record,
+:class:`seqampc.artefacts.AggregationArtefact`, which the study asks too).
 """
 
 from seqampc.aggregation.loop import (AggregateConfig, AggregateResult, RoundResult, aggregate, collect_states,

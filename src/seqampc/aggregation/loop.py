@@ -244,15 +244,10 @@ def collect_states(s, results, p, *, stride: int = 1, dedup: float = 1e-3) -> tu
 # ---------------------------------------------------------------------------------------------------------------
 def _open_dir(out: Path, identity: dict) -> None:
     """Create ``out`` with ``aggregate.json``, or check that the one there has ``identity`` (one line if not)."""
-    from seqampc.utils.identity import require_same
+    from seqampc.artefacts.aggregation import AggregationArtefact, payload
 
-    meta = out / "aggregate.json"
-    if meta.exists():
-        try:
-            found = json.loads(meta.read_text()).get("identity") or {}
-        except ValueError:
-            raise SeqampcError(f"{meta} is corrupt; delete {out} to start over") from None
-        require_same("DAgger folder", identity, found, f"--out {out}", f"choose another --out or delete {out}")
+    if AggregationArtefact.meta_file(out).exists():
+        AggregationArtefact.open(out).require(identity, f"--out {out}", f"choose another --out or delete {out}")
         return
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise SeqampcError(f"--out {out} exists and is not a `seqampc aggregate` folder; choose another --out or "
@@ -260,31 +255,19 @@ def _open_dir(out: Path, identity: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
     from seqampc.utils.provenance import provenance
 
-    atomic_write_text(meta, json.dumps({"format": "seqampc-aggregate", "identity": identity,
-                                        "provenance": provenance(identity["config"]["seed"])}, indent=1))
-
-
-def _identity(cfg: AggregateConfig, run: Path, ds, val) -> dict:
-    from seqampc.training.warm import source_identity
-
-    return json.loads(json.dumps({"config": cfg.identity(), "run": source_identity(run), "data": ds.manifest()["hash"],
-                                  "val": val.manifest()["hash"]}))
+    atomic_write_text(AggregationArtefact.meta_file(out),
+                      json.dumps(payload(identity, provenance(identity["config"]["seed"])), indent=1))
 
 
 def is_finished(out, run_dir, data_dir, val_dir, cfg: AggregateConfig) -> bool:
     """True iff :func:`aggregate` with these arguments would change nothing in ``out``: its ``aggregate.json``
-    holds this identity and rounds ``1 .. cfg.rounds`` have their ``metrics.json`` (never raises: a missing,
-    foreign or unreadable folder is not finished, and :func:`aggregate` itself says what is wrong)."""
-    from seqampc import data
+    holds this identity and rounds ``1 .. cfg.rounds`` have their ``metrics.json`` (the currency test of
+    :class:`seqampc.artefacts.AggregationArtefact`; never raises: a missing, foreign or unreadable folder is not
+    finished, and :func:`aggregate` itself says what is wrong)."""
+    from seqampc.artefacts.aggregation import AggregationArtefact, aggregation_identity
 
-    out = Path(out)
-    try:
-        found = json.loads((out / "aggregate.json").read_text()).get("identity")
-        ds, val = data.open_union(data_dir, "--data"), data.open_union(val_dir, "--val")
-        same = found == _identity(cfg, Path(run_dir), ds, val)
-    except (OSError, ValueError, KeyError, TypeError, AttributeError, SeqampcError):
-        return False
-    return same and all((out / f"round_{k}" / "metrics.json").is_file() for k in range(1, cfg.rounds + 1))
+    return AggregationArtefact.is_current(out, lambda: aggregation_identity(cfg, Path(run_dir), data_dir, val_dir),
+                                          rounds=cfg.rounds)
 
 
 def _collect(cfg: AggregateConfig, k: int, policy, ds, starts, rd: Path, expert, say) -> tuple[dict, dict]:
@@ -391,25 +374,21 @@ def aggregate(run_dir, data_dir, val_dir, out, cfg: AggregateConfig | None = Non
     ``out`` (module docstring); ``log(message)`` receives one-line progress messages (None: silent). Returns an
     :class:`AggregateResult` (one :class:`RoundResult` per round, finished earlier or now)."""
     from seqampc import data
+    from seqampc.artefacts.aggregation import aggregation_identity
+    from seqampc.artefacts.run import source_dir, stored_train_config
     from seqampc.expert import RobustNMPC
     from seqampc.policies.checkpoint import read_meta
-    from seqampc.policies.rnn import LEGACY_TOPOLOGY
     from seqampc.training import TrainConfig
-    from seqampc.training.warm import source_dir
 
     cfg = cfg or AggregateConfig()
     say = log or (lambda m: None)
     run = source_dir(run_dir, "--run")
     ds, val = data.open_union(data_dir, "--data"), data.open_union(val_dir, "--val")  # one line if missing
     data.check_compatible(ds, val)
-    meta = read_meta(run)
-    tc = dict(meta.get("train_config") or {})
-    if meta.get("kind") == "rnn" and "topology" not in meta.get("policy_config", {}):
-        # a run from before RNNConfig.topology trained the stacked network (its run identity: unchanged)
-        tc["policy_config"] = {**(tc.get("policy_config") or {}), "topology": LEGACY_TOPOLOGY}
+    tc = stored_train_config(read_meta(run))  # (a run from before RNNConfig.topology: the stacked network)
     train_cfg = TrainConfig(**{k: v for k, v in tc.items() if k in {f.name for f in dataclasses.fields(TrainConfig)}})
     out = Path(out)
-    _open_dir(out, _identity(cfg, run, ds, val))
+    _open_dir(out, aggregation_identity(cfg, run, ds, val))
     results, prev = [], run
     for k in range(1, cfg.rounds + 1):
         rd = out / f"round_{k}"

@@ -40,7 +40,7 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.utils.lock import folder_lock
 
-__all__ = ["STAGES", "AugmentConfig", "AugmentSummary", "augment", "augment_chunk", "tube_radii"]
+__all__ = ["STAGES", "AugmentConfig", "AugmentSummary", "augment", "augment_chunk", "augment_identity", "tube_radii"]
 
 STAGES = ("0", "all")
 CHECKS = ("expert", "design")
@@ -168,22 +168,24 @@ def augment_chunk(system, design, problem, cfg: AugmentConfig, index: int, rows:
 
 def _describe(ds, cfg: AugmentConfig):
     """``(identity, meta)`` of the augmented dataset of source ``ds`` (see the module docstring)."""
-    from seqampc.data.storage import IDENTITY_KEYS
+    from seqampc.artefacts.dataset import augmented_identity
     from seqampc.utils.provenance import provenance
 
     a = ds.attrs
-    identity = {k: a.get(k) for k in IDENTITY_KEYS}
-    expert = dict(a["expert"])
-    if cfg.check == "design":
-        expert = {k: v for k, v in expert.items() if k not in ("stage_margin", "terminal_eta")}
-    identity.update(expert=expert, seed=int(cfg.seed), chunk_size=int(cfg.chunk_rows))
-    identity["augment"] = {"source": ds.manifest()["hash"], "copies": int(cfg.copies),
-                           "tube_scale": float(cfg.tube_scale), "stages": cfg.stages, "check": cfg.check,
-                           "source_expert": a["expert"]}
+    identity = augmented_identity(ds, cfg)
     meta = {k: a[k] for k in ("system", "design", "status_names", "sizes")}
     meta.update(system_modules=a.get("system_modules") or [], optional_arrays=["origin", "stage"],
                 provenance=provenance(cfg.seed), source_path=str(ds.path.resolve()))
     return identity, meta
+
+
+def augment_identity(source, config: AugmentConfig | None = None, **fields) -> dict:
+    """The identity of the dataset :func:`augment` writes from the dataset folder ``source`` (what its currency
+    test, ``seqampc.artefacts.is_current("dataset", out, ...)``, compares)."""
+    from seqampc.artefacts.dataset import augmented_identity
+    from seqampc.data.storage import open_dataset
+
+    return augmented_identity(open_dataset(source), config or AugmentConfig(**fields))
 
 
 def augment(source, out, config: AugmentConfig | None = None, *, progress: bool = False,

@@ -25,26 +25,14 @@ import numpy as np
 
 from seqampc.data.executors import STATUS_NAMES, make_executor
 from seqampc.data.sampling import check_seed, check_split, sample_chunk
-from seqampc.data.storage import (
-    FORMAT_VERSION,
-    REJECTED_ARRAYS,
-    SAMPLE_ARRAYS,
-    Dataset,
-    DatasetWriter,
-    design_hash,
-    trailing_shapes,
-)
+from seqampc.artefacts.dataset import DEFAULT_CHUNK_SIZE, DatasetArtefact, dataset_identity
+from seqampc.data.storage import REJECTED_ARRAYS, SAMPLE_ARRAYS, Dataset, DatasetWriter, trailing_shapes
 from seqampc.data.verify import expert_problem, verify_samples
 from seqampc.errors import SeqampcError
-from seqampc.utils.identity import is_current as stage_is_current
 from seqampc.utils.identity import require_same, stable_hash
 from seqampc.utils.lock import LOCK_NAME, folder_lock
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "AttemptBudget", "GenerationSummary", "dataset_identity", "generate", "is_current"]
-
-DEFAULT_CHUNK_SIZE = 32
-"""Attempts per chunk (part of the dataset's identity: changing it changes which samples are drawn)."""
-
 
 @dataclass(frozen=True)
 class AttemptBudget:
@@ -141,25 +129,12 @@ def _positive_int(name: str, v) -> int:
     return int(v)
 
 
-def dataset_identity(system, design, expert_config=None, *, seed: int = 0, split: str = "train",
-                     chunk_size: int = DEFAULT_CHUNK_SIZE) -> dict:
-    """The fields that define a dataset's content (stored in its attrs; ``storage.IDENTITY_KEYS``): two datasets
-    with the same identity hold the same samples in the same order, so one can extend the other."""
-    from seqampc.expert import ExpertConfig
-
-    check_split(split)
-    return {"format_version": FORMAT_VERSION, "system_config": system.config_dict(),
-            "system_hash": system.config_hash(), "design_hash": design_hash(design.to_dict()),
-            "expert": (expert_config or ExpertConfig()).identity(), "seed": check_seed(seed),
-            "split": split, "chunk_size": chunk_size}
-
-
 def is_current(path, samples: int, identity: dict) -> bool:
     """True iff ``path`` holds a complete dataset of ``identity`` (:func:`dataset_identity`) with at least
     ``samples`` samples: :func:`generate` with those arguments would have nothing to add. Never raises: a missing,
     unreadable or foreign folder, or a dataset of another identity, is simply not current (``generate`` then
-    says in one line what is wrong). The same test as ``seqampc.utils.identity.is_current("dataset", ...)``."""
-    return stage_is_current("dataset", path, identity, samples=samples)
+    says in one line what is wrong). The same test as ``seqampc.artefacts.is_current("dataset", ...)``."""
+    return DatasetArtefact.is_current(path, identity, samples=samples)
 
 
 def _check_arguments(samples, chunk_size, seed, split, executor, workers):

@@ -23,6 +23,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from seqampc.artefacts.dataset import labelled_identity
 from seqampc.data.generate import DEFAULT_CHUNK_SIZE, GenerationSummary, _concat, _describe, _positive_int, _split_chunk
 from seqampc.data.storage import DatasetWriter, trailing_shapes
 from seqampc.utils.lock import folder_lock
@@ -61,8 +62,7 @@ def label_identity(system, design, expert_config, x0, p, *, round: int, seed: in
     """The identity of the dataset :func:`label` writes for these arguments (``design`` resolved, not None)."""
     x0, p = _states(system, x0, p)
     _, identity, _ = _describe(system, design, expert_config, seed, "train", chunk_size)
-    identity["labels"] = {"states_hash": states_hash(x0, p), "n_states": int(x0.shape[0]), "round": int(round)}
-    return identity
+    return labelled_identity(identity, states_hash(x0, p), x0.shape[0], round)
 
 
 def label(system, x0, p, out, *, round: int = 1, seed: int = 0, chunk_size: int = DEFAULT_CHUNK_SIZE,  # noqa: A002
@@ -87,7 +87,7 @@ def label(system, x0, p, out, *, round: int = 1, seed: int = 0, chunk_size: int 
     chunk_size = _positive_int("--chunk-size", chunk_size)
     say = log or (lambda m: None)
     d, identity, meta = _describe(system, design, expert_config, seed, "train", chunk_size)
-    identity["labels"] = {"states_hash": states_hash(x0, p), "n_states": int(x0.shape[0]), "round": int(round)}
+    identity = labelled_identity(identity, states_hash(x0, p), x0.shape[0], round)
     meta["optional_arrays"] = ["round"]
     n_chunks = -(-x0.shape[0] // chunk_size)
     t0 = time.perf_counter()

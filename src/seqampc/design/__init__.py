@@ -9,7 +9,8 @@ The artefact is a JSON file named ``<system>-<system hash>-<design config hash>.
 (``$SEQAMPC_CACHE/designs``, default ``~/.cache/seqampc/designs``; :mod:`seqampc.utils.identity`), holding every
 matrix, the verification margins, the full system and design config, timings and package versions
 (``format_version`` :data:`FORMAT_VERSION`). Its identity (:func:`identity`, :meth:`RobustDesign.identity`) is the
-system name, system hash and design config hash.
+system name, system hash and design config hash; the file's layout and its currency test are its record's
+(:class:`seqampc.artefacts.DesignArtefact`).
 
 The file also stores its ``content_hash`` (the design's content identity, the ``design_hash`` datasets record),
 checked on every load: a design edited by hand or damaged in a copy (``rho``, ``K_delta`` or ``alpha`` changed in
@@ -28,18 +29,19 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
+from seqampc.artefacts import design as record
 from seqampc.design.robust import DesignConfig, RobustDesign, compute_design
 from seqampc.design.tube import TubeProblem
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
-from seqampc.utils.identity import cache_root, design_config_hash, require_same
+from seqampc.utils.identity import cache_root, require_same
 from seqampc.utils.io import atomic_write_text
 from seqampc.utils.provenance import provenance
 
 __all__ = ["FORMAT_VERSION", "DesignConfig", "RobustDesign", "TubeProblem", "artefact_path", "cache_dir",
            "compute_design", "get", "identity", "load"]
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = record.SCHEMA
 """Version of the design file: 2 adds the ``content_hash`` checked on load (and the designs of the LMI back-off);
 files of version 1 are recomputed by :func:`get` and refused by :func:`load`."""
 
@@ -52,15 +54,13 @@ def cache_dir() -> Path:
 def identity(system: System, config: DesignConfig | None = None) -> dict:
     """The identity of the design of ``system`` under ``config``: ``{"system", "system_hash", "config_hash"}``
     (what :meth:`RobustDesign.identity` of that design returns, less its ``content_hash``)."""
-    return {"system": system.name, "system_hash": system.config_hash(),
-            "config_hash": design_config_hash(config or DesignConfig())}
+    return record.identity_for(system, config or DesignConfig())
 
 
 def artefact_path(system: System, config: DesignConfig | None = None, directory: Path | None = None) -> Path:
     """``<directory>/<system>-<system hash>-<design config hash>.json`` (default directory :func:`cache_dir`)."""
-    ident = identity(system, config)
     d = Path(directory) if directory is not None else cache_dir()
-    return d / f"{system.name}-{ident['system_hash']}-{ident['config_hash']}.json"
+    return d / record.file_name(identity(system, config))
 
 
 def load(path: str | os.PathLike, system: System | None = None) -> RobustDesign:
@@ -110,8 +110,7 @@ def get(system: System, config: DesignConfig | None = None, *, directory: Path |
             if log is not None:
                 log(f"recomputing the design: {exc}")
     design = compute_design(system, cfg, log=log)
-    payload = {"format": "seqampc-design", "format_version": FORMAT_VERSION, "design": design.to_dict(),
-               "content_hash": design.identity()["content_hash"], "provenance": provenance()}
+    payload = record.payload(design.to_dict(), provenance())
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(path, json.dumps(payload, indent=1, allow_nan=False))

@@ -228,7 +228,7 @@ class RobustDesign:
         """``{"system", "system_hash", "config_hash", "content_hash"}`` (:mod:`seqampc.utils.identity`): the
         config hash names the cached artefact file (None for a design without its recorded config); the content
         hash (no timings) is the ``design_hash`` that datasets and policies store."""
-        from seqampc.utils.identity import design_identity
+        from seqampc.artefacts.design import design_identity
 
         return design_identity(self.to_dict())
 

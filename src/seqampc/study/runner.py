@@ -126,12 +126,12 @@ def run_study(cfg: StudyConfig, out, *, device: str = "auto", progress: bool = T
 def _data_stages(cfg: StudyConfig, st: SystemStudy, system, ddir: Path, stages: _Stages, progress: bool, say):
     """The design and dataset stages of one system; returns the design and ``{protocol: test set folder}``."""
     from seqampc import data, design
-    from seqampc.utils.identity import is_current
+    from seqampc.artefacts import is_current
 
     name = st.system
     # every stage is skipped exactly when its artefact is finished with the identity this run would give it
-    # (seqampc.utils.identity.is_current); else the stage runs, and continues its artefact or says in one
-    # line what differs (a finished run on other data is refused, so a changed preset never reuses it)
+    # (seqampc.artefacts.is_current, the one currency test); else the stage runs, and continues its artefact or
+    # says in one line what differs (a finished run on other data is refused, so a changed preset never reuses it)
     done = is_current("design", design.artefact_path(system), design.identity(system))
     dsg = stages.run(f"{name}: design", lambda: design.get(system), skip=done) or design.get(system)
     expert = st.expert_config()
@@ -228,13 +228,13 @@ def _run_stages(cfg: StudyConfig, st: SystemStudy, out: Path, tests: dict, stage
 
 def _train_stage(st: SystemStudy, stages: _Stages, tcfg, out: Path, run: Path, rn: str) -> None:
     """``<system>: train <run>`` (skipped when the run is finished with this identity)."""
+    from seqampc.artefacts import is_current
     from seqampc.training import run_identity, train
-    from seqampc.utils.identity import is_current
 
     ddir = out / "data" / st.system
+    # the identity opens and checks both datasets: computed only for a finished run
     stages.run(f"{st.system}: train {rn}", lambda: train(tcfg, ddir / "train", ddir / "val", run),
-               skip=(run / "run.json").exists()  # (the identity opens and checks both datasets)
-               and is_current("run", run, run_identity(tcfg, ddir / "train", ddir / "val")))
+               skip=is_current("run", run, lambda: run_identity(tcfg, ddir / "train", ddir / "val")))
 
 
 def _dagger_stage(cfg: StudyConfig, st: SystemStudy, stages: _Stages, out: Path, start: Path, adir: Path, rn: str,
@@ -242,21 +242,24 @@ def _dagger_stage(cfg: StudyConfig, st: SystemStudy, stages: _Stages, out: Path,
     """``<system>: dagger <run>``: the DAgger rounds of ``improved["dagger"]`` from the trained run ``start`` into
     the rounds folder ``adir`` (:func:`seqampc.aggregation.aggregate`: resumable; skipped when every round is
     finished with this identity); returns the last round's run."""
-    from seqampc.aggregation import aggregate, is_finished
+    from seqampc.aggregation import aggregate
+    from seqampc.artefacts import is_current
+    from seqampc.artefacts.aggregation import aggregation_identity
 
     ddir = out / "data" / st.system
     acfg = st.dagger_config(seed, workers=cfg.workers, progress=progress)
     data, val = ddir / "train", ddir / "val"
     stages.run(f"{st.system}: dagger {rn}", lambda: aggregate(start, data, val, adir, acfg, log=say),
-               skip=is_finished(adir, start, data, val, acfg))
+               skip=is_current("aggregation", adir, lambda: aggregation_identity(acfg, start, data, val),
+                               rounds=acfg.rounds))
     return adir / f"round_{acfg.rounds}" / "run"
 
 
 def _eval_stages(st: SystemStudy, stages: _Stages, out: Path, tests: dict, run: Path, rn: str, seed: int,
                  imp: bool, progress: bool, say) -> list[Path]:
     """``<system>: evaluate <run>[_anchor]`` of ``run`` under every protocol in ``tests``; returns the EVAL folders."""
+    from seqampc.artefacts import is_current
     from seqampc.evaluation import evaluate, evaluation_identity
-    from seqampc.utils.identity import is_current
 
     evals = []
     for proto, test in tests.items():

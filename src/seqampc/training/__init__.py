@@ -7,7 +7,9 @@
 >>> recipe("paper", "quadcopter", epochs=200).batch_size          # the paper's recipe: MAE, lr 1e-3, batch
 6250
 
-The loop: :mod:`seqampc.training.loop`; the ``seqampc train`` command: :mod:`seqampc.training.command`.
+The loop: :mod:`seqampc.training.loop` (its data: :mod:`seqampc.training.sources`; curves:
+:mod:`seqampc.training.curves`; the run's record and identity: :mod:`seqampc.artefacts.run`); the ``seqampc train``
+command: :mod:`seqampc.training.command`.
 """
 
 from seqampc.training.loop import (

@@ -31,9 +31,7 @@ training (:func:`paper_recipe`: MAE, constant lr 1e-3, batch 6,250 / 1,000, pati
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import json
 import math
 import time
@@ -43,9 +41,17 @@ from pathlib import Path
 
 import numpy as np
 
+from seqampc.artefacts.run import FORMAT as RUN_FORMAT
+from seqampc.artefacts.run import RUN_FILE as _RUN
+from seqampc.artefacts.run import SCHEMA as RUN_SCHEMA
+from seqampc.artefacts.run import content_identity, describe, open_for_training, run_identity
 from seqampc.errors import SeqampcError
-from seqampc.utils.identity import require_same
-from seqampc.utils.io import read_json
+from seqampc.training.curves import plot_curves
+from seqampc.training.curves import write_curves as _write_curves
+from seqampc.training.sources import Source as _Source
+from seqampc.training.sources import imitation_loss, subset_indices  # noqa: F401 -- importable from here as before
+from seqampc.training.sources import mean_loss as _evaluate
+from seqampc.training.sources import splits as _splits
 
 __all__ = ["LOSSES", "LR_SCHEDULES", "RECIPES", "TrainConfig", "TrainResult", "dataset_manifest", "paper_batch",
            "paper_recipe", "recipe", "resolve_device", "run_identity", "train"]
@@ -58,7 +64,6 @@ _OFF = {"loss": "mse", "feasibility_weight": 0.0, "terminal_weight": 0.0, "feasi
         "cost_weight": 0.0}
 """The loss fields' defaults, left out of the run identity when unchanged."""
 _STATE = "last.pt"
-_RUN = "run.json"
 _NOT_IDENTITY = ("epochs", "device", "progress", "checkpoint_every", "memory_limit_gb")
 """TrainConfig fields that may change when a run is resumed."""
 
@@ -178,7 +183,7 @@ class TrainConfig:
             pc.pop("topology", None)
             out["policy_config"] = pc if topology == LEGACY_TOPOLOGY else {**pc, "topology": topology}
         if self.init_from:
-            from seqampc.training.warm import source_identity
+            from seqampc.artefacts.run import source_identity
 
             out["init_from"] = source_identity(self.init_from)
         return out
@@ -275,175 +280,6 @@ def dataset_manifest(ds) -> dict:
     return ds.manifest()
 
 
-def _open(path, what: str):
-    """The dataset ``path`` (a path, or a sequence of paths read as one: :func:`seqampc.data.open_union`), each
-    part non-empty and every chunk of its rows decodable (a damaged file fails here, not mid-training)."""
-    from seqampc.data.union import as_paths, open_union
-
-    if path is None:
-        raise SeqampcError(f"{what} dataset missing; pass --{what} DIR")
-    ds = open_union(path, what)
-    for part, p in zip(getattr(ds, "parts", [ds]), as_paths(path)):
-        if len(part) == 0:
-            raise SeqampcError(f"{what} dataset {p} is empty; (re)run `seqampc generate` for it")
-    ds.check_integrity()
-    return ds
-
-
-def subset_indices(M: int, fraction: float, seed: int) -> np.ndarray:
-    """Sorted indices of the ``fraction`` subset: a prefix of a seeded permutation (nested across fractions)."""
-    n = max(1, math.ceil(fraction * M - 1e-9))
-    if n >= M:
-        return np.arange(M)
-    return np.sort(np.random.default_rng([seed, 0x5EB]).permutation(M)[:n])
-
-
-class _Source:
-    """Minibatches ``(x, p, y)`` of one split (float32 tensors on ``device``), in memory or streamed."""
-
-    def __init__(self, ds, idx: np.ndarray, target: str, device, in_memory: bool, block: int) -> None:
-        self.ds, self.idx, self.key, self.device, self.in_memory, self.block = ds, idx, target, device, in_memory, block
-        self.n = int(idx.size)
-        self.n_p = ds.p.shape[1]
-        if in_memory:
-            self.tensors = self._read(idx)
-
-    def _read(self, idx: np.ndarray):
-        import torch
-
-        full = idx.size == len(self.ds) and idx.size and idx[0] == 0 and idx[-1] == idx.size - 1
-        sel = slice(None) if full else idx
-        arrs = [np.asarray(self.ds.x0[sel]), np.asarray(self.ds.p[sel]), np.asarray(getattr(self.ds, self.key)[sel])]
-        return [torch.as_tensor(a, dtype=torch.float32).to(self.device) for a in arrs]
-
-    def _blocks(self, gen):
-        import torch
-
-        if self.in_memory:
-            yield self.tensors
-            return
-        starts = list(range(0, self.n, self.block))
-        if gen is not None:
-            starts = [starts[i] for i in torch.randperm(len(starts), generator=gen).tolist()]
-        for s in starts:
-            yield self._read(self.idx[s: s + self.block])
-
-    def batches(self, batch_size: int, gen=None):
-        """Yield ``(x, p or None, y)``; shuffled with ``gen`` (a CPU torch.Generator), in order without."""
-        import torch
-
-        for x, p, y in self._blocks(gen):
-            n = x.shape[0]
-            order = torch.randperm(n, generator=gen).to(x.device) if gen is not None else None
-            for s in range(0, n, batch_size):
-                j = order[s: s + batch_size] if order is not None else slice(s, s + batch_size)
-                yield x[j], (p[j] if self.n_p else None), y[j]
-
-    def moments(self):
-        """Streaming input/target moments of this split (for the normalisation; float64)."""
-        import torch
-
-        from seqampc.policies.normalize import RunningMoments
-
-        mi = RunningMoments(self.ds.x0.shape[1] + self.n_p)
-        mo = RunningMoments(self.ds.U.shape[2])
-        for x, p, y in self._blocks(None):
-            z = x if not self.n_p else torch.cat([x, p], dim=1)
-            mi.update(z.double().cpu().numpy())
-            mo.update(y.double().cpu().numpy())
-        return mi, mo
-
-
-def imitation_loss(err, kind: str = "mse"):
-    """The imitation loss of errors ``err [B, N, nu]`` (normalised target units) per sample ``[B]``: the mean
-    over stages and inputs of ``err^2`` ("mse") or ``|err|`` ("mae")."""
-    return (err.square() if kind == "mse" else err.abs()).mean(dim=(-1, -2))
-
-
-def _evaluate(net, source: _Source, batch_size: int, kind: str = "mse", penalty=None) -> tuple[float, dict]:
-    """``(mean imitation loss, parts)`` of ``net`` on ``source`` (no gradient); ``parts`` (only with a
-    ``penalty``): the mean penalty components and the share of proposals whose nominal rollout is feasible
-    (``"feasible"``, :meth:`seqampc.training.feasibility.FeasibilityPenalty.parts`)."""
-    import torch
-
-    net.eval()
-    total, n, sums = 0.0, 0, {}
-    with torch.no_grad():
-        for x, p, y in source.batches(max(batch_size, 4096)):
-            out = net(x, p)
-            total += float(imitation_loss((out - net.normalize_target(y)).double(), kind).sum())
-            n += x.shape[0]
-            if penalty is not None:
-                parts = penalty.parts(x, net.denormalize(out), p, label=y)
-                for k, v in parts.items():  # "feasible" is per sample, the components are batch means
-                    add = float(v.double().sum()) if k == "feasible" else float(v) * x.shape[0]
-                    sums[k] = sums.get(k, 0.0) + add
-    return total / max(n, 1), {k: v / max(n, 1) for k, v in sums.items()}
-
-
-def _write_curves(run: Path, rows: list[dict]) -> None:
-    from seqampc.utils.io import atomic_write_text
-
-    buf = io.StringIO()
-    base = ["epoch", "train_loss", "val_loss", "lr", "wall_time"]
-    names = base + [k for k in rows[0] if k not in base]  # + the loss components when a penalty is on
-    w = csv.DictWriter(buf, fieldnames=names, lineterminator="\n")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in r.items()})
-    atomic_write_text(run / "curves.csv", buf.getvalue())
-    atomic_write_text(run / "curves.json", json.dumps(rows, indent=0))
-
-
-def plot_curves(run, rows: list[dict], best_epoch: int | None = None, title: str = "", loss: str = "mse") -> Path:
-    """``curves.png``: train and validation loss (log scale) over epochs (matplotlib Agg, no pyplot state); with
-    the loss components in the rows (a feasibility penalty on), a second panel shows them and the validation
-    share of feasible nominal rollouts."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    parts = "val_feasible" in rows[0]
-    fig = Figure(figsize=(6, 7 if parts else 4), dpi=110)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(2 if parts else 1, 1, 1)
-    ep = [r["epoch"] for r in rows]
-    ax.semilogy(ep, [r["train_loss"] for r in rows], label="train")
-    ax.semilogy(ep, [r["val_loss"] for r in rows], label="validation")
-    if best_epoch is not None:
-        ax.axvline(best_epoch, color="k", lw=0.8, ls="--", label=f"best (epoch {best_epoch})")
-    ax.set_xlabel("epoch")
-    ax.set_ylabel(f"{loss.upper()} (normalised target)")
-    ax.set_title(title, fontsize=9)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
-    if parts:
-        _plot_parts(fig.add_subplot(2, 1, 2), ep, rows)
-    fig.tight_layout()
-    path = Path(run) / "curves.png"
-    fig.savefig(path)
-    return path
-
-
-def _plot_parts(ax, ep, rows) -> None:
-    """The penalty components (train solid, validation dashed; symlog: the cost term may be negative) and, on
-    a twin axis, the validation share of proposals with a feasible nominal rollout."""
-    from seqampc.training.feasibility import PARTS
-
-    for i, name in enumerate(PARTS):
-        for split, ls in (("train", "-"), ("val", "--")):
-            ax.plot(ep, [r[f"{split}_{name}"] for r in rows], ls=ls, color=f"C{i}", label=f"{split} {name}")
-    ax.set_yscale("symlog", linthresh=1e-4)
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("penalty (unweighted)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
-    tw = ax.twinx()
-    tw.plot(ep, [100 * r["val_feasible"] for r in rows], color="k", lw=1.2, label="val feasible rollouts")
-    tw.set_ylim(0, 100)
-    tw.set_ylabel("val feasible nominal rollouts [%]")
-    tw.legend(fontsize=7, loc="upper right")
-
-
 def _lr_at(cfg: TrainConfig, epoch: int) -> float:
     """Cosine / constant schedules: learning rate of epoch ``epoch`` (1-based)."""
     if cfg.lr_schedule == "constant":
@@ -455,37 +291,6 @@ def _lr_at(cfg: TrainConfig, epoch: int) -> float:
 # ----------------------------------------------------------------------------------------------------------------
 # the loop
 # ----------------------------------------------------------------------------------------------------------------
-def _identity(cfg: TrainConfig, data_dir, val_dir):
-    from seqampc import data
-
-    tr_ds, va_ds = _open(data_dir, "data"), _open(val_dir, "val")
-    data.check_compatible(tr_ds, va_ds)
-    system, design = tr_ds.system, tr_ds.design
-    require_same("robust design", {"system": system.name, "system_hash": system.config_hash()}, design.identity(),
-                 f"the design of {tr_ds.path}", "regenerate the dataset")
-    manifests = {"train": tr_ds.manifest(), "val": va_ds.manifest()}
-    identity = {"config": cfg.identity(), "system_hash": system.config_hash(),
-                "train": manifests["train"]["hash"], "val": manifests["val"]["hash"]}
-    for split in ("train", "val"):  # several datasets: every part's hash too (one dataset: no such key)
-        if "parts" in manifests[split]:
-            identity[f"{split}_parts"] = [m["hash"] for m in manifests[split]["parts"]]
-    return tr_ds, va_ds, manifests, json.loads(json.dumps(identity))
-
-
-def content_identity(tr_ds, va_ds) -> dict:
-    """What ``run.json["content"]`` records (provenance, not part of the run identity, so the identities of
-    existing runs stay valid): ``design_hash`` (the content hash of the robust design the data was generated with)
-    and per split the :meth:`~seqampc.data.Dataset.content_record` entries (path, manifest hash, content hash of
-    the arrays, size) of its datasets."""
-    from seqampc.data.storage import design_hash
-
-    return {"design_hash": design_hash(tr_ds.design.to_dict()), "train": tr_ds.content_record(),
-            "val": va_ds.content_record()}
-
-
-def run_identity(cfg: TrainConfig, data_dir, val_dir) -> dict:
-    """What a run of ``cfg`` on these datasets records as ``run.json["identity"]`` (a resumable run must match)."""
-    return _identity(cfg, data_dir, val_dir)[3]
 
 
 @dataclass
@@ -504,56 +309,6 @@ class _Progress:
     """Training wall time so far [s] (carried across resumes)."""
     stopped: str | None = None
     """None while running, then "early_stopping" or "max_epochs"."""
-
-
-def _open_run(out, system, identity: dict, content: dict | None = None):
-    """The run folder ``out`` and its resume state (None for a new run); refuses a folder of another run or of
-    something else, and a run that recorded other data content than ``content`` (:func:`content_identity`: the
-    same settings, regenerated by other code), which resuming would mix in and misrecord."""
-    from seqampc.policies.checkpoint import load_torch_state
-
-    run = Path(out)
-    state = None
-    if (run / _RUN).exists():
-        old = read_json(run / _RUN, f"delete {run} to train it afresh (or restore its run.json)")
-        found = {k: old[k] for k in ("system",) if k in old} | (old.get("identity") or {})
-        require_same("training run", {"system": system.name, **identity}, found, f"--out {run}",
-                     f"choose another --out or delete {run}", optional=("system",))
-        was = old.get("content")
-        if content is not None and isinstance(was, dict):
-            hashes = {split: [r.get("content_hash") for r in (rec.get(split) or [])]
-                      for split, rec in (("train", was), ("val", was))}
-            now = {split: [r["content_hash"] for r in content[split]] for split in ("train", "val")}
-            diff = [split for split in ("train", "val") if hashes[split] != now[split]]
-            if diff:
-                raise SeqampcError(f"--out {run} was trained on other {' and '.join(diff)} data than given now (same "
-                                   f"settings, other content: {hashes[diff[0]]} != {now[diff[0]]}, e.g. regenerated "
-                                   f"by other code); choose another --out or delete {run}")
-        if (run / _STATE).exists():
-            state = load_torch_state(run / _STATE)
-    elif run.exists() and (not run.is_dir() or any(run.iterdir())):
-        raise SeqampcError(f"--out {run} exists and is not a training run; choose another --out or delete it")
-    run.mkdir(parents=True, exist_ok=True)
-    return run, state
-
-
-def _splits(cfg: TrainConfig, tr_ds, va_ds, device):
-    """``(train_src, val_src, in_memory)``: the ``fraction`` subset of ``tr_ds`` and all of ``va_ds``, in memory if
-    both fit in ``memory_limit_gb`` (float32 rows), streamed from Zarr otherwise."""
-    from seqampc import policies
-
-    system = tr_ds.system
-    key = policies.make_config(cfg.policy, **cfg.policy_config).target.upper()  # "V" or "U"
-    idx_tr = subset_indices(len(tr_ds), cfg.fraction, cfg.seed)
-    idx_va = np.arange(len(va_ds))
-    row_bytes = 4 * (system.nx + system.n_p + system.N * system.nu)
-    in_memory = (idx_tr.size + idx_va.size) * row_bytes <= cfg.memory_limit_gb * 2**30
-    # streamed: blocks of a whole number of minibatches (at least one), so a large batch is never cut at a block
-    # border; either way an epoch is one pass over the subset
-    block = max(1, cfg.stream_block // cfg.batch_size) * cfg.batch_size
-    train_src = _Source(tr_ds, idx_tr, key, device, in_memory, block)
-    val_src = _Source(va_ds, idx_va, key, device, in_memory, block)
-    return train_src, val_src, in_memory
 
 
 def _model(cfg: TrainConfig, system, design, train_src: _Source, device):
@@ -771,10 +526,10 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
 
     say = log or (lambda m: None)
     device = resolve_device(cfg.device)
-    tr_ds, va_ds, manifests, identity = _identity(cfg, data_dir, val_dir)
+    tr_ds, va_ds, manifests, identity = describe(cfg, data_dir, val_dir)
     system, design = tr_ds.system, tr_ds.design
     content = content_identity(tr_ds, va_ds)
-    run, state = _open_run(out, system, identity, content)
+    run, state = open_for_training(out, system, identity, content)
     train_src, val_src, in_memory = _splits(cfg, tr_ds, va_ds, device)
     say(f"{system.name}: {train_src.n} train / {val_src.n} val samples "
         f"({'in memory' if in_memory else 'streamed from Zarr'}, {device})")
@@ -782,9 +537,9 @@ def train(cfg: TrainConfig, data_dir, val_dir, out, *, on_epoch_end: Callable[[d
     penalty = _penalty(cfg, system, design)
     prog = _start(cfg, state, net, opt, plateau, train_src, val_src, run, say, penalty)
 
-    meta_run = {"format": "seqampc-run", "system": system.name, "identity": identity, "train_config":
-                dataclasses.asdict(cfg), "datasets": manifests, "n_train": train_src.n, "n_val": val_src.n,
-                "in_memory": in_memory, "device": str(device), "provenance": provenance(cfg.seed),
+    meta_run = {"format": RUN_FORMAT, "schema": RUN_SCHEMA, "system": system.name, "identity": identity,
+                "train_config": dataclasses.asdict(cfg), "datasets": manifests, "n_train": train_src.n,
+                "n_val": val_src.n, "in_memory": in_memory, "device": str(device), "provenance": provenance(cfg.seed),
                 "content": content}
 
     def write_run(status: str, **kw) -> None:

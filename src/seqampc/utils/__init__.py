@@ -1,3 +1,4 @@
-"""Small shared helpers: artefact identity (``identity``: hashes, cache root, same-config check, is_current),
+"""Small shared helpers: the primitives of artefact identity (``identity``: stable hashes, cache root, same-config
+check; the records themselves are :mod:`seqampc.artefacts`),
 command-line option checks (``options``), typed configs (``config``), command-line options generated from config
 dataclasses (``cli_fields``), threads, provenance records and atomic file writes (``io``)."""

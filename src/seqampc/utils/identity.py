@@ -1,8 +1,7 @@
-"""One notion of artefact identity: stable hashes, the cache root, "same config?" and "is this stage current?".
+"""The primitives of artefact identity: stable hashes, JSON canonicalisation, "same config?" and the cache root.
 
-Every artefact of the pipeline (design, dataset, training run, evaluation) has an *identity*: a small JSON dict of
-the settings that determine its content. Two artefacts with equal identities are interchangeable; a rerun
-continues or skips an artefact only if its identity matches (:func:`require_same`, :func:`is_current`).
+What each artefact's identity *is* (its fields, its layout versions and migrations, "is it current?") is its record's
+business: :mod:`seqampc.artefacts`. This module is what those records, and every stage, compare and hash with.
 
 Hashes (all :func:`stable_hash`: SHA-256 of canonical JSON, sorted keys, truncated to a fixed number of hex
 digits; the values name existing cache files and are stored in committed results, so they never change):
@@ -34,27 +33,13 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["CACHE_KINDS", "DATASET_FORMAT", "DATASET_IDENTITY_KEYS", "DATASET_OPTIONAL_IDENTITY_KEYS", "STAGES",
-           "canonical", "cache_root", "dataset_manifest_hash", "design_artefact_hash", "design_config_hash",
-           "design_content_hash", "design_identity", "differing_fields", "is_current", "require_same",
+__all__ = ["CACHE_KINDS", "canonical", "cache_root", "dataset_manifest_hash", "design_artefact_hash",
+           "design_config_hash", "design_content_hash", "differing_fields", "require_same", "same_json",
            "stable_hash"]
 
 CACHE_KINDS = ("designs", "deploy", "expert", "expert_closed_loop")
 """Folders under the cache root: robust designs, compiled safety filters, compiled expert NLPs, expert
 closed-loop rollouts of the evaluation."""
-
-STAGES = ("design", "dataset", "run", "evaluation")
-"""The stages :func:`is_current` knows (one artefact kind each)."""
-
-DATASET_FORMAT = "seqampc-dataset"
-"""The ``format`` attribute of a dataset's Zarr group (``seqampc.data.FORMAT``)."""
-DATASET_IDENTITY_KEYS = ("format_version", "system_config", "system_hash", "design_hash", "expert", "seed", "split",
-                         "chunk_size")
-"""Attributes that define a dataset's content: a rerun must match all of them to continue it."""
-DATASET_OPTIONAL_IDENTITY_KEYS = ("labels", "augment")
-"""Identity attributes only some datasets have (``labels``: datasets of given states; ``augment``: tube-augmented
-datasets); a dataset without one is compared as None, and its manifest (and so its hash) leaves the key out."""
-
 
 def _default(o):
     """JSON for NumPy values (arrays as lists, scalars as Python numbers) and paths; anything else is refused."""
@@ -84,7 +69,7 @@ def canonical(obj):
     return json.loads(json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
 
 
-def _same(a, b) -> bool:
+def same_json(a, b) -> bool:
     """Equal as canonical JSON text: ``1`` and ``1.0``, ``True`` and ``1`` differ (as their hashes do)."""
     return json.dumps(canonical(a), sort_keys=True) == json.dumps(canonical(b), sort_keys=True)
 
@@ -107,16 +92,6 @@ def design_artefact_hash(design) -> str:
     """10 hex digits of the whole ``RobustDesign.to_dict()`` (timings included): names compiled libraries."""
     d = design if isinstance(design, dict) else design.to_dict()
     return stable_hash(d, 10, default=str)
-
-
-def design_identity(design: dict) -> dict:
-    """``{"system", "system_hash", "config_hash", "content_hash"}`` of a design artefact dict
-    (``RobustDesign.to_dict()``, what the design file holds under ``"design"``): ``config_hash`` of its recorded
-    design config (None without one), ``content_hash`` :func:`design_content_hash`."""
-    cfg = design["config"].get("design") if isinstance(design.get("config"), dict) else None
-    return {"system": design["system"], "system_hash": design["system_hash"],
-            "config_hash": design_config_hash(cfg) if isinstance(cfg, dict) else None,
-            "content_hash": design_content_hash(design)}
 
 
 def dataset_manifest_hash(manifest: dict) -> str:
@@ -149,7 +124,7 @@ def differing_fields(expected: dict, found: dict, optional: tuple[str, ...] = ()
         if isinstance(v, dict) and isinstance(w, dict):
             extra = {f: None for f in w if f not in v}  # a field only the artefact has differs too
             diff += [f"{k}.{f}" for f in differing_fields({**v, **extra}, w)]
-        elif not _same(v, w):
+        elif not same_json(v, w):
             diff.append(k)
     return diff
 
@@ -180,62 +155,3 @@ def require_same(kind: str, expected: dict, found: dict, where: str, fix: str | 
         raise SeqampcError(f"{where} is a {kind} for another system config ({name(found)} != {name(expected)}"
                            f"{which}); {fix}")
     raise SeqampcError(f"{where} is a {kind} with other settings (different {', '.join(diff)}); {fix}")
-
-
-# --- "is this stage current?" ------------------------------------------------------------------------------------
-def is_current(stage: str, path, identity: dict, *, samples: int | None = None) -> bool:
-    """True iff ``path`` holds a finished ``stage`` artefact whose identity matches ``identity``: rerunning the
-    stage would change nothing. Never raises for a missing, unreadable or foreign artefact (it is not current;
-    the stage itself then reports what is wrong).
-
-    Stages and identities:
-
-    - ``"design"``: the artefact file; ``seqampc.design.identity(system, config)``.
-    - ``"dataset"``: the dataset folder; ``seqampc.data.dataset_identity(...)``, with ``samples`` the size wanted.
-    - ``"run"``: the run folder; ``seqampc.training.run_identity(...)`` (``run.json`` says ``done``).
-    - ``"evaluation"``: the evaluation folder; ``seqampc.evaluation.evaluation_identity(config, run)``.
-    """
-    if stage not in STAGES:
-        raise ValueError(f"unknown stage {stage!r}; one of {', '.join(STAGES)}")
-    if (stage == "dataset") != (samples is not None):
-        raise ValueError("is_current: samples= is given for the 'dataset' stage, and only there")
-    path = Path(path)
-    try:
-        if stage == "design":
-            return not differing_fields(identity, design_identity(json.loads(path.read_text())["design"]))
-        if stage == "dataset":  # the Zarr group's attributes (zarr.json), as the dataset writer checks them
-            attrs = json.loads((path / "zarr.json").read_text())["attributes"]
-            want = {k: identity.get(k) for k in DATASET_IDENTITY_KEYS + DATASET_OPTIONAL_IDENTITY_KEYS}
-            return (attrs.get("format") == DATASET_FORMAT and not differing_fields(want, attrs)
-                    and bool(attrs.get("complete")) and int(attrs.get("n_samples", 0)) >= samples)
-        if stage == "run":
-            info = json.loads((path / "run.json").read_text())
-            return info.get("status") == "done" and not differing_fields(identity, info.get("identity") or {})
-        metrics = json.loads((path / "metrics.json").read_text())
-        return _evaluation_current(metrics, identity)
-    except (OSError, ValueError, KeyError, TypeError, AttributeError, SeqampcError):
-        return False  # missing, unreadable or not of this kind: not current
-
-
-EVAL_OMITTED_DEFAULTS = {"protocol": "paper", "first_candidate": "auto"}
-"""Evaluation settings added after evaluations were first stored: ``evaluation_identity`` leaves them out at these
-values (a paper-protocol evaluation keeps the identity it always had), and :func:`is_current` compares them with
-these where the request or the stored metrics lack them."""
-
-
-def _evaluation_current(metrics: dict, identity: dict) -> bool:
-    """Requested settings equal the stored ones (fields the request leaves at None are resolved by evaluate() and
-    not compared) and the evaluated run is the run as it is now: its ``run.json`` identity, or for metrics written
-    before ``run_identity`` was recorded, its ``n_train`` and ``best_val_loss``."""
-    # metrics written before the cost gate (the protocol, the first candidate) was recorded used the strict gate
-    # (the paper protocol, its first candidate)
-    old = {"gate": "strict", "gamma": 1.0, **EVAL_OMITTED_DEFAULTS, **metrics.get("eval_config", {})}
-    if differing_fields({**EVAL_OMITTED_DEFAULTS, **identity["eval_config"]}, old):
-        return False
-    run = identity["run"]
-    if run is None:
-        return False
-    if "run_identity" in metrics:
-        return _same(metrics["run_identity"], run.get("identity"))
-    tr = metrics.get("training", {})
-    return tr.get("n_train") == run.get("n_train") and tr.get("best_val_loss") == run.get("best_val_loss")
