@@ -347,6 +347,27 @@ def record(system: str, cfg: Config, seed: int, metrics: dict, budget: SystemBud
 # ------------------------------------------------------------------------------------------------ the stages
 
 
+def augment_job(b: SystemBudget, base: Path):
+    """``(out, seqampc augment arguments, the AugmentConfig they make)`` of ``base``'s augmented set (seed 0)."""
+    from seqampc.data.augment import AugmentConfig
+
+    a = b.augment
+    out = base.with_name(f"{base.name}_aug_c{a['copies']}_s{a['tube_scale']:g}_{a['stages']}")
+    cmd = ["augment", "--data", str(base), "--out", str(out), "--copies", str(a["copies"]),
+           "--tube-scale", str(a["tube_scale"]), "--stages", a["stages"], "--seed", "0"]
+    return out, cmd, AugmentConfig(copies=a["copies"], tube_scale=a["tube_scale"], stages=a["stages"], seed=0)
+
+
+def dagger_job(b: SystemBudget, seed: int, start: Path, data: Path, va: Path, run: Path):
+    """``(seqampc aggregate arguments, the AggregateConfig they make)`` of the DAgger rounds from ``start``."""
+    from seqampc.aggregation import AggregateConfig
+
+    cmd = ["aggregate", "--run", str(start), "--data", str(data), "--val", str(va), "--out", str(run),
+           "--seed", str(seed), "--workers", str(b.workers),
+           *[a for k, v in b.dagger.items() for a in (f"--{k.replace('_', '-')}", str(v))]]
+    return cmd, AggregateConfig(**b.dagger, seed=seed, workers=b.workers, progress=False)
+
+
 class Ablation:
     """The stages of one system in ``out`` (datasets, runs, evaluations), each skipped when current."""
 
@@ -399,13 +420,9 @@ class Ablation:
     def augmented(self, base: Path, seed: int) -> Path:
         """``seqampc augment`` of ``base`` (one augmented set per base dataset; seed 0)."""
         from seqampc.artefacts import is_current
-        from seqampc.data.augment import AugmentConfig, augment_identity
+        from seqampc.data.augment import augment_identity
 
-        a = self.b.augment
-        out = base.with_name(f"{base.name}_aug_c{a['copies']}_s{a['tube_scale']:g}_{a['stages']}")
-        cmd = ["augment", "--data", str(base), "--out", str(out), "--copies", str(a["copies"]),
-               "--tube-scale", str(a["tube_scale"]), "--stages", a["stages"], "--seed", "0"]
-        cfg = AugmentConfig(copies=a["copies"], tube_scale=a["tube_scale"], stages=a["stages"], seed=0)  # = cmd's
+        out, cmd, cfg = augment_job(self.b, base)
         self.stages.run(f"{self.b.system}: augment {base.name}", lambda: _seqampc(cmd),
                         skip=is_current("dataset", out, lambda: augment_identity(base, cfg)))
         return out
@@ -434,7 +451,6 @@ class Ablation:
 
     def dagger(self, cfg: Config, seed: int, data, va: Path, run: Path, tcfg) -> Path:
         """``seqampc aggregate``: DAgger rounds from the trained run of the same data and loss (warm start)."""
-        from seqampc.aggregation import AggregateConfig
         from seqampc.artefacts import is_current
         from seqampc.artefacts.aggregation import aggregation_identity
 
@@ -442,16 +458,12 @@ class Ablation:
         base = dataclasses.replace(cfg, dagger=False, gate="strict", gamma=1.0, beyond_rule=False)
         same = next((c for c in single_levers(self.b) if c.signature() == base.signature()), None)
         start = self.run(dataclasses.replace(base, name=same.name) if same else base, seed)
-        d = self.b.dagger
         first = data[0] if isinstance(data, list) else data  # aggregate retrains on one dataset + its rounds
-        cmd = ["aggregate", "--run", str(start), "--data", str(first), "--val", str(va),
-               "--out", str(run), "--seed", str(seed), "--workers", str(self.b.workers),
-               *[a for k, v in d.items() for a in (f"--{k.replace('_', '-')}", str(v))]]
-        acfg = AggregateConfig(**d, seed=seed, workers=self.b.workers, progress=False)  # what cmd runs
+        cmd, acfg = dagger_job(self.b, seed, start, first, va, run)
         self.stages.run(f"{self.b.system}: dagger {cfg.folder()} s{seed}", lambda: _seqampc(cmd),
                         skip=is_current("aggregation", run, lambda: aggregation_identity(acfg, start, first, va),
                                         rounds=acfg.rounds))
-        return run / f"round_{d['rounds']}" / "run"
+        return run / f"round_{acfg.rounds}" / "run"
 
     def evaluate(self, cfg: Config, seed: int, run: Path) -> dict:
         from seqampc.artefacts import is_current

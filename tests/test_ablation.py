@@ -202,3 +202,25 @@ def test_report_only_refuses_a_folder_without_records(ab, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: no ablation/") and err.count("\n") == 1
     assert ab.report_section(tmp_path) == ""
+
+
+def test_the_currency_configs_are_what_the_commands_run(ab, tmp_path):
+    """The augment and DAgger stages run the CLI; their currency test (seqampc.artefacts.is_current) compares the
+    identity of the config the ablation builds beside the command, which is the one the command builds."""
+    import dataclasses
+
+    from seqampc.aggregation.command import config_from_args
+    from seqampc.cli import AUGMENT_FIELDS, build_parser
+    from seqampc.data.augment import AugmentConfig
+    from seqampc.utils.cli_fields import field_values
+
+    parser = build_parser()
+    for b in ab.BUDGET.values():
+        if b.augment:
+            _, cmd, cfg = ab.augment_job(b, tmp_path / "train")
+            args = parser.parse_args([*cmd, "--quiet"])
+            assert AugmentConfig(**field_values(args, "seqampc.data.augment:AugmentConfig", AUGMENT_FIELDS)) == cfg
+        if b.dagger:
+            cmd, acfg = ab.dagger_job(b, 1, tmp_path / "s", tmp_path / "d", tmp_path / "v", tmp_path / "r")
+            got = config_from_args(parser.parse_args([*cmd, "--quiet"]))
+            assert got == acfg and dataclasses.replace(acfg, rounds=9).identity() == got.identity()
