@@ -209,3 +209,22 @@ def test_stacked_checkpoint_from_before_topology_loads(tmp_path):
     with pytest.raises(SeqampcError, match=r"its rnn config \{.*'topology': 'stacked'\} does not build") as e:
         policies.load(tmp_path)
     assert "\n" not in str(e.value)
+
+
+def test_the_package_loads_the_networks_on_first_use():
+    """``import seqampc.policies`` needs no PyTorch (the report and the CLI read :data:`POLICY_LABELS`); the
+    networks and :data:`KINDS` load on first use, once, with the same keys as the labels."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys; from seqampc import policies as p; print('torch' in sys.modules, sorted(p.POLICY_LABELS)); "
+            "k = p.KINDS; print('torch' in sys.modules, k is p.KINDS, sorted(k), p.RNNConfig is k['rnn'][0])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.splitlines() == ["False ['mlp', 'rnn']", "True True ['mlp', 'rnn'] True"], out.stderr
+    from seqampc.policies.mlp import MLPConfig
+
+    assert policies.MLPConfig is MLPConfig and policies.KINDS["mlp"] == (MLPConfig, policies.MLPPolicy)
+    with pytest.raises(AttributeError, match="no attribute 'CONFIGS'"):
+        policies.CONFIGS  # noqa: B018 (removed: policies.KINDS[kind][0])

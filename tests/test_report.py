@@ -242,6 +242,32 @@ def test_summary_table_matches_the_metrics(tmp_path):
     assert f"| {seeds} | {cell} (72) |" in quad_mlp
 
 
+def test_summary_table_counts_a_metrics_file_given_twice_once(tmp_path):
+    """As the report does, the summary table reads each metrics file once (a directory passed twice is not a
+    second seed)."""
+    from seqampc.evaluation.report import summary_table
+
+    d = _write_eval(tmp_path / "e", systems.make("kinematic_vehicle"), "mlp", 0)
+    row = summary_table([d, d / "metrics.json", d]).splitlines()[2]
+    assert row.startswith("| kinematic_vehicle | AMPC | 1000 | 1 (id 0) | 35.0 (35.3) | 92.0 (92.2) |"), row
+
+
+def test_the_report_needs_no_torch():
+    """Reading metrics and writing the report import neither PyTorch nor the networks (the policy kinds' labels
+    come from seqampc.policies.kinds)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys; import seqampc.evaluation.report as r, seqampc.evaluation.records, seqampc.policies as p; "
+            "from seqampc.evaluation.evaluate import POLICY_LABELS as ev; "
+            "print('torch' in sys.modules, r.POLICY_LABELS is p.POLICY_LABELS is ev, "
+            "list(r.POLICY_LABELS) == list(p.KINDS), 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.split() == ["False", "True", "True", "True"], out.stderr  # KINDS loads the networks
+
+
 def _tables(text):
     """``{heading: (header cells, data rows as cell lists)}`` of every Markdown table in the report."""
     out = {}

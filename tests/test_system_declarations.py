@@ -118,8 +118,8 @@ def test_register_checks_the_declarations(pm):
 # ----------------------------------------------------------------------------------------------------------
 # acceptance: no stage outside systems/ tests a system's name or a constraint's label
 # ----------------------------------------------------------------------------------------------------------
-# the report's paper rows are display names of the paper's systems; the study presets choose the systems to run
-NAMES_ALLOWED = {"evaluation/report.py", "study/presets.py"}
+# the report's paper data names the paper's systems; the study presets choose the systems to run
+NAMES_ALLOWED = {"evaluation/report/paper.py", "study/presets.py"}
 
 
 def _code_strings(tree):
@@ -157,7 +157,7 @@ def test_no_stage_outside_systems_tests_system_names_or_constraint_labels():
     # the scan sees what it looks for: the old design's label test and the report's names
     consts, affix = _code_strings(ast.parse('if lab.startswith("obstacle") or lab == "v>=min": pass'))
     assert [c.value for c in consts] == ["obstacle", "v>=min"] and [a.value for a in affix] == ["obstacle"]
-    consts, _ = _code_strings(ast.parse((src / "evaluation" / "report.py").read_text()))
+    consts, _ = _code_strings(ast.parse((src / "evaluation" / "report" / "paper.py").read_text()))
     assert "quadcopter" in {c.value for c in consts}
 
 

@@ -4,6 +4,8 @@
   (returns an :class:`EvalResult`).
 * :func:`simulate` -- batched closed loop of any proposal function under the safety filter.
 * :func:`open_loop` -- the paper's open-loop feasibility protocol.
+* ``records.read_record`` -- an ``EVAL/metrics.json`` read once into a typed, frozen ``EvalRecord`` (older layouts
+  migrated in one place).
 * ``report.build_report`` (``seqampc report``) -- the paper's tables side by side with its numbers.
 
 The names are loaded on first use, so that importing ``seqampc.evaluation.command`` (the CLI's parser) does

@@ -61,14 +61,13 @@ from seqampc.safety import SafetyFilter, initial_candidate
 from seqampc.safety.wrapper import GATES, check_gate
 from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL
+from seqampc.policies.kinds import POLICY_LABELS
 from seqampc.systems.base import CONSTRAINT_KINDS
 from seqampc.utils.io import atomic_write_text, read_json
 from seqampc.utils.provenance import provenance
 
 __all__ = ["ANCHOR_TOL", "FIRST_CANDIDATES", "POLICY_LABELS", "PROTOCOLS", "EvalConfig", "EvalResult",
            "default_duration", "default_target_tolerance", "evaluate", "evaluation_identity", "protocol_settings"]
-
-POLICY_LABELS = {"mlp": "AMPC", "rnn": "Seq-AMPC"}
 
 PROTOCOLS = ("paper", "anchor")
 """Evaluation protocols (``EvalConfig.protocol``; README "Evaluation protocols"): ``paper``, this code base's

@@ -11,23 +11,30 @@
 
 Networks: :mod:`seqampc.policies.mlp`, :mod:`seqampc.policies.rnn`; normalisation:
 :mod:`seqampc.policies.normalize`; files: :mod:`seqampc.policies.checkpoint`; the target choice:
-:mod:`seqampc.policies.base`.
+:mod:`seqampc.policies.base`; the kinds' names: :data:`POLICY_LABELS` (:mod:`seqampc.policies.kinds`).
+Importing the package does not import PyTorch: the networks (:data:`KINDS`, the config and network classes) load
+on first use.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from seqampc.errors import SeqampcError
-from seqampc.policies.base import TARGETS, PolicyNet
-from seqampc.policies.mlp import MLPConfig, MLPPolicy
-from seqampc.policies.normalize import Normalization
-from seqampc.policies.rnn import STEP_INPUTS, TOPOLOGIES, RNNConfig, RNNPolicy
+from seqampc.policies.kinds import POLICY_LABELS
+
+if TYPE_CHECKING:  # loaded on first use (module __getattr__ below): importing the package needs no PyTorch
+    from seqampc.policies.base import TARGETS, PolicyNet
+    from seqampc.policies.mlp import MLPConfig, MLPPolicy
+    from seqampc.policies.normalize import Normalization
+    from seqampc.policies.rnn import STEP_INPUTS, TOPOLOGIES, RNNConfig, RNNPolicy
 
 __all__ = [
     "KINDS",
+    "POLICY_LABELS",
     "STEP_INPUTS",
     "TARGETS",
     "TOPOLOGIES",
@@ -43,14 +50,45 @@ __all__ = [
     "make_config",
 ]
 
-KINDS = {"mlp": (MLPConfig, MLPPolicy), "rnn": (RNNConfig, RNNPolicy)}
+KINDS: dict[str, tuple[type, type]]
+"""Policy kind -> ``(config dataclass, network class)``: ``"mlp"`` -> ``(MLPConfig, MLPPolicy)`` (AMPC),
+``"rnn"`` -> ``(RNNConfig, RNNPolicy)`` (Seq-AMPC); the same keys as :data:`POLICY_LABELS`. Built on first use
+(it imports PyTorch)."""
+
+_WHERE = {"TARGETS": "base", "PolicyNet": "base", "MLPConfig": "mlp", "MLPPolicy": "mlp",
+          "Normalization": "normalize", "STEP_INPUTS": "rnn", "TOPOLOGIES": "rnn", "RNNConfig": "rnn",
+          "RNNPolicy": "rnn"}
+"""The names this package re-exports from its submodules, imported (with PyTorch) on first use."""
+
+
+def _kinds() -> dict:
+    """:data:`KINDS`, built once (it imports the networks, hence PyTorch)."""
+    if "KINDS" not in globals():
+        from seqampc.policies.mlp import MLPConfig, MLPPolicy
+        from seqampc.policies.rnn import RNNConfig, RNNPolicy
+
+        globals()["KINDS"] = {"mlp": (MLPConfig, MLPPolicy), "rnn": (RNNConfig, RNNPolicy)}
+    return globals()["KINDS"]
+
+
+def __getattr__(name: str):
+    """``KINDS`` (policy kind -> ``(config class, network class)``, the keys of :data:`POLICY_LABELS`) and the
+    re-exported names of :data:`_WHERE`, imported on first use."""
+    if name == "KINDS":
+        return _kinds()
+    if name in _WHERE:
+        import importlib
+
+        return getattr(importlib.import_module(f"seqampc.policies.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'seqampc.policies' has no attribute {name!r}")
 
 
 def make_config(kind: str, **config):
     """The validated config dataclass of policy ``kind`` (unknown fields raise :class:`SeqampcError`)."""
-    if kind not in KINDS:
-        raise SeqampcError(f"unknown policy {kind!r}; choose one of {', '.join(KINDS)}")
-    cls = KINDS[kind][0]
+    kinds = _kinds()
+    if kind not in kinds:
+        raise SeqampcError(f"unknown policy {kind!r}; choose one of {', '.join(kinds)}")
+    cls = kinds[kind][0]
     valid = {f.name for f in dataclasses.fields(cls)}
     bad = sorted(set(config) - valid)
     if bad:
@@ -72,7 +110,7 @@ def make(kind: str, system, K_delta=None, **config) -> PolicyNet:
         **config: fields of :class:`MLPConfig` / :class:`RNNConfig`.
     """
     cfg = make_config(kind, **config)
-    net = KINDS[kind][1](system, cfg)
+    net = _kinds()[kind][1](system, cfg)
     if K_delta is not None:
         net.set_K_delta(K_delta)
     return net
