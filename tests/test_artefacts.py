@@ -352,3 +352,15 @@ def test_every_committed_record_opens(tmp_path):
         assert rec.identity == {k: attrs[k] for k in _KEYS if k in attrs} | {"system_config": attrs["system_config"]}
         assert rec.finished(attrs["n_samples"]) is bool(attrs.get("complete")), m
         assert artefacts.is_current("dataset", d, rec.identity, samples=attrs["n_samples"]) is rec.finished(), m
+
+
+def test_the_evaluation_artefact_and_the_report_record_read_one_schema():
+    """The evaluation artefact and the report's record are one schema and one reading of the same file."""
+    from seqampc.artefacts.evaluation import SCHEMA, EvaluationArtefact
+    from seqampc.evaluation.records import METRICS_SCHEMA, read_record
+
+    assert SCHEMA == METRICS_SCHEMA
+    for metrics in sorted(Path(__file__).resolve().parent.parent.glob("results/eval/*/*/metrics.json"))[:4]:
+        art, rec = EvaluationArtefact.open(metrics.parent), read_record(metrics.parent)
+        assert (rec.system, rec.seed, rec.policy) == (art.metrics["system"], art.metrics["seed"], art.metrics["policy"])
+        assert dict(rec.eval_config or {}).items() <= art.eval_config.items()

@@ -25,7 +25,8 @@ from seqampc.utils.identity import differing_fields, same_json
 __all__ = ["OMITTED_DEFAULTS", "SCHEMA", "EvaluationArtefact", "evaluation_identity"]
 
 SCHEMA = 1
-"""``metrics.json["schema"]``."""
+"""``metrics.json["schema"]`` (``seqampc.evaluation.records.METRICS_SCHEMA`` is this constant: the typed reading of the
+metrics that the report uses, ``records.read_record``, builds on this record's layer)."""
 OMITTED_DEFAULTS = {"protocol": "paper", "first_candidate": "auto"}
 """Evaluation settings added after evaluations were first stored: :func:`evaluation_identity` leaves them out at
 these values, and the record reads metrics without them as these."""

@@ -54,6 +54,7 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 from seqampc.artefacts.evaluation import evaluation_identity  # noqa: F401 -- importable from here as before
+from seqampc.evaluation.records import METRICS_SCHEMA
 from seqampc.utils.identity import cache_root, require_same
 from seqampc.evaluation.closed_loop import ExpertProposer, disturbance_sequence, simulate
 from seqampc.evaluation.closed_loop_metrics import closed_loop_block as _closed_loop_block
@@ -415,7 +416,7 @@ def _metrics(cfg: EvalConfig, policy, run_dir, data_dir, ds, ol: dict, metrics_c
     run_json = Path(run_dir) / "run.json"
     run_info = read_json(run_json, f"retrain {run_dir} (or restore its run.json)") if run_json.exists() else {}
     return {
-        "schema": 1, "system": s.name, "system_config": s.config_dict(), "system_hash": s.config_hash(),
+        "schema": METRICS_SCHEMA, "system": s.name, "system_config": s.config_dict(), "system_hash": s.config_hash(),
         "policy": policy.kind, "policy_label": POLICY_LABELS.get(policy.kind, policy.kind),
         "seed": int(meta.get("seed", 0)), "eval_seed": cfg.seed, "run": str(run_dir), "data": str(data_dir),
         "run_identity": run_info.get("identity"), "n_parameters": int(policy.net.n_parameters()),

@@ -35,6 +35,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from seqampc.artefacts.evaluation import SCHEMA as _EVALUATION_SCHEMA
 from seqampc.errors import SeqampcError
 from seqampc.policies.kinds import POLICY_LABELS
 
@@ -42,7 +43,7 @@ __all__ = ["LEVER_FIELDS", "METRICS_SCHEMA", "MIGRATIONS", "ClosedLoop", "Conten
            "Expert", "Measure", "OpenLoop", "Protocol", "Provenance", "Reasons", "Training", "migrate",
            "read_record", "record_from_dict"]
 
-METRICS_SCHEMA = 1
+METRICS_SCHEMA = _EVALUATION_SCHEMA
 """The ``schema`` of the ``metrics.json`` files this version reads (and ``seqampc evaluate`` writes)."""
 
 LEVER_FIELDS = ("loss", "feasibility_weight", "terminal_weight", "feasibility_margin", "cost_weight")
