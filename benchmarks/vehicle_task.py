@@ -3,6 +3,7 @@
     python benchmarks/vehicle_task.py [--systems kinematic_vehicle dynamic_vehicle] [--presets arena reach]
                                       [--out /tmp/vehicle_task] [--expert-starts 40] [--expert-time 12]
                                       [--seeds 0 1 2] [--dynamic-seeds 0] [--dynamic-train 3000]
+                                      [--configs baseline dagger feasibility]
 
 For each vehicle and system preset (``arena``: today's task, the defaults; ``reach``: the task of
 ``seqampc.systems.REACH``):
@@ -21,6 +22,10 @@ For each vehicle and system preset (``arena``: today's task, the defaults; ``rea
    (wrapped policy / wrapped expert), the intervention steps and rollouts, safety; nominal and disturbed plant,
    each over the preset's ``eval_duration``. The dynamic vehicle runs ``--dynamic-seeds`` and ``--dynamic-train``
    training samples (its expert costs ~10x the kinematic one's; stated in the result).
+3. **The levers on the task** (``--configs``, the ablation's single levers by name, e.g. ``dagger``,
+   ``feasibility``; default only ``baseline``, which is part 2): each trained and evaluated like part 2, reported
+   with the reasons of the interventions (state / terminal / cost rows failed, safety-driven and cost-only steps):
+   whether a lever chosen on the ``arena`` task (``results/ABLATION.md``) still helps on ``reach``.
 
 Every stage is skipped when its artefact in ``--out`` is current (the ablation's stage logic), so a rerun after a
 crash continues. Writes ``benchmarks/results/vehicle_task.{md,json}`` from every part finished so far.
@@ -119,14 +124,20 @@ _KEYS = (("expert", "expert", "target_reached_pct"), ("wrapped", "target_reached
          ("naive", "naive_target_reached_pct"), ("cost_ratio", "cost_ratio", "mean"),
          ("interv_steps", "intervention_steps_pct"), ("interv_rollouts", "intervention_rollouts_pct"),
          ("wrapped_safe", "wrapped_safe_pct"), ("naive_safe", "naive_safe_pct"), ("duration_s", "duration_s"),
-         ("n", "n"), ("n_expert", "expert", "n"))
+         ("n", "n"), ("n_expert", "expert", "n"), ("reason_state", "reasons_pct", "state"),
+         ("reason_terminal", "reasons_pct", "terminal"), ("reason_cost", "reasons_pct", "cost"),
+         ("cost_only_steps", "cost_only_intervention_steps_pct"))
 
 
-def policy_part(ab, seed: int) -> dict:
-    """Part 2 for one system, preset and training seed: the ablation's baseline configuration."""
+def policy_part(ab, seed: int, config: str = "baseline") -> dict:
+    """Part 2 (part 3 for another ``config``) for one system, preset and training seed: the ablation's single
+    lever ``config`` (its runs, DAgger rounds and evaluation through the ablation's stages)."""
     from ablation import single_levers
 
-    cfg = next(c for c in single_levers(ab.b) if c.name == "baseline")
+    cfgs = {c.name: c for c in single_levers(ab.b)}
+    if config not in cfgs:
+        raise SystemExit(f"--configs: unknown configuration {config!r}; choose from {', '.join(cfgs)}")
+    cfg = cfgs[config]
     run = ab.run(cfg, seed)
     m = ab.evaluate(cfg, seed, run)
     rec = {"seed": seed, "run": str(run)}
@@ -217,6 +228,25 @@ def render(rows: dict) -> str:
             lines.append(f"| {sysname} | {preset} | {plant} | {seeds} | {rs[0]['duration_s']:g} | {col('expert')} | "
                          f"{col('wrapped')} | {col('naive')} | {col('cost_ratio')} | {col('interv_steps')} | "
                          f"{col('interv_rollouts')} | {col('wrapped_safe')} | {col('naive_safe')} |")
+    levers = [(k, r) for k, r in sorted(rows.items()) if r.get("levers")]
+    if levers:
+        lines += ["", "## The levers on the task (the ablation's single levers, nominal plant)", "",
+                  "Mean +- standard deviation over the training seeds. *State*, *terminal*, *cost*: share of the "
+                  "intervention steps whose proposal failed that test (a step may fail several); *cost-only*: share "
+                  "of all steps where only the cost test failed.", "",
+                  "| system | preset | configuration | seeds | open-loop feasible [%] | naive safe [%] | "
+                  "wrapped reached [%] | intervention steps [%] | state [%] | terminal [%] | cost [%] | "
+                  "cost-only steps [%] |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for key, r in levers:
+            sysname, preset = key.split("/")
+            for name, recs in r["levers"].items():
+                rs = [x["closed_loop"] for x in recs if "closed_loop" in x]
+                col = lambda k: _mean([x[k] for x in rs])  # noqa: E731
+                ol = _mean([x.get("open_loop_feasible_pct") for x in recs])
+                lines.append(f"| {sysname} | {preset} | {name} | {','.join(str(x['seed']) for x in recs)} | {ol} | "
+                             f"{col('naive_safe')} | {col('wrapped')} | {col('interv_steps')} | "
+                             f"{col('reason_state')} | {col('reason_terminal')} | {col('reason_cost')} | "
+                             f"{col('cost_only_steps')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -233,6 +263,8 @@ def main() -> None:
     ap.add_argument("--dynamic-train", type=int, default=None, help="training samples of the dynamic vehicle "
                     "(default: the ablation's)")
     ap.add_argument("--parts", nargs="*", default=["expert", "policies"], choices=["expert", "policies"])
+    ap.add_argument("--configs", nargs="*", default=["baseline"], help="part 3: the ablation's single levers "
+                    "to train and evaluate on each task besides the baseline (e.g. dagger feasibility)")
     ap.add_argument("--arena-expert-time", type=float, default=8.0, help="part 1's length on the arena task [s] "
                     "(its eval_duration; longer closed loops of it: issue #23's table)")
     ap.add_argument("--arena-from-ablation", metavar="RESULTS", default=None,
@@ -247,6 +279,8 @@ def main() -> None:
 
     def save(key: str) -> None:
         (state / f"{key.replace('/', '__')}.json").write_text(json.dumps(rows[key], indent=1))
+
+    from ablation import single_levers
 
     from seqampc.data import design_hash
 
@@ -277,6 +311,16 @@ def main() -> None:
                     done[seed] = policy_part(ab, seed)
                     row["policies"] = [done[k] for k in sorted(done)]
                     save(key)
+                for config in args.configs:
+                    if config not in {c.name for c in single_levers(b)}:
+                        print(f"{key}: {config} is not among this system's ablation levers; skipped", flush=True)
+                        continue
+                    done = {r["seed"]: r for r in row.setdefault("levers", {}).get(config, [])}
+                    for seed in seeds:
+                        done[seed] = dict(row["policies"][[r["seed"] for r in row["policies"]].index(seed)]) \
+                            if config == "baseline" else policy_part(ab, seed, config)
+                        row["levers"][config] = [done[k] for k in sorted(done)]
+                        save(key)
     rows = {f.stem.replace("__", "/"): json.loads(f.read_text()) for f in sorted(state.glob("*.json"))}
     budgets = "; ".join(f"{k}: n_train {r['budget']['n_train']}, seeds {r['budget']['seeds']}"
                         for k, r in sorted(rows.items()) if "budget" in r)

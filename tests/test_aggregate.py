@@ -183,14 +183,18 @@ def test_aggregate_one_round_writes_labelled_data_a_warm_started_run_and_metrics
     st = m["states"]
     assert st["visited"] >= st["collected"] >= st["labelled"] == 6 >= st["accepted"] >= 1
     lab = data.open_dataset(out / "round_1" / "data")
+    held = data.open_dataset(out / "round_1" / "val")  # val_share 0.2 of the 6 states: 1 held out
+    assert st["held_out"] == 1 and len(held) == st["held_out_accepted"] <= 1 and held.rounds().tolist() == [1] * len(held)
     assert len(lab) == st["accepted"] and lab.rounds().tolist() == [1] * len(lab) and lab.verify().all()
-    assert lab.n_rejected == 6 - len(lab)
+    assert lab.n_rejected == 5 - len(lab)
     with np.load(out / "round_1" / "states.npz") as z:
         saved = z["x0"]
-    both = np.concatenate([np.asarray(lab.x0[:]), np.asarray(lab.rejected.x0[:])])
+    both = np.concatenate([np.asarray(d.x0[:]).reshape(-1, saved.shape[1]) for d in (lab, lab.rejected, held, held.rejected)])
     assert sorted(map(tuple, both)) == sorted(map(tuple, saved))  # every collected state labelled once
     run = json.loads((out / "round_1" / "run" / "run.json").read_text())
     assert run["identity"]["config"]["init_from"] == source_identity(res.run_dir)
+    # early stopping on --val and the held-out states (when any were accepted), not on --val alone
+    assert m["train"]["val_datasets"] == [str(va)] + ([str(out / "round_1" / "val")] if len(held) else [])
     assert m["train"]["n_train"] == 16 + len(lab) and run["status"] == "done"
     for key in ("naive_safe_pct", "wrapped_safe_pct", "intervention_steps_pct", "wrapped_safe_pct_disturbed"):
         assert 0.0 <= m["rollouts"][key] <= 100.0 and 0.0 <= m["rollouts_after"][key] <= 100.0
@@ -254,7 +258,7 @@ def test_aggregate_resumes_after_a_kill_without_recomputing_finished_work(kin, s
         np.testing.assert_array_equal(np.asarray(getattr(after, k)[:n]), v)
     for k in ("x0", "p", "V", "X", "U", "cost", "round"):
         np.testing.assert_array_equal(np.asarray(getattr(after, k)[:]), np.asarray(getattr(want, k)[:]))
-    assert after.manifest()["hash"] == want.manifest()["hash"] and after.attrs["counts"]["attempts"] == 6
+    assert after.manifest()["hash"] == want.manifest()["hash"] and after.attrs["counts"]["attempts"] == 5  # +1 held out
     run_id = [json.loads((o / "round_1" / "run" / "run.json").read_text())["identity"] for o in (out, ref_out)]
     assert run_id[0] == run_id[1]
     m = json.loads((out / "round_1" / "metrics.json").read_text())
@@ -381,3 +385,20 @@ def test_warm_start_and_dagger_from_a_stacked_rnn_run_from_before_the_topology_f
 
     out = aggregate(tmp_path / "old", tr, va, tmp_path / "dagger", AggregateConfig(**TINY))
     assert policies.load(out.run_dir).net.config.topology == "stacked"
+
+
+def test_held_out_split_is_seeded_disjoint_and_leaves_something_to_train_on():
+    from seqampc.aggregation import AggregateConfig
+    from seqampc.aggregation.loop import held_out_split
+
+    fit, held = held_out_split(500, 0.2, 0, 1)
+    assert held.size == 100 and fit.size == 400 and not set(fit) & set(held) and sorted([*fit, *held]) == list(range(500))
+    again = held_out_split(500, 0.2, 0, 1)
+    assert np.array_equal(fit, again[0]) and np.array_equal(held, again[1])  # a resumed round splits the same way
+    assert not np.array_equal(held, held_out_split(500, 0.2, 0, 2)[1])  # each round its own draw
+    assert held_out_split(500, 0.0, 0, 1)[1].size == 0 and held_out_split(1, 0.5, 0, 1)[0].size == 1
+    # share 0 is the behaviour from before the field, with its identity; another share is another identity
+    assert "val_share" not in AggregateConfig(val_share=0.0).identity()
+    assert AggregateConfig().identity()["val_share"] == 0.2
+    with pytest.raises(SeqampcError, match="val_share must be in"):
+        AggregateConfig(val_share=1.0)

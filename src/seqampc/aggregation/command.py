@@ -1,8 +1,8 @@
 """The ``seqampc aggregate`` command (DAgger rounds): ``add_parser(subparsers)`` registers it.
 
     seqampc aggregate --run RUN --data D [--data D2 ...] --val V --out DIR [--rounds K] [--rollouts R]
-                      [--steps S] [--beta B] [--seed N] [--workers W] [--max-states M] [--epochs E] [--stride K]
-                      [--dedup F] [--chunk-size C] [--lr LR] [--no-disturbed] [--no-evaluate] [--threads N] [--quiet]
+                      [--steps S] [--beta B] [--seed N] [--workers W] [--max-states M] [--epochs E]
+                      [--val-share SHARE] [--stride K] [--dedup F] [--chunk-size C] [--lr LR] [--no-disturbed] [--no-evaluate] [--threads N] [--quiet]
 
 Rerunning the same command on ``DIR`` resumes it (a larger ``--rounds`` adds rounds); see
 :mod:`seqampc.aggregation.loop`. Mistakes raise :class:`SeqampcError` (one line ``error: ...``, exit status 2).
@@ -17,8 +17,8 @@ from seqampc.utils.log import to_stderr
 __all__ = ["AGGREGATE_FIELDS", "add_parser", "cmd_aggregate", "config_from_args"]
 
 AGGREGATE_CONFIG = "seqampc.aggregation.loop:AggregateConfig"
-AGGREGATE_FIELDS = ("rounds", "rollouts", "steps", "beta", "seed", "workers", "max_states", "epochs", "stride",
-                    "dedup", "chunk_size", "disturbed", "evaluate", "lr")
+AGGREGATE_FIELDS = ("rounds", "rollouts", "steps", "beta", "seed", "workers", "max_states", "epochs", "val_share",
+                    "stride", "dedup", "chunk_size", "disturbed", "evaluate", "lr")
 """The :class:`~seqampc.aggregation.AggregateConfig` fields taken as options (flag, type, default and help from
 the dataclass: :mod:`seqampc.utils.cli_fields`)."""
 _FLAGS = {"disturbed": "--no-disturbed", "evaluate": "--no-evaluate"}
@@ -36,7 +36,7 @@ def add_parser(subparsers):
     p.add_argument("--out", required=True, metavar="DIR", help="rounds folder (rerun to resume)")
     add_field_options(p, AGGREGATE_CONFIG, AGGREGATE_FIELDS, flags=_FLAGS,
                       metavars={"rounds": "K", "rollouts": "R", "steps": "S", "beta": "B", "seed": "N",
-                                "workers": "W", "max_states": "M", "epochs": "E", "stride": "K", "dedup": "F",
+                                "workers": "W", "max_states": "M", "epochs": "E", "val_share": "SHARE", "stride": "K", "dedup": "F",
                                 "chunk_size": "C", "lr": "LR"})
     p.add_argument("--threads", default=None, metavar="N",
                    help="PyTorch threads of this process (default $SEQAMPC_THREADS or 1; see README)")

@@ -16,9 +16,15 @@ Round ``k = 1 .. K`` of :func:`aggregate` on ``DIR``:
    ``DIR/round_<k>/states.npz`` (with the scenario ``p`` of each state's rollout) before labelling starts.
 3. **label**: :func:`seqampc.data.label.label` with the expert config of ``D`` (its first dataset) into
    ``DIR/round_<k>/data`` (rows marked ``round = k``; states the expert cannot solve are its ``rejected/`` rows).
+   With ``val_share > 0`` a seeded share of the round's states is labelled apart into ``DIR/round_<k>/val``:
+   the rounds' held-out states.
 4. **train**: the source run's training config (``lr`` if given), ``epochs`` epochs, warm-started from the
    previous policy (``TrainConfig.init_from``), on ``D + round_1/data + ... + round_k/data`` (multi-dataset
-   training), early stopping on ``--val``, into ``DIR/round_<k>/run``.
+   training), early stopping on ``--val + round_1/val + ... + round_k/val``, into ``DIR/round_<k>/run``. The
+   held-out states matter: ``--val`` holds states of the sampled starts only, and a round's training, which
+   fits the states the policy visits, can leave its loss there unchanged or slightly worse, so early stopping
+   on ``--val`` alone restored the warm start in most rounds (``val_share`` 0; measured on the kinematic
+   vehicle's ``reach`` task: 3 of 4 rounds of two seeds kept epoch 0, ``benchmarks/results/vehicle_task.md``).
 5. **metrics**: ``DIR/round_<k>/metrics.json`` (rollout statistics of the policy rolled out, counts of states
    visited / collected / labelled / accepted, the training result and, with ``evaluate``, the same rollouts with
    the new policy); ``DIR/rounds.csv`` one row per finished round.
@@ -45,7 +51,8 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.utils.io import atomic_open, atomic_write_text
 
-__all__ = ["AggregateConfig", "AggregateResult", "RoundResult", "aggregate", "collect_states", "is_finished"]
+__all__ = ["AggregateConfig", "AggregateResult", "RoundResult", "aggregate", "collect_states", "held_out_split",
+           "is_finished"]
 
 _NOT_IDENTITY = ("rounds", "workers", "progress")
 """AggregateConfig fields that may change when ``DIR`` is resumed."""
@@ -74,6 +81,9 @@ class AggregateConfig:
     """Deduplication grid, as a fraction of the operating box (states in one cell count once)."""
     epochs: int = 50
     """Training epochs per round (warm-started from the previous round's policy)."""
+    val_share: float = 0.2
+    """Share in [0, 1) of each round's states held out (labelled apart) for early stopping, with ``--val`` and
+    the earlier rounds' held-out states (0: early stopping on ``--val`` alone, as before this field)."""
     lr: float = 0.0
     """Initial learning rate of each round's training (0: the source run's); a warm start usually wants less."""
     evaluate: bool = True
@@ -103,11 +113,16 @@ class AggregateConfig:
             raise SeqampcError(f"beta must be in [0, 1); got {self.beta!r}")
         if self.lr < 0:
             raise SeqampcError(f"lr must be >= 0; got {self.lr!r}")
+        if not 0 <= self.val_share < 1:
+            raise SeqampcError(f"val_share must be in [0, 1); got {self.val_share!r}")
         if not 0 < self.dedup < 1:
             raise SeqampcError(f"dedup must be in (0, 1); got {self.dedup!r}")
 
     def identity(self) -> dict:
-        return {k: v for k, v in dataclasses.asdict(self).items() if k not in _NOT_IDENTITY}
+        out = {k: v for k, v in dataclasses.asdict(self).items() if k not in _NOT_IDENTITY}
+        if out["val_share"] == 0:  # rounds from before the field: their identity stays what it was
+            out.pop("val_share")
+        return out
 
 
 @dataclass(frozen=True)
@@ -308,24 +323,35 @@ def _round(cfg: AggregateConfig, k: int, out: Path, data_dir, val_dir, ds, train
     starts = _starts(ds, cfg.rollouts, cfg.seed, k)
     states, info = _collect(cfg, k, policy, ds, starts, rd, expert_factory() if cfg.beta else None, say)
     t0 = time.perf_counter()
-    n_acc, lab_line = 0, "no states to label"
-    if states["x0"].shape[0]:
-        summ = label(ds.system, states["x0"], states["p"] if ds.system.n_p else None, rd / "data", round=k,
-                     seed=cfg.seed, chunk_size=cfg.chunk_size, workers=cfg.workers, design=ds.design,
-                     expert_config=_expert_config(ds), progress=cfg.progress, log=say)
-        n_acc, lab_line = summ.samples, summ.line()
-    say(f"round {k}: {lab_line}")
+    fit, held = held_out_split(states["x0"].shape[0], cfg.val_share, cfg.seed, k)
+    accepted = {}
+    for name, rows in (("data", fit), ("val", held)):
+        n_acc, lab_line = 0, "no states to label"
+        if rows.size:
+            summ = label(ds.system, states["x0"][rows], states["p"][rows] if ds.system.n_p else None, rd / name,
+                         round=k, seed=cfg.seed, chunk_size=cfg.chunk_size, workers=cfg.workers, design=ds.design,
+                         expert_config=_expert_config(ds), progress=cfg.progress, log=say)
+            n_acc, lab_line = summ.samples, summ.line()
+        accepted[name] = n_acc
+        if name == "data" or rows.size:
+            say(f"round {k}{' (held out)' if name == 'val' else ''}: {lab_line}")
     label_s = time.perf_counter() - t0
     from seqampc.data.union import as_paths
 
     parts = [Path(q) for q in as_paths(data_dir)] + [out / f"round_{j}" / "data" for j in range(1, k + 1)
                                                       if _nonempty(out / f"round_{j}" / "data")]
+    vals = [Path(q) for q in as_paths(val_dir)] + [out / f"round_{j}" / "val" for j in range(1, k + 1)
+                                                    if _nonempty(out / f"round_{j}" / "val")]
     tcfg = dataclasses.replace(train_cfg, init_from=str(prev), epochs=cfg.epochs, progress=cfg.progress,
                                lr=cfg.lr or train_cfg.lr)
-    tres = train(tcfg, [str(q) for q in parts] if len(parts) > 1 else str(parts[0]), val_dir, rd / "run",
-                 log=say)
-    metrics = {"round": k, "rollouts": info["rollouts"], "states": {**info["states"], "accepted": n_acc},
+    one = lambda qs: [str(q) for q in qs] if len(qs) > 1 else str(qs[0])  # noqa: E731
+    tres = train(tcfg, one(parts), one(vals), rd / "run", log=say)
+    states_info = {**info["states"], "accepted": accepted["data"]}
+    if cfg.val_share:
+        states_info |= {"held_out": int(held.size), "held_out_accepted": accepted["val"]}
+    metrics = {"round": k, "rollouts": info["rollouts"], "states": states_info,
                "train": {"run": str(rd / "run"), "init_from": str(prev), "datasets": [str(q) for q in parts],
+                         "val_datasets": [str(q) for q in vals],
                          "n_train": tres.n_train, "best_epoch": tres.best_epoch, "best_val_loss": tres.best_val_loss,
                          "initial_val_loss": tres.curve[0]["val_loss"], "epochs_run": tres.epochs_run},
                "timing_s": {"rollouts": info["rollout_s"], "label": label_s, "train": tres.wall_time}}
@@ -334,6 +360,15 @@ def _round(cfg: AggregateConfig, k: int, out: Path, data_dir, val_dir, ds, train
         metrics["rollouts_after"] = _stats(ds.system, after, starts[2])
     atomic_write_text(rd / "metrics.json", json.dumps(metrics, indent=1))
     return RoundResult(round=k, path=str(rd), metrics=metrics)
+
+
+def held_out_split(n: int, share: float, seed: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(fit, held)``: sorted row indices of round ``k``'s ``n`` states to train on and to hold out for early
+    stopping: a seeded ``round(share * n)`` of them held out (none with ``share`` 0 or fewer than 2 states, so the
+    training part is never empty); the same split on every resume."""
+    n_held = int(round(share * n)) if n >= 2 else 0
+    perm = np.random.default_rng([seed, k, 0x7A1]).permutation(n)
+    return np.sort(perm[n_held:]), np.sort(perm[:n_held])
 
 
 def _nonempty(path: Path) -> bool:
