@@ -10,8 +10,8 @@ For each vehicle and system preset (``arena``: today's task, the defaults; ``rea
 1. **The expert** (no training): the wrapped expert's closed loop exactly as ``seqampc evaluate`` runs it (from the
    post-action state of the stored test solution with the shifted solution as the first candidate, strict cost
    gate), from the first ``--expert-starts`` feasible starts of the test set, on the nominal and the disturbed
-   plant, for ``--expert-time`` seconds: the share of rollouts within ``target_tolerance`` (0.2 m) of the target at
-   every second, the shortest duration after which at least 90% are there on the nominal plant (what the
+   plant, for ``--expert-time`` seconds: the share of rollouts within ``evaluation.target_tolerance`` (0.2 m) of
+   the target at every second, the shortest duration after which at least 90% are there on the nominal plant (what the
    ``reach`` preset's ``eval_duration`` is set from), the share at the preset's ``eval_duration``, and the
    expert's reversing: steps with ``v < -1e-3 m/s`` (and how far from the target they are) and steps at the
    reverse bound ``v <= v_min + 2e-3``.
@@ -75,13 +75,14 @@ def expert_part(ab, n_starts: int, horizon_s: float) -> dict:
     steps = int(round(horizon_s / s.Ts))
     filt, mpc = SafetyFilter(s, d), RobustNMPC(s, d)
     out = {"n": int(n), "Ts": s.Ts, "N": s.N, "horizon_s": s.N * s.Ts, "eval_duration_s": float(s.eval_duration),
-           "expert_time_s": horizon_s, "v_min": s.v_min, "tolerance_m": float(s.target_tolerance)}
+           "expert_time_s": horizon_s, "v_min": s.v_min, "tolerance_m": float(s.evaluation.target_tolerance)}
     for label, eps in (("nominal", 0.0), ("disturbed", float(s.disturbance))):
         t0 = time.perf_counter()
         D = disturbance_sequence(s, n, steps, eps, 1)  # the evaluation's disturbance seed (EvalConfig.seed + 1)
         r = simulate(filt, ExpertProposer(mpc), x1, V1, P, steps, disturbance=D, naive=False)["wrapped"]
         err = s.target_error(r.X, P[:, None])  # [n, steps + 1]
-        at = err <= s.target_tolerance
+        tol = s.evaluation.target_tolerance
+        at = err <= tol
         v = r.X[:, :-1, 3]
         rev, bound = v < -REVERSE, v <= s.v_min + AT_BOUND
         t = s.target_position(P)[:, None]  # where the target is seen from the car: behind means > 90 deg off
@@ -101,7 +102,7 @@ def expert_part(ab, n_starts: int, horizon_s: float) -> dict:
             "first_whole_s_with_90pct": (min(ok) if ok else None),
             "reached_at_eval_duration_pct": (100.0 * float(at[:, k_eval].mean()) if k_eval <= steps else None),
             "reverse_steps_pct": 100.0 * float(rev[:, :k_eval].mean()),
-            "reverse_steps_far_pct": 100.0 * float((rev & (err[:, :-1] > s.target_tolerance))[:, :k_eval].mean()),
+            "reverse_steps_far_pct": 100.0 * float((rev & (err[:, :-1] > tol))[:, :k_eval].mean()),
             "reverse_max_distance_m": float(err[:, :-1][rev].max()) if rev.any() else None,
             "at_bound_steps_pct": 100.0 * float(bound[:, :k_eval].mean()),
             "at_bound_target_behind_pct": (100.0 * float((off[:, :k_eval] > np.pi / 2)[bound[:, :k_eval]].mean())

@@ -43,7 +43,8 @@ class DoubleIntegrator(systems.System):
     input_units: ClassVar[tuple[str, ...]] = ("m/s^2",)
     terminal: ClassVar[str] = "ellipsoid"  # terminal set {(x - x_ref)^T P (x - x_ref) <= alpha} from the design
     integrator: ClassVar[str] = "rk4"  # _rhs is dx/dt; "euler" would use x+ = x + Ts * _rhs (the paper's vehicles)
-    # preferred_backend: ClassVar[str] = "fatrop"  (default; "ipopt" is the other expert back-end)
+    # solver_hints: ClassVar[systems.SolverHints] = systems.SolverHints(backend="fatrop")  (the default: fatrop,
+    # exact Hessian, tolerance 1e-8; "ipopt" is the other expert back-end)
 
     # --- config fields (the base class requires N, Ts, substeps) -------------------------------------------
     N: int = 10
@@ -132,8 +133,9 @@ class DoubleIntegrator(systems.System):
     # Optional members left at the System defaults: param_labels / sample_scenarios / default_params (no
     # scenario parameters, n_p = 0), target_error (||x - x_ref||), jacobian_dependence (None: the model is
     # linear, random grid points suffice), structured_grid (None), contraction_rates (None: DesignConfig.rates),
-    # constraint_scales (the slacks at the set point), eval_duration (5 s), target_tolerance (0.1),
-    # default_initial_state (halfway from a sampled state to the set point), position_indices (()).
+    # constraint_scales (the slacks at the set point), evaluation (EvaluationSettings(): 5 s closed loops,
+    # target tolerance 0.1), obstacle_distance (None: no obstacles), default_initial_state (halfway from a sampled
+    # state to the set point), position_indices (()).
 
 
 systems.register(DoubleIntegrator.name, DoubleIntegrator)

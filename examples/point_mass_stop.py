@@ -42,8 +42,9 @@ class PointMassStop(systems.System):
     # --- declarations other stages read (System defaults in brackets) ----------------------------------------
     stop_states: ClassVar[tuple[int, ...]] = (1,)  # v = 0 when stopped (project_stopped zeroes it)
     position_indices: ClassVar[tuple[int, ...]] = (0,)  # a held stopped state keeps p [(): every state]
-    eval_duration: ClassVar[float] = 3.0  # closed-loop evaluation length [s] [5.0]
-    target_tolerance: ClassVar[float] = 0.05  # target_error [m] at the end that counts as reached [0.1]
+    # closed loops of 3 s [5.0]; target_error [m] at the end that counts as reached 0.05 [0.1], shown in m [None]
+    evaluation: ClassVar[systems.EvaluationSettings] = systems.EvaluationSettings(
+        duration=3.0, target_tolerance=0.05, target_unit="m")
 
     N: int = 10
     """Prediction horizon [steps]."""

@@ -118,12 +118,12 @@ def test_gauss_newton_hessian_reaches_the_exact_hessian_optimum(get_design):
         ExpertConfig(hessian="bfgs")
 
 
-def test_tolerance_none_takes_the_systems_preferred_tol(get_design):
+def test_tolerance_none_takes_the_systems_solver_hints_tol(get_design):
     assert ExpertConfig().tol is None
     kin = systems.make("kinematic_vehicle")
     dyn = systems.make("dynamic_vehicle")
     assert RobustNMPC(kin, get_design("kinematic_vehicle"), ExpertConfig(backend="ipopt")).config.tol == 1e-8
-    assert dyn.preferred_tol == 1e-6
+    assert dyn.solver_hints.tol == 1e-6
     assert RobustNMPC(kin, get_design("kinematic_vehicle"), ExpertConfig(tol=1e-7)).config.tol == 1e-7
     for bad in (0.0, 1.0, -1e-6):
         with pytest.raises(SeqampcError, match="expert tol must be in"):

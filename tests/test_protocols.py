@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 
 import numpy as np
 import pytest
@@ -310,11 +311,18 @@ def test_bad_protocol_values_are_one_line_errors(capsys, tmp_path, get_design):
 
     from seqampc.systems import Quadcopter
 
-    for attr, bad, what in (("anchor_check_kinds", ("obstacle",), "anchor_check_kinds must be a tuple of"),
-                            ("anchor_first_candidate", "x0", "anchor_first_candidate must be")):
+    for attr, bad, what in (("anchor_check_kinds", ("input",), re.escape("declare evaluation = EvaluationSettings("
+                                                                          "anchor=AnchorProtocol(check_kinds=...))")),
+                            ("anchor_first_candidate", "proposal", "anchor_first_candidate is no longer read")):
         cls = dc.dataclass(frozen=True)(type("Q2", (Quadcopter,), {attr: bad, "__annotations__": {}}))
         with pytest.raises(SeqampcError, match=what):
             systems.register("q2", cls)
+    # ... and the protocol's own settings validate themselves
+    with pytest.raises(SeqampcError, match=r"^AnchorProtocol: check_kinds must be a tuple of input, state, scenario"):
+        systems.AnchorProtocol(check_kinds=("obstacle",))
+    with pytest.raises(SeqampcError, match=r"^AnchorProtocol: first_candidate must be one of shifted, unshifted, "
+                                           r"proposal; got 'x0'$"):
+        systems.AnchorProtocol(first_candidate="x0")
 
 
 def test_an_explicit_gate_that_contradicts_the_anchor_protocol_is_refused(capsys, tmp_path):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import ast
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -98,12 +99,19 @@ def test_register_checks_the_declarations(pm):
     base = type(pm)
     cases = {"position_indices": ((0, 2), "position_indices must be a tuple of state indices in [0, 2)"),
              "stop_states": ([1], "stop_states must be a tuple of state indices"),
-             "eval_duration": (0.0, "eval_duration must be a positive finite number [s]"),
-             "target_tolerance": (float("nan"), "target_tolerance must be a positive finite number")}
+             # the declarations of before the settings objects: refused, naming where they live now
+             "eval_duration": (3.0, "eval_duration is no longer read; declare evaluation = "
+                                    "EvaluationSettings(duration=...)"),
+             "target_tolerance": (0.1, "target_tolerance is no longer read; declare evaluation = "
+                                       "EvaluationSettings(target_tolerance=...)"),
+             "preferred_backend": ("ipopt", "preferred_backend is no longer read; declare solver_hints = "
+                                            "SolverHints(backend=...)"),
+             "evaluation": (0.1, "evaluation must be a class attribute EvaluationSettings(...)"),
+             "solver_hints": (None, "solver_hints must be a class attribute SolverHints(...)")}
     for attr, (value, match) in cases.items():
         bad = dataclasses.make_dataclass(f"Bad_{attr}", [(attr, ClassVar, value)], bases=(base,), frozen=True,
                                          namespace={"name": f"bad_{attr}"})
-        with pytest.raises(SeqampcError, match=match.replace("[", r"\[").replace(")", r"\)")) as err:
+        with pytest.raises(SeqampcError, match=re.escape(match)) as err:
             systems.register(f"bad_{attr}", bad)
         assert "\n" not in str(err.value) and f"bad_{attr}" not in systems.names()
 
@@ -227,7 +235,7 @@ def test_stop_type_user_system_end_to_end(pm, tmp_path, design_cache, capsys):
     m = json.loads((ev / "metrics.json").read_text())
     cl = m["closed_loop"]
     assert m["system"] == "point_mass_stop" and cl["n"] == 8
-    assert cl["duration_s"] == pm.eval_duration and cl["steps"] == round(pm.eval_duration / pm.Ts)
+    assert cl["duration_s"] == pm.evaluation.duration and cl["steps"] == round(pm.evaluation.duration / pm.Ts)
     assert cl["wrapped_safe_pct"] == 100.0  # the wrapper keeps every rollout safe
     assert set(cl["wrapped_violations_pct"]) == set(pm.constraint_labels) | {"non_finite"}
     assert all(v == 0.0 for v in cl["wrapped_violations_pct"].values())

@@ -107,9 +107,9 @@ def test_the_expert_finishes_reach_starts_without_creeping_backwards(design_cach
     res = simulate(SafetyFilter(s, d), ExpertProposer(mpc), x1, V1, P[idx], steps, naive=False)["wrapped"]
     assert res.safe.all()
     err = s.target_error(res.X, P[idx][:, None])
-    assert np.all(err[:, -1] <= s.target_tolerance)
+    assert np.all(err[:, -1] <= s.evaluation.target_tolerance)
     v = res.X[:, :-1, 3]
-    assert np.all(err[:, :-1][v < -1e-3] <= s.target_tolerance)  # reverses only at the target
+    assert np.all(err[:, :-1][v < -1e-3] <= s.evaluation.target_tolerance)  # reverses only at the target
     assert v.min() > s.v_min + 0.01  # never at its reverse bound
 
 

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.policies.kinds import RNN
 from seqampc.utils.io import atomic_open, atomic_write_text
 
 __all__ = ["AggregateConfig", "AggregateResult", "RoundResult", "aggregate", "collect_states", "is_finished"]
@@ -181,7 +182,7 @@ def _rollouts(cfg: AggregateConfig, policy, ds, k: int, starts, expert) -> dict:
 
     s = ds.system
     x1, V1, p = starts
-    steps = cfg.steps or int(round(float(s.eval_duration) / s.Ts))
+    steps = cfg.steps or int(round(float(s.evaluation.duration) / s.Ts))
     filt = SafetyFilter(s, ds.design)
     out = {}
     plants = [("nominal", None)] + ([("disturbed", float(s.disturbance))] if cfg.disturbed else [])
@@ -201,7 +202,7 @@ def _stats(s, res: dict, p) -> dict:
         for mode, r in loops.items():
             x_end = r.X[:, -1]
             with np.errstate(all="ignore"):
-                reached = s.target_error(x_end, p if s.n_p else None) <= float(s.target_tolerance)
+                reached = s.target_error(x_end, p if s.n_p else None) <= float(s.evaluation.target_tolerance)
             out[f"{mode}_safe_pct{tag}"] = 100.0 * float(r.safe.mean())
             out[f"{mode}_target_reached_pct{tag}"] = 100.0 * float((reached & r.safe).mean())
             if mode == "wrapped":
@@ -227,7 +228,7 @@ def collect_states(s, results, p, *, stride: int = 1, dedup: float = 1e-3) -> tu
         x, pp = r.X[b, t + 1], pb[b]
         inside = np.all((x >= x_lo) & (x <= x_hi), axis=-1)
         with np.errstate(all="ignore"):
-            at_target = s.target_error(x, pp if s.n_p else None) <= float(s.target_tolerance)
+            at_target = s.target_error(x, pp if s.n_p else None) <= float(s.evaluation.target_tolerance)
         xs.append(x[inside & ~at_target])
         ps.append(pp[inside & ~at_target])
     x = np.concatenate(xs) if xs else np.zeros((0, s.nx))
@@ -404,7 +405,7 @@ def aggregate(run_dir, data_dir, val_dir, out, cfg: AggregateConfig | None = Non
     data.check_compatible(ds, val)
     meta = read_meta(run)
     tc = dict(meta.get("train_config") or {})
-    if meta.get("kind") == "rnn" and "topology" not in meta.get("policy_config", {}):
+    if meta.get("kind") == RNN and "topology" not in meta.get("policy_config", {}):
         # a run from before RNNConfig.topology trained the stacked network (its run identity: unchanged)
         tc["policy_config"] = {**(tc.get("policy_config") or {}), "topology": LEGACY_TOPOLOGY}
     train_cfg = TrainConfig(**{k: v for k, v in tc.items() if k in {f.name for f in dataclasses.fields(TrainConfig)}})

@@ -331,10 +331,10 @@ class TubeProblem:
     @classmethod
     def anchor(cls, system: System, design: RobustDesign) -> TubeProblem:
         """The anchor implementation's check (REFERENCE §4, README "Evaluation protocols"): the untightened
-        constraints and the full terminal set (``tightened=False``), of the rows ``system.anchor_check_kinds``
-        declares (the vehicles: input bounds only). Candidates and proposals still come from the tightened
+        constraints and the full terminal set (``tightened=False``), of the rows
+        ``system.evaluation.anchor.check_kinds`` declares (the vehicles: input bounds only). Candidates and proposals still come from the tightened
         expert; the shift and the terminal controller are the design's."""
-        return cls(system, design, tightened=False, check_kinds=tuple(system.anchor_check_kinds))
+        return cls(system, design, tightened=False, check_kinds=tuple(system.evaluation.anchor.check_kinds))
 
     @classmethod
     def default(cls, system: System, design: RobustDesign) -> TubeProblem:

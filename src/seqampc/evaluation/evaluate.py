@@ -61,6 +61,7 @@ from seqampc.safety import SafetyFilter, initial_candidate
 from seqampc.safety.wrapper import GATES, check_gate
 from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL
+from seqampc.policies.kinds import LABELS
 from seqampc.systems.base import CONSTRAINT_KINDS
 from seqampc.utils.io import atomic_write_text, read_json
 from seqampc.utils.provenance import provenance
@@ -68,7 +69,8 @@ from seqampc.utils.provenance import provenance
 __all__ = ["ANCHOR_TOL", "FIRST_CANDIDATES", "POLICY_LABELS", "PROTOCOLS", "EvalConfig", "EvalResult",
            "default_duration", "default_target_tolerance", "evaluate", "evaluation_identity", "protocol_settings"]
 
-POLICY_LABELS = {"mlp": "AMPC", "rnn": "Seq-AMPC"}
+POLICY_LABELS = LABELS
+"""``{kind: label}`` (:data:`seqampc.policies.kinds.LABELS`): ``metrics.json["policy_label"]``."""
 
 PROTOCOLS = ("paper", "anchor")
 """Evaluation protocols (``EvalConfig.protocol``; README "Evaluation protocols"): ``paper``, this code base's
@@ -78,21 +80,22 @@ FIRST_CANDIDATES = ("auto", "shifted", "unshifted", "proposal")
 ``x_1`` of the stored expert solution with that solution shifted (the paper's protocol); ``unshifted`` -- at the
 test state ``x_0`` with the stored expert solution itself, compared with the proposal at ``t = 0``; ``proposal``
 -- at ``x_0`` with the policy's own first proposal as the candidate (applied at ``t = 0`` either way); ``auto``
--- the protocol's: ``shifted`` for ``paper``, the system's ``anchor_first_candidate`` for ``anchor``."""
+-- the protocol's: ``shifted`` for ``paper``, the system's ``evaluation.anchor.first_candidate`` for ``anchor``."""
 ANCHOR_TOL = 1e-4
 """The anchor implementation's tolerance on the (untightened) constraint values of its check."""
 
 
 def default_duration(system) -> float:
-    """Closed-loop length [s]: the system's ``eval_duration`` (6 s for the quadcopter, 8 s for the vehicles,
-    5 s by default)."""
-    return float(system.eval_duration)
+    """Closed-loop length [s]: the system's ``evaluation.duration`` (6 s for the quadcopter, 8 s for the
+    vehicles' default task, 5 s by default)."""
+    return float(system.evaluation.duration)
 
 
 def default_target_tolerance(system) -> float:
     """``system.target_error`` below which the target counts as reached at the end of a rollout: the system's
-    ``target_tolerance`` (0.1 m for the quadcopter's position, 0.2 m for a vehicle's, 0.1 by default)."""
-    return float(system.target_tolerance)
+    ``evaluation.target_tolerance`` (0.1 m for the quadcopter's position, 0.2 m for a vehicle's, 0.1 by
+    default)."""
+    return float(system.evaluation.target_tolerance)
 
 
 @dataclass(frozen=True)
@@ -188,23 +191,24 @@ def protocol_settings(cfg: EvalConfig, system) -> dict:
     (``check``: ``"tightened"`` or ``"untightened"``; ``intervention``: the closed-loop key of the headline
     intervention rate). Stored as ``metrics.json["protocol"]``."""
     anchor = cfg.protocol == "anchor"
+    conventions = system.evaluation.anchor
     fc = cfg.first_candidate
     if fc == "auto":
-        fc = system.anchor_first_candidate if anchor else "shifted"
-    kinds = system.anchor_check_kinds if anchor else CONSTRAINT_KINDS
+        fc = conventions.first_candidate if anchor else "shifted"
+    kinds = conventions.check_kinds if anchor else CONSTRAINT_KINDS
     kinds = [k for k in CONSTRAINT_KINDS if k in kinds and k in system.constraint_kinds]  # the kinds checked
     return {"name": cfg.protocol, "gate": cfg.gate, "tol": ANCHOR_TOL if anchor else CONSTRAINT_TOL,
             "check": "untightened" if anchor else "tightened", "check_kinds": kinds, "first_candidate": fc,
             "intervention": "intervention_steps_pct" if anchor else "intervention_rollouts_pct",
-            "test_preset": (system.anchor_preset or None) if anchor else None}
+            "test_preset": (conventions.preset or None) if anchor else None}
 
 
 def _check_protocol_data(cfg: EvalConfig, system, ds, data_dir) -> None:
-    """The anchor protocol evaluates on test scenarios of the system's ``anchor_preset``: one line unless the
-    test data was generated with it."""
+    """The anchor protocol evaluates on test scenarios of the system's ``evaluation.anchor.preset``: one line
+    unless the test data was generated with it."""
     from seqampc.systems import PRESETS
 
-    preset = system.anchor_preset if cfg.protocol == "anchor" else ""
+    preset = system.evaluation.anchor.preset if cfg.protocol == "anchor" else ""
     if not preset:
         return
     want = PRESETS.get(preset, {}).get(system.name, {})
@@ -340,10 +344,11 @@ def _examples(s, res: dict, p, k: int, tol: float) -> dict:
     ex = {"t": np.arange(T + 1) * s.Ts, "index": idx, "naive_X": nv.X[idx], "naive_U": nv.U[idx],
           "wrapped_X": wr.X[idx], "wrapped_U": wr.U[idx], "naive_violation_step": nv.first_violation[idx],
           "wrapped_accepted": wr.flags["accepted"][idx], "p": np.zeros((len(idx), 0)) if p is None else p[idx]}
-    if hasattr(s, "obstacle_distance") and p is not None:
+    if p is not None:
         with np.errstate(all="ignore"):
-            ex["naive_clearance"] = s.obstacle_distance(nv.X[idx], p[idx][:, None])
-            ex["wrapped_clearance"] = s.obstacle_distance(wr.X[idx], p[idx][:, None])
+            naive, wrapped = (s.obstacle_distance(X[idx], p[idx][:, None]) for X in (nv.X, wr.X))
+        if naive is not None and wrapped is not None:  # None: a system without obstacles
+            ex["naive_clearance"], ex["wrapped_clearance"] = naive, wrapped
     return ex
 
 

@@ -504,8 +504,9 @@ def _generic_figure(system, ex: dict, title: str):
 
 
 def _has_arena(system) -> bool:
-    return all(hasattr(system, a)
-               for a in ("arena", "obstacle_distance", "r_safe", "obstacle_centres", "target_position"))
+    """A planar arena with circular obstacles to draw (the vehicles' ``arena``, ``r_safe``, ``obstacle_centres``
+    and ``target_position``; the clearance panel reads :meth:`System.obstacle_distance`)."""
+    return all(hasattr(system, a) for a in ("arena", "r_safe", "obstacle_centres", "target_position"))
 
 
 def trajectory_caption(system) -> str:

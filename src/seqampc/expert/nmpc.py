@@ -66,7 +66,7 @@ class ExpertConfig:
 
     backend: str = "auto"
     """"fatrop" (structure-exploiting interior point), "ipopt" (reference), or "auto": the system's
-    ``preferred_backend``, chosen per system by speed x verified success in ``benchmarks/expert_speed.py``."""
+    ``solver_hints.backend``, chosen per system by speed x verified success in ``benchmarks/expert_speed.py``."""
     max_iter: int = 60
     """Iteration limit of the NLP solver; it is also the cheap rejection of infeasible states. Measured
     (``benchmarks/results/expert_speed.md``): every state the expert accepted with a limit of 300 needed at most
@@ -75,7 +75,7 @@ class ExpertConfig:
     states, ``benchmarks/results/generation_before_after.md``). A max_iter result is still a candidate
     (``accept_max_iter``)."""
     tol: float | None = None
-    """Solver optimality tolerance (IPOPT: of the scaled NLP error); None: the system's ``preferred_tol``
+    """Solver optimality tolerance (IPOPT: of the scaled NLP error); None: the system's ``solver_hints.tol``
     (1e-8 unless the system sets another; the dynamic vehicle: 1e-6, measured in
     ``benchmarks/results/expert_speed.md``: 17 instead of 20 iterations per accepted state, the same verified
     states, optima within 6e-9 relative of the exact-Hessian 1e-8 solution)."""
@@ -86,7 +86,7 @@ class ExpertConfig:
     hessian: str = "auto"
     """"exact" (the Lagrangian's exact Hessian), "gauss_newton" (IPOPT only: the Hessian of the cost and of the
     path/terminal constraints without the dynamics' second derivatives; same optima, cheaper iterations), or
-    "auto": the system's ``preferred_hessian`` ("gauss_newton" for the dynamic vehicle, whose 8-substep RK4 makes
+    "auto": the system's ``solver_hints.hessian`` ("gauss_newton" for the dynamic vehicle, whose 8-substep RK4 makes
     the exact Hessian the bulk of a solve; "exact" elsewhere)."""
     fallback: str | None = None
     """Back-end retried when the first one returns no verified solution (e.g. "ipopt" behind fatrop: on the
@@ -226,12 +226,12 @@ class RobustNMPC:
                                "not both")
         self.problem = problem if problem is not None else cfg.problem(system, design)
         if cfg.backend == "auto":
-            cfg = dataclasses.replace(cfg, backend=getattr(system, "preferred_backend", "fatrop"))
+            cfg = dataclasses.replace(cfg, backend=system.solver_hints.backend)
         if cfg.hessian == "auto":
-            h = getattr(system, "preferred_hessian", "exact")
+            h = system.solver_hints.hessian
             cfg = dataclasses.replace(cfg, hessian=h if cfg.backend == "ipopt" else "exact")
         if cfg.tol is None:
-            cfg = dataclasses.replace(cfg, tol=float(getattr(system, "preferred_tol", 1e-8)))
+            cfg = dataclasses.replace(cfg, tol=float(system.solver_hints.tol))
         if cfg.hessian == "gauss_newton" and cfg.backend != "ipopt":
             raise SeqampcError(f"expert hessian 'gauss_newton' needs backend 'ipopt' (fatrop derives its own "
                                f"Hessian); got backend {cfg.backend!r}")

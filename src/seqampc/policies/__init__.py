@@ -9,25 +9,36 @@
 >>> pol.predict(x, p=None).shape                   # doctest: +SKIP
 (..., 10, 3)
 
-Networks: :mod:`seqampc.policies.mlp`, :mod:`seqampc.policies.rnn`; normalisation:
-:mod:`seqampc.policies.normalize`; files: :mod:`seqampc.policies.checkpoint`; the target choice:
-:mod:`seqampc.policies.base`.
+Kinds by name (``"mlp"``, ``"rnn"``, their labels; no torch import): :mod:`seqampc.policies.kinds`. Networks:
+:mod:`seqampc.policies.mlp`, :mod:`seqampc.policies.rnn`; normalisation: :mod:`seqampc.policies.normalize`;
+files: :mod:`seqampc.policies.checkpoint`; the target choice: :mod:`seqampc.policies.base`. Importing this
+package imports no torch: the networks and their configs are imported when first used.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from seqampc.errors import SeqampcError
-from seqampc.policies.base import TARGETS, PolicyNet
-from seqampc.policies.mlp import MLPConfig, MLPPolicy
+from seqampc.policies.kinds import KIND_NAMES, LABELS, MLP, REGISTRY, RNN, PolicyKind, check_kind
 from seqampc.policies.normalize import Normalization
-from seqampc.policies.rnn import STEP_INPUTS, TOPOLOGIES, RNNConfig, RNNPolicy
+
+if TYPE_CHECKING:  # imported on first use (module __getattr__ below): `import seqampc.policies` costs no torch
+    from seqampc.policies.base import TARGETS, PolicyNet
+    from seqampc.policies.mlp import MLPConfig, MLPPolicy
+    from seqampc.policies.rnn import STEP_INPUTS, TOPOLOGIES, RNNConfig, RNNPolicy
 
 __all__ = [
     "KINDS",
+    "KIND_NAMES",
+    "LABELS",
+    "MLP",
+    "REGISTRY",
+    "RNN",
     "STEP_INPUTS",
     "TARGETS",
     "TOPOLOGIES",
@@ -35,22 +46,37 @@ __all__ = [
     "MLPPolicy",
     "Normalization",
     "Policy",
+    "PolicyKind",
     "PolicyNet",
     "RNNConfig",
     "RNNPolicy",
+    "check_kind",
     "load",
     "make",
     "make_config",
 ]
 
-KINDS = {"mlp": (MLPConfig, MLPPolicy), "rnn": (RNNConfig, RNNPolicy)}
+_LAZY = {"TARGETS": "base", "PolicyNet": "base", "MLPConfig": "mlp", "MLPPolicy": "mlp", "STEP_INPUTS": "rnn",
+         "TOPOLOGIES": "rnn", "RNNConfig": "rnn", "RNNPolicy": "rnn"}
+"""The names that need torch, by the submodule that defines them (imported when first asked for)."""
+
+
+def __getattr__(name: str):
+    """The torch-backed names, imported on first use: the networks and their configs, and ``KINDS``
+    (``{kind: (config class, network class)}``, from :data:`REGISTRY`)."""
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f"seqampc.policies.{_LAZY[name]}"), name)
+    elif name == "KINDS":
+        value = {k: kind.classes() for k, kind in REGISTRY.items()}
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
 
 
 def make_config(kind: str, **config):
     """The validated config dataclass of policy ``kind`` (unknown fields raise :class:`SeqampcError`)."""
-    if kind not in KINDS:
-        raise SeqampcError(f"unknown policy {kind!r}; choose one of {', '.join(KINDS)}")
-    cls = KINDS[kind][0]
+    cls = REGISTRY[check_kind(kind)].classes()[0]
     valid = {f.name for f in dataclasses.fields(cls)}
     bad = sorted(set(config) - valid)
     if bad:
@@ -72,7 +98,7 @@ def make(kind: str, system, K_delta=None, **config) -> PolicyNet:
         **config: fields of :class:`MLPConfig` / :class:`RNNConfig`.
     """
     cfg = make_config(kind, **config)
-    net = KINDS[kind][1](system, cfg)
+    net = REGISTRY[kind].classes()[1](system, cfg)
     if K_delta is not None:
         net.set_K_delta(K_delta)
     return net

@@ -11,6 +11,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from seqampc.errors import SeqampcError
+from seqampc.policies.kinds import KIND_NAMES, RNN
 
 __all__ = ["PRESETS", "StudyConfig", "SystemStudy"]
 
@@ -95,9 +96,11 @@ class SystemStudy:
         rollouts = self._eval_fields().get("rollouts", EvalConfig.rollouts)  # the test set must hold them
         if isinstance(rollouts, int) and rollouts > self.n_test:
             raise SeqampcError(f"study {self.system}: rollouts ({rollouts}) > n_test ({self.n_test})")
-        self.train_config("mlp"), self.train_config("rnn"), self.eval_config(), self.expert_config()  # validates
+        for kind in KIND_NAMES:  # validates every config the study will build
+            self.train_config(kind)
+        self.eval_config(), self.expert_config()
         if self.improved:
-            self.train_config("rnn", improved=True), self.eval_config(improved=True)
+            self.train_config(RNN, improved=True), self.eval_config(improved=True)
         if self.anchor_protocol:
             self.eval_config(protocol="anchor"), self.eval_config(protocol="anchor", improved=bool(self.improved))
 
@@ -182,7 +185,7 @@ class SystemStudy:
         self._check("improved", TrainConfig, levers, _PER_RUN["train"])
         epochs = self.train.get("epochs", TrainConfig.epochs)
         kw = {"checkpoint_every": max(1, min(10, epochs // 10)) if isinstance(epochs, int) else 1, **self.train,
-              **(self.rnn if policy == "rnn" else {}), **levers}
+              **(self.rnn if policy == RNN else {}), **levers}
         return self._make("train", TrainConfig, dict(kw, policy=policy, fraction=fraction, seed=seed, device=device,
                                                      progress=progress))
 

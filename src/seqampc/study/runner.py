@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from seqampc.policies.kinds import KIND_NAMES, RNN
 from seqampc.study.presets import StudyConfig, SystemStudy
 from seqampc.utils.io import atomic_write_text
 from seqampc.utils.provenance import machine, provenance
@@ -171,8 +172,7 @@ def plan_stages(cfg: StudyConfig, write_report: bool = True) -> list[str]:
             if _anchor_system(system) is not None:
                 sets.append((f"test{ANCHOR_SUFFIX}", st.n_test))
         names += [f"{name}: generate {folder} ({n})" for folder, n in sets]
-        jobs = [(pol, 1.0, False) for pol in ("mlp", "rnn")] + [("rnn", f, False) for f in st.fractions if f != 1.0]
-        jobs += [("rnn", 1.0, True)] if st.improved and (st.improved_trains or not st.dagger) else []
+        jobs = _jobs(st)
         for seed in (st.seeds or cfg.seeds):
             for pol, frac, imp in jobs:
                 rn = run_name(pol, frac, seed, improved=imp)
@@ -181,10 +181,19 @@ def plan_stages(cfg: StudyConfig, write_report: bool = True) -> list[str]:
                 if not (imp and st.dagger):
                     names += [f"{name}: evaluate {rn}{suffix}" for suffix in protocols]
             if st.dagger:
-                rn = run_name("rnn", 1.0, seed, improved=True, dagger=True)
+                rn = run_name(RNN, 1.0, seed, improved=True, dagger=True)
                 names.append(f"{name}: dagger {rn}")
                 names += [f"{name}: evaluate {rn}{suffix}" for suffix in protocols]
     return names + (["report"] if write_report else [])
+
+
+def _jobs(st: SystemStudy) -> list[tuple[str, float, bool]]:
+    """The training runs of one seed of ``st``, ``(policy kind, fraction, improved)`` in the order they run: every
+    kind on the full training set, Seq-AMPC on each smaller fraction, then the improved Seq-AMPC. Without training
+    levers the improved Seq-AMPC is rnn_s<seed> itself (evaluated with the improved gate, or the start of the
+    DAgger rounds): the same run is never trained twice."""
+    jobs = [(pol, 1.0, False) for pol in KIND_NAMES] + [(RNN, f, False) for f in st.fractions if f != 1.0]
+    return jobs + ([(RNN, 1.0, True)] if st.improved and (st.improved_trains or not st.dagger) else [])
 
 
 def _anchor_system(system):
@@ -192,7 +201,8 @@ def _anchor_system(system):
     where that preset changes nothing (the quadcopter: its anchor test set is the test set)."""
     from seqampc.systems import PRESETS
 
-    fields = PRESETS.get(system.anchor_preset, {}).get(system.name, {}) if system.anchor_preset else {}
+    preset = system.evaluation.anchor.preset
+    fields = PRESETS.get(preset, {}).get(system.name, {}) if preset else {}
     anchor = system.replace(**fields) if fields else system
     return None if anchor.config_dict() == system.config_dict() else anchor
 
@@ -202,10 +212,7 @@ def _run_stages(cfg: StudyConfig, st: SystemStudy, out: Path, tests: dict, stage
     """The training and evaluation stages of one system (every seed, policy, fraction, the improved runs and their
     DAgger rounds, each evaluation under every protocol in ``tests``); returns the EVAL folders in the order run."""
     name = st.system
-    jobs = [(pol, 1.0, False) for pol in ("mlp", "rnn")] + [("rnn", f, False) for f in st.fractions if f != 1.0]
-    # without training levers the improved Seq-AMPC is rnn_s<seed> itself (evaluated with the improved gate, or the
-    # start of the DAgger rounds): the same run is never trained twice
-    jobs += [("rnn", 1.0, True)] if st.improved and (st.improved_trains or not st.dagger) else []
+    jobs = _jobs(st)
     evals = []
     for seed in (st.seeds or cfg.seeds):
         for pol, frac, imp in jobs:
@@ -219,8 +226,8 @@ def _run_stages(cfg: StudyConfig, st: SystemStudy, out: Path, tests: dict, stage
             if not (imp and st.dagger):  # a DAgger start is evaluated through its last round
                 evals += _eval_stages(st, stages, out, tests, run, rn, seed, imp, progress, say)
         if st.dagger:
-            start = out / "runs" / name / run_name("rnn", 1.0, seed, improved=st.improved_trains)
-            rn = run_name("rnn", 1.0, seed, improved=True, dagger=True)
+            start = out / "runs" / name / run_name(RNN, 1.0, seed, improved=st.improved_trains)
+            rn = run_name(RNN, 1.0, seed, improved=True, dagger=True)
             run = _dagger_stage(cfg, st, stages, out, start, out / "runs" / name / rn, rn, seed, progress, say)
             evals += _eval_stages(st, stages, out, tests, run, rn, seed, True, progress, say)
     return evals

@@ -18,15 +18,18 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
-from seqampc.systems.base import CASADI, CONSTRAINT_KINDS, NUMPY, TORCH, System
+from seqampc.systems.base import CASADI, CONSTRAINT_KINDS, FORMER_SYSTEM_FIELDS, NUMPY, TORCH, System  # noqa: F401
 from seqampc.systems.dynamic_vehicle import DynamicVehicle
 from seqampc.systems.kinematic_vehicle import KinematicVehicle
 from seqampc.systems.quadcopter import Quadcopter
+from seqampc.systems.settings import MOVED, AnchorProtocol, EvaluationSettings, SolverHints
 
 __all__ = [
     "CASADI",
     "ARENA",
     "ENTRY_POINT_GROUP",
+    "AnchorProtocol",
+    "EvaluationSettings",
     "NUMPY",
     "PRESETS",
     "REACH",
@@ -35,6 +38,7 @@ __all__ = [
     "KinematicVehicle",
     "Quadcopter",
     "MODULES_ENV",
+    "SolverHints",
     "System",
     "check_contract",
     "from_config",
@@ -193,18 +197,20 @@ def check_contract(cls: type) -> None:
         if not isinstance(idx, tuple) or not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < nx
                                                  for i in idx):
             raise SeqampcError(f"system {n}: {what} must be a tuple of state indices in [0, {nx}); got {idx!r}")
-    kinds = getattr(cls, "anchor_check_kinds", ())
-    if not isinstance(kinds, tuple) or not all(k in CONSTRAINT_KINDS for k in kinds):
-        raise SeqampcError(f"system {n}: anchor_check_kinds must be a tuple of {', '.join(CONSTRAINT_KINDS)}; "
-                           f"got {kinds!r}")
-    if getattr(cls, "anchor_first_candidate", None) not in ("shifted", "unshifted", "proposal"):
-        raise SeqampcError(f"system {n}: anchor_first_candidate must be 'shifted', 'unshifted' or 'proposal'; got "
-                           f"{getattr(cls, 'anchor_first_candidate', None)!r}")
-    for what, unit in (("eval_duration", " [s]"), ("target_tolerance", "")):
+    fields = {f.name for f in dataclasses.fields(cls)}
+    for old, where in MOVED.items():  # a declaration of before the settings objects would be silently ignored
+        if old in FORMER_SYSTEM_FIELDS and old in fields:
+            continue  # a config field (the vehicles' eval_duration) that the evaluation property reads
+        if old in fields or any(old in vars(k) for k in cls.__mro__):
+            raise SeqampcError(f"system {n}: {old} is no longer read; declare {where} (seqampc.systems.settings)")
+    for what, kind in (("evaluation", EvaluationSettings), ("solver_hints", SolverHints)):
         v = getattr(cls, what, None)
-        if not isinstance(v, property) and not (isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                and math.isfinite(v) and v > 0):
-            raise SeqampcError(f"system {n}: {what} must be a positive finite number{unit}; got {v!r}")
+        if what in fields or not (isinstance(v, kind) or isinstance(v, property)):
+            raise SeqampcError(f"system {n}: {what} must be a class attribute {kind.__name__}(...) (ClassVar, not a "
+                               f"config field) or a property returning one; got {v!r}")
+    if "eval_duration" in fields and not isinstance(cls.evaluation, property):
+        raise SeqampcError(f"system {n}: the config field eval_duration is not read; define evaluation as a "
+                           f"property returning EvaluationSettings(duration=self.eval_duration, ...)")
 
 
 def _check_instance(s: System) -> None:
@@ -217,6 +223,10 @@ def _check_instance(s: System) -> None:
     if len(box) != 4 or [np.shape(b) for b in box] != [(nx,), (nx,), (nu,), (nu,)]:
         raise SeqampcError(f"system {s.name}: operating_box() must return (x_lo [{nx}], x_hi [{nx}], u_lo [{nu}], "
                            f"u_hi [{nu}])")
+    for what, kind in (("evaluation", EvaluationSettings), ("solver_hints", SolverHints)):
+        if not isinstance(getattr(s, what), kind):
+            raise SeqampcError(f"system {s.name}: {what} must be a {kind.__name__}; got "
+                               f"{type(getattr(s, what)).__name__}")
     if s.terminal == "ellipsoid" and s.n_p:
         raise SeqampcError(f"system {s.name}: an ellipsoid terminal set is designed around one set point and needs "
                            f"n_p = 0; use terminal = 'stop' with scenario parameters")

@@ -14,7 +14,9 @@ Public evaluators of a system ``s``: ``s.step``/``s.constraints``/... (NumPy, in
 values), ``s.numpy.step``/... (:class:`NumpyModel`: the same NumPy evaluation without validation, NaN in -> NaN
 out, for the checks that must let non-finite proposals through), ``s.casadi`` (:class:`CasadiModel`),
 ``s.step_torch``/... (PyTorch) and ``s.components(ops)`` (:class:`ComponentModel`: the component functions on
-lists of scalars with any math namespace). Nothing outside ``systems/`` calls the ``_``-prefixed members.
+lists of scalars with any math namespace). Nothing outside ``systems/`` calls the ``_``-prefixed members. The
+math namespaces live in :mod:`seqampc.systems.ops`, the evaluator classes in :mod:`seqampc.systems.models` and
+what a system declares for evaluation and the expert in :mod:`seqampc.systems.settings` (all re-exported here).
 
 Conventions (acados-like names):
 
@@ -40,13 +42,14 @@ import casadi as ca
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.systems.models import CasadiModel, ComponentModel, NumpyModel
+from seqampc.systems.ops import CASADI, NUMPY, TORCH, CasadiOps, Ops
+from seqampc.systems.settings import CONSTRAINT_KINDS, EvaluationSettings, SolverHints
 from seqampc.utils.config import check_fields
 
-__all__ = ["CASADI", "CONSTRAINT_KINDS", "NUMPY", "OMIT_DEFAULT_FIELD", "SAMPLING_FIELD", "TORCH", "CasadiOps",
-           "ComponentModel", "NumpyModel", "Ops", "System"]
+__all__ = ["CASADI", "CONSTRAINT_KINDS", "FORMER_SYSTEM_FIELDS", "NUMPY", "OMIT_DEFAULT_FIELD", "SAMPLING_FIELD",
+           "TORCH", "CasadiModel", "CasadiOps", "ComponentModel", "NumpyModel", "Ops", "System"]
 
-CONSTRAINT_KINDS = ("input", "state", "scenario")
-"""The kinds of constraint rows (:attr:`System.constraint_kinds`)."""
 OMIT_DEFAULT_FIELD = {"omit_default": True}
 """``dataclasses.field(metadata=OMIT_DEFAULT_FIELD)``: a model field added after artefacts were made with the field
 absent. It is left out of :meth:`System.config_dict` (and so of :meth:`System.config_hash`) at its default, so
@@ -58,131 +61,10 @@ scenarios (not the model, the constraints or the design). It is left out of :met
 of :meth:`System.config_dict` at its default."""
 
 
-# --------------------------------------------------------------------------------------------------------------
-# math namespaces
-# --------------------------------------------------------------------------------------------------------------
-class Ops:
-    """A math namespace: the functions a model definition may use. One instance per back-end."""
-
-    name: str = "abstract"
-
-    def __getattr__(self, item: str) -> Any:  # pragma: no cover - only hit by a typo in a model
-        raise AttributeError(f"ops.{item} is not available to model definitions; use one of {self.available}")
-
-    available = ("sin", "cos", "tan", "atan", "atan2", "sqrt", "exp", "tanh", "fmin", "fmax", "clip", "square")
-
-
-class _NumpyOps(Ops):
-    name = "numpy"
-    sin = staticmethod(np.sin)
-    cos = staticmethod(np.cos)
-    tan = staticmethod(np.tan)
-    atan = staticmethod(np.arctan)
-    atan2 = staticmethod(np.arctan2)
-    sqrt = staticmethod(np.sqrt)
-    exp = staticmethod(np.exp)
-    tanh = staticmethod(np.tanh)
-    fmin = staticmethod(np.minimum)
-    fmax = staticmethod(np.maximum)
-    square = staticmethod(np.square)
-
-    @staticmethod
-    def clip(a, lo, hi):
-        return np.minimum(np.maximum(a, lo), hi)
-
-
-class _CasadiOps(Ops):
-    name = "casadi"
-    sin = staticmethod(ca.sin)
-    cos = staticmethod(ca.cos)
-    tan = staticmethod(ca.tan)
-    atan = staticmethod(ca.atan)
-    atan2 = staticmethod(ca.atan2)
-    sqrt = staticmethod(ca.sqrt)
-    exp = staticmethod(ca.exp)
-    tanh = staticmethod(ca.tanh)
-    fmin = staticmethod(ca.fmin)
-    fmax = staticmethod(ca.fmax)
-
-    @staticmethod
-    def square(a):
-        return a * a
-
-    @staticmethod
-    def clip(a, lo, hi):
-        return ca.fmin(ca.fmax(a, lo), hi)
-
-
-class _TorchOps(Ops):
-    """PyTorch functions; imported lazily so the core works without touching torch."""
-
-    name = "torch"
-
-    def __init__(self) -> None:
-        self._torch = None
-
-    @property
-    def t(self):
-        if self._torch is None:
-            import torch
-
-            self._torch = torch
-        return self._torch
-
-    def _as(self, a, like=None):
-        torch = self.t
-        if isinstance(a, torch.Tensor):
-            return a
-        dtype = like.dtype if isinstance(like, torch.Tensor) else torch.get_default_dtype()
-        device = like.device if isinstance(like, torch.Tensor) else None
-        return torch.as_tensor(a, dtype=dtype, device=device)
-
-    def sin(self, a):
-        return self.t.sin(self._as(a))
-
-    def cos(self, a):
-        return self.t.cos(self._as(a))
-
-    def tan(self, a):
-        return self.t.tan(self._as(a))
-
-    def atan(self, a):
-        return self.t.atan(self._as(a))
-
-    def atan2(self, a, b):
-        a = self._as(a, b)
-        return self.t.atan2(a, self._as(b, a))
-
-    def sqrt(self, a):
-        return self.t.sqrt(self._as(a))
-
-    def exp(self, a):
-        return self.t.exp(self._as(a))
-
-    def tanh(self, a):
-        return self.t.tanh(self._as(a))
-
-    def square(self, a):
-        return a * a
-
-    def fmin(self, a, b):
-        a = self._as(a, b)
-        return self.t.minimum(a, self._as(b, a))
-
-    def fmax(self, a, b):
-        a = self._as(a, b)
-        return self.t.maximum(a, self._as(b, a))
-
-    def clip(self, a, lo, hi):
-        return self.fmin(self.fmax(a, lo), hi)
-
-
-CasadiOps = _CasadiOps
-"""The CasADi math namespace's class (public so a caller can derive a variant, e.g. a NaN-propagating one)."""
-
-NUMPY = _NumpyOps()
-CASADI = _CasadiOps()
-TORCH = _TorchOps()
+FORMER_SYSTEM_FIELDS = ("eval_duration",)
+"""Config fields named after a class attribute that :class:`System` declared until its evaluation settings moved
+to :mod:`seqampc.systems.settings`. Such a field (the vehicles' ``eval_duration``) took the place of that
+declaration in the dataclass field order, first of all; :meth:`System.config_dict` keeps it there."""
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -212,8 +94,9 @@ class System:
     What the design, the expert, the evaluation and the CLI need to know of a system beyond its model is declared
     here with defaults, never inferred from its name or its constraint labels: :attr:`position_indices`,
     :attr:`stop_states` and :meth:`project_stopped` (safe-stop sets), :attr:`no_contraction_reason`,
-    :attr:`eval_duration`, :attr:`target_tolerance`, :meth:`target_error`, :meth:`constraint_scales`,
-    :meth:`default_initial_state`, :meth:`default_params`, :meth:`contraction_rates`.
+    :meth:`target_error`, :meth:`obstacle_distance`, :meth:`constraint_scales`, :meth:`default_initial_state`,
+    :meth:`default_params`, :meth:`contraction_rates`; how it is evaluated in :attr:`evaluation` and how its
+    expert is solved in :attr:`solver_hints` (:mod:`seqampc.systems.settings`).
     """
 
     # --- class-level description (set by subclasses) -------------------------------------------------------
@@ -225,7 +108,6 @@ class System:
     input_units: ClassVar[tuple[str, ...]] = ()
     terminal: ClassVar[str] = "ellipsoid"  # "ellipsoid" | "stop"
     integrator: ClassVar[str] = "rk4"  # "rk4" (continuous-time _rhs) | "euler" (paper's forward Euler)
-    preferred_backend: ClassVar[str] = "fatrop"  # expert back-end for ExpertConfig(backend="auto")
 
     # --- what the other stages need to know about the system (defaults suit any system) -------------------
     # The design, the expert, the evaluation and the CLI read these declarations and never a system's name or
@@ -239,25 +121,13 @@ class System:
     :meth:`project_stopped` zeroes them. A stop set of another form overrides :meth:`project_stopped`."""
     no_contraction_reason: ClassVar[str] = ""
     """Why no contraction rate < 1 exists (quoted in the design's note when it falls back to a growing tube)."""
-    eval_duration: ClassVar[float] = 5.0
-    """Closed-loop evaluation length [s] when ``seqampc evaluate`` gets no ``--duration``."""
-    target_tolerance: ClassVar[float] = 0.1
-    """Evaluations count the target as reached when :meth:`target_error` at the end of a rollout is at most
-    this (units of :meth:`target_error`, e.g. [m] for a position error)."""
-
-    # --- the anchor implementation's evaluation protocol (``seqampc evaluate --protocol anchor``) -----------
-    anchor_check_kinds: ClassVar[tuple[str, ...]] = CONSTRAINT_KINDS
-    """The :attr:`constraint_kinds` whose rows the anchor implementation's safety check tests (README
-    "Evaluation protocols"); default all of them."""
-    anchor_first_candidate: ClassVar[str] = "unshifted"
-    """The anchor implementation's first candidate of a wrapped rollout: ``"unshifted"`` (the dataset's expert
-    solution at ``x_0``, compared with the proposal at ``t = 0``) or ``"proposal"`` (the network's own proposal)."""
-    anchor_preset: ClassVar[str] = ""
-    """The system preset (:data:`seqampc.systems.PRESETS`) of the anchor implementation's test scenarios ("":
-    the system's own config)."""
-    anchor_batch_size: ClassVar[int] = 1000
-    """Minibatch of the anchor implementation's Seq-AMPC training for this system (the paper's code: 1,000 for
-    the vehicles; ``seqampc.training.paper_recipe``)."""
+    evaluation: ClassVar[EvaluationSettings] = EvaluationSettings()
+    """How rollouts of this system are evaluated: length, target tolerance and unit, the anchor implementation's
+    protocol. A system whose evaluation length is a config field (the vehicles' ``eval_duration``) defines this
+    as a property that reads it. Not part of :meth:`config_dict` (:mod:`seqampc.systems.settings`)."""
+    solver_hints: ClassVar[SolverHints] = SolverHints()
+    """The expert's back-end, Hessian and tolerance where ``ExpertConfig`` says ``"auto"``/None. Not part of
+    :meth:`config_dict`."""
 
     # --- sizes ----------------------------------------------------------------------------------------------
     @property
@@ -342,9 +212,14 @@ class System:
     def config_dict(self) -> dict:
         """The full resolved config, JSON-serialisable, including the system name and model version. A field
         declared with ``metadata={"sampling": True}`` (:data:`SAMPLING_FIELD`) is left out at its default value,
-        so adding such a field changes no existing config."""
+        so adding such a field changes no existing config.
+
+        Its keys are the flat config fields in their declaration order, except that a field in
+        :data:`FORMER_SYSTEM_FIELDS` comes first: the evaluation settings now live in :attr:`evaluation`
+        (not part of the config), while a config field that feeds them (the vehicles' ``eval_duration``) keeps
+        its flat key and its place, so every stored config (datasets, designs, runs) is reproduced key for key."""
         d = {"system": self.name, "model_version": self.version}
-        for f in dataclasses.fields(self):
+        for f in sorted(dataclasses.fields(self), key=lambda f: f.name not in FORMER_SYSTEM_FIELDS):  # stable
             v = getattr(self, f.name)
             if (f.metadata.get("sampling") or f.metadata.get("omit_default")) and v == f.default:
                 continue
@@ -471,6 +346,12 @@ class System:
         x = np.asarray(x, dtype=float)
         xr, _ = self.reference(p if self.n_p else None)
         return np.linalg.norm(x - xr, axis=-1)
+
+    def obstacle_distance(self, X, p) -> np.ndarray | None:
+        """Signed clearance [m] of states ``X [..., nx]`` to the nearest obstacle of scenarios ``p [..., n_p]``
+        (broadcast; negative: a collision), which evaluations store with their example rollouts; None (default)
+        for a system without obstacles. The vehicles override it."""
+        return None
 
     def project_stopped(self, x) -> np.ndarray:
         """``terminal == "stop"``: states ``x [..., nx]`` moved onto the stopped set, here by zeroing
@@ -606,162 +487,6 @@ class System:
 
 
 _CACHED_PROPS = ("casadi", "numpy")
-
-
-class ComponentModel:
-    """The component functions of a :class:`System` with one math namespace ``ops``: lists of scalar components
-    in (``x`` ``nx`` entries, ``u`` ``nu``, ``p`` ``n_p``; CasADi symbols, arrays or tensors), lists out. This is
-    the form every evaluator (:attr:`System.casadi`, :attr:`System.numpy`, the PyTorch functions) is built from;
-    a caller with its own namespace (e.g. a NaN-propagating CasADi one) evaluates the same model through it."""
-
-    def __init__(self, system: System, ops: Ops) -> None:
-        self.system, self.ops = system, ops
-
-    def step(self, x: Sequence, u: Sequence, p: Sequence) -> list:
-        """One sampling period, input held: ``nx`` components."""
-        return self.system._step(x, u, p, self.ops)
-
-    def rhs(self, x: Sequence, u: Sequence, p: Sequence) -> list:
-        """``dx/dt``: ``nx`` components."""
-        return self.system._rhs(x, u, p, self.ops)
-
-    def constraints(self, x: Sequence, u: Sequence, p: Sequence) -> list:
-        """Untightened ``g(x, u, p)``: ``n_g`` components (``<= 0`` satisfied)."""
-        return self.system._constraints(x, u, p, self.ops)
-
-    def stage_cost(self, x: Sequence, u: Sequence, p: Sequence) -> Any:
-        """Stage cost ``l(x, u, p)``: one scalar."""
-        return self.system._stage_cost(x, u, p, self.ops)
-
-    def reference(self, p: Sequence) -> tuple[list, list]:
-        """Set point ``(x_ref, u_ref)``: ``nx`` and ``nu`` components."""
-        return self.system._reference(p, self.ops)
-
-    def terminal_equalities(self, x: Sequence, p: Sequence) -> list:
-        """``h(x)`` of the safe-stop terminal set (empty list for an ellipsoid)."""
-        return self.system._terminal_equalities(x, p, self.ops)
-
-    def hold_input(self, x: Sequence, p: Sequence) -> list:
-        """Terminal controller of a safe-stop system: ``nu`` components."""
-        return self.system._hold_input(x, p, self.ops)
-
-
-class NumpyModel:
-    """NumPy evaluators of a :class:`System` **without input validation** (``system.numpy``).
-
-    Same functions and shapes as the checked ``system.step``, ``constraints``, ... (batched over the broadcast
-    leading dims: ``x [..., nx]``, ``u [..., nu]``, ``p [..., n_p]``, ``p=None`` for ``n_p == 0``), and the same
-    values bit for bit on valid input, but nothing is checked or converted: NaN and inf propagate (NaN in -> NaN
-    out) instead of raising, and a wrong shape fails wherever NumPy notices it. For the admissibility checks,
-    plant simulation and evaluation of proposals that may be non-finite. Floating-point warnings are the caller's
-    (the checks wrap calls in ``np.errstate(all="ignore")``).
-    """
-
-    def __init__(self, system: System) -> None:
-        self.system = system
-
-    # shared by the checked evaluators (which validate first) and the unchecked methods below
-    @staticmethod
-    def _split(a: np.ndarray) -> list:
-        return [a[..., i] for i in range(a.shape[-1])]
-
-    @staticmethod
-    def _stack(comps: list, batch: tuple) -> np.ndarray:
-        if not comps:
-            return np.zeros(batch + (0,))
-        return np.stack([np.broadcast_to(np.asarray(c, dtype=float), batch) for c in comps], axis=-1)
-
-    def _stacked(self, fn, batch: tuple, *arrays) -> np.ndarray:
-        return self._stack(fn(*[self._split(a) for a in arrays], NUMPY), batch)
-
-    def _scalar(self, fn, batch: tuple, *arrays) -> np.ndarray:
-        c = fn(*[self._split(a) for a in arrays], NUMPY)
-        return np.broadcast_to(np.asarray(c, dtype=float), batch).copy()
-
-    def _args(self, x, u, p) -> tuple:
-        """Arrays as given (no dtype conversion), ``p`` empty when None, and the broadcast batch shape."""
-        arrays = [np.asarray(x)] + ([] if u is None else [np.asarray(u)])
-        pa = np.zeros(arrays[0].shape[:-1] + (0,)) if p is None else np.asarray(p)
-        return arrays + [pa], np.broadcast_shapes(*(a.shape[:-1] for a in arrays + [pa]))
-
-    def step(self, x, u, p=None) -> np.ndarray:
-        """One sampling period of the nominal model ``[..., nx]``."""
-        arrays, batch = self._args(x, u, p)
-        return self._stacked(self.system._step, batch, *arrays)
-
-    def rhs(self, x, u, p=None) -> np.ndarray:
-        """Continuous-time right-hand side ``dx/dt`` ``[..., nx]``."""
-        arrays, batch = self._args(x, u, p)
-        return self._stacked(self.system._rhs, batch, *arrays)
-
-    def constraints(self, x, u, p=None) -> np.ndarray:
-        """Untightened constraint values ``g(x, u, p) [..., n_g]`` (NaN where an input is NaN)."""
-        arrays, batch = self._args(x, u, p)
-        return self._stacked(self.system._constraints, batch, *arrays)
-
-    def stage_cost(self, x, u, p=None) -> np.ndarray:
-        """Stage cost ``l(x, u, p) [...]``."""
-        arrays, batch = self._args(x, u, p)
-        return self._scalar(self.system._stage_cost, batch, *arrays)
-
-    def reference(self, p=None) -> tuple[np.ndarray, np.ndarray]:
-        """Set point ``(x_ref [..., nx], u_ref [..., nu])`` for scenario ``p [..., n_p]``."""
-        pa = np.zeros((0,)) if p is None else np.asarray(p)
-        xr, ur = self.system._reference(self._split(pa), NUMPY)
-        return self._stack(xr, pa.shape[:-1]), self._stack(ur, pa.shape[:-1])
-
-    def terminal_equalities(self, x, p=None) -> np.ndarray:
-        """``h(x) [..., n_h]`` of the safe-stop terminal set (``[..., 0]`` for an ellipsoid)."""
-        arrays, batch = self._args(x, None, p)
-        return self._stacked(self.system._terminal_equalities, batch, *arrays)
-
-    def hold_input(self, x, p=None) -> np.ndarray:
-        """Terminal controller ``K_f(x)`` of a safe-stop system ``[..., nu]``."""
-        arrays, batch = self._args(x, None, p)
-        return self._stacked(self.system._hold_input, batch, *arrays)
-
-    def rollout(self, x0, U, p=None) -> np.ndarray:
-        """Open-loop simulation ``x0 [..., nx]``, ``U [..., T, nu]`` -> ``X [..., T+1, nx]`` (``p`` broadcast to
-        the batch of ``x0``)."""
-        U = np.asarray(U)
-        xs = [np.asarray(x0)]
-        for k in range(U.shape[-2]):
-            xs.append(self.step(xs[-1], U[..., k, :], p))
-        return np.stack(xs, axis=-2)
-
-
-class CasadiModel:
-    """CasADi functions of a :class:`System`: ``step(x,u,p)``, ``rhs``, ``g``, ``cost``, ``ref``, ``h``, ``hold``.
-
-    Every function takes column vectors ``x (nx)``, ``u (nu)``, ``p (n_p)`` (``p`` is empty for ``n_p == 0``).
-    """
-
-    def __init__(self, system: System) -> None:
-        s = system
-        x = ca.SX.sym("x", s.nx)
-        u = ca.SX.sym("u", s.nu)
-        p = ca.SX.sym("p", s.n_p)
-        xs, us, ps = ca.vertsplit(x), ca.vertsplit(u), ca.vertsplit(p) if s.n_p else []
-        vc = lambda comps: ca.vertcat(*[ca.SX(c) if not isinstance(c, ca.SX) else c for c in comps])
-        self.x, self.u, self.p = x, u, p
-        self.step = ca.Function("step", [x, u, p], [vc(s._step(xs, us, ps, CASADI))], ["x", "u", "p"], ["x_next"])
-        self.rhs = ca.Function("rhs", [x, u, p], [vc(s._rhs(xs, us, ps, CASADI))], ["x", "u", "p"], ["xdot"])
-        self.g = ca.Function("g", [x, u, p], [vc(s._constraints(xs, us, ps, CASADI))], ["x", "u", "p"], ["g"])
-        self.cost = ca.Function("cost", [x, u, p], [s._stage_cost(xs, us, ps, CASADI)], ["x", "u", "p"], ["l"])
-        xr, ur = s._reference(ps, CASADI)
-        self.ref = ca.Function("ref", [p], [vc(xr), vc(ur)], ["p"], ["x_ref", "u_ref"])
-        h = s._terminal_equalities(xs, ps, CASADI)
-        self.h = ca.Function("h", [x, p], [vc(h) if h else ca.SX(0, 1)], ["x", "p"], ["h"])
-        if s.terminal == "stop":
-            self.hold = ca.Function("hold", [x, p], [vc(s._hold_input(xs, ps, CASADI))], ["x", "p"], ["u"])
-        else:
-            self.hold = None
-        self.A = ca.Function("A", [x, u, p], [ca.jacobian(self.step(x, u, p), x)], ["x", "u", "p"], ["A"])
-        self.B = ca.Function("B", [x, u, p], [ca.jacobian(self.step(x, u, p), u)], ["x", "u", "p"], ["B"])
-        self.dg = ca.Function(
-            "dg", [x, u, p], [ca.jacobian(self.g(x, u, p), x), ca.jacobian(self.g(x, u, p), u)], ["x", "u", "p"],
-            ["dg_dx", "dg_du"],
-        )
 
 
 def _quad(d: list, W: np.ndarray):

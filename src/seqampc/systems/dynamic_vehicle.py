@@ -39,6 +39,7 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
+from seqampc.systems.settings import SolverHints
 from seqampc.systems.vehicle import VehicleScenarioMixin
 
 G = 9.81  # [m/s^2]
@@ -56,14 +57,12 @@ class DynamicVehicle(VehicleScenarioMixin, System):
     terminal: ClassVar[str] = "stop"
     integrator: ClassVar[str] = "rk4"
     stop_states: ClassVar[tuple[int, ...]] = (3, 6)
-    # benchmarks/results/expert_speed.md: same verified rate (99%), IPOPT median 414 ms / p90 575 ms vs fatrop
-    # 425 / 673 ms (the exact Hessian of the 8-substep RK4 dominates both; IPOPT needs fewer iterations)
-    preferred_backend: ClassVar[str] = "ipopt"
-    # ExpertConfig(hessian="auto"): without the RK4's second derivatives (same optima; benchmarks/expert_speed.md)
-    preferred_hessian: ClassVar[str] = "gauss_newton"
-    # ExpertConfig(tol=None): IPOPT stops at a scaled NLP error of 1e-6 (17 instead of 20 iterations per accepted
-    # state; same verified states, optima within 6e-9 relative of the 1e-8 exact-Hessian ones; expert_speed.md)
-    preferred_tol: ClassVar[float] = 1e-6
+    solver_hints: ClassVar[SolverHints] = SolverHints(backend="ipopt", hessian="gauss_newton", tol=1e-6)
+    """Measured in ``benchmarks/results/expert_speed.md``. Back-end IPOPT: the same verified rate (99%), median
+    414 ms / p90 575 ms against fatrop's 425 / 673 ms (the exact Hessian of the 8-substep RK4 dominates both;
+    IPOPT needs fewer iterations). Hessian without the RK4's second derivatives (the same optima). Tolerance
+    1e-6 (a scaled NLP error; 17 instead of 20 iterations per accepted state, the same verified states, optima
+    within 6e-9 relative of the 1e-8 exact-Hessian ones)."""
 
     N: int = 40
     """Prediction horizon [steps] (paper: 40)."""

@@ -24,6 +24,7 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
+from seqampc.systems.settings import AnchorProtocol, EvaluationSettings
 
 
 @dataclass(frozen=True)
@@ -38,11 +39,11 @@ class Quadcopter(System):
     terminal: ClassVar[str] = "ellipsoid"
     integrator: ClassVar[str] = "rk4"
     position_indices: ClassVar[tuple[int, ...]] = (0, 1, 2)  # x1, x2, x3 [m]
-    eval_duration: ClassVar[float] = 6.0
-    anchor_batch_size: ClassVar[int] = 6250  # the paper's code trains the quadcopter's Seq-AMPC at batch 6,250
-    """Closed-loop evaluation length [s]: the expert settles within ~4 s from the sampling box."""
-    target_tolerance: ClassVar[float] = 0.1
-    """Target reached: position within 0.1 m of the set point (the origin)."""
+    evaluation: ClassVar[EvaluationSettings] = EvaluationSettings(
+        duration=6.0, target_tolerance=0.1, target_unit="m", anchor=AnchorProtocol(batch_size=6250))
+    """Closed loops of 6 s (the expert settles within ~4 s from the sampling box); the target is reached with the
+    position within 0.1 m of the set point (the origin; :meth:`target_error` is the position error [m]); the
+    paper's code trains the quadcopter's Seq-AMPC at batch 6,250."""
 
     N: int = 10
     """Prediction horizon [steps] (paper: 10)."""

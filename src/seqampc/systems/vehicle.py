@@ -40,9 +40,11 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import OMIT_DEFAULT_FIELD, SAMPLING_FIELD
+from seqampc.systems.settings import AnchorProtocol, EvaluationSettings
 
 SAMPLE_REGIONS = ("arena", "start", "toward_target")
 """Values of ``sample_region`` (where dataset initial states are drawn; see the field)."""
+_ANCHOR = AnchorProtocol(preset="anchor", first_candidate="proposal", check_kinds=("input",), batch_size=1000)
 
 
 @dataclass(frozen=True)
@@ -99,8 +101,8 @@ class VehicleScenarioMixin:
     vehicle_task.py``), a start anywhere with any heading cannot be finished in any fixed time (a U-turn of the
     kinematic model takes pi / delta_max = 7.2 s)."""
     eval_duration: float = field(default=8.0, metadata=SAMPLING_FIELD)
-    """Closed-loop evaluation length [s] (``seqampc evaluate`` without ``--duration``): part of the task, not of
-    the model, so, like the sampling fields, not part of the system hash (a policy evaluates the same on a task
+    """Closed-loop evaluation length [s] (``evaluation.duration``: ``seqampc evaluate`` without ``--duration``):
+    part of the task, not of the model, so, like the sampling fields, not part of the system hash (a policy evaluates the same on a task
     that differs only in it). Default 8 s (the default task: the expert reaches the target in ~3.5-5.5 s when
     it gets there, in 16% of rollouts); the ``reach`` preset's 6 s is twice the measured time after which the
     expert is at the target from 90% of the feasible test starts on the nominal plant (:data:`seqampc.systems.
@@ -199,15 +201,18 @@ class VehicleScenarioMixin:
     position_indices: ClassVar[tuple[int, ...]] = (0, 1)
     """``(p_x, p_y)``: a stopped car held by the terminal controller must not move (its heading may turn)."""
     no_contraction_reason: ClassVar[str] = "at standstill the lateral position cannot be influenced"
-    target_tolerance: ClassVar[float] = 0.2
-    """Target reached: position within 0.2 m of the target (a fifth of the obstacle radius)."""
-    anchor_check_kinds: ClassVar[tuple[str, ...]] = ("input",)
-    """The anchor implementation's check of the vehicles has no state or obstacle rows (obstacles exist only in
-    its solver): input bounds and the terminal set."""
-    anchor_first_candidate: ClassVar[str] = "proposal"
-    """The anchor implementation's vehicle evaluation starts from the network's own proposal."""
-    anchor_preset: ClassVar[str] = "anchor"
-    """Its test scenarios have 0 / 1 / 2 obstacles in 20 / 40 / 40 % (``obstacle_counts``, preset ``anchor``)."""
+
+    @property
+    def evaluation(self) -> EvaluationSettings:
+        """The vehicles' :class:`~seqampc.systems.settings.EvaluationSettings`: closed loops of the task's
+        ``eval_duration`` [s] (a config field, so presets and ``--set`` choose it; it stays a flat field under
+        that key, outside the hash); the target is reached with the position within 0.2 m of it (a fifth of the
+        obstacle radius; :meth:`target_error` [m]). The anchor implementation's check of the vehicles has no
+        state or obstacle rows (obstacles exist only in its solver): input bounds and the terminal set; its
+        evaluation starts from the network's own proposal, on test scenarios with 0 / 1 / 2 obstacles in 20 /
+        40 / 40 % (``obstacle_counts``, system preset ``anchor``), and trains Seq-AMPC at batch 1,000."""
+        return EvaluationSettings(duration=self.eval_duration, target_tolerance=0.2, target_unit="m",
+                                  anchor=_ANCHOR)
 
     def constraint_scales(self) -> np.ndarray:
         """The set-point slacks of ``System.constraint_scales``, except for the obstacles (the last

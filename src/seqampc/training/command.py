@@ -13,6 +13,7 @@ from __future__ import annotations
 
 
 from seqampc.errors import SeqampcError
+from seqampc.policies.kinds import KIND_NAMES, LABELS, REGISTRY, RNN
 from seqampc.utils.cli_fields import add_field_options, field_values, option_errors, option_name
 from seqampc.utils.log import to_stderr
 
@@ -25,7 +26,7 @@ TRAIN_FIELDS = ("fraction", "epochs", "patience", "batch_size", "lr", "lr_schedu
                 "cost_weight")
 """The :class:`~seqampc.training.TrainConfig` fields ``seqampc train`` takes as options (flag, type, default and
 help from the dataclass: :mod:`seqampc.utils.cli_fields`)."""
-POLICY_CONFIG = "seqampc.policies.rnn:RNNConfig"
+POLICY_CONFIG = REGISTRY[RNN].config  # "seqampc.policies.rnn:RNNConfig"
 POLICY_FIELDS = ("topology", "step_input", "target")
 """Policy config fields (``TrainConfig.policy_config``) taken as options; ``target`` is also an MLPConfig field."""
 _RANGES = {"fraction": (0, 1, True), "epochs": (1, None, False), "patience": (1, None, False),
@@ -47,13 +48,15 @@ def _check_range(name: str, text: str, x, low=None, high=None, low_open=False) -
 
 def add_parser(subparsers):
     """Register ``train`` on an ``argparse`` subparsers object; returns the new parser."""
-    p = subparsers.add_parser("train", help="train an AMPC (mlp) or Seq-AMPC (rnn) policy on a dataset")
+    p = subparsers.add_parser("train", help=f"train an {' or '.join(f'{LABELS[k]} ({k})' for k in KIND_NAMES)} "
+                                            f"policy on a dataset")
     p.add_argument("--data", required=True, metavar="DIR", action="append",
                    help="training dataset (seqampc generate --split train); repeat to train on several compatible "
                         "datasets (same system config and design) concatenated")
     p.add_argument("--val", required=True, metavar="DIR", action="append",
                    help="validation dataset (early stopping); may repeat like --data")
-    p.add_argument("--policy", required=True, metavar="mlp|rnn", help="mlp (AMPC) or rnn (Seq-AMPC)")
+    p.add_argument("--policy", required=True, metavar="|".join(KIND_NAMES),
+                   help=" or ".join(f"{k} ({LABELS[k]})" for k in KIND_NAMES))
     p.add_argument("--out", required=True, metavar="RUN", help="run folder (rerun to resume)")
     add_field_options(p, TRAIN_CONFIG, TRAIN_FIELDS,
                       metavars={"fraction": "f", "epochs": "E", "patience": "P", "batch_size": "B", "lr": "LR",
@@ -89,12 +92,12 @@ def config_from_args(args):
         raise SeqampcError(f"--loss must be mse or mae; got {opts['loss']!r}")
     if opts.get("device", "auto") not in ("auto", "cpu", "cuda"):
         raise SeqampcError(f"--device must be auto, cpu or cuda; got {opts['device']!r}")
-    if args.policy not in ("mlp", "rnn"):  # = seqampc.policies.KINDS, which TrainConfig checks again (with torch)
-        raise SeqampcError(f"unknown policy {args.policy!r}; choose --policy mlp or rnn")
+    if args.policy not in KIND_NAMES:  # TrainConfig checks it again
+        raise SeqampcError(f"unknown policy {args.policy!r}; choose --policy {' or '.join(KIND_NAMES)}")
     pc = field_values(args, POLICY_CONFIG, POLICY_FIELDS)
     for name in ("topology", "step_input"):
-        if name in pc and args.policy != "rnn":
-            raise SeqampcError(f"{option_name(name)} applies to --policy rnn only")
+        if name in pc and args.policy != RNN:
+            raise SeqampcError(f"{option_name(name)} applies to --policy {RNN} only")
     with option_errors(TRAIN_FIELDS + POLICY_FIELDS):
         return TrainConfig(policy=args.policy, policy_config=pc, progress=not args.quiet, **opts)
 

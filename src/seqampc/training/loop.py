@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.policies.kinds import RNN
 from seqampc.utils.identity import require_same
 from seqampc.utils.io import read_json
 
@@ -67,7 +68,7 @@ _NOT_IDENTITY = ("epochs", "device", "progress", "checkpoint_every", "memory_lim
 class TrainConfig:
     """Everything that defines a training run (validated on construction)."""
 
-    policy: str = "rnn"
+    policy: str = "rnn"  # a literal (seqampc.utils.cli_fields reads defaults from the source): policies.kinds.RNN
     """Policy kind: "mlp" (AMPC) or "rnn" (Seq-AMPC)."""
     policy_config: dict = field(default_factory=dict)
     """Fields of MLPConfig / RNNConfig (e.g. {"step_input": "rollout", "target": "v"})."""
@@ -134,8 +135,7 @@ class TrainConfig:
         from seqampc.utils.config import check_fields
 
         check_fields(self)  # types of every field; NaN and inf refused
-        if self.policy not in policies.KINDS:
-            raise SeqampcError(f"unknown policy {self.policy!r}; choose one of {', '.join(policies.KINDS)}")
+        policies.check_kind(self.policy)
         object.__setattr__(self, "policy_config", dict(self.policy_config))
         policies.make_config(self.policy, **self.policy_config)  # validates the fields
         for name in ("epochs", "patience", "batch_size", "lr_patience", "checkpoint_every", "stream_block"):
@@ -170,7 +170,7 @@ class TrainConfig:
         for k, off in _OFF.items():  # the loss options at their defaults: absent (runs before them resume)
             if out[k] == off:
                 out.pop(k)
-        if self.policy == "rnn":  # the topology, which the field's default no longer names (stacked: as before it)
+        if self.policy == RNN:  # the topology, which the field's default no longer names (stacked: as before it)
             from seqampc.policies.rnn import LEGACY_TOPOLOGY, RNNConfig
 
             pc = dict(out["policy_config"])
@@ -186,10 +186,10 @@ class TrainConfig:
 
 def paper_batch(system: str) -> int:
     """Minibatch size of the paper's code for ``system`` (``../shared/REFERENCE.md`` section 4): the system's
-    ``anchor_batch_size`` (6,250 for the quadcopter, 1,000 for the vehicles and by default)."""
+    ``evaluation.anchor.batch_size`` (6,250 for the quadcopter, 1,000 for the vehicles and by default)."""
     from seqampc import systems
 
-    return int(systems.make(system).anchor_batch_size)
+    return int(systems.make(system).evaluation.anchor.batch_size)
 
 
 def paper_recipe(system: str) -> dict:

@@ -73,9 +73,10 @@ def warm_start(net, cfg, system, design) -> dict:
 
     p = source_dir(cfg.init_from)
     meta = _meta(p, read_meta)
-    if meta.get("kind") == "rnn" and "topology" not in meta.get("policy_config", {"topology": None}):
+    if meta.get("kind") == policies.RNN and "topology" not in meta.get("policy_config", {"topology": None}):
         # a source from before RNNConfig.topology: a stacked network; compared with all of today's fields
-        meta = {**meta, "policy_config": dataclasses.asdict(policies.make_config("rnn", **stored_policy_config(meta)))}
+        meta = {**meta, "policy_config": dataclasses.asdict(policies.make_config(policies.RNN,
+                                                                                 **stored_policy_config(meta)))}
     want = {"kind": cfg.policy,
             "policy_config": dataclasses.asdict(policies.make_config(cfg.policy, **cfg.policy_config)),
             "design_hash": design_hash(design.to_dict())}
