@@ -196,7 +196,7 @@ def _rollouts(cfg: AggregateConfig, policy, ds, k: int, starts, expert) -> dict:
 
     s = ds.system
     x1, V1, p = starts
-    steps = cfg.steps or int(round(float(s.eval_duration) / s.Ts))
+    steps = cfg.steps or int(round(float(s.evaluation.duration) / s.Ts))
     filt = SafetyFilter(s, ds.design)
     out = {}
     plants = [("nominal", None)] + ([("disturbed", float(s.disturbance))] if cfg.disturbed else [])
@@ -216,7 +216,7 @@ def _stats(s, res: dict, p) -> dict:
         for mode, r in loops.items():
             x_end = r.X[:, -1]
             with np.errstate(all="ignore"):
-                reached = s.target_error(x_end, p if s.n_p else None) <= float(s.target_tolerance)
+                reached = s.target_error(x_end, p if s.n_p else None) <= float(s.evaluation.target_tolerance)
             out[f"{mode}_safe_pct{tag}"] = 100.0 * float(r.safe.mean())
             out[f"{mode}_target_reached_pct{tag}"] = 100.0 * float((reached & r.safe).mean())
             if mode == "wrapped":
@@ -242,7 +242,7 @@ def collect_states(s, results, p, *, stride: int = 1, dedup: float = 1e-3) -> tu
         x, pp = r.X[b, t + 1], pb[b]
         inside = np.all((x >= x_lo) & (x <= x_hi), axis=-1)
         with np.errstate(all="ignore"):
-            at_target = s.target_error(x, pp if s.n_p else None) <= float(s.target_tolerance)
+            at_target = s.target_error(x, pp if s.n_p else None) <= float(s.evaluation.target_tolerance)
         xs.append(x[inside & ~at_target])
         ps.append(pp[inside & ~at_target])
     x = np.concatenate(xs) if xs else np.zeros((0, s.nx))

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from seqampc.artefacts.base import Artefact
 from seqampc.errors import SeqampcError
+from seqampc.policies.kinds import RNN
 from seqampc.utils.identity import require_same
 
 __all__ = ["FORMAT", "RUN_FILE", "SCHEMA", "RunArtefact", "content_identity", "describe", "open_for_training",
@@ -131,7 +132,7 @@ def stored_train_config(meta: dict) -> dict:
     from seqampc.policies.rnn import LEGACY_TOPOLOGY
 
     tc = dict(meta.get("train_config") or {})
-    if meta.get("kind") == "rnn" and "topology" not in meta.get("policy_config", {}):
+    if meta.get("kind") == RNN and "topology" not in meta.get("policy_config", {}):
         tc["policy_config"] = {**(tc.get("policy_config") or {}), "topology": LEGACY_TOPOLOGY}
     return tc
 

@@ -92,10 +92,11 @@ def examples(s, res: dict, p, k: int, tol: float) -> dict:
     ex = {"t": np.arange(T + 1) * s.Ts, "index": idx, "naive_X": nv.X[idx], "naive_U": nv.U[idx],
           "wrapped_X": wr.X[idx], "wrapped_U": wr.U[idx], "naive_violation_step": nv.first_violation[idx],
           "wrapped_accepted": wr.flags["accepted"][idx], "p": np.zeros((len(idx), 0)) if p is None else p[idx]}
-    if hasattr(s, "obstacle_distance") and p is not None:
+    if p is not None:
         with np.errstate(all="ignore"):
-            ex["naive_clearance"] = s.obstacle_distance(nv.X[idx], p[idx][:, None])
-            ex["wrapped_clearance"] = s.obstacle_distance(wr.X[idx], p[idx][:, None])
+            naive, wrapped = (s.obstacle_distance(X[idx], p[idx][:, None]) for X in (nv.X, wr.X))
+        if naive is not None and wrapped is not None:  # None: a system without obstacles
+            ex["naive_clearance"], ex["wrapped_clearance"] = naive, wrapped
     return ex
 
 

@@ -81,21 +81,22 @@ FIRST_CANDIDATES = ("auto", "shifted", "unshifted", "proposal")
 ``x_1`` of the stored expert solution with that solution shifted (the paper's protocol); ``unshifted`` -- at the
 test state ``x_0`` with the stored expert solution itself, compared with the proposal at ``t = 0``; ``proposal``
 -- at ``x_0`` with the policy's own first proposal as the candidate (applied at ``t = 0`` either way); ``auto``
--- the protocol's: ``shifted`` for ``paper``, the system's ``anchor_first_candidate`` for ``anchor``."""
+-- the protocol's: ``shifted`` for ``paper``, the system's ``evaluation.anchor.first_candidate`` for ``anchor``."""
 ANCHOR_TOL = 1e-4
 """The anchor implementation's tolerance on the (untightened) constraint values of its check."""
 
 
 def default_duration(system) -> float:
-    """Closed-loop length [s]: the system's ``eval_duration`` (6 s for the quadcopter, 8 s for the vehicles,
-    5 s by default)."""
-    return float(system.eval_duration)
+    """Closed-loop length [s]: the system's ``evaluation.duration`` (6 s for the quadcopter, 8 s for the
+    vehicles' default task, 5 s by default)."""
+    return float(system.evaluation.duration)
 
 
 def default_target_tolerance(system) -> float:
     """``system.target_error`` below which the target counts as reached at the end of a rollout: the system's
-    ``target_tolerance`` (0.1 m for the quadcopter's position, 0.2 m for a vehicle's, 0.1 by default)."""
-    return float(system.target_tolerance)
+    ``evaluation.target_tolerance`` (0.1 m for the quadcopter's position, 0.2 m for a vehicle's, 0.1 by
+    default)."""
+    return float(system.evaluation.target_tolerance)
 
 
 @dataclass(frozen=True)
@@ -191,23 +192,24 @@ def protocol_settings(cfg: EvalConfig, system) -> dict:
     (``check``: ``"tightened"`` or ``"untightened"``; ``intervention``: the closed-loop key of the headline
     intervention rate). Stored as ``metrics.json["protocol"]``."""
     anchor = cfg.protocol == "anchor"
+    conventions = system.evaluation.anchor
     fc = cfg.first_candidate
     if fc == "auto":
-        fc = system.anchor_first_candidate if anchor else "shifted"
-    kinds = system.anchor_check_kinds if anchor else CONSTRAINT_KINDS
+        fc = conventions.first_candidate if anchor else "shifted"
+    kinds = conventions.check_kinds if anchor else CONSTRAINT_KINDS
     kinds = [k for k in CONSTRAINT_KINDS if k in kinds and k in system.constraint_kinds]  # the kinds checked
     return {"name": cfg.protocol, "gate": cfg.gate, "tol": ANCHOR_TOL if anchor else CONSTRAINT_TOL,
             "check": "untightened" if anchor else "tightened", "check_kinds": kinds, "first_candidate": fc,
             "intervention": "intervention_steps_pct" if anchor else "intervention_rollouts_pct",
-            "test_preset": (system.anchor_preset or None) if anchor else None}
+            "test_preset": (conventions.preset or None) if anchor else None}
 
 
 def _check_protocol_data(cfg: EvalConfig, system, ds, data_dir) -> None:
-    """The anchor protocol evaluates on test scenarios of the system's ``anchor_preset``: one line unless the
-    test data was generated with it."""
+    """The anchor protocol evaluates on test scenarios of the system's ``evaluation.anchor.preset``: one line
+    unless the test data was generated with it."""
     from seqampc.systems import PRESETS
 
-    preset = system.anchor_preset if cfg.protocol == "anchor" else ""
+    preset = system.evaluation.anchor.preset if cfg.protocol == "anchor" else ""
     if not preset:
         return
     want = PRESETS.get(preset, {}).get(system.name, {})

@@ -9,32 +9,36 @@
 >>> pol.predict(x, p=None).shape                   # doctest: +SKIP
 (..., 10, 3)
 
-Networks: :mod:`seqampc.policies.mlp`, :mod:`seqampc.policies.rnn`; normalisation:
-:mod:`seqampc.policies.normalize`; files: :mod:`seqampc.policies.checkpoint`; the target choice:
-:mod:`seqampc.policies.base`; the kinds' names: :data:`POLICY_LABELS` (:mod:`seqampc.policies.kinds`).
-Importing the package does not import PyTorch: the networks (:data:`KINDS`, the config and network classes) load
-on first use.
+Kinds by name (``"mlp"``, ``"rnn"``, their labels; no torch import): :mod:`seqampc.policies.kinds`. Networks:
+:mod:`seqampc.policies.mlp`, :mod:`seqampc.policies.rnn`; normalisation: :mod:`seqampc.policies.normalize`;
+files: :mod:`seqampc.policies.checkpoint`; the target choice: :mod:`seqampc.policies.base`. Importing this
+package imports no torch: the networks and their configs are imported when first used.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from seqampc.errors import SeqampcError
-from seqampc.policies.kinds import POLICY_LABELS
+from seqampc.policies.kinds import KIND_NAMES, POLICY_LABELS, MLP, REGISTRY, RNN, PolicyKind, check_kind
+from seqampc.policies.normalize import Normalization
 
-if TYPE_CHECKING:  # loaded on first use (module __getattr__ below): importing the package needs no PyTorch
+if TYPE_CHECKING:  # imported on first use (module __getattr__ below): `import seqampc.policies` costs no torch
     from seqampc.policies.base import TARGETS, PolicyNet
     from seqampc.policies.mlp import MLPConfig, MLPPolicy
-    from seqampc.policies.normalize import Normalization
     from seqampc.policies.rnn import STEP_INPUTS, TOPOLOGIES, RNNConfig, RNNPolicy
 
 __all__ = [
     "KINDS",
+    "KIND_NAMES",
     "POLICY_LABELS",
+    "MLP",
+    "REGISTRY",
+    "RNN",
     "STEP_INPUTS",
     "TARGETS",
     "TOPOLOGIES",
@@ -42,53 +46,37 @@ __all__ = [
     "MLPPolicy",
     "Normalization",
     "Policy",
+    "PolicyKind",
     "PolicyNet",
     "RNNConfig",
     "RNNPolicy",
+    "check_kind",
     "load",
     "make",
     "make_config",
 ]
 
-KINDS: dict[str, tuple[type, type]]
-"""Policy kind -> ``(config dataclass, network class)``: ``"mlp"`` -> ``(MLPConfig, MLPPolicy)`` (AMPC),
-``"rnn"`` -> ``(RNNConfig, RNNPolicy)`` (Seq-AMPC); the same keys as :data:`POLICY_LABELS`. Built on first use
-(it imports PyTorch)."""
-
-_WHERE = {"TARGETS": "base", "PolicyNet": "base", "MLPConfig": "mlp", "MLPPolicy": "mlp",
-          "Normalization": "normalize", "STEP_INPUTS": "rnn", "TOPOLOGIES": "rnn", "RNNConfig": "rnn",
-          "RNNPolicy": "rnn"}
-"""The names this package re-exports from its submodules, imported (with PyTorch) on first use."""
-
-
-def _kinds() -> dict:
-    """:data:`KINDS`, built once (it imports the networks, hence PyTorch)."""
-    if "KINDS" not in globals():
-        from seqampc.policies.mlp import MLPConfig, MLPPolicy
-        from seqampc.policies.rnn import RNNConfig, RNNPolicy
-
-        globals()["KINDS"] = {"mlp": (MLPConfig, MLPPolicy), "rnn": (RNNConfig, RNNPolicy)}
-    return globals()["KINDS"]
+_LAZY = {"TARGETS": "base", "PolicyNet": "base", "MLPConfig": "mlp", "MLPPolicy": "mlp", "STEP_INPUTS": "rnn",
+         "TOPOLOGIES": "rnn", "RNNConfig": "rnn", "RNNPolicy": "rnn"}
+"""The names that need torch, by the submodule that defines them (imported when first asked for)."""
 
 
 def __getattr__(name: str):
-    """``KINDS`` (policy kind -> ``(config class, network class)``, the keys of :data:`POLICY_LABELS`) and the
-    re-exported names of :data:`_WHERE`, imported on first use."""
-    if name == "KINDS":
-        return _kinds()
-    if name in _WHERE:
-        import importlib
-
-        return getattr(importlib.import_module(f"seqampc.policies.{_WHERE[name]}"), name)
-    raise AttributeError(f"module 'seqampc.policies' has no attribute {name!r}")
+    """The torch-backed names, imported on first use: the networks and their configs, and ``KINDS``
+    (``{kind: (config class, network class)}``, from :data:`REGISTRY`)."""
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f"seqampc.policies.{_LAZY[name]}"), name)
+    elif name == "KINDS":
+        value = {k: kind.classes() for k, kind in REGISTRY.items()}
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
 
 
 def make_config(kind: str, **config):
     """The validated config dataclass of policy ``kind`` (unknown fields raise :class:`SeqampcError`)."""
-    kinds = _kinds()
-    if kind not in kinds:
-        raise SeqampcError(f"unknown policy {kind!r}; choose one of {', '.join(kinds)}")
-    cls = kinds[kind][0]
+    cls = REGISTRY[check_kind(kind)].classes()[0]
     valid = {f.name for f in dataclasses.fields(cls)}
     bad = sorted(set(config) - valid)
     if bad:
@@ -110,7 +98,7 @@ def make(kind: str, system, K_delta=None, **config) -> PolicyNet:
         **config: fields of :class:`MLPConfig` / :class:`RNNConfig`.
     """
     cfg = make_config(kind, **config)
-    net = _kinds()[kind][1](system, cfg)
+    net = REGISTRY[kind].classes()[1](system, cfg)
     if K_delta is not None:
         net.set_K_delta(K_delta)
     return net

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from seqampc.errors import SeqampcError
+from seqampc.policies.kinds import RNN
 
 __all__ = [
     "FORMAT",
@@ -120,7 +121,7 @@ def stored_policy_config(meta: dict) -> dict:
     from seqampc.policies.rnn import LEGACY_TOPOLOGY
 
     pc = dict(meta["policy_config"])
-    if meta.get("kind") == "rnn" and "topology" not in pc:
+    if meta.get("kind") == RNN and "topology" not in pc:
         pc["topology"] = LEGACY_TOPOLOGY
     return pc
 
