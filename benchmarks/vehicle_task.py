@@ -62,6 +62,10 @@ def _ablation(system: str, preset: str, out: Path, seeds, n_train: int | None):
 
     b = dataclasses.replace(BUDGET[system], preset=preset, seeds=tuple(seeds),
                             **({"n_train": n_train} if n_train else {}))
+    if not b.dagger:  # the dynamic vehicle's ablation leaves DAgger out (its expert's cost): part 3 measures it at
+        # the kinematic vehicle's DAgger settings (the levers named in a budget limit the ablation, not this)
+        b = dataclasses.replace(b, dagger=dict(BUDGET["kinematic_vehicle"].dagger),
+                                levers=None if b.levers is None else (*b.levers, "dagger"))
     return Ablation(b, out / preset, out / preset / "results", say=lambda m: print(m, flush=True)), b
 
 
@@ -297,7 +301,8 @@ def main() -> None:
                                                  + [cmd]))  # every invocation that wrote a part of this row
             row.pop("command", None)
             row["budget"] = {"n_train": b.n_train, "n_val": b.n_val, "n_test": b.n_test, "seeds": list(seeds),
-                             "train": b.train, "evaluate": b.evaluate, "system_hash": ab.system.config_hash(),
+                             "train": b.train, "evaluate": b.evaluate, "dagger": b.dagger,
+                             "system_hash": ab.system.config_hash(),
                              "design_hash": design_hash(ab.design.to_dict())}
             if "expert" in args.parts:
                 row["expert"] = expert_part(ab, args.dynamic_expert_starts if dyn else args.expert_starts,

@@ -141,8 +141,12 @@ def test_second_preset_shape():
     quad = next(st for st in cfg.systems if st.system == "quadcopter")
     assert quad.improved == {"dagger": {"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10},
                              "gate": "decrease", "gamma": 0.1}  # the ablation's best (results/ABLATION.md)
-    assert not quad.improved_trains and not any(st.dagger for st in cfg.systems if st is not quad)
-    improved = {st.system: bool(st.improved) for st in cfg.systems}  # the ablation's best, none on the dynamic one
+    kin = next(st for st in cfg.systems if st.system == "kinematic_vehicle")
+    # the kinematic vehicle on the reach task: DAgger with the strict gate (benchmarks/results/vehicle_task.md)
+    assert kin.improved == {"dagger": {"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10}}
+    assert not quad.improved_trains and not kin.improved_trains
+    assert kin.dagger_config(0).val_share == 0.2  # the rounds early-stop on their held-out states too
+    improved = {st.system: bool(st.improved) for st in cfg.systems}  # none on the dynamic one
     assert improved == {"quadcopter": True, "kinematic_vehicle": True, "dynamic_vehicle": False}
     for st in cfg.systems:
         assert tuple(st.seeds or cfg.seeds) == (0, 1, 2) and st.anchor_protocol
@@ -168,8 +172,15 @@ def test_wall_time_estimate_reproduces_the_full_study_it_is_scaled_from():
     second = est_mod.estimate(PRESETS["second"], results)
     kin_full, kin_second = full["kinematic_vehicle"], second["kinematic_vehicle"]
     # the second edition's vehicles run the reach task, whose test set already has the anchor protocol's
-    # 0/1/2 obstacles in 20/40/40 %: no second test set (full: the arena task, which needs one)
-    assert np.isclose(kin_second["generate"] / kin_full["generate"], (55000 + 2000 + 1000) / (3000 + 400 + 1000))
+    # 0/1/2 obstacles in 20/40/40 %: no second test set (full: the arena task, which needs one); the DAgger rounds
+    # of its improved Seq-AMPC label states too (counted as generation)
+    import dataclasses
+
+    kin = next(st for st in PRESETS["second"].systems if st.system == "kinematic_vehicle")
+    plain = dataclasses.replace(PRESETS["second"], systems=(dataclasses.replace(kin, improved={}),))
+    kin_plain = est_mod.estimate(plain, results)["kinematic_vehicle"]
+    assert np.isclose(kin_plain["generate"] / kin_full["generate"], (55000 + 2000 + 1000) / (3000 + 400 + 1000))
+    assert kin_second["generate"] > kin_plain["generate"] and kin_second["train"] > kin_plain["train"]
     assert second["total"] > full["total"]
 
 

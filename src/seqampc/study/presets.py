@@ -331,8 +331,8 @@ PRESETS: dict[str, StudyConfig] = {
         name="second",
         description=("issue #15's second edition (paper-sized vehicle data, seeds 0-2 for both policies, one epoch "
                      "limit per benchmark, paper and anchor protocols, the paper's Seq-AMPC network and training "
-                     "recipe, the improved Seq-AMPC): about 8.5 h on the 2-core CPU machine of results/ (3.2 h of "
-                     "it training, 2.7 h generation, 2.6 h evaluation; 33 h without the expert's measured speed-up; "
+                     "recipe, the improved Seq-AMPC): about 8 h on the 2-core CPU machine of results/ (2.7 h of "
+                     "it training, 2.7 h generation, 2.7 h evaluation; 33 h without the expert's measured speed-up; "
                      "`python studies/estimate_wall.py second`); a GPU shortens the training part"),
         seeds=(0, 1, 2),
         systems=(
@@ -352,8 +352,13 @@ PRESETS: dict[str, StudyConfig] = {
                         train={"epochs": 50, "patience": 30}, rnn=_paper_rnn("kinematic_vehicle"),
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 10},
                         anchor_protocol=True,
-                        # the ablation's best: the feasibility-aware loss alone (results/ABLATION.md)
-                        improved=dict(_FEASIBILITY_LOSS)),
+                        # DAgger from rnn_s<seed> (its rounds held out a share of their states for early
+                        # stopping), strict gate: measured on the reach task at the ablation's budget
+                        # (benchmarks/results/vehicle_task.md, part 3) it raised the naive closed loop's safety
+                        # from 6 / 48 / 0% (seeds 0-2) to 90.5 / 92 / 90%, while the feasibility-aware loss, the
+                        # ablation's choice on the arena task (results/ABLATION.md), left it at 0 / 57 / 0%; the
+                        # decrease gate is not valid on the braking terminal set
+                        improved={"dagger": dict(_DAGGER)}),
             SystemStudy("dynamic_vehicle", n_train=116000, n_val=2000, n_test=1000, preset="reach",
                         train={"epochs": 20, "patience": 10}, rnn=_paper_rnn("dynamic_vehicle"),
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
