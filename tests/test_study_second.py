@@ -146,8 +146,8 @@ def test_second_preset_shape():
     assert kin.improved == {"dagger": {"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10}}
     assert not quad.improved_trains and not kin.improved_trains
     assert kin.dagger_config(0).val_share == 0.2  # the rounds early-stop on their held-out states too
-    improved = {st.system: bool(st.improved) for st in cfg.systems}  # none on the dynamic one
-    assert improved == {"quadcopter": True, "kinematic_vehicle": True, "dynamic_vehicle": False}
+    dyn = next(st for st in cfg.systems if st.system == "dynamic_vehicle")
+    assert dyn.improved == kin.improved and not dyn.improved_trains
     for st in cfg.systems:
         assert tuple(st.seeds or cfg.seeds) == (0, 1, 2) and st.anchor_protocol
         epochs = {st.train_config(p, improved=imp).epochs for p, imp in (("mlp", False), ("rnn", False),

@@ -331,8 +331,8 @@ PRESETS: dict[str, StudyConfig] = {
         name="second",
         description=("issue #15's second edition (paper-sized vehicle data, seeds 0-2 for both policies, one epoch "
                      "limit per benchmark, paper and anchor protocols, the paper's Seq-AMPC network and training "
-                     "recipe, the improved Seq-AMPC): about 8 h on the 2-core CPU machine of results/ (2.7 h of "
-                     "it training, 2.7 h generation, 2.7 h evaluation; 33 h without the expert's measured speed-up; "
+                     "recipe, the improved Seq-AMPC): about 10 h on the 2-core CPU machine of results/ (3.5 h of "
+                     "it training, 2.8 h generation, 3.5 h evaluation; 35 h without the expert's measured speed-up; "
                      "`python studies/estimate_wall.py second`); a GPU shortens the training part"),
         seeds=(0, 1, 2),
         systems=(
@@ -363,10 +363,11 @@ PRESETS: dict[str, StudyConfig] = {
                         train={"epochs": 20, "patience": 10}, rnn=_paper_rnn("dynamic_vehicle"),
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
                         disturbance_seeds=(0,), expert={"max_iter": 60}, anchor_protocol=True,
-                        # no improved rows: the ablation's rule found no lever here (results/ABLATION.md: the
-                        # feasibility loss 97.4 -> 96.7% intervention steps over three seeds, below the threshold;
-                        # leq equals strict; the decrease gate is not valid on the braking terminal set)
-                        improved={}),
+                        # DAgger, strict gate, as on the kinematic vehicle: on the reach task (vehicle_task.md,
+                        # part 3, seed 0) the naive closed loop's safety 86 -> 95%, the wrapped one's target
+                        # reached 75 -> 90%, safety-driven interventions 90.5 -> 1.7% of the intervention steps;
+                        # on the arena task the ablation's rule found no lever (results/ABLATION.md)
+                        improved={"dagger": dict(_DAGGER)}),
         ),
     ),
 }
