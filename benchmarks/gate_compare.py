@@ -68,16 +68,16 @@ def main() -> None:
             for gate, gamma in GATES:
                 f = SafetyFilter(s, d, gate=gate, gamma=gamma)
                 rng = np.random.default_rng(args.seed + 1)  # the same noise for every gate
-                xs, Vc, last, acc = x1.copy(), V1.copy(), None, []
+                xs, acc = x1.copy(), []
+                f.reset(V1)  # the filter keeps the candidates and the gate's memory
                 cost, safe = np.zeros(len(x1)), np.ones(len(x1), bool)
                 for _ in range(args.steps):
-                    Vp = Vc + sigma * rng.standard_normal(Vc.shape)
-                    st = f.step(xs, Vc, Vp, P, cost_bound=f.cost_bound(last))
+                    Vp = f.candidate + sigma * rng.standard_normal(f.candidate.shape)
+                    st = f.step(xs, Vp, P)
                     acc.append(st.accepted)
                     cost += st.stage_cost
                     safe &= s.constraints(xs, st.u, P).max(axis=-1) <= 1e-6
                     xs = s.step(xs, st.u, P)
-                    Vc, last = st.V_next, st
                 rows.append({"system": name, "sigma": sigma, "gate": gate, "gamma": gamma, "n": int(len(x1)),
                              "applied_pct": float(100 * np.mean(acc)), "cost_mean": float(cost.mean()),
                              "safe_pct": float(100 * safe.mean())})

@@ -114,6 +114,7 @@ def stats(t):
 def bench_variant(propose, step_filter, controller, visits, repeats, max_seconds):
     """forward / check / step timings of one (runner, filter) pair."""
     props = [np.asarray(propose(x, p), dtype=float) for x, p, _ in visits]
+    controller.reset(visits[0][2])  # an episode; each timed step then sets the candidate stored at its state
 
     def forward(i, v):
         propose(v[0], v[1])
@@ -122,7 +123,7 @@ def bench_variant(propose, step_filter, controller, visits, repeats, max_seconds
         step_filter(v[0], v[2], props[i % len(visits)], v[1])
 
     def step(i, v):
-        controller.candidate = v[2]  # the stored candidate at this state (reset() would copy and validate)
+        controller.candidate = v[2]  # the filter's candidate at this state (reset() would copy and validate)
         controller(v[0], v[1])
 
     return {"forward": stats(timed(forward, visits, repeats, max_seconds)),
@@ -150,8 +151,8 @@ def run_system(name, args, workdir):
         net_kind, config = POLICIES[kind]
         pol = Policy(policies.make(net_kind, s, K_delta=d.K_delta, **config), s, d.K_delta)
         res = {"n_parameters": pol.net.n_parameters()}
-        eager_ctrl = SafeController(np_filter, pol.decisions)
-        res["eager"] = bench_variant(pol.decisions, np_filter.step, eager_ctrl, visits, args.repeats,
+        eager_ctrl = SafeController(SafetyFilter(s, d), pol.decisions)  # a filter of its own: it keeps an episode
+        res["eager"] = bench_variant(pol.decisions, np_filter.select, eager_ctrl, visits, args.repeats,
                                      args.max_seconds)
         ts = deploy.TorchScriptPolicy(deploy.export_torchscript(pol, workdir / f"{name}-{kind}.pt"), system=s)
         res["torchscript"] = bench_variant(ts, cf.raw, deploy.DeployedController(cf, ts), visits, args.repeats,

@@ -153,7 +153,7 @@ def test_controllers_take_filter_then_proposal(get_design):
     from seqampc import deploy, safety, systems
 
     for cls in (safety.SafeController, deploy.DeployedController):
-        assert list(inspect.signature(cls).parameters) == ["filt", "propose"], cls
+        assert list(inspect.signature(cls).parameters)[:2] == ["filt", "propose"], cls  # then keywords only
     s = systems.make("kinematic_vehicle")
     f = safety.SafetyFilter(s, get_design("kinematic_vehicle"))
 

@@ -1,4 +1,5 @@
-"""The deployment path: the compiled safety step agrees with SafetyFilter.step; exported policies match eager ones."""
+"""The deployment path: the compiled safety step agrees with SafetyFilter (every registered cost gate); the
+deployed controller runs SafeController's loop; exported policies match eager ones."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import torch
 from seqampc import deploy, policies, systems
 from seqampc.expert import RobustNMPC
 from seqampc.policies import Policy
-from seqampc.safety import SafeController, SafetyFilter, initial_candidate
+from seqampc.safety import GATES, SafeController, SafetyFilter, initial_candidate
+from seqampc.safety.gates import NUMPY_OPS
 
 NAMES = ("quadcopter", "kinematic_vehicle", "dynamic_vehicle")
 _FILTERS: dict = {}
@@ -102,9 +104,9 @@ def test_compiled_filter_agrees_with_safety_filter(name, get_design):
     extra_p = [Vopt, Vopt, Vc, np.full(Vc.shape, np.nan)]
     Vcs = np.concatenate([Vcs, np.stack([extra_c[0], extra_c[1], extra_c[0], extra_c[1]])])
     Vp = np.concatenate([Vp, np.stack(extra_p)])
-    ref = SafetyFilter(s, d).step(x, Vcs, Vp, None if p is None else np.broadcast_to(p, (len(Vp), s.n_p)))
+    ref = SafetyFilter(s, d).select(x, Vcs, Vp, None if p is None else np.broadcast_to(p, (len(Vp), s.n_p)))
     for i in range(len(Vp)):
-        assert_same(ref, cf.step(x, Vcs[i], Vp[i], p), i)
+        assert_same(ref, cf.select(x, Vcs[i], Vp[i], p), i)
     # the cases that make the comparison meaningful
     assert not ref.accepted[0] and ref.candidate_ok[0]  # the candidate itself is not strictly cheaper
     assert ref.accepted[1]  # the optimum is
@@ -120,9 +122,9 @@ def test_sx_virtual_machine_fallback(project, get_design, monkeypatch):
     vm = deploy.compile_filter(s, d, codegen=False, project=project)
     assert not vm.compiled and vm.library is None and vm.project == project
     Vp = proposals(s, Vc, Vopt, np.random.default_rng(1))
-    ref = SafetyFilter(s, d, project=project).step(x, Vc, Vp, p)
+    ref = SafetyFilter(s, d, project=project).select(x, Vc, Vp, p)
     for i in range(len(Vp)):
-        assert_same(ref, vm.step(x, Vc, Vp[i], p), i)
+        assert_same(ref, vm.select(x, Vc, Vp[i], p), i)
     monkeypatch.setattr("seqampc.deploy.filter.find_compiler", lambda: None)  # no compiler: the same fallback
     assert not deploy.compile_filter(s, d, project=project).compiled
 
@@ -140,8 +142,9 @@ def test_compiled_library_is_cached(get_design, design_cache):
     x, p = start_state(s)
     Vc, Vp = rng.normal(size=(2, s.N, s.nu))
     fast = [np.array(o) for o in cf.raw(x, Vc, Vp, p)]
-    ext = [np.array(o) for o in cf.function(x, p, Vc, Vp)]
+    ext = [np.array(o) for o in cf.function(x, p, Vc, Vp, np.zeros(0))]
     assert cf.function.name() == "safe_step" and cf.function.name_out() == list(deploy.OUTPUTS)
+    assert cf.function.name_in() == list(deploy.filter.INPUTS)
     for a, b in zip(fast, ext):
         np.testing.assert_array_equal(a.reshape(b.shape), b)
 
@@ -175,14 +178,29 @@ def test_deployed_controller_matches_safe_controller(get_design):
     assert not dep.accepted  # the crash was an inadmissible proposal
 
 
-@pytest.mark.parametrize("name, gate, codegen", [("quadcopter", "leq", False), ("quadcopter", "decrease", True),
-                                                  ("kinematic_vehicle", "decrease", False)])
-def test_compiled_gate_agrees_with_safety_filter(name, gate, codegen, get_design, design_cache):
-    """The leq and decrease gates: the same decisions, costs and stage costs as SafetyFilter on the proposals of
-    the strict test, with decrease bounds around the proposal's and the candidate's costs, NaN and +-inf."""
+def _memories(gate, costs, rng):
+    """Memory ``[n, m]`` of ``gate`` for the proposals of :func:`proposals`: each value around the given costs
+    ``[n]`` (a little below/above, far below/above), NaN (the initial memory) in some rows and +-inf / NaN in the
+    first three."""
+    n, m = costs.size, gate.memory_size
+    mem = costs[:, None] * rng.choice([1 - 1e-9, 1 + 1e-9, 1.5, 0.5], (n, m))
+    mem[rng.random((n, m)) < 0.15] = np.nan
+    mem[:3] = np.array([np.inf, -np.inf, np.nan])[:, None]
+    return mem
+
+
+@pytest.mark.parametrize("name, codegen", [("quadcopter", True), ("kinematic_vehicle", False)])
+@pytest.mark.parametrize("gate", list(GATES))  # every registered gate, in both back-ends
+def test_every_gate_decides_the_same_compiled_and_in_numpy(gate, name, codegen, get_design, design_cache):
+    """For every gate of the registry: the compiled step (C on the quadcopter, the SX VM on the kinematic vehicle)
+    makes the same decisions, costs and memory updates as SafetyFilter on the strict test's proposals (ties,
+    optima, noise, NaN/inf/overflowing entries) with memories around the costs, NaN and +-inf; on the boundary
+    (every memory value equal to the back-end's own proposal cost, or candidate cost) too; and its memory update
+    is the gate's NumPy update of its own applied cost and stage cost, bit for bit."""
     s, d, x, p, Vc, Vopt = scenario(name, get_design)
     cf = deploy.compile_filter(s, d, codegen=codegen, gate=gate, gamma=0.5)
-    assert cf.gate == gate and cf.function.n_in() == (5 if gate == "decrease" else 4)
+    g = cf.cost_gate
+    assert cf.gate == gate and g.name == gate and cf.function.size1_in(4) == g.memory_size
     if codegen:
         assert cf.compiled == (deploy.find_compiler() is not None)
     rng = np.random.default_rng(4)
@@ -190,25 +208,77 @@ def test_compiled_gate_agrees_with_safety_filter(name, gate, codegen, get_design
     n = len(Vp)
     pb = None if p is None else np.broadcast_to(p, (n, s.n_p))
     f = SafetyFilter(s, d, gate=gate, gamma=0.5)
-    base = f.step(x, np.broadcast_to(Vc, Vp.shape), Vp, pb)
-    bound = None
-    if gate == "decrease":
-        ref_c = np.where(np.isfinite(base.proposal_cost), base.proposal_cost, base.candidate_cost)
-        # (not exactly a proposal's cost: the two implementations' sums may differ in the last bit)
-        bound = ref_c * rng.choice([1 - 1e-9, 1 + 1e-9, 1.5, 0.5], n)
-        bound[rng.random(n) < 0.15] = np.nan
-        bound[:3] = [np.inf, -np.inf, np.nan]
-    ref = f.step(x, np.broadcast_to(Vc, Vp.shape), Vp, pb, cost_bound=bound)
-    for i in range(n):
-        got = cf.step(x, Vc, Vp[i], p, cost_bound=None if bound is None else bound[i])
-        assert_same(ref, got, i)
-        for fld in ("cost", "stage_cost"):
-            np.testing.assert_allclose(getattr(got, fld), getattr(ref, fld)[i], rtol=1e-9)
-    # the gate matters on these proposals: the tie (row 0) is applied, unlike under strict
-    assert ref.accepted[0]  # decrease: row 0 has the bound inf
-    if gate == "decrease":
-        strict = SafetyFilter(s, d).step(x, np.broadcast_to(Vc, Vp.shape), Vp, pb)
-        assert (ref.accepted != strict.accepted).any()
+    assert f.cost_gate == g
+    base = f.select(x, np.broadcast_to(Vc, Vp.shape), Vp, pb)  # the initial memory
+    assert base.memory.shape == (n, g.memory_size)
+    ref_c = np.where(np.isfinite(base.proposal_cost), base.proposal_cost, base.candidate_cost)
+    memories = [None, _memories(g, ref_c, rng)]
+    for mem in memories:
+        ref = f.select(x, np.broadcast_to(Vc, Vp.shape), Vp, pb, memory=mem)
+        for i in range(n):
+            got = cf.select(x, Vc, Vp[i], p, memory=None if mem is None else mem[i])
+            assert_same(ref, got, i)
+            for fld in ("cost", "stage_cost"):
+                np.testing.assert_allclose(getattr(got, fld), getattr(ref, fld)[i], rtol=1e-9)
+            np.testing.assert_allclose(got.memory, ref.memory[i], rtol=1e-9)  # inf == inf, NaN == NaN
+            prev = tuple(np.float64(v) for v in (g.initial_memory() if mem is None else mem[i]))
+            want = g.update(NUMPY_OPS, prev, got.cost, got.stage_cost)
+            np.testing.assert_array_equal(got.memory, np.array(want, dtype=float).reshape(-1))
+    # the boundary: memory equal to each back-end's own cost (bit for bit), so the gate sees cost == bound
+    rows = [i for i in range(n) if np.isfinite(base.proposal_cost[i])][:8]
+    for which in ("proposal_cost", "candidate_cost"):
+        ref_b = f.select(x, np.broadcast_to(Vc, (len(rows),) + Vc.shape), Vp[rows], None if pb is None else pb[rows],
+                         memory=np.repeat(getattr(base, which)[rows, None], g.memory_size, 1))
+        for j, i in enumerate(rows):
+            own = cf.select(x, Vc, Vp[i], p)
+            got = cf.select(x, Vc, Vp[i], p, memory=np.full(g.memory_size, getattr(own, which)))
+            assert_same(ref_b, got, j)
+    # the tie (row 0: the candidate proposed again, equal costs in both back-ends) decides as the gate says
+    assert base.proposal_cost[0] == base.candidate_cost[0]
+    assert bool(base.accepted[0]) == bool(g.accept(NUMPY_OPS, base.proposal_cost[:1], base.candidate_cost[:1],
+                                                   tuple(np.full(1, v) for v in g.initial_memory()))[0])
+
+
+def test_decrease_gate_uses_its_memory(get_design):
+    """The memory matters: a bound between a proposal's and the candidate's cost flips decisions (compiled)."""
+    s, d, x, p, Vc, Vopt = scenario("quadcopter", get_design)
+    cf = deploy.compile_filter(s, d, codegen=False, gate="decrease", gamma=0.5)
+    strict = SafetyFilter(s, d)
+    Vp = proposals(s, Vc, Vopt, np.random.default_rng(4))
+    first = [cf.select(x, Vc, V, p) for V in Vp]
+    assert first[0].accepted  # no memory: leq, the tie is applied
+    flipped = [i for i, st_ in enumerate(first) if st_.accepted and np.isfinite(st_.proposal_cost)
+               and not cf.select(x, Vc, Vp[i], p, memory=[0.5 * st_.proposal_cost]).accepted]
+    assert flipped
+    ref = strict.select(x, np.broadcast_to(Vc, Vp.shape), Vp, None)
+    assert (ref.accepted != np.array([st_.accepted for st_ in first])).any()
+
+
+def test_compiled_filter_keeps_its_episode(get_design):
+    """reset / step: the candidate and the memory stay inside the compiled filter; a step before reset and a
+    wrong shape are one-line errors."""
+    from seqampc.errors import SeqampcError
+
+    s, d, x, p, Vc, Vopt = scenario("quadcopter", get_design)
+    cf = deploy.compile_filter(s, d, codegen=False, gate="decrease", gamma=0.5)
+    fresh = deploy.compile_filter(s, d, codegen=False, gate="decrease", gamma=0.5)
+    with pytest.raises(SeqampcError, match="reset") as e:
+        fresh.step(x, Vc, p)
+    assert "\n" not in str(e.value)
+    cf.reset(Vc)
+    assert np.isnan(cf.memory).all() and cf.last is None
+    st1 = cf.step(x, Vopt, p)
+    np.testing.assert_array_equal(cf.candidate, st1.V_next)
+    assert cf.memory[0] == st1.cost - 0.5 * st1.stage_cost and cf.last is st1
+    x2 = s.step(x, st1.u, p)
+    st2 = cf.step(x2, cf.candidate + 1e-3, p)
+    ref = cf.select(x2, st1.V_next, st1.V_next + 1e-3, p, memory=st1.memory)
+    assert st2.accepted == ref.accepted
+    np.testing.assert_array_equal(st2.u, ref.u)
+    with pytest.raises(SeqampcError, match=r"V_proposal must have shape"):
+        cf.step(x2, Vc[:-1], p)
+    cf.reset(Vc)  # a new episode forgets the memory
+    assert np.isnan(cf.memory).all() and cf.last is None
 
 
 def test_deployed_controller_matches_safe_controller_with_decrease_gate(get_design):
@@ -228,6 +298,7 @@ def test_deployed_controller_matches_safe_controller_with_decrease_gate(get_desi
         ur, ud = ref(xr, p), dep(xd, p)
         np.testing.assert_allclose(ud, ur, rtol=1e-9, atol=1e-10)
         np.testing.assert_allclose(dep.last.cost, ref.last.cost, rtol=1e-9)
+        np.testing.assert_allclose(dep.filter.memory, ref.filter.memory, rtol=1e-9)
         assert dep.accepted == bool(ref.last.accepted)
         accepted.append(dep.accepted)
         xr, xd = s.step(xr, ur, p), s.step(xd, ud, p)

@@ -139,10 +139,10 @@ def test_compiled_filter_decides_as_the_safety_filter_under_the_anchor_problem(n
     Vp = proposals(s, Vc, Vopt, rng)
     n = len(Vp)
     pb = None if p is None else np.broadcast_to(p, (n, s.n_p))
-    ref = SafetyFilter(s, d, tol=ANCHOR_TOL, problem=a, gate="leq").step(x, np.broadcast_to(Vc, Vp.shape), Vp, pb)
+    ref = SafetyFilter(s, d, tol=ANCHOR_TOL, problem=a, gate="leq").select(x, np.broadcast_to(Vc, Vp.shape), Vp, pb)
     for i in range(n):
-        assert_same(ref, cf.step(x, Vc, Vp[i], p), i)
-    paper = SafetyFilter(s, d).step(x, np.broadcast_to(Vc, Vp.shape), Vp, pb)
+        assert_same(ref, cf.select(x, Vc, Vp[i], p), i)
+    paper = SafetyFilter(s, d).select(x, np.broadcast_to(Vc, Vp.shape), Vp, pb)
     assert ref.accepted[0] and not paper.accepted[0]  # the tie: leq
     assert (ref.accepted[1:] & ~paper.accepted[1:]).any()  # the untightened check admits more
     assert not (paper.accepted & ~ref.accepted).any()
@@ -178,7 +178,7 @@ def test_first_candidate_options(get_design):
                        xp, None, P, 1, naive=False)["wrapped"]
         assert bool(res.flags["accepted"][0, 0]) == ok
         assert bool(res.flags["candidate_ok"][0, 0]) == ok
-        np.testing.assert_allclose(res.U[0, 0], filt.step(xp[0], Vprop[0], Vprop[0], p).u)
+        np.testing.assert_allclose(res.U[0, 0], filt.select(xp[0], Vprop[0], Vprop[0], p).u)
 
 
 def test_protocol_settings_resolve_per_system():

@@ -72,15 +72,15 @@ def proposal(mode: str, seed: int, Vc: np.ndarray) -> np.ndarray:
 
 def _closed_loop(s, d, f, x1, V1, p, plan, eps):
     """Run Algorithm 1 with the planned proposals; return applied (x, u) pairs and per-step info."""
-    x, Vc = x1.copy(), V1.copy()
+    x = x1.copy()
+    f.reset(V1)
     rng = np.random.default_rng(len(plan))
     log = []
     for mode, seed in plan:
-        st_ = f.step(x, Vc, proposal(mode, seed, Vc), p)
+        st_ = f.step(x, proposal(mode, seed, f.candidate), p)
         log.append((x.copy(), st_.u.copy(), st_))
         dist = rng.uniform(-eps, eps, s.nu) if eps else 0.0
         x = s.step(x, st_.u + dist, p)
-        Vc = st_.V_next
     return log
 
 
@@ -116,18 +116,18 @@ def _chosen_V(st_, f, x, p):
 def test_decision_rules_and_reasons(name, get_design):
     s, d, f, x1, V1, p, _ = case(name, get_design)
     # NaN proposal: inadmissible, every reason set, candidate applied
-    bad = f.step(x1, V1, np.full_like(V1, np.nan), p)
+    bad = f.select(x1, V1, np.full_like(V1, np.nan), p)
     assert not bad.accepted and bad.state_fail and bad.terminal_fail and bad.cost_fail
     np.testing.assert_allclose(bad.u, d.K_delta @ x1 + V1[0])
     # identical proposal: admissible but not strictly cheaper -> candidate kept, only "cost" as reason
-    same = f.step(x1, V1, V1, p)
+    same = f.select(x1, V1, V1, p)
     assert same.candidate_ok and not same.accepted and not same.state_fail and not same.terminal_fail
     assert same.cost_fail
     # the expert's re-solve at x1 is admissible and cheaper than the shifted candidate -> applied
     mpc = expert.RobustNMPC(s, d)
     r = mpc.solve(x1, p, warm_start=(np.vstack([x1[None], x1[None].repeat(s.N, 0)]), V1))
     assert r.feasible
-    better = f.step(x1, V1, r.V, p)
+    better = f.select(x1, V1, r.V, p)
     assert better.proposal_cost <= better.candidate_cost + 1e-9
     if better.proposal_cost < better.candidate_cost:
         assert better.accepted and not better.cost_fail
@@ -186,7 +186,7 @@ def test_projection_repairs_input_overshoot(get_design):
     if on_hi.any() or on_lo.any():
         assert not raw.state_ok
     # whatever is proposed, the filter's applied input lies in the box
-    st_ = f.step(x1, V1, V1 + 1e3, p)
+    st_ = f.select(x1, V1, V1 + 1e3, p)
     assert np.all(st_.u <= hi[0] + 1e-12) and np.all(st_.u >= lo[0] - 1e-12)
 
 
@@ -195,21 +195,21 @@ def test_batched_step_equals_single_steps(get_design):
     rng = np.random.default_rng(0)
     B = 6
     Vp = V1[None] + np.array([0, 1e-7, 1e-3, 1e-1, 1.0, np.nan])[:, None, None] * rng.standard_normal((B,) + V1.shape)
-    batch = f.step(np.repeat(x1[None], B, 0), np.repeat(V1[None], B, 0), Vp, np.repeat(p[None], B, 0))
+    batch = f.select(np.repeat(x1[None], B, 0), np.repeat(V1[None], B, 0), Vp, np.repeat(p[None], B, 0))
     for i in range(B):
-        one = f.step(x1, V1, Vp[i], p)
+        one = f.select(x1, V1, Vp[i], p)
         np.testing.assert_allclose(batch.u[i], one.u)
         np.testing.assert_allclose(batch.V_next[i], one.V_next)
         assert batch.accepted[i] == one.accepted and batch.cost_fail[i] == one.cost_fail
 
 
 def test_safe_controller_survives_a_crashing_policy(get_design):
-    s, _d, f, x1, V1, p, _ = case("kinematic_vehicle", get_design)
+    s, d, _f, x1, V1, p, _ = case("kinematic_vehicle", get_design)
 
     def crashing(x, p):
         raise RuntimeError("network exploded")
 
-    ctrl = SafeController(f, crashing)
+    ctrl = SafeController(SafetyFilter(s, d), crashing)  # a filter of its own: one episode at a time
     with pytest.raises(SeqampcError, match="reset"):
         ctrl(x1, p)
     ctrl.reset(V1)
@@ -219,6 +219,37 @@ def test_safe_controller_survives_a_crashing_policy(get_design):
         assert not ctrl.last.accepted
         assert s.constraints(x, u, p).max() <= CONSTRAINT_TOL
         x = s.step(x, u, p)
+
+
+def test_controller_loop_guards_the_proposal(get_design):
+    """SafeController.proposal: a non-finite state reaches the policy as 0 and its row proposes NaN; a raising
+    or misshapen policy proposes NaN (contain_errors) or fails loudly (the evaluation's setting); the loop's
+    decisions are the filter's select on the same state."""
+    s, d, _f, x1, V1, p, _ = case("kinematic_vehicle", get_design)
+    seen = []
+
+    def propose(x, pp):
+        seen.append(x.copy())
+        return np.broadcast_to(V1 * 1.01, x.shape[:-1] + V1.shape)
+
+    ctrl = SafeController(SafetyFilter(s, d), propose)
+    X = np.stack([x1, np.where(np.arange(s.nx) == 1, np.nan, x1), np.where(np.arange(s.nx) == 0, np.inf, x1)])
+    V = ctrl.proposal(X, np.broadcast_to(p, (3, s.n_p)))
+    np.testing.assert_array_equal(seen[-1][1:, :2], [[x1[0], 0.0], [0.0, x1[1]]])
+    assert np.isfinite(V[0]).all() and np.isnan(V[1:]).all()
+    for bad in (lambda x, pp: 1 / 0, lambda x, pp: np.zeros((s.N + 1, s.nu))):
+        assert np.isnan(SafeController(SafetyFilter(s, d), bad).proposal(x1, p)).all()
+        with pytest.raises((ZeroDivisionError, SeqampcError)) as e:
+            SafeController(SafetyFilter(s, d), bad, contain_errors=False).proposal(x1, p)
+        assert "\n" not in str(e.value)
+    ctrl.reset(V1)
+    u = ctrl(x1, p)
+    ref = SafetyFilter(s, d).select(x1, V1, V1 * 1.01, p)
+    np.testing.assert_array_equal(u, ref.u)
+    np.testing.assert_array_equal(ctrl.candidate, ref.V_next)
+    assert ctrl.accepted == bool(ref.accepted) and ctrl.last.memory.shape == (0,)
+    with pytest.raises(SeqampcError, match="x must have shape"):
+        ctrl(x1[:-1], p)
 
 
 def test_lockstep_simulation_matches_single_rollouts(get_design):
@@ -267,7 +298,7 @@ def test_gate_decisions_on_ties_and_bounds(get_design):
     gate accepts a proposal dearer than the candidate iff it is within the bound."""
     s, d, _f, x1, V1, p, _ = case("quadcopter", get_design)
     f = {g: SafetyFilter(s, d, gate=g, gamma=0.5) for g in ("strict", "leq", "decrease")}
-    tie = {g: f[g].step(x1, V1, V1, p) for g in f}
+    tie = {g: f[g].select(x1, V1, V1, p) for g in f}
     assert not tie["strict"].accepted and tie["strict"].cost_fail
     assert tie["leq"].accepted and not tie["leq"].cost_fail
     assert tie["decrease"].accepted  # no last step: leq
@@ -275,14 +306,14 @@ def test_gate_decisions_on_ties_and_bounds(get_design):
     np.testing.assert_allclose(tie["leq"].stage_cost, s.stage_cost(x1, tie["leq"].u))
     Vp = V1.copy()
     Vp[0] += 0.05  # admissible, dearer than the candidate
-    one = f["decrease"].step(x1, V1, Vp, p)
+    one = f["decrease"].select(x1, V1, Vp, p)
     assert not one.state_fail and not one.terminal_fail and one.proposal_cost > one.candidate_cost
-    assert not f["strict"].step(x1, V1, Vp, p).accepted and not one.accepted  # NaN/None bound: leq
+    assert not f["strict"].select(x1, V1, Vp, p).accepted and not one.accepted  # no memory (NaN): leq
     for bound, ok in ((one.proposal_cost * (1 + 1e-12), True), (one.proposal_cost * (1 - 1e-12), False)):
-        st_ = f["decrease"].step(x1, V1, Vp, p, cost_bound=bound)
+        st_ = f["decrease"].select(x1, V1, Vp, p, memory=[bound])
         assert bool(st_.accepted) == ok and bool(st_.cost_fail) == (not ok)
         np.testing.assert_allclose(st_.cost, st_.proposal_cost if ok else st_.candidate_cost)
-    nan = f["decrease"].step(x1, V1, Vp, p, cost_bound=np.nan)
+    nan = f["decrease"].select(x1, V1, Vp, p, memory=[np.nan])
     assert not nan.accepted  # NaN bound: the candidate's cost
 
 
@@ -341,15 +372,16 @@ def test_simulate_carries_the_decrease_bound(get_design):
 
     res = simulate(f, propose, x1[None], V1[None], None, len(props), naive=False)["wrapped"]
     x, Vc, last, acc = x1, V1, None, []
-    for Vp in props:
-        st_ = f.step(x, Vc, Vp, None, cost_bound=f.cost_bound(last))
+    for Vp in props:  # the bound by hand: J_{t-1} - gamma l_{t-1}
+        st_ = f.select(x, Vc, Vp, None, memory=None if last is None else [last.cost - 0.5 * last.stage_cost])
         acc.append(bool(st_.accepted))
+        assert st_.memory.shape == (1,) and st_.memory[0] == st_.cost - 0.5 * st_.stage_cost
         x, Vc, last = s.step(x, st_.u), st_.V_next, st_
     assert res.flags["accepted"][0].tolist() == acc
     np.testing.assert_allclose(res.X[0, -1], x, rtol=1e-12, atol=1e-12)
     x, Vc, acc_leq = x1, V1, []  # without the bound (leq at every step) the decisions differ on these proposals
     for Vp in props:
-        st_ = f.step(x, Vc, Vp, None)
+        st_ = f.select(x, Vc, Vp, None)
         acc_leq.append(bool(st_.accepted))
         x, Vc = s.step(x, st_.u), st_.V_next
     assert acc_leq != acc

@@ -71,8 +71,8 @@ def test_a_margin_reaches_the_expert_the_check_and_the_filter(get_design):
     assert not check_decisions(s, d, x0, r0.V, p, problem=tp).state_ok
     # the compiled filter (same graph on the SX VM)
     f0, f = compile_filter(s, d, codegen=False), compile_filter(s, d, codegen=False, problem=tp)
-    assert not f0.step(x0, r0.V, r0.V, p).state_fail
-    assert f.step(x0, r0.V, r0.V, p).state_fail and not f.step(x0, r.V, r.V, p).state_fail
+    assert not f0.select(x0, r0.V, r0.V, p).state_fail
+    assert f.select(x0, r0.V, r0.V, p).state_fail and not f.select(x0, r.V, r.V, p).state_fail
     with pytest.raises(SeqampcError, match="another system or design"):
         RobustNMPC(s, type(d).from_dict(d.to_dict()), problem=tp)  # an equal design, but not the problem's
 
@@ -144,4 +144,4 @@ def test_a_terminal_scale_reaches_the_expert_the_check_and_the_filter(get_design
     assert check_decisions(s, d, r0.x0, r0.V).terminal_ok
     assert not check_decisions(s, d, r0.x0, r0.V, problem=tp).terminal_ok
     f0, f = compile_filter(s, d, codegen=False), compile_filter(s, d, codegen=False, problem=tp)
-    assert not f0.step(r0.x0, r0.V, r0.V).terminal_fail and f.step(r0.x0, r0.V, r0.V).terminal_fail
+    assert not f0.select(r0.x0, r0.V, r0.V).terminal_fail and f.select(r0.x0, r0.V, r0.V).terminal_fail

@@ -8,12 +8,14 @@
 >>> ctrl = deploy.DeployedController(filt, deploy.OnnxPolicy("quad-rnn.onnx"))   # doctest: +SKIP
 >>> ctrl.reset(V_init); u = ctrl(x)                                         # doctest: +SKIP
 
-* :mod:`seqampc.deploy.filter` -- :func:`compile_filter`, :class:`CompiledFilter`, :func:`build_safe_step`
-  (``safe_step(x, p, V_candidate, V_proposal) -> (u, V_next, accepted, state_ok, terminal_ok, cheaper,
-  candidate_ok, X, proposal_cost, candidate_cost)``, the same decisions as :class:`seqampc.safety.SafetyFilter`).
+* :mod:`seqampc.deploy.filter` -- :func:`compile_filter`, :class:`CompiledFilter` (``reset`` / ``step``; it keeps
+  the candidate and the cost gate's memory), :func:`build_safe_step` (``safe_step(x, p, V_candidate, V_proposal,
+  memory) -> (u, V_next, accepted, state_ok, terminal_ok, cheaper, candidate_ok, X, proposal_cost, candidate_cost,
+  cost, stage_cost, memory_next)``, the same decisions as :class:`seqampc.safety.SafetyFilter`).
 * :mod:`seqampc.deploy.export` -- :func:`export_torchscript` / :class:`TorchScriptPolicy`, :func:`export_onnx` /
   :class:`OnnxPolicy` (``pip install 'seqampc[deploy]'``).
-* :mod:`seqampc.deploy.controller` -- :class:`DeployedController` (``reset`` / ``__call__``).
+* :mod:`seqampc.deploy.controller` -- :class:`DeployedController` (``reset`` / ``__call__``:
+  :class:`seqampc.safety.SafeController`'s loop on the compiled filter).
 """
 
 from seqampc.deploy.controller import DeployedController

@@ -1,16 +1,18 @@
 """The safety step of Algorithm 1 for ONE state as a single CasADi SX function, optionally compiled to C.
 
-:func:`build_safe_step` writes :meth:`seqampc.safety.SafetyFilter.step` (for one state) as one SX expression
+:func:`build_safe_step` writes :meth:`seqampc.safety.SafetyFilter.select` (for one state) as one SX expression
 graph::
 
-    safe_step(x [nx], p [n_p], V_candidate [N, nu], V_proposal [N, nu] (, cost_bound))
+    safe_step(x [nx], p [n_p], V_candidate [N, nu], V_proposal [N, nu], memory [m])
         -> (u [nu], V_next [N, nu], accepted, state_ok, terminal_ok, cheaper, candidate_ok,
-            X [N+1, nx], proposal_cost, candidate_cost, cost, stage_cost)
+            X [N+1, nx], proposal_cost, candidate_cost, cost, stage_cost, memory_next [m])
 
-``cheaper`` is the cost gate's verdict (``gate=``: ``strict``, ``leq`` or ``decrease``, as in
-:class:`seqampc.safety.SafetyFilter`); only the ``decrease`` gate's function has the fifth input ``cost_bound``
-(``J_{t-1} - gamma l_{t-1}``, NaN at the first step), and ``cost`` / ``stage_cost`` are the applied cost and
-``l(x, u)`` from which the caller forms the next bound.
+``cheaper`` is the cost gate's verdict and ``memory`` / ``memory_next`` its memory before and after the step
+(``gate=``, ``gamma=``: a :class:`seqampc.safety.gates.Gate` of the registry, evaluated by the same ``accept`` /
+``update`` as in :class:`seqampc.safety.SafetyFilter`, on SX; ``m = Gate.memory_size``: 0 for ``strict`` /
+``leq``, 1 for ``decrease``, whose memory is the bound ``J_{t-1} - gamma l_{t-1}``, NaN at the first step).
+``cost`` / ``stage_cost`` are the applied cost and ``l(x, u)``. :class:`CompiledFilter` keeps the candidate and
+the memory between steps (``reset`` / ``step``), like the NumPy filter.
 
 ``state_ok`` / ``terminal_ok`` are the proposal's checks (the ``FilterStep`` fields ``state_fail`` /
 ``terminal_fail`` are their negations, ``cost_fail = not cheaper``); the flags are 0/1 doubles. With ``project``
@@ -59,12 +61,14 @@ from seqampc.design.robust import RobustDesign
 from seqampc.errors import SeqampcError
 from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL
-from seqampc.safety.wrapper import FilterStep, check_gate
+from seqampc.safety.gates import SX_OPS, make_gate
+from seqampc.safety.wrapper import FilterStep
 from seqampc.systems.base import CasadiOps, System
 from seqampc.utils.ccompile import find_compiler, load_library
 from seqampc.utils.identity import cache_root, design_artefact_hash, require_same
 
 __all__ = [
+    "INPUTS",
     "NAN_FAITHFUL",
     "OUTPUTS",
     "CompiledFilter",
@@ -74,13 +78,15 @@ __all__ = [
     "find_compiler",
 ]
 
+INPUTS = ("x", "p", "V_candidate", "V_proposal", "memory")
+"""Input names of ``safe_step``, in order."""
 OUTPUTS = ("u", "V_next", "accepted", "state_ok", "terminal_ok", "cheaper", "candidate_ok", "X", "proposal_cost",
-           "candidate_cost", "cost", "stage_cost")
+           "candidate_cost", "cost", "stage_cost", "memory_next")
 """Output names of ``safe_step``, in order."""
 
 _DBL_MAX = float(np.finfo(float).max)
 _CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-fno-fast-math")
-_FORMAT = 1  # bump when the meaning of the generated function changes (it also enters the cache key)
+_FORMAT = 2  # bump when the meaning of the generated function changes (it also enters the cache key)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -317,14 +323,14 @@ def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAIN
     inputs are clipped to the tightened input box of each stage (:func:`seqampc.expert.feasibility.input_bounds`)
     before the check, and the chosen sequence is shifted in its applied decisions ``U - K_delta X``. ``problem``:
     the robust OCP (:class:`seqampc.design.tube.TubeProblem`; default the design's own) whose formulas the graph
-    evaluates on the NaN-faithful SX algebra. ``gate``, ``gamma``: the cost gate (module docstring); ``gamma``
-    only enters through the caller's ``cost_bound``.
+    evaluates on the NaN-faithful SX algebra. ``gate``, ``gamma``: the cost gate (module docstring), a name of
+    :data:`seqampc.safety.gates.GATES` (one-line error otherwise).
 
     The model pieces (one stage of the rollout and check, the terminal check, the terminal controller) are SX
     functions embedded as call nodes, so the generated C holds each once instead of ``2 N`` times.
     """
     _check_match(system, design)
-    check_gate(gate, gamma)
+    gate = make_gate(gate, gamma)  # one-line error for an unknown gate or a bad gamma
     s = system
     N, nu, nx = s.N, s.nu, s.nx
     x = ca.SX.sym("x", nx)
@@ -347,24 +353,21 @@ def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAIN
     fin_p = _all([_finite(Vp[i, j]) for i in range(N) for j in range(nu)])
     state_p, term_p = ca.logic_and(state_p, fin_p), ca.logic_and(term_p, fin_p)
     admissible = ca.logic_and(state_p, term_p)
-    ins, names = [x, p, Vc, Vp], ["x", "p", "V_candidate", "V_proposal"]
-    if gate == "strict":
-        cheaper = cost_p < cost_c
-    elif gate == "leq":
-        cheaper = cost_p <= cost_c
-    else:  # decrease: at most the bound; no last step (NaN bound): at most the candidate's cost
-        bound = ca.SX.sym("cost_bound")
-        ins, names = ins + [bound], names + ["cost_bound"]
-        cheaper = cost_p <= ca.if_else(_not_nan(bound), bound, cost_c)
+    # the cost gate: the registry's accept / update, the same definition the NumPy filter evaluates
+    memory = ca.SX.sym("memory", gate.memory_size)
+    mem = tuple(ca.vertsplit(memory)) if gate.memory_size else ()
+    cheaper = gate.accept(SX_OPS, cost_p, cost_c, mem)
     accepted = ca.logic_and(admissible, ca.logic_or(cheaper, ca.logic_not(cand_ok)))
     V = ca.if_else(accepted, Vp_a, Vc_a)
     Xmat = ca.if_else(accepted, ca.horzcat(*Xp).T, ca.horzcat(*Xc).T)  # [N+1, nx]
     u = ca.if_else(accepted, Up[0], Uc[0])
     vN = shift(Xmat[N, :].T, p)
     V_next = ca.vertcat(V[1:, :], vN.T)
-    outs = [u, V_next, accepted, state_p, term_p, cheaper, cand_ok, Xmat, cost_p, cost_c,
-            ca.if_else(accepted, cost_p, cost_c), ca.if_else(accepted, lp, lc)]
-    return ca.Function(name, ins, outs, names, list(OUTPUTS))
+    cost, l0 = ca.if_else(accepted, cost_p, cost_c), ca.if_else(accepted, lp, lc)
+    memory_next = ca.vertcat(*gate.update(SX_OPS, mem, cost, l0)) if gate.memory_size else ca.SX(0, 1)
+    ins = [x, p, Vc, Vp, memory]
+    outs = [u, V_next, accepted, state_p, term_p, cheaper, cand_ok, Xmat, cost_p, cost_c, cost, l0, memory_next]
+    return ca.Function(name, ins, outs, list(INPUTS), list(OUTPUTS))
 
 
 def _check_match(system: System, design: RobustDesign) -> None:
@@ -432,17 +435,22 @@ class _CtypesCall:
 
 
 class CompiledFilter:
-    """The single-state safety step of :func:`build_safe_step`, compiled or on the SX virtual machine.
+    """The single-state safety step of :func:`build_safe_step`, compiled or on the SX virtual machine, keeping its
+    episode's state like :class:`seqampc.safety.SafetyFilter`: ``reset(V_init)``, then ``step(x, proposal, p)``
+    once per period (the candidate and the cost gate's memory stay inside; :attr:`candidate`, :attr:`memory`,
+    :attr:`last`). :meth:`select` and :meth:`raw` are the step on an explicit state (low level).
 
     Attributes:
         function: the :class:`casadi.Function` (``casadi.external`` of the compiled library, or the SX function).
         sx_function: the SX function it was generated from.
         compiled: True when the C library is used; ``library``: its path (or None).
+        cost_gate: the cost gate (:class:`seqampc.safety.gates.Gate`); ``gate``, ``gamma``: its options.
     """
 
     def __init__(self, system: System, design: RobustDesign, sx_function: ca.Function, library: Path | None,
                  tol: float, project: bool, gate: str = "strict", gamma: float = 1.0) -> None:
         self.system, self.design, self.tol, self.project = system, design, tol, project
+        self.cost_gate = make_gate(gate, gamma)
         self.gate, self.gamma = gate, float(gamma)
         self.N = system.N
         self.sx_function = sx_function
@@ -455,6 +463,14 @@ class CompiledFilter:
             self.function = sx_function
             self._fast = None
         self._p_empty = np.zeros(0)
+        self._memory0 = np.array(self.cost_gate.initial_memory(), dtype=float)
+        self._x_shape = (system.nx,)
+        self.candidate: np.ndarray | None = None
+        """The safe candidate ``[N, nu]`` of the next step (None before :meth:`reset`)."""
+        self.memory: np.ndarray = self._memory0.copy()
+        """The cost gate's memory ``[m]`` for the next step."""
+        self._last_raw: list | None = None
+        self._last: FilterStep | None = None
 
     def _p(self, p) -> np.ndarray:
         s = self.system
@@ -467,19 +483,54 @@ class CompiledFilter:
             raise SeqampcError(f"p must have shape ({s.n_p},); got {p.shape}")
         return p
 
-    def cost_bound(self, last: FilterStep | None) -> float:
-        """The ``decrease`` gate's bound ``J_{t-1} - gamma l_{t-1}`` after step ``last`` (NaN: no last step)."""
-        return float("nan") if last is None else float(last.cost - self.gamma * last.stage_cost)
+    # ---- the episode: reset, then step -------------------------------------------------------------------
+    def reset(self, V_init) -> None:
+        """Start an episode from the safe candidate ``V_init [N, nu]``; the gate's memory starts empty."""
+        V_init = np.asarray(V_init, dtype=float)
+        if V_init.shape != (self.N, self.system.nu):
+            raise SeqampcError(f"the initial candidate must have shape ({self.N}, {self.system.nu}); got "
+                               f"{V_init.shape}")
+        self.candidate, self.memory = np.array(V_init), self._memory0.copy()
+        self._last_raw, self._last = None, None
 
-    def raw(self, x, V_candidate, V_proposal, p=None, cost_bound: float = float("nan")) -> list[np.ndarray]:
+    def step(self, x, proposal, p=None) -> FilterStep:
+        """One step of Algorithm 1 from ``x [nx]`` with the policy's ``proposal [N, nu]``; uses and advances the
+        episode's candidate and gate memory. Returns the step (also :attr:`last`)."""
+        self.apply(x, proposal, p)
+        return self.last
+
+    def apply(self, x, proposal, p=None) -> np.ndarray:
+        """:meth:`step`, returning only the applied input ``u [nu]``; the :class:`~seqampc.safety.FilterStep` is
+        built when :attr:`last` is read (the deployed controller's call: a few microseconds less per step)."""
+        if self.candidate is None:
+            raise SeqampcError("CompiledFilter.step needs a safe initial candidate: call reset(V_init) first (e.g. "
+                               "safety.initial_candidate of an expert solution)")
+        x, Vp = np.asarray(x, dtype=float), np.asarray(proposal, dtype=float)
+        if x.shape != self._x_shape or Vp.shape != self.candidate.shape:
+            self._checked(x, self.candidate, Vp)  # the one-line error
+        out = [np.array(o) for o in self.raw(x, self.candidate, Vp, p, self.memory)]
+        self._last_raw, self._last = out, None
+        self.candidate, self.memory = out[1], out[12].reshape(-1)
+        return out[0].reshape(self.system.nu)
+
+    @property
+    def last(self) -> FilterStep | None:
+        """The episode's last step as a :class:`~seqampc.safety.FilterStep` (None before the first)."""
+        if self._last is None and self._last_raw is not None:
+            self._last = step_from_raw(self._last_raw, self.system.nu, copy=False)
+        return self._last
+
+    # ---- the step on an explicit state (low level) --------------------------------------------------------
+    def raw(self, x, V_candidate, V_proposal, p=None, memory=None) -> list[np.ndarray]:
         """The function's outputs (see :data:`OUTPUTS`) as arrays; fast path, no shape checks beyond NumPy's.
-        ``cost_bound``: the ``decrease`` gate's bound (:meth:`cost_bound`; NaN: no last step; other gates ignore
-        it).
+        ``memory``: the gate's memory ``[m]`` (None: the initial memory, no last step).
 
-        With the compiled library the returned arrays are the internal result buffers (overwritten by the next
-        call): copy what you keep.
+        Low level (the deployed step's timing in ``benchmarks/online_step.py``; :meth:`step` calls it). With the
+        compiled library the returned arrays are the internal result buffers (overwritten by the next call):
+        copy what you keep.
         """
         pv = self._p(p)
+        mem = self._memory0 if memory is None else memory
         if self._fast is not None:
             ins = self._fast.ins
             ins[0][:, 0] = x
@@ -487,20 +538,16 @@ class CompiledFilter:
                 ins[1][:, 0] = pv
             ins[2][...] = V_candidate
             ins[3][...] = V_proposal
-            if len(ins) > 4:
-                ins[4][...] = cost_bound
+            if self._memory0.size:
+                ins[4][:, 0] = mem
             self._fast()
             return self._fast.outs
         args = [np.asarray(x, dtype=float), pv, np.asarray(V_candidate, dtype=float),
-                np.asarray(V_proposal, dtype=float)]
-        if self.function.n_in() > 4:
-            args.append(float(cost_bound))
+                np.asarray(V_proposal, dtype=float), np.asarray(mem, dtype=float).reshape(-1)]
         res = self.function(*args)
         return [np.asarray(r) for r in res]
 
-    def step(self, x, V_candidate, V_proposal, p=None, cost_bound=None) -> FilterStep:
-        """One step of Algorithm 1 from a single state ``x [nx]`` (same fields as :meth:`SafetyFilter.step`;
-        ``cost_bound`` as there: None or NaN without a last step)."""
+    def _checked(self, x, V_candidate, V_proposal):
         s = self.system
         x = np.asarray(x, dtype=float)
         Vc = np.asarray(V_candidate, dtype=float)
@@ -510,23 +557,35 @@ class CompiledFilter:
         for name, V in (("V_candidate", Vc), ("V_proposal", Vp)):
             if V.shape != (self.N, s.nu):
                 raise SeqampcError(f"{name} must have shape ({self.N}, {s.nu}); got {V.shape}")
-        return step_from_raw(self.raw(x, Vc, Vp, p, float("nan") if cost_bound is None else float(cost_bound)),
-                             s.nu)
+        return x, Vc, Vp
+
+    def select(self, x, V_candidate, V_proposal, p=None, memory=None) -> FilterStep:
+        """One step of Algorithm 1 from a single state ``x [nx]`` on an explicit state, without touching the
+        episode's (same fields as :meth:`seqampc.safety.SafetyFilter.select`; ``memory [m]`` as there: None
+        for the initial memory). Low level, like :meth:`raw`."""
+        x, Vc, Vp = self._checked(x, V_candidate, V_proposal)
+        m = self.cost_gate.memory_size
+        if memory is not None:
+            memory = np.asarray(memory, dtype=float)
+            if memory.shape != (m,) and not (m == 1 and memory.shape == ()):
+                raise SeqampcError(f"the {self.gate} gate's memory must have shape ({m},); got {memory.shape}")
+        return step_from_raw(self.raw(x, Vc, Vp, p, memory), self.system.nu)
 
     def __repr__(self) -> str:
         how = f"compiled {self.library.name}" if self.compiled else "SX virtual machine"
-        return f"CompiledFilter({self.system.name}, {how})"
+        return f"CompiledFilter({self.system.name}, {self.cost_gate!r}, {how})"
 
 
-def step_from_raw(out, nu: int) -> FilterStep:
-    """A :class:`~seqampc.safety.FilterStep` from the outputs of ``safe_step`` (copied)."""
-    u, V_next, acc, st, te, ch, cok, X, cp, cc, cost, l0 = out
-    return FilterStep(u=np.array(u).reshape(nu), V_next=np.array(V_next), X=np.array(X),
+def step_from_raw(out, nu: int, copy: bool = True) -> FilterStep:
+    """A :class:`~seqampc.safety.FilterStep` from the outputs of ``safe_step`` (copied unless ``copy=False``)."""
+    arr = np.array if copy else np.asarray
+    u, V_next, acc, st, te, ch, cok, X, cp, cc, cost, l0, mem = out
+    return FilterStep(u=arr(u).reshape(nu), V_next=arr(V_next), X=arr(X),
                       accepted=np.bool_(acc.item() != 0), state_fail=np.bool_(st.item() == 0),
                       terminal_fail=np.bool_(te.item() == 0), cost_fail=np.bool_(ch.item() == 0),
                       candidate_ok=np.bool_(cok.item() != 0), proposal_cost=np.float64(cp.item()),
                       candidate_cost=np.float64(cc.item()), cost=np.float64(cost.item()),
-                      stage_cost=np.float64(l0.item()))
+                      stage_cost=np.float64(l0.item()), memory=arr(mem).reshape(-1))
 
 
 def compile_filter(system: System, design: RobustDesign, codegen: bool = True, tol: float = CONSTRAINT_TOL,

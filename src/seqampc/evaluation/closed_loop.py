@@ -10,7 +10,9 @@ seed, so naive, wrapped and expert rollouts from the same start see the same dis
   almost every naive rollout "fails" at once because the expert's inputs sit on their bounds and a network's
   output overshoots them by a little; with it the naive safety rate measures what matters, the state
   constraints (obstacles, arena, speed, attitude).
-* **wrapped**: Algorithm 1 (:class:`seqampc.safety.SafetyFilter`) from the initial safe candidate.
+* **wrapped**: Algorithm 1 from the initial safe candidate: the controller loop of
+  :class:`seqampc.safety.SafeController` around :class:`seqampc.safety.SafetyFilter` (batched over the
+  rollouts; the filter keeps the candidates and the cost gate's memory), fed the same proposals as the naive loop.
 * Safety of a rollout: ``g(x_t, u_t, p) <= tol`` (the *original* state and input constraints) at every step and
   every state finite.
 """
@@ -22,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from seqampc.safety import SafetyFilter
+from seqampc.safety import SafeController, SafetyFilter
 from seqampc.systems.base import System
 
 __all__ = ["ClosedLoopResult", "constraint_max", "disturbance_sequence", "plant_step", "simulate"]
@@ -99,7 +101,8 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
     """Simulate ``B`` rollouts in lock-step for ``steps`` periods.
 
     Args:
-        filt: the safety filter (system + design).
+        filt: the safety filter (system + design); the wrapped loop runs its episode (``filt.reset(V_init)``
+            first, so its state afterwards is the last step's).
         propose: batched proposal function (see :data:`Propose`).
         x_init: initial states ``[B, nx]``; ``V_init``: safe initial candidates ``[B, N, nu]`` (wrapped only;
             None: the first candidate is the policy's own first proposal, the anchor implementation's vehicle
@@ -127,14 +130,15 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
         X[m][:, 0] = x_init
     flags = {k: np.zeros((B, steps), dtype=bool) for k in
              ("accepted", "state_fail", "terminal_fail", "cost_fail", "candidate_ok")} if wrapped else {}
-    Vc = np.array(V_init, dtype=float) if wrapped and V_init is not None else None  # None: the first proposal
-    last = None  # the wrapped loop's last FilterStep (the decrease gate's bound)
+    # the controller loop of Algorithm 1 (safety.SafeController); its proposal is shared with the naive loop
+    ctrl = SafeController(filt, propose, contain_errors=False)
+    if wrapped:
+        ctrl.reset(V_init)  # None: the first candidate is the first proposal
     for t in range(steps):
         xs = np.concatenate([X[m][:, t] for m in modes])
         ps = None if pb is None else np.concatenate([pb] * len(modes))
         with np.errstate(all="ignore"):
-            Vp_all = np.asarray(propose(np.where(np.isfinite(xs), xs, 0.0), ps), dtype=float)
-        Vp_all = np.where(np.all(np.isfinite(xs), axis=-1)[:, None, None], Vp_all, np.nan)
+            Vp_all = ctrl.proposal(xs, ps)
         for i, m in enumerate(modes):
             x = X[m][:, t]
             Vp = Vp_all[i * B:(i + 1) * B]
@@ -144,10 +148,8 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
                     if saturate:
                         u = np.clip(u, u_lo, u_hi)  # NaN stays NaN
             else:
-                if Vc is None:
-                    Vc = Vp.copy()
-                st = filt.step(x, Vc, Vp, pb, cost_bound=filt.cost_bound(last))
-                u, Vc, last = st.u, st.V_next, st
+                st = ctrl.step(x, Vp, pb)
+                u = st.u
                 flags["accepted"][:, t] = st.accepted
                 flags["state_fail"][:, t] = st.state_fail
                 flags["terminal_fail"][:, t] = st.terminal_fail

@@ -1,9 +1,15 @@
 """Safety wrapper (Algorithm 1 of the paper): whatever a policy proposes, the applied inputs are safe.
 
-* :class:`SafetyFilter` -- the batched check-and-select step on decision sequences ``V`` (NumPy).
-* :class:`SafeController` -- a stateful single-system controller for deployment (``reset`` / ``__call__``).
+* :class:`SafetyFilter` -- the batched check-and-select step on decision sequences ``V`` (NumPy); it keeps its
+  episode's candidate and cost-gate memory (``reset`` / ``step``).
+* :class:`SafeController` -- the controller loop around a filter and a proposal function (``reset`` /
+  ``__call__``); the deployed controller and the evaluation's closed loop run it too.
+* :mod:`seqampc.safety.gates` -- the cost gates (:class:`Gate`, :data:`GATES`, :func:`make_gate`,
+  :func:`register_gate`), each written once for the NumPy and the compiled filter.
 """
 
+from seqampc.safety.gates import GATES, Gate, make_gate, register_gate
 from seqampc.safety.wrapper import FilterStep, SafeController, SafetyFilter, initial_candidate
 
-__all__ = ["FilterStep", "SafeController", "SafetyFilter", "initial_candidate"]
+__all__ = ["GATES", "FilterStep", "Gate", "SafeController", "SafetyFilter", "initial_candidate", "make_gate",
+           "register_gate"]
