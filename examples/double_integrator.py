@@ -114,6 +114,13 @@ class DoubleIntegrator(systems.System):
                 vel - self.v_max, -vel - self.v_max,
                 acc - self.a_max, -acc - self.a_max]
 
+    def bounds(self):
+        """Every row is a simple bound (optional member; declared so that proposals are clipped to the tightened
+        input box): ``box(variable, index, lo, hi, (upper row label, lower row label))``."""
+        return (*systems.box("x", 0, -self.p_max, self.p_max, ("p<=max", "p>=-max")),
+                *systems.box("x", 1, -self.v_max, self.v_max, ("v<=max", "v>=-max")),
+                *systems.box("u", 0, -self.a_max, self.a_max, ("a<=max", "a>=-max")))
+
     def _reference(self, p, ops):
         """Set point ``(x_ref, u_ref)``: at rest at the origin (an equilibrium: step(x_ref, u_ref) = x_ref)."""
         return [0.0, 0.0], [0.0]

@@ -106,6 +106,11 @@ class PointMassStop(systems.System):
         return [pos - self.p_max, -pos - self.p_max, vel - self.v_max, self.v_min - vel,
                 acc - self.a_max, -acc - self.a_max]
 
+    def bounds(self):
+        return (*systems.box("x", 0, -self.p_max, self.p_max, ("pos<=max", "pos>=-max")),
+                *systems.box("x", 1, self.v_min, self.v_max, ("speed<=max", "speed>=min")),
+                *systems.box("u", 0, -self.a_max, self.a_max, ("acc<=max", "acc>=-max")))
+
     def _reference(self, p, ops):
         return [p[0], 0.0], [0.0]
 

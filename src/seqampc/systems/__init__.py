@@ -19,6 +19,7 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import CASADI, CONSTRAINT_KINDS, NUMPY, TORCH, System
+from seqampc.systems.bounds import Bound, box, resolve as _resolve_bounds
 from seqampc.systems.dynamic_vehicle import DynamicVehicle
 from seqampc.systems.kinematic_vehicle import KinematicVehicle
 from seqampc.systems.quadcopter import Quadcopter
@@ -26,6 +27,7 @@ from seqampc.systems.quadcopter import Quadcopter
 __all__ = [
     "CASADI",
     "ARENA",
+    "Bound",
     "ENTRY_POINT_GROUP",
     "NUMPY",
     "PRESETS",
@@ -36,6 +38,7 @@ __all__ = [
     "Quadcopter",
     "MODULES_ENV",
     "System",
+    "box",
     "check_contract",
     "from_config",
     "load_modules",
@@ -226,6 +229,7 @@ def _check_instance(s: System) -> None:
     if g.shape != (s.n_g,):
         raise SeqampcError(f"system {s.name}: _constraints returns {g.shape[-1]} values but constraint_labels "
                            f"has {s.n_g}; give one label per constraint")
+    _resolve_bounds(s)  # the declared bounds match their rows exactly
 
 
 def names() -> list[str]:

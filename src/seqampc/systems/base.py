@@ -527,6 +527,13 @@ class System:
         """``(x_lo, x_hi, u_lo, u_hi)``: the region the offline design covers (grid and verification samples)."""
         raise NotImplementedError
 
+    def bounds(self) -> tuple:
+        """The constraint rows that are simple bounds on one input or state, declared
+        (:class:`seqampc.systems.bounds.Bound`, e.g. ``box("u", 0, -a_max, a_max, ("a<=max", "a>=-max"))``) and
+        checked exactly against ``g`` (:func:`seqampc.systems.bounds.resolve`). The robust OCP clips proposals to
+        the tightened input bounds. Default: none (nothing is clipped)."""
+        return ()
+
     def jacobian_dependence(self) -> tuple[int, ...] | None:
         """Indices into ``[x; u]`` the Jacobians mainly depend on; their box corners join the LMI grid."""
         return None

@@ -39,6 +39,7 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
+from seqampc.systems.bounds import box
 from seqampc.systems.vehicle import VehicleScenarioMixin
 
 G = 9.81  # [m/s^2]
@@ -211,6 +212,13 @@ class DynamicVehicle(VehicleScenarioMixin, System):
     def constraint_labels(self) -> tuple[str, ...]:
         return ("delta_dot<=max", "delta_dot>=-max", "a<=max", "a>=min", "delta<=max", "delta>=-max",
                 "v<=max", "v>=min") + self._position_labels()
+
+    def bounds(self) -> tuple:
+        """The inputs, the steering angle, the speed and the arena (the obstacle rows are not bounds)."""
+        return (*box("u", 0, -self.delta_dot_max, self.delta_dot_max, ("delta_dot<=max", "delta_dot>=-max")),
+                *box("u", 1, self.a_min, self.a_max, ("a<=max", "a>=min")),
+                *box("x", 7, -self.delta_max, self.delta_max, ("delta<=max", "delta>=-max")),
+                *box("x", 3, self.v_min, self.v_max, ("v<=max", "v>=min")), *self._arena_bounds())
 
     def _constraints(self, x, u, p, ops):
         px, py, _, v, _, _, _, delta = x

@@ -23,6 +23,7 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
+from seqampc.systems.bounds import box
 from seqampc.systems.vehicle import VehicleScenarioMixin
 
 
@@ -83,6 +84,12 @@ class KinematicVehicle(VehicleScenarioMixin, System):
     @property
     def constraint_labels(self) -> tuple[str, ...]:
         return ("delta<=max", "delta>=-max", "a<=max", "a>=min", "v<=max", "v>=min") + self._position_labels()
+
+    def bounds(self) -> tuple:
+        """The inputs, the speed and the arena (the obstacle rows are not bounds)."""
+        return (*box("u", 0, -self.delta_max, self.delta_max, ("delta<=max", "delta>=-max")),
+                *box("u", 1, self.a_min, self.a_max, ("a<=max", "a>=min")),
+                *box("x", 3, self.v_min, self.v_max, ("v<=max", "v>=min")), *self._arena_bounds())
 
     def _constraints(self, x, u, p, ops):
         px, py, _, v = x

@@ -24,6 +24,7 @@ import numpy as np
 
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
+from seqampc.systems.bounds import Bound, box
 
 
 @dataclass(frozen=True)
@@ -150,6 +151,15 @@ class Quadcopter(System):
         labels = ("u1<=max", "u1>=-max", "u2<=max", "u2>=-max", "u3<=max", "u3>=min",
                   "phi1<=max", "phi1>=-max", "phi2<=max", "phi2>=-max")
         return labels + (("x1<=wall",) if self.wall is not None else ())
+
+    def bounds(self) -> tuple:
+        """Every row is a simple bound: the inputs, the roll/pitch angles and the optional wall."""
+        m, phi = self.u12_max, self.phi_max
+        wall = (Bound("x1<=wall", "x", 0, True, self.wall),) if self.wall is not None else ()
+        return (*box("u", 0, -m, m, ("u1<=max", "u1>=-max")), *box("u", 1, -m, m, ("u2<=max", "u2>=-max")),
+                *box("u", 2, self.u3_min, self.u3_max, ("u3<=max", "u3>=min")),
+                *box("x", 6, -phi, phi, ("phi1<=max", "phi1>=-max")),
+                *box("x", 8, -phi, phi, ("phi2<=max", "phi2>=-max")), *wall)
 
     def _constraints(self, x, u, p, ops):
         u1, u2, u3 = u

@@ -351,6 +351,13 @@ class VehicleScenarioMixin:
             g.append(self.r_safe - ops.sqrt((px - ox) ** 2 + (py - oy) ** 2 + 1e-12))
         return g
 
+    def _arena_bounds(self) -> tuple:
+        """The arena rows of :meth:`_position_constraints` as declared state bounds on ``p_x``, ``p_y``."""
+        from seqampc.systems.bounds import box
+
+        x0, x1, y0, y1 = self.arena
+        return (*box("x", 0, x0, x1, ("px<=max", "px>=min")), *box("x", 1, y0, y1, ("py<=max", "py>=min")))
+
     def _position_labels(self) -> tuple[str, ...]:
         return ("px<=max", "px>=min", "py<=max", "py>=min") + tuple(f"obstacle{i + 1}" for i in range(self.n_obs))
 
