@@ -281,21 +281,27 @@ def test_design_numbers_unchanged(case):
 
 
 def test_terminal_verification_reads_the_tube_problem(designs):
-    """The design's terminal checks evaluate the TubeProblem they are given: an extra stage margin m lowers the
-    quadcopter's sampled terminal constraint margin by exactly m (same samples), and the decrease margin and the
-    stop-set margins, which do not depend on the tightening, stay the same."""
+    """The design's terminal checks evaluate the TubeProblem they are given: an extra stage margin m (a fraction of
+    each row's scale) lowers the quadcopter's sampled terminal constraint margin by m times the scale of the
+    worst row (same samples), and the decrease margin and the stop-set margins, which do not depend on the
+    tightening, stay the same."""
     from seqampc.design import robust
-    from seqampc.design.tube import TubeProblem
+    from seqampc.design.tube import ProblemConfig, TubeProblem
 
     s, d = systems.make("quadcopter"), designs["quadcopter"]
+    scales = s.constraint_scales()
     dec0, g0 = robust._verify_terminal(TubeProblem(s, d), d.alpha, np.random.default_rng(1), 500)
-    dec1, g1 = robust._verify_terminal(TubeProblem(s, d, stage_margin=1e-3), d.alpha, np.random.default_rng(1), 500)
-    assert dec1 == dec0 and g1 == pytest.approx(g0 - 1e-3, abs=1e-12) and g0 >= 1e-6
+    dec1, g1 = robust._verify_terminal(TubeProblem(s, d, ProblemConfig(stage_margin=1e-3)), d.alpha,
+                                       np.random.default_rng(1), 500)
+    assert dec1 == dec0 and g0 >= 1e-6
+    assert g0 - 1e-3 * scales.max() - 1e-12 <= g1 <= g0 - 1e-3 * scales.min() + 1e-12
     k, dk = systems.make("kinematic_vehicle"), designs["kinematic_vehicle"]
     m0 = robust._verify_stop(TubeProblem(k, dk), np.random.default_rng(2), 200)
-    assert m0 == robust._verify_stop(TubeProblem(k, dk, stage_margin=0.1), np.random.default_rng(2), 200)
+    assert m0 == robust._verify_stop(TubeProblem(k, dk, ProblemConfig(stage_margin=0.1)), np.random.default_rng(2),
+                                     200)
     assert min(m0) >= -robust.STOP_SET_TOL
     assert robust._check_stopped_set_point(TubeProblem(k, dk), k.default_params(), 1e-6) == pytest.approx(
         dk.verification["stop_set_constraint_margin"], abs=1e-12)
     with pytest.raises(DesignInfeasibleError, match="stopped set point violates"):
-        robust._check_stopped_set_point(TubeProblem(k, dk, stage_margin=1e3), k.default_params(), 1e-6)
+        robust._check_stopped_set_point(TubeProblem(k, dk, ProblemConfig(stage_margin=0.99)), k.default_params(),
+                                        1e-6)

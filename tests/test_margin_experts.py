@@ -51,7 +51,7 @@ def test_margin_config_validation_and_identity():
     default = ExpertConfig().identity()
     assert "stage_margin" not in default and "terminal_eta" not in default
     old = {f.name: getattr(ExpertConfig(), f.name) for f in dataclasses.fields(ExpertConfig)
-           if f.name not in ExpertConfig.MARGIN_FIELDS}  # the identity before the margin fields existed
+           if f.name not in ExpertConfig.PROBLEM_FIELDS}  # the identity before the problem fields existed
     assert default == old and ExpertConfig(stage_margin=0.0, terminal_eta=0).identity() == old
     m = ExpertConfig(stage_margin=0.1, terminal_eta=0.2).identity()
     assert m["stage_margin"] == 0.1 and m["terminal_eta"] == 0.2

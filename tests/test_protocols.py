@@ -14,7 +14,7 @@ from conftest import cli_error_line
 from test_deploy import assert_same, proposals, scenario
 
 from seqampc import cli, data, deploy, systems
-from seqampc.design.tube import TubeProblem
+from seqampc.design.tube import ProblemConfig, TubeProblem
 from seqampc.errors import SeqampcError
 from seqampc.evaluation import EvalConfig, evaluate, evaluation_identity
 from seqampc.evaluation.closed_loop import simulate
@@ -299,8 +299,8 @@ def test_bad_protocol_values_are_one_line_errors(capsys, tmp_path, get_design):
     with pytest.raises(SeqampcError, match="protocol must be one of"):
         dataclasses.replace(EvalConfig(), protocol="Anchor")
     s, d = systems.make("quadcopter"), get_design("quadcopter")
-    with pytest.raises(SeqampcError, match="takes no stage_margin or terminal_scale"):
-        TubeProblem(s, d, tightened=False, stage_margin=0.01)
+    with pytest.raises(SeqampcError, match="takes no margins or rate rows"):
+        TubeProblem(s, d, ProblemConfig(stage_margin=0.01), tightened=False)
     with pytest.raises(SeqampcError, match="check_kinds must be a tuple of constraint kinds"):
         TubeProblem(s, d, check_kinds=("obstacle",))
     with pytest.raises(SeqampcError, match="check_kinds must be a tuple"):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from seqampc import systems
-from seqampc.design.tube import CasadiAlgebra, TubeProblem
+from seqampc.design.tube import CasadiAlgebra, ProblemConfig, TubeProblem
 from seqampc.errors import SeqampcError
 
 
@@ -22,9 +22,9 @@ def test_default_problem_is_the_designs(name, get_design):
         assert np.array_equal(tp.stage_tightening[k], d.tightening(k))  # bit for bit: no margin added
     assert np.array_equal(tp.terminal_tightening, d.terminal_tightening)
     assert tp.terminal_level == d.terminal_level
-    m = np.linspace(0.0, 0.01, s.n_g)
-    tm = TubeProblem(s, d, stage_margin=m, terminal_scale=0.5)
-    assert not tm.is_default
+    tm = TubeProblem(s, d, ProblemConfig(stage_margin=0.01, terminal_eta=0.5))
+    m = 0.01 * s.constraint_scales()  # the margin is relative to each row's scale
+    assert not tm.is_default and tm.config == ProblemConfig(stage_margin=0.01, terminal_eta=0.5)
     np.testing.assert_allclose(tm.stage_tightening, tp.stage_tightening + m, rtol=0, atol=1e-15)
     np.testing.assert_allclose(tm.terminal_tightening, tp.terminal_tightening + m, rtol=0, atol=1e-15)
     assert tm.terminal_level == pytest.approx(0.5 * d.terminal_level, rel=1e-15)
@@ -34,12 +34,11 @@ def test_default_problem_is_the_designs(name, get_design):
 
 
 @pytest.mark.parametrize("bad", [dict(stage_margin=-0.1), dict(stage_margin=float("nan")), dict(stage_margin=[0.1]),
-                                 dict(terminal_scale=0.0), dict(terminal_scale=1.5)])
-def test_bad_margins_are_refused_in_one_line(bad, get_design):
-    s = systems.make("kinematic_vehicle")
+                                 dict(stage_margin=1.0), dict(terminal_eta=1.0), dict(terminal_eta=-0.5)])
+def test_bad_margins_are_refused_in_one_line(bad):
     with pytest.raises(SeqampcError) as e:
-        TubeProblem(s, get_design("kinematic_vehicle"), **bad)
-    assert "\n" not in str(e.value) and ("stage_margin" in str(e.value) or "terminal_scale" in str(e.value))
+        ProblemConfig(**bad)
+    assert "\n" not in str(e.value) and next(iter(bad)) in str(e.value)
 
 
 def test_a_margin_reaches_the_expert_the_check_and_the_filter(get_design):
@@ -55,17 +54,16 @@ def test_a_margin_reaches_the_expert_the_check_and_the_filter(get_design):
     p = s.default_params()
     x0 = s.default_initial_state(p)
     rows = [0, 1, 2, 3, 10, 11]
-    m = np.zeros(s.n_g)
-    m[rows] = 0.02
-    tp0, tp = TubeProblem.default(s, d), TubeProblem(s, d, stage_margin=m)
+    tp0, tp = TubeProblem.default(s, d), TubeProblem(s, d, ProblemConfig(stage_margin=0.05))
+    m = 0.05 * s.constraint_scales()
     r0 = RobustNMPC(s, d).solve(x0, p)
     r = RobustNMPC(s, d, problem=tp).solve(x0, p)
     assert r0.feasible and r.feasible and r.cost > r0.cost
     # the expert's constraints moved: with the default tightening its solution keeps the margin on those rows
     g = s.constraints(r.X[:-1], r.U, np.broadcast_to(p, (s.N, s.n_p))) + tp0.stage_tightening
-    assert g[:, rows].max() <= -0.02 + CONSTRAINT_TOL
+    assert (g + m).max() <= CONSTRAINT_TOL
     g0 = s.constraints(r0.X[:-1], r0.U, np.broadcast_to(p, (s.N, s.n_p))) + tp0.stage_tightening
-    assert g0[:, rows].max() > -0.02  # ... which the default solution does not
+    assert (g0 + m)[:, rows].max() > 0  # ... which the default solution does not
     # the NumPy check
     assert check_decisions(s, d, x0, r0.V, p).state_ok and check_decisions(s, d, x0, r.V, p, problem=tp).state_ok
     assert not check_decisions(s, d, x0, r0.V, p, problem=tp).state_ok
@@ -136,7 +134,7 @@ def test_a_terminal_scale_reaches_the_expert_the_check_and_the_filter(get_design
     vf = float(tp0.terminal_value(tp0.numpy, r0.X[-1], np.zeros(0)))
     scale = 0.5 * vf / d.terminal_level
     assert 0 < scale < 0.5
-    tp = TubeProblem(s, d, terminal_scale=scale)
+    tp = TubeProblem(s, d, ProblemConfig(terminal_eta=1 - scale))
     ub = [np.asarray(ca.Function("ub", [m._x0], [m._opti.ubg])(np.zeros(s.nx))).ravel()
           for m in (mpc0, RobustNMPC(s, d, problem=tp))]
     (rows,) = np.nonzero(ub[0] != ub[1])

@@ -362,7 +362,7 @@ def _nonempty(path: Path) -> bool:
 def _expert_config(ds):
     from seqampc.expert import ExpertConfig
 
-    return ExpertConfig(**ds.attrs["expert"])
+    return ExpertConfig.from_identity(ds.attrs["expert"])
 
 
 def _write_csv(out: Path, results: list[RoundResult]) -> None:

@@ -116,13 +116,8 @@ def tube_radii(design) -> np.ndarray:
 
 def _terminal_continuation(tp, X, p, steps: int) -> np.ndarray:
     """Decisions ``[n, steps, nu]`` of the terminal controller along the nominal continuation from ``X[:, N]``."""
-    la = tp.numpy
-    z, out = X[:, -1, :], []
     with np.errstate(all="ignore"):
-        for _ in range(steps):
-            u = tp.terminal_input(la, z, p)
-            out.append(tp.decision(la, z, u))
-            z = la.step(z, u, p)
+        out = tp.continuation(tp.numpy, X[:, -1, :], p, steps)
     return np.stack(out, axis=1) if out else np.zeros(X.shape[:1] + (0, tp.K_delta.shape[0]))
 
 
@@ -174,8 +169,10 @@ def _describe(ds, cfg: AugmentConfig):
     a = ds.attrs
     identity = {k: a.get(k) for k in IDENTITY_KEYS}
     expert = dict(a["expert"])
-    if cfg.check == "design":
-        expert = {k: v for k, v in expert.items() if k not in ("stage_margin", "terminal_eta")}
+    if cfg.check == "design":  # the samples keep the design's problem: none of the expert's problem fields
+        from seqampc.design.tube import ProblemConfig
+
+        expert = {k: v for k, v in expert.items() if k not in ProblemConfig.PROBLEM_FIELDS}
     identity.update(expert=expert, seed=int(cfg.seed), chunk_size=int(cfg.chunk_rows))
     identity["augment"] = {"source": ds.manifest()["hash"], "copies": int(cfg.copies),
                            "tube_scale": float(cfg.tube_scale), "stages": cfg.stages, "check": cfg.check,

@@ -50,11 +50,11 @@ def _expert(task: dict):
 
         systems.load_modules(task.get("system_modules", ()))  # user systems register when imported
         from seqampc.design import RobustDesign
-        from seqampc.expert import ExpertConfig, RobustNMPC
+        from seqampc.expert import RobustNMPC
 
         system = systems.from_config(task["system_config"])
         design = RobustDesign.from_dict(task["design"])
-        hit = (system, RobustNMPC(system, design, ExpertConfig(**task["expert"])))
+        hit = (system, RobustNMPC(system, design, task["expert_config"]))  # the config object, not its identity
         _EXPERTS.clear()  # one expert per process at a time
         _EXPERTS[key] = hit
     return hit

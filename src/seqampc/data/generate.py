@@ -187,15 +187,22 @@ def _drawn_here(system, seed: int, split: str, chunk_size: int, res: dict, from_
                        f"process draws; run the same seqampc version on every worker")
 
 
+def _expert_config(expert_config):
+    """The expert config of a generation (default ``ExpertConfig()``): the object the workers build their expert
+    from (never rebuilt from its identity dict)."""
+    from seqampc.expert import ExpertConfig
+
+    return expert_config or ExpertConfig()
+
+
 def _describe(system, design, expert_config, seed: int, split: str, chunk_size: int):
     """``(design, identity, meta)`` of the dataset: the design (default ``seqampc.design.get(system)``, refused
     if it belongs to another system config), :func:`dataset_identity` and the attributes stored beside it."""
     from seqampc import design as design_mod
-    from seqampc.expert import ExpertConfig
     from seqampc.systems import modules_for
     from seqampc.utils.provenance import provenance
 
-    cfg = expert_config or ExpertConfig()
+    cfg = _expert_config(expert_config)
     d = design if design is not None else design_mod.get(system)
     require_same("robust design", {"system": system.name, "system_hash": system.config_hash()}, d.identity(),
                  "the design", "pass the design of this system config")
@@ -242,7 +249,7 @@ def generate(system, samples: int, out, *, seed: int = 0, split: str = "train", 
     with folder_lock(out, "--out"):  # one writer per folder: a second one gets one line naming the first
         try:
             return _generate(system, samples, out, seed, split, chunk_size, workers, executor, ray_address, progress,
-                             budget, say, d, identity, meta, t0)
+                             budget, say, d, identity, meta, t0, _expert_config(expert_config))
         except BaseException:
             if created:
                 _remove_if_empty(out)  # a call that failed before committing anything leaves no folder behind
@@ -268,7 +275,7 @@ def _remove_if_empty(out) -> None:
 
 
 def _generate(system, samples, out, seed, split, chunk_size, workers, executor, ray_address, progress, budget, say,
-              d, identity, meta, t0) -> GenerationSummary:
+              d, identity, meta, t0, expert) -> GenerationSummary:
     """:func:`generate` with the folder's lock held."""
     ddict, modules = meta["design"], meta["system_modules"]
     shapes = trailing_shapes(system.nx, system.nu, system.n_p, system.N)
@@ -303,7 +310,7 @@ def _generate(system, samples, out, seed, split, chunk_size, workers, executor, 
         key = f"{stable_hash(identity['expert'], 8)}-{stable_hash(identity['system_config'], 8)}"
         task_base = {"key": f"{identity['system_hash']}-{identity['design_hash']}-{key}",
                      "system_config": identity["system_config"], "design": ddict, "expert": identity["expert"],
-                     "seed": seed, "split": split, "size": chunk_size,
+                     "expert_config": expert, "seed": seed, "split": split, "size": chunk_size,
                      "system_modules": modules}
         if writer.n_samples < samples:
             from tqdm import tqdm

@@ -23,7 +23,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from seqampc.data.generate import DEFAULT_CHUNK_SIZE, GenerationSummary, _concat, _describe, _positive_int, _split_chunk
+from seqampc.data.generate import (DEFAULT_CHUNK_SIZE, GenerationSummary, _concat, _describe, _expert_config,
+                                   _positive_int, _split_chunk)
 from seqampc.data.storage import DatasetWriter, trailing_shapes
 from seqampc.utils.lock import folder_lock
 from seqampc.data.verify import expert_problem
@@ -104,7 +105,8 @@ def label(system, x0, p, out, *, round: int = 1, seed: int = 0, chunk_size: int 
 
                 bar = tqdm(total=n_chunks, initial=writer.committed_chunks, unit="chunk", desc=f"{system.name}/label",
                            disable=not progress, dynamic_ncols=True)
-                _run(writer, ex, x0, p, identity, meta, d, system, int(round), n_chunks, bar, say)
+                _run(writer, ex, x0, p, identity, meta, d, system, int(round), n_chunks, bar, say,
+                     _expert_config(expert_config))
             writer.set_attrs(complete=writer.committed_chunks >= n_chunks, target_samples=int(x0.shape[0]))
             writer.finish()
         finally:
@@ -115,7 +117,7 @@ def label(system, x0, p, out, *, round: int = 1, seed: int = 0, chunk_size: int 
         return GenerationSummary.of(writer, out, system, "train", start_n, t0, ex, executor)
 
 
-def _run(writer, ex, x0, p, identity, meta, design, system, rnd: int, n_chunks: int, bar, say) -> None:
+def _run(writer, ex, x0, p, identity, meta, design, system, rnd: int, n_chunks: int, bar, say, expert) -> None:
     """Solve chunks ``committed_chunks .. n_chunks - 1`` (pending ones from disk first) and commit them in order."""
     C = identity["chunk_size"]
 
@@ -137,7 +139,8 @@ def _run(writer, ex, x0, p, identity, meta, design, system, rnd: int, n_chunks: 
         del pending[i]
     key = f"{stable_hash(identity['expert'], 8)}-{stable_hash(identity['system_config'], 8)}"  # as in generate
     base = {"key": f"{identity['system_hash']}-{identity['design_hash']}-{key}", "system_config": identity[
-        "system_config"], "design": meta["design"], "expert": identity["expert"], "seed": identity["seed"],
+        "system_config"], "design": meta["design"], "expert": identity["expert"],
+            "expert_config": expert, "seed": identity["seed"],
             "split": "train", "system_modules": meta["system_modules"]}
     problem = expert_problem(system, design, identity["expert"])
     inflight: dict = {}

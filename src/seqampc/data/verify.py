@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from seqampc.design.robust import RobustDesign
+from seqampc.design.tube import ProblemConfig, TubeProblem
 from seqampc.expert.feasibility import check_sequences
 from seqampc.systems.base import System
 
@@ -34,12 +35,9 @@ def _close(a: np.ndarray, b: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
 
 def expert_problem(system: System, design: RobustDesign, expert: dict | None):
     """The :class:`~seqampc.design.tube.TubeProblem` the expert of a dataset identity's ``expert`` dict solved
-    (:meth:`seqampc.expert.ExpertConfig.problem`; the design's own when the dict has no margins)."""
-    from seqampc.expert import ExpertConfig
-
-    e = expert or {}
-    cfg = ExpertConfig(stage_margin=e.get("stage_margin", 0.0), terminal_eta=e.get("terminal_eta", 0.0))
-    return cfg.problem(system, design)
+    (its problem fields, :meth:`seqampc.design.tube.ProblemConfig.from_identity`; the design's own when the dict
+    has none)."""
+    return ProblemConfig.from_identity(expert).problem(system, design)
 
 
 def verify_samples(system: System, design: RobustDesign, x0, p, X, U, V, cost, *, problem=None) -> np.ndarray:
@@ -59,9 +57,11 @@ def verify_samples(system: System, design: RobustDesign, x0, p, X, U, V, cost, *
     Us = np.where(safe[..., None], U, 0.0)
     ps = np.where(safe, p, system.default_params()) if system.n_p else None
     chk = check_sequences(system, design, x0s, Us, ps, problem=problem)
+    tp = problem if problem is not None else TubeProblem.default(system, design)
     ok = finite & chk.feasible
     ok &= np.all(X[:, 0, :] == x0, axis=1)
     ok &= _close(X, chk.X, (1, 2))
-    ok &= _close(U, X[:, :-1, :] @ design.K_delta.T + V, (1, 2))
+    with np.errstate(all="ignore"):
+        ok &= _close(U, tp.applied_input(tp.numpy, X[:, :-1, :], V), (1, 2))
     ok &= _close(cost, chk.cost, ())
     return ok

@@ -176,21 +176,18 @@ class _Runner:
             self._p[0] = p
 
     def _decisions(self, T: np.ndarray, x, p) -> np.ndarray:
-        """``V [N, nu]`` (float64) from the network output ``T [N, nu]``."""
+        """``V [N, nu]`` (float64) from the network output ``T [N, nu]`` (for target ``"u"`` along the nominal
+        rollout, :meth:`seqampc.design.tube.TubeProblem.gain_rollout`, as :meth:`Policy.predict_rollout`)."""
         if self.target == "v":
             return T.astype(np.float64)
-        s, K = self.system, self.K_delta
-        U = T.astype(np.float64)
-        V = np.empty_like(U)
-        xk = np.asarray(x, dtype=float)
+        from seqampc.design.tube import NumpyAlgebra, TubeProblem
+
+        la, K = NumpyAlgebra(self.system), self.K_delta
         pp = np.asarray(p, dtype=float) if self.n_p else None
         with np.errstate(all="ignore"):
-            for k in range(self.N):
-                V[k] = U[k] - K @ xk
-                if k + 1 < self.N:
-                    xk = s.step(xk, U[k], pp) if np.all(np.isfinite(xk)) and np.all(np.isfinite(U[k])) \
-                        else np.full(self.nx, np.nan)
-        return V
+            xs, us = TubeProblem.gain_rollout(la, K, np.asarray(x, dtype=float), list(T.astype(np.float64)), pp,
+                                              target="u")
+            return np.stack([TubeProblem.gain_decision(la, K, xk, uk) for xk, uk in zip(xs, us)])
 
 
 class TorchScriptPolicy(_Runner):

@@ -165,10 +165,12 @@ def _quad(d: list, W: np.ndarray):
 class _SXAlgebra:
     """The :class:`~seqampc.design.tube.TubeProblem` algebra on SX component lists, NaN-faithful: the system's
     component functions evaluated with :data:`NAN_FAITHFUL`, matrix products that poison the entries NumPy's
-    ``0 * inf`` would make NaN, and NaN-propagating clipping."""
+    ``0 * inf`` would make NaN, and NaN-propagating clipping. With ``calls`` (:func:`_model_calls`) the model step,
+    the constraints and the stage cost are call nodes of SX functions (one copy each in the generated C)."""
 
-    def __init__(self, system: System) -> None:
+    def __init__(self, system: System, calls: dict | None = None) -> None:
         self.m = system.components(NAN_FAITHFUL)
+        self.calls = calls
 
     @staticmethod
     def matvec(M, xs):
@@ -176,28 +178,58 @@ class _SXAlgebra:
 
     @staticmethod
     def add(a, b):
-        return [x + y for x, y in zip(a, b)]
+        return [x + y for x, y in zip(a, b)] if isinstance(a, list) else a + b
 
     @staticmethod
     def sub(a, b):
-        return [x - y for x, y in zip(a, b)]
+        return [x - y for x, y in zip(a, b)] if isinstance(a, list) else a - b
+
+    @staticmethod
+    def cat(parts):
+        return [c for part in parts for c in part]
 
     @staticmethod
     def clip(u, lo, hi):  # np.minimum(np.maximum(u, lo), hi): +-inf bounds leave u (and NaN) as it is
-        return [NAN_FAITHFUL.fmin(NAN_FAITHFUL.fmax(u[i], lo[i]), hi[i]) for i in range(len(u))]
+        return [NAN_FAITHFUL.fmin(NAN_FAITHFUL.fmax(u[i], _sx(lo[i])), _sx(hi[i])) for i in range(len(u))]
+
+    @staticmethod
+    def relu(a):
+        return [NAN_FAITHFUL.fmax(c, 0.0) for c in a]
+
+    @staticmethod
+    def total(a):
+        out = ca.SX(0)
+        for c in a:
+            out = out + c
+        return out
+
+    @staticmethod
+    def absolute(a):
+        return [ca.fabs(c) for c in a]
+
+    @staticmethod
+    def const(a, like=None):
+        return [float(c) for c in np.ravel(a)] if np.ndim(a) else float(a)
 
     @staticmethod
     def quad(e, W):
         return _quad(e, np.asarray(W, dtype=float))
+
+    def _call(self, name, *args):
+        return ca.vertsplit(self.calls[name](*[ca.vertcat(*a) if a else ca.SX(0, 1) for a in args]))
 
     def ref(self, ps):
         xr, ur = self.m.reference(ps)
         return [_sx(c) for c in xr], [_sx(c) for c in ur]
 
     def step(self, x, u, ps):
+        if self.calls:
+            return self._call("step", x, u, ps)
         return [_sx(c) for c in self.m.step(x, u, ps)]
 
     def g(self, x, u, ps):
+        if self.calls:
+            return self._call("g", x, u, ps)
         return [_sx(c) for c in self.m.constraints(x, u, ps)]
 
     def hold(self, x, ps):
@@ -207,6 +239,8 @@ class _SXAlgebra:
         return [_sx(c) for c in self.m.terminal_equalities(x, ps)]
 
     def stage_cost(self, x, u, ps):
+        if self.calls:
+            return self._call("l", x, u, ps)[0]
         return _sx(self.m.stage_cost(x, u, ps))
 
     @staticmethod
@@ -228,84 +262,79 @@ def _syms(system: System):
 _CALL = {"never_inline": True}  # kept as call nodes: the generated C has one copy of each piece, not N
 
 
-def _stage_function(tp: TubeProblem, tol: float, project: bool) -> ca.Function:
-    """``stage(x, v, p, cs, u_lo, u_hi) -> (u, x_next, ok, l, finite, v_applied)``: ``u = K_delta x + v`` (clipped
-    to ``[u_lo, u_hi]`` with ``project``, NaN-propagating like NumPy), the tightened stage check
-    ``g(x, u, p) + cs <= tol`` (every entry), the stage cost, whether ``x`` and ``u`` are finite, and the decision
-    actually applied (``u - K_delta x`` with ``project``, else ``v`` itself)."""
-    system = tp.system
+def _model_calls(system: System) -> dict:
+    """The NaN-faithful model step, constraints and stage cost as SX functions ``(x, u, p)``, embedded as call
+    nodes (the rollout's stages call them)."""
     x, p, xs, ps = _syms(system)
-    v = ca.SX.sym("v", system.nu)
-    cs = ca.SX.sym("cs", system.n_g)
-    lo = ca.SX.sym("u_lo", system.nu)
-    hi = ca.SX.sym("u_hi", system.nu)
-    la = _SXAlgebra(system)
-    vs = ca.vertsplit(v)
-    u = tp.applied_input(la, xs, vs, 0, ([ca.vertsplit(lo)], [ca.vertsplit(hi)]) if project else None)
-    v_applied = tp.decision(la, xs, u) if project else vs
-    g = la.g(xs, u, ps)
-    ok = _all([g[j] + cs[j] <= tol for j in tp.check_rows])  # the rows the problem checks (default: all)
-    cost = tp.stage_cost(la, xs, u, ps)
-    finite = _all([_finite(a) for a in xs + u])
-    return ca.Function("stage", [x, v, p, cs, lo, hi],
-                       [ca.vertcat(*u), ca.vertcat(*la.step(xs, u, ps)), ok, cost, finite, ca.vertcat(*v_applied)],
-                       ["x", "v", "p", "cs", "u_lo", "u_hi"], ["u", "x_next", "ok", "l", "finite", "v_applied"], _CALL)
+    u = ca.SX.sym("u", system.nu)
+    la, us = _SXAlgebra(system), ca.vertsplit(u)
+    return {name: ca.Function(name, [x, u, p], [ca.vertcat(*out) if isinstance(out, list) else out], ["x", "u", "p"],
+                              [name], _CALL)
+            for name, out in (("step", la.step(xs, us, ps)), ("g", la.g(xs, us, ps)),
+                              ("l", la.stage_cost(xs, us, ps)))}
 
 
 def _terminal_function(tp: TubeProblem, tol: float) -> ca.Function:
-    """``terminal(x_N, p) -> (ok, V_f, finite)``: terminal-set check of ``x_N`` (false if not finite), terminal
-    cost ``||x_N - x_ref||_P^2`` at the raw ``x_N``, and whether ``x_N`` is finite."""
+    """``terminal(x_N, p) -> (ok, V_f, finite)``: every terminal row group of the problem within ``tol`` times its
+    ``tol_scale`` (false if ``x_N`` is not finite), the terminal cost ``||x_N - x_ref||_P^2`` at the raw ``x_N``,
+    and whether ``x_N`` is finite."""
     x, p, xs, ps = _syms(tp.system)
     la = _SXAlgebra(tp.system)
     xN_safe, finite_N = la.finite_or_zero(xs)
-    if tp.terminal == "ellipsoid":
-        val = tp.terminal_value(la, xN_safe, ps)
-        lvl = float(tp.terminal_level)
-        term = (val - lvl) <= tol * max(1.0, lvl)
-    else:
-        tt = np.asarray(tp.terminal_tightening, dtype=float)
-        zs, uzs = tp.braking(la, xN_safe, ps)
-        flags = []
-        for z, uz in zip(zs, uzs):
-            gz = la.g(z, uz, ps)
-            flags += [gz[j] + float(tt[j]) <= tol for j in tp.check_rows]
-        flags += [ca.fabs(hj) <= tol for hj in la.h(zs[-1], ps)]
-        term = _all(flags)
+    flags = []
+    for grp, expr, _ in tp.terminal_rows(la, xN_safe, ps):
+        viol = tp.violation(la, grp, expr)
+        bound = tol * grp.tol_scale
+        flags += [viol <= bound] if grp.kind == "ellipsoid" else [viol[j] <= bound for j in grp.rows]
     vf = tp.terminal_value(la, xs, ps)
-    return ca.Function("terminal", [x, p], [ca.logic_and(term, finite_N), vf, finite_N], ["x", "p"],
+    return ca.Function("terminal", [x, p], [ca.logic_and(_all(flags), finite_N), vf, finite_N], ["x", "p"],
                        ["ok", "V_f", "finite"], _CALL)
 
 
 def _shift_function(tp: TubeProblem) -> ca.Function:
-    """``shift_input(x_N, p) -> v_N = K_f(x_N) - K_delta x_N`` (:meth:`TubeProblem.shift_input`, as in
-    :meth:`SafetyFilter.shift`; NaN if ``x_N`` is not finite)."""
+    """``shift(V [N, nu], x_N, p) -> V_next [N, nu]``: :meth:`TubeProblem.shift` (``[v_1..v_{N-1}, K_f(x_N) -
+    K_delta x_N]``, as in :meth:`SafetyFilter.shift`; the appended decision NaN if ``x_N`` is not finite)."""
     x, p, xs, ps = _syms(tp.system)
-    vN = tp.shift_input(_SXAlgebra(tp.system), xs, ps)
-    return ca.Function("shift_input", [x, p], [ca.vertcat(*vN)], ["x", "p"], ["v_N"], _CALL)
+    V = ca.SX.sym("V", tp.N, tp.system.nu)
+    vs = tp.shift(_SXAlgebra(tp.system), [ca.vertsplit(V[k, :].T) for k in range(tp.N)], xs, ps)
+    return ca.Function("shift", [V, x, p], [ca.vertcat(*[ca.horzcat(*v) for v in vs])], ["V", "x", "p"],
+                       ["V_next"], _CALL)
 
 
-def _check(tp: TubeProblem, fns, bounds, x0: ca.SX, p: ca.SX, V: ca.SX):
-    """Rollout and check of one decision sequence: ``(X, U, V_applied, state_ok, terminal_ok, cost, l_0)`` (cost
-    inf if not finite; ``l_0`` the first stage cost)."""
-    stage, terminal = fns
-    lo, hi = bounds
-    cs = tp.stage_tightening  # [N, n_g]
-    X, U, Va, oks, fins, ls = [x0], [], [], [], [], [ca.SX(0)]
+def _check(tp: TubeProblem, fns, bounds, x0: ca.SX, p: ca.SX, V: ca.SX, tol: float, project: bool, u_prev=None):
+    """Rollout (:meth:`TubeProblem.rollout`) and check of one decision sequence: every hard stage row group's
+    rows ``<= tol``, the terminal groups (``fns``: the model calls and the terminal function) ->
+    ``(X, U, V_applied, state_ok, terminal_ok, cost, l_0)`` (cost inf if not finite, soft rows' penalties
+    included; ``l_0`` the first stage cost). ``u_prev``: the rate rows' previous input (component list)."""
+    calls, terminal = fns
+    la = _SXAlgebra(tp.system, calls)
+    ps = ca.vertsplit(p) if tp.system.n_p else []
+    xs, us = tp.rollout(la, ca.vertsplit(x0), [ca.vertsplit(V[k, :].T) for k in range(tp.N)], ps,
+                        bounds if project else None)
+    if tp.has_rate:  # a non-finite previous input is none: the row of stage 0 is u_0 - u_0
+        prev = tp.previous_inputs(us, None if u_prev is None else
+                                  [ca.if_else(_finite(a), a, b) for a, b in zip(u_prev, us[0])])
+    else:
+        prev = [None] * tp.N
+    oks, fins, ls, pens, Va = [], [], [ca.SX(0)], [], []
     for k in range(tp.N):
-        u, xn, ok, l, fin, va = stage(X[-1], V[k, :].T, p, ca.DM(cs[k]), ca.DM(lo[k]), ca.DM(hi[k]))
-        U.append(u)
-        Va.append(va.T)
-        X.append(xn)
-        oks.append(ok)
-        fins.append(fin)
-        ls.append(l)
+        for grp, expr in tp.stage_rows(la, xs[k], us[k], ps, prev[k]):
+            viol = tp.violation(la, grp, expr, k)
+            if grp.soft:
+                pens.append(tp.penalty(la, grp, viol))
+            else:  # the rows the problem checks (default: all)
+                oks.append(_all([viol[j] <= tol for j in grp.rows]))
+        ls.append(tp.stage_cost(la, xs[k], us[k], ps))
+        fins.append(_all([_finite(a) for a in xs[k] + us[k]]))
+        Va.append(ca.horzcat(*(tp.decision(la, xs[k], us[k]) if project else ca.vertsplit(V[k, :].T))))
+    X = [ca.vertcat(*xk) for xk in xs]
     term_ok, vf, fin_N = terminal(X[-1], p)
-    total = tp.cost(ls, vf)
+    total = tp.cost(ls, vf, pens)
     # NaN/inf anywhere in the rollout -> inf (that is when NumPy's full quadratic forms are not finite)
     cost_finite = _all([_finite(total), fin_N] + fins)
     cost = ca.if_else(cost_finite, total, ca.inf)
     state_ok = ca.logic_and(_all(oks), cost_finite)
-    return X, U, ca.vertcat(*Va), state_ok, term_ok, cost, ls[1]
+    return X, [ca.vertcat(*u) for u in us], ca.vertcat(*Va), state_ok, term_ok, cost, ls[1]
 
 
 def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAINT_TOL, project: bool = True,
@@ -334,14 +363,14 @@ def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAIN
     tp = problem if problem is not None else TubeProblem.default(system, design)
     if tp.system is not system or tp.design is not design:
         raise SeqampcError("build_safe_step: the TubeProblem belongs to another system or design")
-    fns = (_stage_function(tp, tol, project), _terminal_function(tp, tol))
-    if project:
-        bounds = tp.input_bounds()
-    else:
-        bounds = (np.full((N, nu), -np.inf), np.full((N, nu), np.inf))
+    fns = (_model_calls(s), _terminal_function(tp, tol))
+    bounds = tp.input_bounds()
     shift = _shift_function(tp)
-    Xc, Uc, Vc_a, state_c, term_c, cost_c, lc = _check(tp, fns, bounds, x, p, Vc)
-    Xp, Up, Vp_a, state_p, term_p, cost_p, lp = _check(tp, fns, bounds, x, p, Vp)
+    # the rate rows' previous input (an input only with rate rows; NaN: none, no rate row at stage 0)
+    u_prev = ca.SX.sym("u_prev", nu) if tp.has_rate else None
+    prev = None if u_prev is None else ca.vertsplit(u_prev)
+    Xc, Uc, Vc_a, state_c, term_c, cost_c, lc = _check(tp, fns, bounds, x, p, Vc, tol, project, prev)
+    Xp, Up, Vp_a, state_p, term_p, cost_p, lp = _check(tp, fns, bounds, x, p, Vp, tol, project, prev)
     cand_ok = ca.logic_and(state_c, term_c)
     # a proposal with any NaN/inf entry is inadmissible as such (as in SafetyFilter; not repaired by projection)
     fin_p = _all([_finite(Vp[i, j]) for i in range(N) for j in range(nu)])
@@ -360,8 +389,9 @@ def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAIN
     V = ca.if_else(accepted, Vp_a, Vc_a)
     Xmat = ca.if_else(accepted, ca.horzcat(*Xp).T, ca.horzcat(*Xc).T)  # [N+1, nx]
     u = ca.if_else(accepted, Up[0], Uc[0])
-    vN = shift(Xmat[N, :].T, p)
-    V_next = ca.vertcat(V[1:, :], vN.T)
+    V_next = shift(V, Xmat[N, :].T, p)
+    if u_prev is not None:
+        ins, names = ins + [u_prev], names + ["u_prev"]
     outs = [u, V_next, accepted, state_p, term_p, cheaper, cand_ok, Xmat, cost_p, cost_c,
             ca.if_else(accepted, cost_p, cost_c), ca.if_else(accepted, lp, lc)]
     return ca.Function(name, ins, outs, names, list(OUTPUTS))
@@ -471,15 +501,22 @@ class CompiledFilter:
         """The ``decrease`` gate's bound ``J_{t-1} - gamma l_{t-1}`` after step ``last`` (NaN: no last step)."""
         return float("nan") if last is None else float(last.cost - self.gamma * last.stage_cost)
 
-    def raw(self, x, V_candidate, V_proposal, p=None, cost_bound: float = float("nan")) -> list[np.ndarray]:
+    def raw(self, x, V_candidate, V_proposal, p=None, cost_bound: float = float("nan"), u_prev=None
+            ) -> list[np.ndarray]:
         """The function's outputs (see :data:`OUTPUTS`) as arrays; fast path, no shape checks beyond NumPy's.
         ``cost_bound``: the ``decrease`` gate's bound (:meth:`cost_bound`; NaN: no last step; other gates ignore
-        it).
+        it). ``u_prev [nu]``: the previously applied input of a problem with rate rows (None or NaN: none).
 
         With the compiled library the returned arrays are the internal result buffers (overwritten by the next
         call): copy what you keep.
         """
         pv = self._p(p)
+        extra = self.__dict__.get("_extra")
+        if extra is None:  # the optional inputs, by name: cost_bound, u_prev
+            extra = self.__dict__["_extra"] = tuple(self.sx_function.name_in()[4:])
+        values = {"cost_bound": cost_bound}
+        if extra and extra[-1] == "u_prev":
+            values["u_prev"] = np.full(self.system.nu, np.nan) if u_prev is None else np.asarray(u_prev, dtype=float)
         if self._fast is not None:
             ins = self._fast.ins
             ins[0][:, 0] = x
@@ -487,14 +524,13 @@ class CompiledFilter:
                 ins[1][:, 0] = pv
             ins[2][...] = V_candidate
             ins[3][...] = V_proposal
-            if len(ins) > 4:
-                ins[4][...] = cost_bound
+            for i, name in enumerate(extra, start=4):
+                ins[i][...] = np.reshape(values[name], ins[i].shape)
             self._fast()
             return self._fast.outs
         args = [np.asarray(x, dtype=float), pv, np.asarray(V_candidate, dtype=float),
                 np.asarray(V_proposal, dtype=float)]
-        if self.function.n_in() > 4:
-            args.append(float(cost_bound))
+        args += [float(values[n]) if n == "cost_bound" else values[n] for n in extra]
         res = self.function(*args)
         return [np.asarray(r) for r in res]
 

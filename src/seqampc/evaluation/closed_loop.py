@@ -117,7 +117,7 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
     B = x_init.shape[0]
     pb = None if not s.n_p else np.broadcast_to(np.asarray(p, dtype=float), (B, s.n_p))
     D = np.zeros((steps, B, s.nu)) if disturbance is None else disturbance
-    K = filt.design.K_delta
+    tp = filt.problem  # the naive policy applies the proposal's first input u_0 = K_delta x + v_0
     _, _, u_lo, u_hi = s.operating_box()
     modes = [m for m, on in (("naive", naive), ("wrapped", wrapped)) if on]
     X = {m: np.empty((B, steps + 1, s.nx)) for m in modes}
@@ -140,7 +140,7 @@ def simulate(filt: SafetyFilter, propose: Propose, x_init: np.ndarray, V_init: n
             Vp = Vp_all[i * B:(i + 1) * B]
             if m == "naive":
                 with np.errstate(all="ignore"):
-                    u = x @ K.T + Vp[:, 0]
+                    u = tp.applied_input(tp.numpy, x, Vp[:, 0])
                     if saturate:
                         u = np.clip(u, u_lo, u_hi)  # NaN stays NaN
             else:

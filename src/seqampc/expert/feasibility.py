@@ -9,13 +9,17 @@ every network proposal. It never calls the solver. It is the NumPy evaluator of 
 A sequence ``U [..., N, nu]`` of *applied* inputs from ``x0`` is admissible iff, rolling the nominal model
 forward (``X [..., N+1, nx]``),
 
-* every stage ``k < N`` satisfies the tightened constraints ``g(X_k, U_k, p) + t_k <= tol``
-  (``t_k = c s_k + stage_margin``: ``TubeProblem.stage_tightening``; the rows ``TubeProblem.check_rows``,
-  all of them unless the problem selects some);
-* the terminal state is in the tightened terminal set: ``||X_N - x_ref||_P^2 <= (sqrt(alpha) - alpha_s s_N)^2``
-  (ellipsoid); or, for a safe stop with ``M = system.terminal_brake_steps``, the ``M``-step rollout of the
-  terminal controller ``z_{j+1} = f(z_j, K_f(z_j))`` from ``z_0 = X_N`` satisfies
-  ``g(z_j, K_f(z_j), p) + c s_term (+ stage_margin) <= tol`` for ``j = 0..M`` and ends at rest, ``|h(z_M)| <= tol``.
+* every hard stage row group of the problem (:attr:`TubeProblem.stage_groups`) holds at every stage ``k < N``:
+  its largest :meth:`~TubeProblem.violation` is ``<= tol`` (the tightened constraints ``g(X_k, U_k, p) + t_k``,
+  ``t_k = c s_k + stage_margin``, of the rows ``TubeProblem.check_rows``; the input rate when configured, from
+  ``u_prev``);
+* every terminal row group holds (:attr:`TubeProblem.terminal_groups`, each within ``tol`` times its
+  ``tol_scale``): ``||X_N - x_ref||_P^2 <= (sqrt(alpha) - alpha_s s_N)^2`` (ellipsoid); or, for a safe stop with
+  ``M = system.terminal_brake_steps``, the ``M``-step rollout of the terminal controller ``z_{j+1} = f(z_j,
+  K_f(z_j))`` from ``z_0 = X_N`` satisfies ``g(z_j, K_f(z_j), p) + c s_term (+ stage_margin) <= tol`` for
+  ``j = 0..M`` and ends at rest, ``|h(z_M)| <= tol``.
+
+Soft rows are no condition: their penalty enters the cost.
 
 :func:`check_sequences` takes applied inputs ``U``; :func:`check_decisions` takes the tube controller's decision
 inputs ``V`` and applies ``u_k = K_delta x_k + v_k`` along the rollout (the safety wrapper's coordinates: a
@@ -109,26 +113,43 @@ def terminal_input(system: System, design: RobustDesign, xN, p, *, problem: Tube
 def shift_decisions(system: System, design: RobustDesign, X: np.ndarray, V: np.ndarray, p=None, *,
                     problem: TubeProblem | None = None) -> np.ndarray:
     """The shift ``[v_1..v_{N-1}, K_f(x_N) - K_delta x_N]`` for predictions ``X [..., N+1, nx]`` and decisions
-    ``V [..., N, nu]`` (:meth:`TubeProblem.shift_input`; NaN where ``x_N`` is not finite)."""
+    ``V [..., N, nu]`` (:meth:`TubeProblem.shift`; NaN where ``x_N`` is not finite)."""
     tp = _problem(system, design, problem)
     xN = X[..., -1, :]
     with np.errstate(all="ignore"):
-        vN = tp.shift_input(tp.numpy, xN, _broadcast_p(system, p, xN.shape[:-1]))
-    return np.concatenate([V[..., 1:, :], vN[..., None, :]], axis=-2)
+        vs = tp.shift(tp.numpy, [V[..., k, :] for k in range(V.shape[-2])], xN,
+                      _broadcast_p(system, p, xN.shape[:-1]))
+    return np.stack(vs, axis=-2)
 
 
 def sequence_cost(system: System, design: RobustDesign, X: np.ndarray, U: np.ndarray, p, *,
-                  problem: TubeProblem | None = None) -> np.ndarray:
-    """``sum_k l(X_k, U_k) + V_f(X_N)`` for rollouts ``X [..., N+1, nx]``, ``U [..., N, nu]`` -> ``[...]``
-    (:meth:`TubeProblem.cost`; ``inf`` where not finite)."""
+                  problem: TubeProblem | None = None, u_prev=None) -> np.ndarray:
+    """``sum_k l(X_k, U_k) + V_f(X_N)`` (plus the penalties of soft rows, from ``u_prev``) for rollouts
+    ``X [..., N+1, nx]``, ``U [..., N, nu]`` -> ``[...]`` (:meth:`TubeProblem.cost`; ``inf`` where not finite)."""
     tp = _problem(system, design, problem)
     p_b = _broadcast_p(system, p, X.shape[:-2])
     N = U.shape[-2]
     with np.errstate(all="ignore"):
         p_stage = np.broadcast_to(p_b[..., None, :], X.shape[:-2] + (N, system.n_p))
         stage = tp.stage_cost(tp.numpy, X[..., :-1, :], U, p_stage)  # [..., N]
-        total = tp.cost([stage[..., k] for k in range(N)], tp.terminal_value(tp.numpy, X[..., -1, :], p_b))
+        soft = any(grp.soft for grp in tp.stage_groups)
+        penalties = [tp.penalty(tp.numpy, grp, v).sum(axis=-1) for grp, _, v in
+                     (_stage_violations(tp, X, U, p_stage, u_prev) if soft else ()) if grp.soft]
+        total = tp.cost([stage[..., k] for k in range(N)], tp.terminal_value(tp.numpy, X[..., -1, :], p_b),
+                        penalties)
     return np.where(np.isfinite(total), total, np.inf)
+
+
+def _stage_violations(tp: TubeProblem, X, U, p_stage, u_prev) -> list:
+    """``[(group, expr, violation [..., N, n])]`` of the stage groups over stacked stages."""
+    la = tp.numpy
+    prev = None
+    if tp.has_rate:
+        us = [U[..., k, :] for k in range(U.shape[-2])]
+        up = None if u_prev is None else np.broadcast_to(np.asarray(u_prev, dtype=float), us[0].shape)
+        prev = np.stack(tp.previous_inputs(us, up), axis=-2)
+    return [(grp, expr, tp.violation(la, grp, expr, slice(None)))
+            for grp, expr in tp.stage_rows(la, X[..., :-1, :], U, p_stage, prev)]
 
 
 def _broadcast_p(system: System, p, batch):
@@ -150,17 +171,18 @@ def _batch_args(system: System, tp: TubeProblem, x0, W, p, name: str):
 
 
 def check_sequences(system: System, design: RobustDesign, x0, U, p=None, tol: float = CONSTRAINT_TOL, *,
-                    problem: TubeProblem | None = None) -> SequenceCheck:
+                    problem: TubeProblem | None = None, u_prev=None) -> SequenceCheck:
     """Check applied input sequences ``U [..., N, nu]`` from ``x0 [..., nx]`` (NaN/inf inputs are inadmissible).
 
     ``p [..., n_p]`` is the scenario (ignored when ``n_p == 0``); ``problem``: the :class:`TubeProblem` to check
-    against (default: the design's, :meth:`TubeProblem.default`). Returns a :class:`SequenceCheck`.
+    against (default: the design's, :meth:`TubeProblem.default`); ``u_prev [..., nu]``: the previously applied
+    input of the rate rows (None: no rate row at stage 0). Returns a :class:`SequenceCheck`.
     """
     tp = _problem(system, design, problem)
     x0, U, p_b, batch = _batch_args(system, tp, x0, U, p, "U")
     with np.errstate(all="ignore"):
         X = system.numpy.rollout(x0, U, p_b)  # no input validation: NaN/inf proposals propagate, not raise
-    return _check_rollout(system, tp, X, U, p_b, batch, tol)
+    return _check_rollout(system, tp, X, U, p_b, batch, tol, u_prev)
 
 
 def input_bounds(system: System, design: RobustDesign, *, problem: TubeProblem | None = None):
@@ -169,7 +191,7 @@ def input_bounds(system: System, design: RobustDesign, *, problem: TubeProblem |
 
 
 def check_decisions(system: System, design: RobustDesign, x0, V, p=None, tol: float = CONSTRAINT_TOL,
-                    project: bool = False, *, problem: TubeProblem | None = None) -> SequenceCheck:
+                    project: bool = False, *, problem: TubeProblem | None = None, u_prev=None) -> SequenceCheck:
     """Like :func:`check_sequences` for decision inputs ``V [..., N, nu]`` (``u_k = K_delta x_k + v_k`` along the
     rollout); the applied inputs are returned in ``SequenceCheck.U``. NaN/inf decisions are inadmissible.
 
@@ -179,41 +201,42 @@ def check_decisions(system: System, design: RobustDesign, x0, V, p=None, tol: fl
     tp = _problem(system, design, problem)
     x0, V, p_b, batch = _batch_args(system, tp, x0, V, p, "V")
     X, U = rollout_decisions(system, design, x0, V, p_b, project, problem=tp)
-    return _check_rollout(system, tp, X, U, p_b, batch, tol)
+    return _check_rollout(system, tp, X, U, p_b, batch, tol, u_prev)
 
 
-def _check_rollout(system: System, tp: TubeProblem, X, U, p_b, batch, tol) -> SequenceCheck:
+def _worst(v, rows, batch_axes):
+    """The largest entry of ``v [..., rows]`` over ``batch_axes`` (NaN counts as ``inf``; ``-inf`` when no row)."""
+    v = v if rows is None else v[..., rows]
+    v = np.where(np.isnan(v), np.inf, v)
+    return v.max(axis=batch_axes, initial=-np.inf)
+
+
+def _check_rollout(system: System, tp: TubeProblem, X, U, p_b, batch, tol, u_prev=None) -> SequenceCheck:
+    """The verdict of the row groups on a rollout: the check takes each group's largest violation."""
     N = U.shape[-2]
     la = tp.numpy
     p_stage = np.broadcast_to(p_b[..., None, :], batch + (N, system.n_p))
-    # every row, unless the problem checks a selection (TubeProblem.check_rows)
-    rows = slice(None) if len(tp.check_rows) == system.n_g else list(tp.check_rows)
+    max_viol = np.full(batch, -np.inf)  # -inf where no row is checked
     with np.errstate(all="ignore"):
-        g = (la.g(X[..., :-1, :], U, p_stage) + tp.stage_tightening)[..., rows]  # [..., N, rows]
-    g = np.where(np.isnan(g), np.inf, g)
-    max_viol = g.max(axis=(-1, -2), initial=-np.inf)  # -inf where no row is checked
+        for grp, _, v in _stage_violations(tp, X, U, p_stage, u_prev):
+            if not grp.soft:  # every row, unless the problem checks a selection (TubeProblem.check_rows)
+                rows = None if len(grp.rows) == grp.n else list(grp.rows)
+                max_viol = np.maximum(max_viol, _worst(v, rows, (-1, -2)))
     state_ok = max_viol <= tol
 
     xN = X[..., -1, :]
     xN_safe, finite_N = la.finite_or_zero(xN)
     finite_N = finite_N[..., 0]
-    if tp.terminal == "ellipsoid":
-        val = tp.terminal_value(la, xN_safe, p_b)
-        term_viol = np.where(finite_N, val - tp.terminal_level, np.inf)
-        terminal_ok = term_viol <= tol * max(1.0, tp.terminal_level)
-    else:
-        with np.errstate(all="ignore"):
-            zs, uzs = tp.braking(la, xN_safe, p_b)
-            gmax = np.full(batch, -np.inf)
-            for z, uz in zip(zs, uzs):
-                gz = (la.g(z, uz, p_b) + tp.terminal_tightening)[..., rows]
-                gmax = np.maximum(gmax, np.where(np.isnan(gz), np.inf, gz).max(axis=-1, initial=-np.inf))
-            hc = la.h(zs[-1], p_b)  # [..., n_h], n_h = 0 for no equalities
-            hmax = np.abs(hc).max(axis=-1) if hc.shape[-1] else np.full(batch, -np.inf)
-        term_viol = np.maximum(np.where(np.isnan(hmax), np.inf, hmax), gmax)
-        term_viol = np.where(finite_N, term_viol, np.inf)
-        terminal_ok = term_viol <= tol
+    term_viol, terminal_ok = np.full(batch, -np.inf), np.ones(batch, dtype=bool)
+    with np.errstate(all="ignore"):
+        for grp, expr, _ in tp.terminal_rows(la, xN_safe, p_b):
+            rows = None if len(grp.rows) == grp.n else list(grp.rows)
+            v = _worst(tp.violation(la, grp, np.asarray(expr)[..., None] if grp.kind == "ellipsoid" else expr),
+                       rows, -1)
+            term_viol = np.maximum(term_viol, v)
+            terminal_ok &= v <= tol * grp.tol_scale
+    term_viol = np.where(finite_N, term_viol, np.inf)
 
-    cost = sequence_cost(system, tp.design, X, U, p_b, problem=tp)
+    cost = sequence_cost(system, tp.design, X, U, p_b, problem=tp, u_prev=u_prev)
     return SequenceCheck(X=X, state_ok=state_ok & np.isfinite(cost), terminal_ok=terminal_ok & finite_N, cost=cost,
                          max_violation=max_viol, terminal_violation=term_viol, U=U)

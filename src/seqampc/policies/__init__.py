@@ -132,25 +132,20 @@ class Policy:
         return out.reshape(lead + (self.system.N, self.system.nu))
 
     def predict_rollout(self, x, p=None) -> dict:
-        """``{"U", "V", "X"}``: applied inputs, decision inputs and the nominal rollout ``[..., N+1, nx]``."""
+        """``{"U", "V", "X"}``: applied inputs, decision inputs and the nominal rollout ``[..., N+1, nx]``
+        (:meth:`seqampc.design.tube.TubeProblem.gain_rollout` of the network's target; non-finite values
+        propagate)."""
+        from seqampc.design.tube import NumpyAlgebra, TubeProblem
+
         x, p, lead = self._inputs(x, p)
         T = self.predict_target(x, p)
-        s, K = self.system, self.K_delta
-        X = np.empty(lead + (s.N + 1, s.nx))
-        U = np.empty(lead + (s.N, s.nu))
-        V = np.empty_like(U)
-        X[..., 0, :] = x
+        la, K = NumpyAlgebra(self.system), self.K_delta
         with np.errstate(all="ignore"):
-            for k in range(s.N):
-                fb = X[..., k, :] @ K.T
-                if self.target == "v":
-                    V[..., k, :] = T[..., k, :]
-                    U[..., k, :] = fb + V[..., k, :]
-                else:
-                    U[..., k, :] = T[..., k, :]
-                    V[..., k, :] = U[..., k, :] - fb
-                X[..., k + 1, :] = s.step(X[..., k, :], U[..., k, :], p)
-        return {"U": U, "V": V, "X": X}
+            xs, us = TubeProblem.gain_rollout(la, K, x, [T[..., k, :] for k in range(self.system.N)], p,
+                                              target=self.target)
+            V = T if self.target == "v" else np.stack(
+                [TubeProblem.gain_decision(la, K, xk, uk) for xk, uk in zip(xs, us)], axis=-2)
+        return {"U": np.stack(us, axis=-2), "V": V, "X": np.stack(xs, axis=-2)}
 
     def decisions(self, x, p=None) -> np.ndarray:
         """Decision sequences ``V [..., N, nu]`` (the safety wrapper's coordinates), whatever the target."""

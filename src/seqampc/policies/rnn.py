@@ -56,6 +56,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from seqampc.design.tube import TorchAlgebra, TubeProblem
 from seqampc.errors import SeqampcError
 from seqampc.policies.base import TARGETS, PolicyNet, check_choice
 
@@ -237,7 +238,7 @@ class RNNPolicy(PolicyNet):
             prev = y
             if cfg.step_input == "rollout" and k + 1 < self.N:
                 t = self.denormalize(y)
-                u = xk @ self.K_delta.T + t if cfg.target == "v" else t
+                u = TubeProblem.apply_gain(TorchAlgebra, self.K_delta, xk, t) if cfg.target == "v" else t
                 xk = self.system.step_torch(xk, u, p)
                 xk = torch.nan_to_num(xk, nan=0.0, posinf=1e6, neginf=-1e6)
                 if not cfg.rollout_grad:

@@ -4,12 +4,14 @@ decisions through the one robust OCP, :class:`seqampc.design.tube.TubeProblem`, 
 expert and the admissibility check.
 
 For a batch of states ``x_0``, scenarios ``p`` and predictions ``T`` (physical units; decisions ``V`` or, for a
-policy with target ``"u"``, applied inputs ``U``, turned into decisions along the rollout with
-:meth:`TubeProblem.decision`), the rollout ``u_k = K_delta x_k + v_k``, ``x_{k+1} = f(x_k, u_k, p)`` gives
-(``s_j``: the system's ``constraint_scales()``, ``m``: ``feasibility_margin``):
+policy with target ``"u"``, the applied inputs themselves), the rollout (:meth:`TubeProblem.rollout`: ``u_k =
+K_delta x_k + v_k``, ``x_{k+1} = f(x_k, u_k, p)``) gives, from the problem's row groups (:meth:`TubeProblem.hinge`
+of each hard group's :meth:`~TubeProblem.violation`; ``s_j``: the system's ``constraint_scales()``, ``m``:
+``feasibility_margin``):
 
 * **stage** ``mean_{b,k,j} relu((g_j(x_k, u_k, p) + t_kj) / s_j + m)``: the tightened stage constraints,
-  relative to each constraint's size, with a margin of ``m`` scales;
+  relative to each constraint's size, with a margin of ``m`` scales (with input-rate rows, those too, relative
+  to ``Delta``; soft rows enter the cost instead);
 * **terminal**, ellipsoid: ``mean_b relu(V_f(x_N) / level - (1 - m))`` (``V_f = ||x_N - x_ref||_P^2``, level the
   tightened terminal level); safe stop: ``mean_{b,j,i} relu((g_i(z_j, K_f(z_j), p) + t_term,i) / s_i + m)`` over
   the braking rollout ``z_0 = x_N .. z_M`` plus ``mean |h(z_M)|`` (the rest equalities, in their own units);
@@ -41,6 +43,23 @@ PARTS = ("stage", "terminal", "cost")
 ``cost_weight``)."""
 
 
+class _ConstAlgebra(TorchAlgebra):
+    """:class:`TorchAlgebra` whose problem constants (the row groups' right-hand sides and scales) are converted
+    to tensors once per dtype and device."""
+
+    def __init__(self, system) -> None:
+        super().__init__(system)
+        self._cache: dict = {}
+
+    def const(self, a, like):
+        if not isinstance(a, np.ndarray):
+            return super().const(a, like)
+        key = (a.__array_interface__["data"][0], a.shape, a.strides, like.dtype, str(like.device))
+        if key not in self._cache:
+            self._cache[key] = (a, super().const(a, like))  # keeps ``a`` alive: its address stays its own
+        return self._cache[key][1]
+
+
 class FeasibilityPenalty:
     """The penalty of ``system`` and ``design`` for a policy predicting ``target`` ("v" or "u").
 
@@ -59,90 +78,88 @@ class FeasibilityPenalty:
         self.system, self.target = system, target
         self.weights = dict(zip(PARTS, (float(w) for w in weights)))
         self.margin = float(margin)
-        self.la = TorchAlgebra(system)
-        self.scales = np.asarray(system.constraint_scales(), dtype=float)
+        self.la = _ConstAlgebra(system)
         self.tol = CONSTRAINT_TOL
         self.bounds = self.tp.input_bounds() if project else None
-        self._cache: dict = {}
-
-    def _consts(self, like):
-        """The problem's arrays as tensors on ``like``'s dtype and device (cached)."""
-        import torch
-
-        key = (like.dtype, like.device)
-        if key not in self._cache:
-            t = lambda a: torch.as_tensor(np.array(a, dtype=float), dtype=like.dtype, device=like.device)
-            self._cache[key] = (t(self.tp.stage_tightening), t(self.tp.terminal_tightening), t(self.scales))
-        return self._cache[key]
 
     def _p(self, x0, p):
         return p if self.system.n_p else x0.new_zeros(x0.shape[:-1] + (0,))
 
     def rollout(self, x0, T, p, bounds=None):
         """Nominal rollout of the predictions ``T [B, N, nu]`` (physical units) from ``x0 [B, nx]`` -> ``(xs
-        [N+1], us [N])`` lists of ``[B, nx]`` / ``[B, nu]`` tensors (:meth:`TubeProblem.applied_input`; with
-        ``bounds``, the inputs clipped to them stage by stage)."""
-        la, tp = self.la, self.tp
-        p = self._p(x0, p)
-        xs, us = [x0], []
-        for k in range(tp.N):
-            v = T[..., k, :] if self.target == "v" else tp.decision(la, xs[-1], T[..., k, :])
-            us.append(tp.applied_input(la, xs[-1], v, k, bounds))
-            xs.append(la.step(xs[-1], us[-1], p))
-        return xs, us
+        [N+1], us [N])`` lists of ``[B, nx]`` / ``[B, nu]`` tensors (:meth:`TubeProblem.rollout` with this
+        policy's target; with ``bounds``, the inputs clipped to them stage by stage)."""
+        return self.tp.rollout(self.la, x0, [T[..., k, :] for k in range(self.tp.N)], self._p(x0, p), bounds,
+                               self.target)
 
-    def _cost(self, xs, us, p):
+    def _stage(self, xs, us, p, u_prev=None):
+        """The hard stage groups' ``(hinge, violation)`` ``[B, N, n]`` and the soft groups' penalties (a list)."""
         tp, la = self.tp, self.la
-        return tp.cost([tp.stage_cost(la, x, u, p) for x, u in zip(xs[:-1], us)], tp.terminal_value(la, xs[-1], p))
+        prev = tp.previous_inputs(us, u_prev) if tp.has_rate else [None] * len(us)
+        hinges, viols, pens = [], [], []
+        for k, (x, u) in enumerate(zip(xs[:-1], us)):
+            hk, vk = [], []
+            for grp, expr in tp.stage_rows(la, x, u, p, prev[k]):
+                v = tp.violation(la, grp, expr, k)
+                if grp.soft:
+                    pens.append(tp.penalty(la, grp, v))
+                    continue
+                hk.append(tp.hinge(la, grp, expr, v, self.margin))
+                vk.append(v)
+            hinges.append(hk[0] if len(hk) == 1 else la.cat(hk))
+            viols.append(vk[0] if len(vk) == 1 else la.cat(vk))
+        import torch
 
-    def _terminal(self, xN, p, term, scales):
-        """``(hinge [B, ...], violation [B])`` of the terminal set at ``xN``."""
+        return torch.stack(hinges, dim=-2), torch.stack(viols, dim=-2), pens
+
+    def _cost(self, xs, us, p, u_prev=None):
+        tp, la = self.tp, self.la
+        pens = self._stage(xs, us, p, u_prev)[2] if any(g.soft for g in tp.stage_groups) else ()
+        return tp.cost([tp.stage_cost(la, x, u, p) for x, u in zip(xs[:-1], us)], tp.terminal_value(la, xs[-1], p),
+                       pens)
+
+    def _terminal(self, xN, p):
+        """``(hinge [B, n], ok [B])`` of the terminal groups at ``xN`` (the rows of a group stacked in order)."""
         import torch
 
         tp, la = self.tp, self.la
-        if tp.terminal == "ellipsoid":
-            val = tp.terminal_value(la, xN, p)
-            return torch.relu(val / tp.terminal_level - (1 - self.margin)), \
-                val - tp.terminal_level - self.tol * max(1.0, tp.terminal_level)
-        zs, uzs = tp.braking(la, xN, p)
-        gz = torch.stack([la.g(z, uz, p) + term for z, uz in zip(zs, uzs)], dim=-2)  # [B, M+1, n_g]
-        hinge = torch.relu(gz / scales + self.margin).flatten(1)
-        viol = gz.flatten(1).amax(dim=-1) - self.tol
-        hz = la.h(zs[-1], p)
-        if hz.shape[-1]:
-            hinge = torch.cat([hinge, hz.abs()], dim=-1)
-            viol = torch.maximum(viol, hz.abs().amax(dim=-1) - self.tol)
-        return hinge, viol
+        hinge = {g.name: [] for g in tp.terminal_groups}
+        ok = None
+        for grp, expr, _ in tp.terminal_rows(la, xN, p):
+            v = tp.violation(la, grp, expr)
+            hinge[grp.name].append(tp.hinge(la, grp, expr, v, self.margin))
+            if v.dim() > 1 and v.shape[-1] == 0:
+                continue  # no rows (a stop set without rest equalities)
+            good = (v <= self.tol * grp.tol_scale) if v.dim() == 1 else (v.amax(dim=-1) <= self.tol * grp.tol_scale)
+            ok = good if ok is None else ok & good
+        parts = [torch.stack(h, dim=-2).flatten(1) if h[0].dim() > 1 else h[0][..., None]
+                 for h in hinge.values() if h and h[0].shape[-1:] != (0,)]
+        return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0], ok
 
-    def parts(self, x0, T, p, label=None) -> dict:
+    def parts(self, x0, T, p, label=None, u_prev=None) -> dict:
         """``{"stage", "terminal", "cost"}`` (scalar tensors, differentiable in ``T``; "cost" only with ``label``,
-        the expert's stored target ``[B, N, nu]``) and ``"feasible"`` (``[B]`` bool, no gradient)."""
+        the expert's stored target ``[B, N, nu]``) and ``"feasible"`` (``[B]`` bool, no gradient). ``u_prev
+        [B, nu]``: the previously applied inputs of the rate rows (None: no rate row at stage 0)."""
         import torch
 
-        tight, term, scales = self._consts(x0)
         p = self._p(x0, p)
         xs, us = self.rollout(x0, T, p)
-        g = self._stage(xs, us, p, tight)
-        t_hinge, t_viol = self._terminal(xs[-1], p, term, scales)
-        out = {"stage": torch.relu(g / scales + self.margin).mean(), "terminal": t_hinge.mean()}
+        hinge, _, _ = self._stage(xs, us, p, u_prev)
+        t_hinge, _ = self._terminal(xs[-1], p)
+        out = {"stage": hinge.mean(), "terminal": t_hinge.mean()}
         if label is not None:
             with torch.no_grad():
-                J_label = self._cost(*self.rollout(x0, label, p), p)
-            out["cost"] = ((self._cost(xs, us, p) - J_label) / J_label.clamp_min(1e-12)).mean()
+                J_label = self._cost(*self.rollout(x0, label, p), p, u_prev)
+            out["cost"] = ((self._cost(xs, us, p, u_prev) - J_label) / J_label.clamp_min(1e-12)).mean()
         with torch.no_grad():
             if self.bounds is not None:
                 xs, us = self.rollout(x0, T, p, self.bounds)
-                g, t_viol = self._stage(xs, us, p, tight), self._terminal(xs[-1], p, term, scales)[1]
+            g = self._stage(xs, us, p, u_prev)[1]
+            t_ok = self._terminal(xs[-1], p)[1]
             g = torch.where(torch.isnan(g), torch.full_like(g, float("inf")), g)
-            ok = (g.flatten(1).amax(dim=-1) <= self.tol) & (t_viol <= 0)
+            ok = (g.flatten(1).amax(dim=-1) <= self.tol) & t_ok
             out["feasible"] = ok & torch.isfinite(xs[-1]).all(dim=-1)
         return out
-
-    def _stage(self, xs, us, p, tight):
-        """Tightened stage constraint values ``g(x_k, u_k, p) + t_k`` ``[B, N, n_g]``."""
-        import torch
-
-        return torch.stack([self.la.g(x, u, p) for x, u in zip(xs[:-1], us)], dim=-2) + tight
 
     def loss(self, parts: dict):
         """``sum_c weight_c * parts[c]`` over the components with a positive weight."""

@@ -86,15 +86,33 @@ def _annotation(node) -> object:
         return object
 
 
+def _base_spec(tree, module: str, name: str) -> str | None:
+    """``"package.module:Name"`` of a base class named ``name`` in ``module``'s source (defined there or imported
+    with ``from ... import``), None for one of neither kind."""
+    for n in tree.body:
+        if isinstance(n, ast.ClassDef) and n.name == name:
+            return f"{module}:{name}"
+        if isinstance(n, ast.ImportFrom) and n.module and not n.level:
+            for a in n.names:
+                if (a.asname or a.name) == name:
+                    return f"{n.module}:{a.name}"
+    return None
+
+
 @lru_cache(maxsize=None)
 def config_fields(spec: str) -> dict[str, FieldInfo]:
-    """``{field: FieldInfo}`` of the dataclass ``spec`` = ``"package.module:ClassName"``, read from its source."""
+    """``{field: FieldInfo}`` of the dataclass ``spec`` = ``"package.module:ClassName"``, read from its source (the
+    fields of its base classes first, as ``dataclasses`` orders them)."""
     module, _, cls = spec.partition(":")
     tree = ast.parse(_module_file(module).read_text())
     node = next((n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == cls), None)
     if node is None:
         raise SeqampcError(f"{module} defines no class {cls}")
     out: dict[str, FieldInfo] = {}
+    for base in node.bases:
+        base_spec = _base_spec(tree, module, base.id) if isinstance(base, ast.Name) else None
+        if base_spec is not None:
+            out.update(config_fields(base_spec))
     body = node.body
     for i, stmt in enumerate(body):
         if not (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)):
