@@ -69,12 +69,15 @@ def labelled_identity(identity: dict, states_hash: str, n_states: int, round: in
 def augmented_identity(source, cfg) -> dict:
     """The identity of the tube-augmented dataset of the opened dataset ``source`` under the ``AugmentConfig``
     ``cfg``: the source's (system, design, split), the expert the kept samples satisfy (``check == "design"``: the
-    source expert without its margins), the augmentation's seed and ``chunk_rows``, and ``augment``."""
+    source expert without its problem fields, ``ProblemConfig.PROBLEM_FIELDS``), the augmentation's seed and
+    ``chunk_rows``, and ``augment``."""
     a = source.attrs
     identity = {k: a.get(k) for k in IDENTITY_KEYS}
     expert = dict(a["expert"])
-    if cfg.check == "design":
-        expert = {k: v for k, v in expert.items() if k not in ("stage_margin", "terminal_eta")}
+    if cfg.check == "design":  # the samples keep the design's problem: none of the expert's problem fields
+        from seqampc.design.tube import ProblemConfig
+
+        expert = {k: v for k, v in expert.items() if k not in ProblemConfig.PROBLEM_FIELDS}
     identity.update(expert=expert, seed=int(cfg.seed), chunk_size=int(cfg.chunk_rows))
     identity["augment"] = {"source": source.manifest()["hash"], "copies": int(cfg.copies),
                            "tube_scale": float(cfg.tube_scale), "stages": cfg.stages, "check": cfg.check,

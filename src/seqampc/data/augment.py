@@ -116,13 +116,8 @@ def tube_radii(design) -> np.ndarray:
 
 def _terminal_continuation(tp, X, p, steps: int) -> np.ndarray:
     """Decisions ``[n, steps, nu]`` of the terminal controller along the nominal continuation from ``X[:, N]``."""
-    la = tp.numpy
-    z, out = X[:, -1, :], []
     with np.errstate(all="ignore"):
-        for _ in range(steps):
-            u = tp.terminal_input(la, z, p)
-            out.append(tp.decision(la, z, u))
-            z = la.step(z, u, p)
+        out = tp.continuation(tp.numpy, X[:, -1, :], p, steps)
     return np.stack(out, axis=1) if out else np.zeros(X.shape[:1] + (0, tp.K_delta.shape[0]))
 
 

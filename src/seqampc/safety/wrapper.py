@@ -143,6 +143,9 @@ class SafetyFilter:
         """The cost gate's memory ``[..., m]`` for the next step (None: the gate's initial memory)."""
         self.last: FilterStep | None = None
         """The episode's last step (None before its first)."""
+        self.u_prev: np.ndarray | None = None
+        """The previously applied inputs ``[..., nu]`` the next step's input-rate rows see (None: none; only a
+        problem with rate rows, :attr:`TubeProblem.has_rate`, keeps them)."""
         self._episode = False
 
     def __repr__(self) -> str:
@@ -161,9 +164,10 @@ class SafetyFilter:
         return shift_decisions(self.system, self.design, X, V, self._p(p, X.shape[:-2]), problem=self.problem)
 
     # ---- the episode: reset, then step -------------------------------------------------------------------
-    def reset(self, V_init) -> None:
+    def reset(self, V_init, u_prev=None) -> None:
         """Start an episode from the safe candidates ``V_init [..., N, nu]`` (e.g. :func:`initial_candidate`);
-        the cost gate's memory starts empty (no last step).
+        the cost gate's memory starts empty (no last step). ``u_prev [..., nu]``: the inputs applied before the
+        episode, for the rate rows' stage 0 (None: none, no rate row at stage 0).
 
         ``V_init=None`` starts from the first proposal instead: the first step compares the proposal with itself
         and applies it (the anchor implementation's vehicle protocol; no safe candidate backs that step).
@@ -174,17 +178,20 @@ class SafetyFilter:
                 raise SeqampcError(f"the initial candidate must have shape (..., {self.N}, {self.system.nu}); got "
                                    f"{V_init.shape}")
         self.candidate, self.memory, self.last, self._episode = V_init, None, None, True
+        self.u_prev = None if u_prev is None else np.array(u_prev, dtype=float)
 
     def step(self, x, proposal, p=None) -> FilterStep:
         """One step of Algorithm 1 from states ``x [..., nx]`` with the policy's ``proposal [..., N, nu]`` (NaN or
         inf entries are inadmissible) and ``p [..., n_p]`` for systems with scenarios. Uses and advances the
-        episode's candidate and gate memory; returns the step (also kept as :attr:`last`)."""
+        episode's candidate, gate memory and (rate rows) previous input; returns the step (also :attr:`last`)."""
         if not self._episode:
             raise SeqampcError("SafetyFilter.step needs a safe initial candidate: call reset(V_init) first (e.g. "
                                "safety.initial_candidate of an expert solution)")
         Vc = self.candidate if self.candidate is not None else np.array(proposal, dtype=float)
-        st = self.select(x, Vc, proposal, p, self.memory)
+        st = self.select(x, Vc, proposal, p, self.memory, self.u_prev)
         self.candidate, self.memory, self.last = st.V_next, st.memory, st
+        if self.problem.has_rate:
+            self.u_prev = st.u
         return st
 
     def apply(self, x, proposal, p=None) -> np.ndarray:
@@ -193,14 +200,15 @@ class SafetyFilter:
         return self.step(x, proposal, p).u
 
     # ---- the step on an explicit state (low level) --------------------------------------------------------
-    def select(self, x, V_candidate, V_proposal, p=None, memory=None) -> FilterStep:
+    def select(self, x, V_candidate, V_proposal, p=None, memory=None, u_prev=None) -> FilterStep:
         """One step of Algorithm 1 on an explicit state, without touching the episode's (module docstring).
 
         Low level, for callers that hold the state themselves (tests comparing back-ends on arbitrary
         candidates and bounds, timing the check alone); a closed loop uses :meth:`reset` / :meth:`step`.
         ``V_candidate``, ``V_proposal``: ``[..., N, nu]``; ``p``: ``[..., n_p]`` for systems with scenarios;
         ``memory``: the gate's memory ``[..., m]`` (:attr:`FilterStep.memory` of the last step; None: the initial
-        memory, as at the first step of an episode).
+        memory, as at the first step of an episode); ``u_prev``: the previously applied inputs ``[..., nu]`` of a
+        problem with input-rate rows (None or NaN: none, no rate row at stage 0).
         """
         s = self.system
         x = np.asarray(x, dtype=float)
@@ -218,8 +226,13 @@ class SafetyFilter:
         # one rollout for both sequences (halves the Python overhead of the batched check); the candidate is
         # admissible already, so projecting it changes nothing beyond the tolerance
         both = np.stack([np.broadcast_to(Vc, batch + Vc.shape[-2:]), np.broadcast_to(Vp, batch + Vp.shape[-2:])])
+        if u_prev is not None:
+            u_prev = np.asarray(u_prev, dtype=float)
+            if u_prev.shape[-1:] != (s.nu,):
+                raise SeqampcError(f"u_prev must have shape (..., {s.nu}) (the previously applied inputs); got "
+                                   f"{u_prev.shape}")
         chk = check_decisions(s, self.design, x[None], both, None if pb is None else pb[None], tol=self.tol,
-                              project=self.project, problem=self.problem)
+                              project=self.project, problem=self.problem, u_prev=u_prev)
         if self.project:  # the decisions actually applied: U - K_delta X along the (clipped) rollout
             both = self.problem.decision(self.problem.numpy, chk.X[..., :-1, :], chk.U)
         # a proposal with any NaN/inf entry is inadmissible as such (not repaired by the projection)
@@ -327,9 +340,10 @@ class SafeController:
             return None
         return bool(last.accepted) if np.ndim(last.accepted) == 0 else last.accepted
 
-    def reset(self, V_init) -> None:
-        """Start an episode from the safe candidate ``V_init [..., N, nu]`` (the filter's ``reset``)."""
-        self.filter.reset(V_init)
+    def reset(self, V_init, u_prev=None) -> None:
+        """Start an episode from the safe candidate ``V_init [..., N, nu]`` (the filter's ``reset``; ``u_prev``:
+        the input applied before the episode, for a problem with input-rate rows)."""
+        self.filter.reset(V_init, u_prev)
 
     def proposal(self, x: np.ndarray, p=None) -> np.ndarray:
         """``propose(x, p)`` made safe to hand to the filter ``[..., N, nu]``: non-finite entries of ``x`` reach the
