@@ -164,8 +164,8 @@ def test_a_wrong_bound_declaration_is_one_line(di):
 # no row, rollout or shift outside the problem
 # ----------------------------------------------------------------------------------------------------------
 OWNERS = {"design/tube.py", "design/ingredients.py", "design/algebra.py"}
-"""Where the rows, the rollout and the shift are written (ingredients.py: the problem's config, ingredients and
-row-group record, split from tube.py; its ``TubeIngredients.input_tube`` multiplies ``K_delta`` for the rate
+"""Where the rows, the rollout and the shift are written (ingredients.py: the problem's ingredients and row-group
+record, split from tube.py; its ``TubeIngredients.input_tube`` multiplies ``K_delta`` for the rate
 rows' tightening)."""
 ROW_DATA = {"stage_tightening", "terminal_tightening", "terminal_level"}
 """The data a row is assembled from: read only by the design package (which defines and verifies them)."""

@@ -36,15 +36,103 @@ applied lives here.
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
+
 import numpy as np
 
 from seqampc.design.algebra import CasadiAlgebra, NumpyAlgebra, TorchAlgebra
-from seqampc.design.ingredients import ROW_KINDS, ProblemConfig, RowGroup, TubeIngredients
+from seqampc.design.ingredients import ROW_KINDS, RowGroup, TubeIngredients
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
 
 __all__ = ["ROW_KINDS", "CasadiAlgebra", "NumpyAlgebra", "ProblemConfig", "RowGroup", "TorchAlgebra",
            "TubeIngredients", "TubeProblem", "braking_rollout"]
+
+
+@dataclass(frozen=True)
+class ProblemConfig:
+    """The robust OCP's own settings beyond the design: margins and the input-rate rows. Every field at its
+    default is the design's problem; :meth:`identity` leaves fields at their default out (so the identities of
+    artefacts of the design's problem do not depend on fields added later)."""
+
+    stage_margin: float = 0.0
+    """Extra tightening of every stage (and stop-set) constraint, relative to the constraint's scale
+    (``System.constraint_scales()``): ``g_j + c_j s_k + stage_margin * scale_j <= 0``, so solutions keep that
+    much slack against the design's own tightened set (slack a learned policy's error can spend). In ``[0, 1)``."""
+    terminal_eta: float = 0.0
+    """Shrinks the terminal level to ``(1 - terminal_eta)`` times the design's (ellipsoid systems; the stop-set
+    systems take the stage margin instead). In ``[0, 1)``."""
+    input_rate: tuple[float, ...] = ()
+    """``Delta``: the input-rate rows ``|u_k - u_{k-1}| <= Delta`` (units of each input per step; one value for
+    every input, or one per input), tightened by the tube. Empty: no rate rows (the default)."""
+    input_rate_soft: bool = False
+    """Soft rate rows: a violation is allowed and priced in the cost (acados' ``idxsh``, do-mpc's
+    ``soft_constraint=True``) instead of making a sequence inadmissible."""
+    input_rate_weight: float = 100.0
+    """Linear penalty ``z_l`` per unit of rate-row violation (soft rows; cost units per input unit)."""
+    input_rate_weight_quad: float = 0.0
+    """Quadratic penalty ``Z_l`` per squared unit of rate-row violation (soft rows)."""
+
+    PROBLEM_FIELDS = ("stage_margin", "terminal_eta", "input_rate", "input_rate_soft", "input_rate_weight",
+                      "input_rate_weight_quad")
+    """The fields of this config (a subclass such as :class:`~seqampc.expert.ExpertConfig` adds its own)."""
+    MARGIN_FIELDS = ("stage_margin", "terminal_eta")
+    _PREFIX = "problem "
+
+    def __post_init__(self) -> None:
+        from seqampc.utils.config import check_fields
+
+        check_fields(self, self._PREFIX)  # types of every field; NaN and inf refused
+        pre = self._PREFIX
+        if not (0 <= self.stage_margin < 1):
+            raise SeqampcError(f"{pre}stage_margin must be in [0, 1) (a fraction of each constraint's scale); "
+                               f"got {self.stage_margin!r}")
+        if not (0 <= self.terminal_eta < 1):
+            raise SeqampcError(f"{pre}terminal_eta must be in [0, 1); got {self.terminal_eta!r}")
+        if any(not d > 0 for d in self.input_rate):
+            raise SeqampcError(f"{pre}input_rate must hold positive rates (one, or one per input); "
+                               f"got {self.input_rate!r}")
+        if self.input_rate_weight < 0 or self.input_rate_weight_quad < 0:
+            raise SeqampcError(f"{pre}input_rate_weight and input_rate_weight_quad must be >= 0")
+        if self.input_rate_soft and not self.input_rate:
+            raise SeqampcError(f"{pre}input_rate_soft needs input_rate (the rates to soften)")
+        if self.input_rate_soft and not (self.input_rate_weight > 0 or self.input_rate_weight_quad > 0):
+            raise SeqampcError(f"{pre}soft rate rows need a positive input_rate_weight or input_rate_weight_quad")
+
+    def problem_config(self) -> ProblemConfig:
+        """This config's problem fields as a plain :class:`ProblemConfig` (itself when it is one)."""
+        if type(self) is ProblemConfig:
+            return self
+        return ProblemConfig(**{k: getattr(self, k) for k in ProblemConfig.PROBLEM_FIELDS})
+
+    @property
+    def problem_is_default(self) -> bool:
+        """Every problem field at its default: the design's own problem."""
+        return all(getattr(self, f.name) == f.default for f in dataclasses.fields(ProblemConfig))
+
+    @property
+    def has_margins(self) -> bool:
+        """True iff ``stage_margin`` or ``terminal_eta`` tighten the design's problem."""
+        return bool(self.stage_margin or self.terminal_eta)
+
+    def identity(self) -> dict:
+        """The problem fields that differ from their default (``{}`` for the design's problem)."""
+        return {f.name: v for f in dataclasses.fields(ProblemConfig)
+                if (v := dataclasses.asdict(self)[f.name]) != f.default}
+
+    @classmethod
+    def from_identity(cls, identity: dict | None) -> ProblemConfig:
+        """The problem config recorded in an identity dict (e.g. a dataset's ``expert``; other keys ignored)."""
+        d = identity or {}
+        return ProblemConfig(**{k: d[k] for k in ProblemConfig.PROBLEM_FIELDS if k in d})
+
+    def problem(self, system: System, design) -> TubeProblem:
+        """The robust OCP of this config: the design's own (:meth:`TubeProblem.default`) when every field is at
+        its default, else ``TubeProblem(system, design, self)``."""
+        if self.problem_is_default:
+            return TubeProblem.default(system, design)
+        return TubeProblem(system, design, self)
 
 
 def braking_rollout(la, brake_steps: int, x, p) -> tuple[list, list]:

@@ -107,10 +107,7 @@ def config_fields(spec: str) -> dict[str, FieldInfo]:
     tree = ast.parse(_module_file(module).read_text())
     node = next((n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == cls), None)
     if node is None:
-        origin = _base_spec(tree, module, cls)  # a name the module re-exports (``from ... import Name``)
-        if origin is None or origin == spec:
-            raise SeqampcError(f"{module} defines no class {cls}")
-        return config_fields(origin)
+        raise SeqampcError(f"{module} defines no class {cls}")
     out: dict[str, FieldInfo] = {}
     for base in node.bases:
         base_spec = _base_spec(tree, module, base.id) if isinstance(base, ast.Name) else None
