@@ -171,12 +171,13 @@ def test_system_public_members_hold_no_evaluation_protocol():
 
 
 # ----------------------------------------------------------------------------------------------------------
-# module sizes of the refactored packages
+# module sizes (issue #27: no module over 600 lines in src/)
 # ----------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("package", ["systems", "cli"])
-def test_modules_of_the_package_are_under_600_lines(package):
-    for path in sorted((ROOT / "src" / "seqampc" / package).glob("*.py")):
-        assert len(path.read_text().splitlines()) < 600, path
+def test_every_module_of_the_package_is_under_600_lines():
+    paths = sorted((ROOT / "src" / "seqampc").rglob("*.py"))
+    assert len(paths) > 50  # the whole package, subpackages included
+    long = {str(p.relative_to(ROOT)): n for p in paths if (n := len(p.read_text().splitlines())) >= 600}
+    assert not long, f"split these modules: {long}"
 
 
 # ----------------------------------------------------------------------------------------------------------
