@@ -321,10 +321,11 @@ def test_one_currency_test_for_every_kind():
 def test_every_committed_record_opens(tmp_path):
     from seqampc.evaluation import EvalConfig, evaluation_identity
 
-    runs = sorted(p.parent for p in RESULTS.rglob("run.json"))
-    evals = sorted(p.parent for p in RESULTS.rglob("metrics.json") if p.parent.parent.parent.name == "eval")
-    manifests = sorted(RESULTS.rglob("manifest.json"))
-    assert len(runs) >= 20 and len(evals) >= 20 and len(manifests) >= 10
+    # the first edition's records (results/{runs,eval,data}); the second edition's, written by this code, below
+    runs = sorted(p.parent for p in (RESULTS / "runs").rglob("run.json"))
+    evals = sorted(p.parent for p in (RESULTS / "eval").glob("*/*/metrics.json"))
+    manifests = sorted((RESULTS / "data").rglob("manifest.json"))
+    assert len(runs) >= 20 and len(evals) >= 20 and len(manifests) >= 9
     for r in runs:
         rec = RunArtefact.open(r)
         stored = json.loads((r / "run.json").read_text())
@@ -352,6 +353,27 @@ def test_every_committed_record_opens(tmp_path):
         assert rec.identity == {k: attrs[k] for k in _KEYS if k in attrs} | {"system_config": attrs["system_config"]}
         assert rec.finished(attrs["n_samples"]) is bool(attrs.get("complete")), m
         assert artefacts.is_current("dataset", d, rec.identity, samples=attrs["n_samples"]) is rec.finished(), m
+
+
+@pytest.mark.skipif(not (RESULTS / "second" / "runs").is_dir(), reason="no committed second edition")
+def test_the_second_editions_records_open_in_the_current_layout():
+    """The second edition's committed records (results/second, written by this code base while the run goes on)
+    open, match their stored identity and carry what the current layout records: a run its ``content`` (a run
+    still training at the snapshot is ``running``), an evaluation its ``run_identity``."""
+    second = RESULTS / "second"
+    runs = sorted(p.parent for p in (second / "runs").rglob("run.json"))
+    evals = sorted(p.parent for p in (second / "eval").glob("*/*/metrics.json"))
+    assert runs and evals
+    for r in runs:
+        rec = RunArtefact.open(r)
+        stored = json.loads((r / "run.json").read_text())
+        assert rec.matches(stored["identity"]) and rec.content is not None, r
+        assert rec.finished() == (rec.status == "done") and rec.status in ("done", "running"), r
+    assert sum(RunArtefact.open(r).finished() for r in runs) >= len(runs) - 1  # at most the one in training
+    for e in evals:
+        rec = EvaluationArtefact.open(e)
+        assert rec.run_identity is not None and rec.eval_config["protocol"] in ("paper", "anchor"), e
+        assert rec.metrics == json.loads((e / "metrics.json").read_text())
 
 
 def test_the_evaluation_artefact_and_the_report_record_read_one_schema():
