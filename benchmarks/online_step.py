@@ -55,8 +55,9 @@ GOAL_QUAD_MS = 0.2
 # --------------------------------------------------------------------------------------------------------------
 # states along the expert's closed loop
 # --------------------------------------------------------------------------------------------------------------
-def expert_states(s, d, starts, steps, seed, quad_scale, max_tries=200):
-    """-> (visits [(x, p, V_candidate)], warm solve times [s], cold solve times [s], tries)."""
+def expert_states(s, d, starts, steps, seed, quad_scale, max_tries=200, with_solution=False):
+    """-> (visits [(x, p, V_candidate)], warm solve times [s], cold solve times [s], tries); ``with_solution``:
+    each visit also holds the expert's warm solve at ``x`` (an ``ExpertResult``), ``(x, p, V_candidate, r)``."""
     mpc = RobustNMPC(s, d)
     rng = np.random.default_rng(seed)
     filt = SafetyFilter(s, d)
@@ -77,8 +78,8 @@ def expert_states(s, d, starts, steps, seed, quad_scale, max_tries=200):
         cold_t.append(r.solve_time)
         for _ in range(steps):
             x, Vc = r.X[1], filt.shift(r.X, r.V, p)
-            visits.append((x, p, Vc))
             r = mpc.solve(x, p, warm_start=mpc.shift(r))
+            visits.append((x, p, Vc, r) if with_solution else (x, p, Vc))
             warm_t.append(r.solve_time)
             if not r.feasible:
                 break

@@ -66,6 +66,7 @@ from seqampc.errors import SeqampcError
 from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL
 from seqampc.safety.gates import SX_OPS, make_gate
+from seqampc.safety.repair import RepairConfig, build_repair
 from seqampc.safety.wrapper import FilterStep
 from seqampc.systems.base import System
 from seqampc.utils.ccompile import find_compiler, load_library
@@ -78,6 +79,7 @@ __all__ = [
     "CompiledFilter",
     "build_safe_step",
     "compile_filter",
+    "compile_function",
     "deploy_cache_dir",
     "find_compiler",
 ]
@@ -157,7 +159,7 @@ def _check(tp: TubeProblem, fns, bounds, x0: ca.SX, p: ca.SX, V: ca.SX, tol: flo
 
 def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAINT_TOL, project: bool = True,
                     name: str = "safe_step", *, problem: TubeProblem | None = None, gate: str = "strict",
-                    gamma: float = 1.0) -> ca.Function:
+                    gamma: float = 1.0, repair: RepairConfig | None = None) -> ca.Function:
     """The single-state safety step as one SX :class:`casadi.Function` (see the module docstring).
 
     ``tol`` and ``project`` as in :class:`seqampc.safety.SafetyFilter`: with ``project`` both sequences' applied
@@ -169,7 +171,23 @@ def build_safe_step(system: System, design: RobustDesign, tol: float = CONSTRAIN
 
     The model pieces (one stage of the rollout and check, the terminal check, the terminal controller) are SX
     functions embedded as call nodes, so the generated C holds each once instead of ``2 N`` times.
+
+    ``repair`` (:class:`seqampc.safety.repair.RepairConfig`, active): the step first repairs the proposal
+    (:func:`seqampc.safety.repair.build_repair`) and checks the repaired one, as :class:`SafetyFilter` does: one
+    function does policy output -> repair -> check -> select (an MX graph around the SX step).
     """
+    if repair is not None and repair.active:
+        core = build_safe_step(system, design, tol, project, f"{name}_check", problem=problem, gate=gate,
+                               gamma=gamma)
+        tp = problem if problem is not None else TubeProblem.default(system, design)
+        fix = build_repair(tp, repair, tol, f"{name}_repair")
+        ins = [ca.MX.sym(core.name_in(i), core.sparsity_in(i)) for i in range(core.n_in())]
+        args = dict(zip(core.name_in(), ins))
+        rep_args = [args["x"], args["p"], args["V_proposal"]] + ([args["u_prev"]] if "u_prev" in args else [])
+        args["V_proposal"] = fix(*rep_args)[0]
+        outs = core(*[args[n] for n in core.name_in()])
+        return ca.Function(name, ins, outs if isinstance(outs, (list, tuple)) else [outs], core.name_in(),
+                           core.name_out())
     _check_match(system, design)
     gate = make_gate(gate, gamma)  # one-line error for an unknown gate or a bad gamma
     s = system
@@ -459,9 +477,23 @@ def step_from_raw(out, nu: int, copy: bool = True) -> FilterStep:
                       stage_cost=np.float64(l0.item()), memory=arr(mem).reshape(-1))
 
 
+def compile_function(fn: ca.Function, system: System, design: RobustDesign,
+                     directory: str | os.PathLike | None = None) -> Path | None:
+    """Generate C for ``fn`` (a function of ``system``'s safe step, e.g. :func:`seqampc.safety.repair.build_repair`)
+    and compile it into the deploy cache (``directory``; default :func:`deploy_cache_dir`), keyed like
+    :func:`compile_filter`'s libraries; None without a C compiler."""
+    compiler = find_compiler()
+    if compiler is None:
+        return None
+    root = Path(directory) if directory is not None else deploy_cache_dir()
+    return _compile(fn, root / f"{system.name}-{system.config_hash()}-{design_artefact_hash(design)}-v{_FORMAT}",
+                    compiler)
+
+
 def compile_filter(system: System, design: RobustDesign, codegen: bool = True, tol: float = CONSTRAINT_TOL,
                    project: bool = True, directory: str | os.PathLike | None = None, *,
-                   problem: TubeProblem | None = None, gate: str = "strict", gamma: float = 1.0) -> CompiledFilter:
+                   problem: TubeProblem | None = None, gate: str = "strict", gamma: float = 1.0,
+                   repair: RepairConfig | None = None) -> CompiledFilter:
     """The single-state safety step of ``system`` with its verified ``design``, ready to call.
 
     Args:
@@ -474,12 +506,9 @@ def compile_filter(system: System, design: RobustDesign, codegen: bool = True, t
             margins are constants of the generated source, so they enter the library's name.
         gate, gamma: the cost gate, as in :class:`seqampc.safety.SafetyFilter` (default ``"strict"``); the gate is
             part of the generated source (and so of the library's name).
+        repair: the repair step before the check, as in :class:`seqampc.safety.SafetyFilter` (None: off); part
+            of the generated function.
     """
-    fn = build_safe_step(system, design, tol, project, problem=problem, gate=gate, gamma=gamma)
-    library = None
-    compiler = find_compiler() if codegen else None
-    if compiler is not None:
-        root = Path(directory) if directory is not None else deploy_cache_dir()
-        sub = root / f"{system.name}-{system.config_hash()}-{design_artefact_hash(design)}-v{_FORMAT}"
-        library = _compile(fn, sub, compiler)
+    fn = build_safe_step(system, design, tol, project, problem=problem, gate=gate, gamma=gamma, repair=repair)
+    library = compile_function(fn, system, design, directory) if codegen else None
     return CompiledFilter(system, design, fn, library, tol, project, gate, gamma)

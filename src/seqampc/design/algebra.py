@@ -5,8 +5,9 @@ An *algebra* ``la`` is the vector operations (``matvec``, ``add``, ``sub``, ``ca
 representation, the way :class:`~seqampc.systems.System` writes its model over ``ops``. The problem's formulas
 take one and so evaluate, unchanged, on :class:`NumpyAlgebra` (batched arrays ``[..., n]``, NaN propagating: the
 admissibility check and the safety wrapper), :class:`CasadiAlgebra` (CasADi column vectors: the expert's NLP),
-:class:`TorchAlgebra` (batched differentiable tensors: the training loss) and the NaN-faithful SX algebra of
-:mod:`seqampc.deploy.filter` (component lists: the compiled safety filter).
+:class:`TorchAlgebra` (batched differentiable tensors: the training loss), the NaN-faithful SX algebra of
+:mod:`seqampc.deploy.filter` (component lists: the compiled safety filter) and :class:`SensitivityAlgebra`
+(values with their Jacobians in the decisions: the repair step's Gauss-Newton model).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 from seqampc.errors import SeqampcError
 from seqampc.systems.base import System
 
-__all__ = ["CasadiAlgebra", "NumpyAlgebra", "TorchAlgebra"]
+__all__ = ["CasadiAlgebra", "NumpyAlgebra", "Sensitive", "SensitivityAlgebra", "TorchAlgebra"]
 
 
 class _ArrayAlgebra:
@@ -299,3 +300,130 @@ class TorchAlgebra(_ArrayAlgebra):
         import torch
 
         return torch.where(finite, a, torch.full_like(a, float("nan")))
+
+
+class Sensitive:
+    """A value of :class:`SensitivityAlgebra`: the CasADi MX vector ``v [m]``, its Jacobian ``J [m, n]`` with
+    respect to the decision vector, and for a scalar the Gauss-Newton Hessian ``H [n, n]`` (None: zero), the
+    part of the second derivative that the model's curvature does not contribute. Sums add all three."""
+
+    __slots__ = ("v", "J", "H")
+
+    def __init__(self, v, J, H=None) -> None:
+        self.v, self.J, self.H = v, J, H
+
+    def __add__(self, other):
+        return SensitivityAlgebra.add(self, other)
+
+    __radd__ = __add__
+
+    def __sub__(self, other):
+        return SensitivityAlgebra.sub(self, other)
+
+
+def _plus(a, b):
+    return b if a is None else a if b is None else a + b
+
+
+class SensitivityAlgebra:
+    """First-order forward sensitivities of the problem's formulas with respect to ``n`` coordinates (the repair
+    step's Gauss-Newton model, :mod:`seqampc.safety.repair`, linearises one stage in its ``(x_k, v_k)``): every
+    value is a :class:`Sensitive` (value, Jacobian, Gauss-Newton Hessian of scalars), each model piece is one
+    CasADi function call that returns the values and their Jacobians in ``(x, u)``, and constants (the
+    reference, ``p``, bounds, a held previous input) are plain CasADi values with a zero Jacobian. The cost's
+    curvature enters through ``stage_cost`` (``Z' l'' Z`` with ``Z = d(x, u)/d(coordinates)``) and ``quad``
+    (``2 J' W J``)."""
+
+    def __init__(self, system: System, n: int) -> None:
+        self.system, self.n, self.cm = system, n, system.casadi
+        x, u, p = ca.SX.sym("x", system.nx), ca.SX.sym("u", system.nu), ca.SX.sym("p", system.n_p)
+        xn, gx, l = self.cm.step(x, u, p), self.cm.g(x, u, p), self.cm.cost(x, u, p)
+        z = ca.vertcat(x, u)
+        self._step = ca.Function("sens_step", [x, u, p], [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)])
+        self._g = ca.Function("sens_g", [x, u, p], [gx, ca.jacobian(gx, x), ca.jacobian(gx, u)])
+        self._hold = self._h = None  # stop-set systems only
+        if self.cm.hold is not None:
+            hx, hh = self.cm.hold(x, p), self.cm.h(x, p)
+            self._hold = ca.Function("sens_hold", [x, p], [hx, ca.jacobian(hx, x)])
+            self._h = ca.Function("sens_h", [x, p], [hh, ca.jacobian(hh, x)])
+        self._cost = ca.Function("sens_cost", [x, u, p], [l, ca.gradient(l, z), ca.hessian(l, z)[0]])
+
+    # --- values ------------------------------------------------------------------------------------------------
+    @staticmethod
+    def _j(a, n):
+        return a if isinstance(a, Sensitive) else Sensitive(a, ca.MX(ca.MX(a).numel(), n))
+
+    # --- vector operations -------------------------------------------------------------------------------------
+    @staticmethod
+    def add(a, b):
+        if not isinstance(a, Sensitive):
+            a, b = b, a
+        if not isinstance(b, Sensitive):
+            return Sensitive(a.v + b, a.J, a.H)
+        return Sensitive(a.v + b.v, a.J + b.J, _plus(a.H, b.H))
+
+    @staticmethod
+    def sub(a, b):
+        if isinstance(a, Sensitive) and isinstance(b, Sensitive):
+            return Sensitive(a.v - b.v, a.J - b.J, _plus(a.H, None if b.H is None else -b.H))
+        if isinstance(a, Sensitive):
+            return Sensitive(a.v - b, a.J, a.H)
+        return Sensitive(a - b.v, -b.J, None if b.H is None else -b.H)
+
+    @staticmethod
+    def matvec(M, a):
+        M = ca.DM(np.asarray(M, dtype=float))
+        return Sensitive(M @ a.v, M @ a.J) if isinstance(a, Sensitive) else M @ a
+
+    @staticmethod
+    def clip(u, lo, hi):
+        raise SeqampcError("the sensitivity algebra differentiates an unclipped rollout (bounds=None)")
+
+    @staticmethod
+    def cat(parts):
+        return Sensitive(ca.vertcat(*[p.v for p in parts]), ca.vertcat(*[p.J for p in parts]))
+
+    @staticmethod
+    def const(a, like=None):
+        return ca.DM(np.asarray(a, dtype=float)) if np.ndim(a) else float(a)
+
+    @staticmethod
+    def absolute(a):
+        return Sensitive(ca.fabs(a.v), ca.sign(a.v) * a.J if a.J.size1() == 1 else ca.diag(ca.sign(a.v)) @ a.J)
+
+    @staticmethod
+    def quad(e, W):
+        W = ca.DM(np.asarray(W, dtype=float))
+        We = W @ e.v
+        return Sensitive(ca.dot(e.v, We), 2 * We.T @ e.J, 2 * e.J.T @ W @ e.J)
+
+    # --- the model -------------------------------------------------------------------------------------------
+    def ref(self, p):
+        return self.cm.ref(p)
+
+    def step(self, x, u, p):
+        x, u = self._j(x, self.n), self._j(u, self.n)
+        xn, A, B = self._step(x.v, u.v, p)
+        return Sensitive(xn, A @ x.J + B @ u.J)
+
+    def g(self, x, u, p):
+        x, u = self._j(x, self.n), self._j(u, self.n)
+        gv, Gx, Gu = self._g(x.v, u.v, p)
+        return Sensitive(gv, Gx @ x.J + Gu @ u.J)
+
+    def hold(self, x, p):
+        hv, Hx = self._hold(x.v, p)
+        return Sensitive(hv, Hx @ x.J)
+
+    def h(self, x, p):
+        hv, Hx = self._h(x.v, p)
+        return Sensitive(hv, Hx @ x.J)
+
+    def stage_cost(self, x, u, p):
+        x, u = self._j(x, self.n), self._j(u, self.n)
+        lv, lz, L = self._cost(x.v, u.v, p)
+        Z = ca.vertcat(x.J, u.J)
+        return Sensitive(lv, lz.T @ Z, Z.T @ L @ Z)
+
+    finite_or_zero = staticmethod(CasadiAlgebra.finite_or_zero)  # symbolic values: nothing to mask
+    nan_unless = staticmethod(CasadiAlgebra.nan_unless)

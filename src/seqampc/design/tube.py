@@ -409,6 +409,15 @@ class TubeProblem:
                 out.append((grp, la.cat([du, la.sub(u_prev, u)])))
         return out
 
+    def stage(self, la, x, v, p, k: int, u_prev=None) -> tuple:
+        """One stage of the problem at ``(x_k, v_k)``: ``(u_k, x_{k+1}, [(group, violation), ...], l_k)`` (the
+        applied input, the next state, every stage group's :meth:`violation` at stage ``k``, the stage cost);
+        ``u_prev``: the rate rows' previous input (:meth:`previous_inputs`). What a stage-wise consumer (the
+        repair step's Riccati pass) linearises."""
+        u = self.applied_input(la, x, v)
+        rows = [(grp, self.violation(la, grp, expr, k)) for grp, expr in self.stage_rows(la, x, u, p, u_prev)]
+        return u, la.step(x, u, p), rows, self.stage_cost(la, x, u, p)
+
     def terminal_rows(self, la, xN, p, error=None) -> list:
         """``[(group, expr, through_step), ...]`` of the terminal constraint at ``x_N``, in the order the solver
         adds them: the ellipsoid's ``V_f(x_N)`` (``error``: the :meth:`terminal_error` already computed), or the

@@ -62,6 +62,7 @@ from seqampc.evaluation.closed_loop_metrics import examples as _examples
 from seqampc.evaluation.closed_loop_metrics import summary_line as _summary_line
 from seqampc.evaluation.open_loop import open_loop
 from seqampc.safety import SafetyFilter, initial_candidate
+from seqampc.safety.repair import RepairConfig
 from seqampc.safety.wrapper import GATES, check_gate
 from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL
@@ -139,6 +140,10 @@ class EvalConfig:
     terminal set, its first candidate, the per-step intervention rate as headline; needs test data of the
     system's anchor preset; README "Evaluation protocols"). Under anchor the gate is leq (--gate auto, the
     default, resolves to it; an explicit strict or decrease is refused)."""
+    repair: int = 0
+    """Repair iterations k of the safety wrapper: k Gauss-Newton iterations on the tightened OCP from each proposal
+    before the check (seqampc.safety.repair; 0: off, the paper's wrapper). The check and the gate decide on the
+    repaired proposal, so safety is unchanged."""
     first_candidate: str = "auto"
     """First candidate of a wrapped rollout: auto (the protocol's), shifted (post-action state of the stored
     expert solution, shifted), unshifted (the test state with the stored solution itself) or proposal (the test
@@ -181,6 +186,8 @@ class EvalConfig:
         if self.gate == "auto":  # the protocol's gate, stored resolved: the config (and its identity) says what runs
             object.__setattr__(self, "gate", "leq" if self.protocol == "anchor" else "strict")
         check_gate(self.gate, self.gamma)
+        if isinstance(self.repair, bool) or not (isinstance(self.repair, int) and self.repair >= 0):
+            raise SeqampcError(f"repair must be an integer >= 0 (Gauss-Newton iterations; 0: off); got {self.repair!r}")
         for f in ("examples", "seed"):  # a seed seeds numpy's generators, which refuse negative ones
             if not (isinstance(getattr(self, f), int) and getattr(self, f) >= 0):
                 raise SeqampcError(f"{f} must be an integer >= 0; got {getattr(self, f)!r}")
@@ -311,7 +318,8 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
     proto = protocol_settings(cfg, s)
     problem = TubeProblem.anchor(s, design) if cfg.protocol == "anchor" else None  # None: the design's own
     filt = SafetyFilter(s, design, tol=proto["tol"], project=cfg.project_inputs, problem=problem,
-                        gate=proto["gate"], gamma=cfg.gamma)
+                        gate=proto["gate"], gamma=cfg.gamma,
+                        repair=RepairConfig(iterations=cfg.repair) if cfg.repair else None)
     rng = np.random.default_rng(cfg.seed)
     perm = rng.permutation(M)
     n_ol = min(cfg.open_loop_points, M)

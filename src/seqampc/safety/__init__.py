@@ -6,10 +6,14 @@
   ``__call__``); the deployed controller and the evaluation's closed loop run it too.
 * :mod:`seqampc.safety.gates` -- the cost gates (:class:`Gate`, :data:`GATES`, :func:`make_gate`,
   :func:`register_gate`), each written once for the NumPy and the compiled filter.
+* :mod:`seqampc.safety.repair` -- the repair step before the check (:class:`RepairConfig`: ``k`` Gauss-Newton
+  iterations on the tightened OCP from the proposal; ``SafetyFilter(..., repair=)``, ``compile_filter(...,
+  repair=)``).
 """
 
 from seqampc.safety.gates import GATES, Gate, make_gate, register_gate
+from seqampc.safety.repair import RepairConfig
 from seqampc.safety.wrapper import FilterStep, SafeController, SafetyFilter, initial_candidate
 
-__all__ = ["GATES", "FilterStep", "Gate", "SafeController", "SafetyFilter", "initial_candidate", "make_gate",
-           "register_gate"]
+__all__ = ["GATES", "FilterStep", "Gate", "RepairConfig", "SafeController", "SafetyFilter", "initial_candidate",
+           "make_gate", "register_gate"]

@@ -60,6 +60,7 @@ from seqampc.errors import SeqampcError
 from seqampc.design.tube import TubeProblem
 from seqampc.expert.feasibility import CONSTRAINT_TOL, check_decisions, shift_decisions
 from seqampc.safety.gates import GATES, NUMPY_OPS, Gate, check_gate, make_gate
+from seqampc.safety.repair import RepairConfig, Repairer
 from seqampc.systems.base import System
 
 __all__ = ["GATES", "FilterStep", "SafeController", "SafetyFilter", "check_gate", "initial_candidate"]
@@ -119,10 +120,15 @@ class SafetyFilter:
         gate: the cost gate's name, one of :data:`seqampc.safety.gates.GATES`: ``"strict"`` (default, the
             paper's ``<``), ``"leq"`` (``<=``) or ``"decrease"`` (module docstring).
         gamma: the decrease fraction of the ``"decrease"`` gate, in ``(0, 1]``.
+        repair: repair each proposal before its check (:class:`seqampc.safety.repair.RepairConfig`: ``k``
+            Gauss-Newton iterations on the problem from the proposal; None or ``iterations = 0``: off). The check
+            and the gate decide on the repaired proposal, so what may be applied is unchanged.
+        repair_codegen: compile the repair to C (cached; the CasADi virtual machine without a compiler).
     """
 
     def __init__(self, system: System, design: RobustDesign, tol: float = CONSTRAINT_TOL, project: bool = True, *,
-                 problem: TubeProblem | None = None, gate: str = "strict", gamma: float = 1.0) -> None:
+                 problem: TubeProblem | None = None, gate: str = "strict", gamma: float = 1.0,
+                 repair: RepairConfig | None = None, repair_codegen: bool = True) -> None:
         from seqampc.utils.identity import require_same
 
         self.cost_gate: Gate = make_gate(gate, gamma)
@@ -136,6 +142,10 @@ class SafetyFilter:
         self.problem = problem if problem is not None else TubeProblem.default(system, design)
         """The robust OCP checked and shifted (:class:`seqampc.design.tube.TubeProblem`; default: the design's)."""
         self.N = system.N
+        self.repairer: Repairer | None = None
+        """The repair step (:class:`seqampc.safety.repair.Repairer`; None: off)."""
+        if repair is not None and repair.active:
+            self.repairer = Repairer(self.problem, repair, tol, codegen=repair_codegen)
         self.candidate: np.ndarray | None = None
         """The safe candidate ``[..., N, nu]`` of the next step (None before the first step of an episode that
         starts from the first proposal)."""
@@ -231,6 +241,8 @@ class SafetyFilter:
             if u_prev.shape[-1:] != (s.nu,):
                 raise SeqampcError(f"u_prev must have shape (..., {s.nu}) (the previously applied inputs); got "
                                    f"{u_prev.shape}")
+        if self.repairer is not None:  # the proposal the check sees: repaired (a NaN/inf one stays as it is)
+            both[1] = self.repairer(x, both[1], pb, u_prev)
         chk = check_decisions(s, self.design, x[None], both, None if pb is None else pb[None], tol=self.tol,
                               project=self.project, problem=self.problem, u_prev=u_prev)
         if self.project:  # the decisions actually applied: U - K_delta X along the (clipped) rollout

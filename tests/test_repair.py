@@ -1,0 +1,190 @@
+"""The repair step (seqampc.safety.repair): what it restores, that it never makes a proposal worse for the check,
+that safety stays the check's, and that its compiled and uncompiled forms and both filters agree."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from seqampc import design, systems
+from seqampc.design.tube import TubeProblem
+from seqampc.errors import SeqampcError
+from seqampc.expert import ExpertConfig, RobustNMPC
+from seqampc.expert.feasibility import CONSTRAINT_TOL, check_decisions
+from seqampc.safety import SafetyFilter
+from seqampc.safety.repair import RepairConfig, Repairer, build_repair
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+K2 = RepairConfig(iterations=2)
+
+
+@pytest.fixture(scope="module")
+def quad_loop(get_design):
+    """Twelve states of the quadcopter expert's nominal closed loop: ``(s, d, x, Vc, Vopt, Jopt)`` with the
+    shifted previous solution as the wrapper's candidate and the expert's optimum at each state."""
+    s, d = systems.make("quadcopter"), get_design("quadcopter")
+    mpc, filt = RobustNMPC(s, d, codegen=False), SafetyFilter(s, d)
+    rng = np.random.default_rng(0)
+    lo, hi, _, _ = s.operating_box()
+    xs, Vc, Vo, Jo = [], [], [], []
+    while len(xs) < 12:
+        r = mpc.solve(0.3 * rng.uniform(lo, hi))
+        for _ in range(4):
+            if not r.feasible:
+                break
+            x, cand = r.X[1], filt.shift(r.X, r.V)
+            r = mpc.solve(x, warm_start=mpc.shift(r))
+            if r.feasible:
+                xs.append(x), Vc.append(cand), Vo.append(r.V), Jo.append(r.cost)
+    return s, d, np.array(xs[:12]), np.array(Vc[:12]), np.array(Vo[:12]), np.array(Jo[:12])
+
+
+def _noisy(tp, V, noise, seed=1):
+    lo, hi = tp.input_bounds()
+    return V + noise * (hi[0] - lo[0]) * np.random.default_rng(seed).standard_normal(V.shape)
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("iterations", -1, "iterations must be an integer >= 0"), ("iterations", 1.5, "iterations"),
+    ("penalty", float("nan"), "penalty must be a finite number"), ("inner", 0, "inner must be an integer >= 1"),
+    ("projections", -1, "projections must be an integer >= 0"), ("step_sizes", (1.5,), "step_sizes"),
+    ("step_sizes", (), "step_sizes")])
+def test_a_bad_repair_config_is_one_line(field, value, match):
+    with pytest.raises(SeqampcError, match=match):
+        RepairConfig(**{"iterations": 1, field: value})
+    assert not RepairConfig().active and RepairConfig(iterations=1).active
+
+
+def test_the_repair_restores_perturbed_expert_solutions(quad_loop):
+    """Proposals 0.2% of each input's range away from the expert's optimum: most fail a row (the terminal set is
+    steep), two repair iterations make Algorithm 1 accept nearly all, at a cost within 0.5% of the optimum, and
+    no proposal the plain wrapper accepts is lost (a repair is never worse for the check)."""
+    s, d, x, Vc, Vo, Jo = quad_loop
+    tp = TubeProblem.default(s, d)
+    Vp = _noisy(tp, np.repeat(Vo, 3, 0), 0.002)
+    x3, Vc3, Jo3 = np.repeat(x, 3, 0), np.repeat(Vc, 3, 0), np.repeat(Jo, 3)
+    plain = SafetyFilter(s, d).select(x3, Vc3, Vp)
+    fixed = SafetyFilter(s, d, repair=K2, repair_codegen=False).select(x3, Vc3, Vp)
+    assert plain.accepted.mean() < 0.6 and fixed.accepted.mean() >= 0.9
+    assert np.all(fixed.accepted >= plain.accepted)
+    assert np.median(fixed.proposal_cost[fixed.accepted] / Jo3[fixed.accepted]) < 1.005
+    # what the check sees is never worse than the projected proposal: a passing start stays passing and no
+    # costlier; a failing one gets no larger worst violation
+    rep = Repairer(tp, K2, CONSTRAINT_TOL, codegen=False)
+    Vr = rep(x3, Vp)
+    before, after = check_decisions(s, d, x3, Vp, project=True), check_decisions(s, d, x3, Vr, project=True)
+    assert np.all(after.feasible >= before.feasible)
+    ok = before.feasible
+    assert np.all(after.cost[ok] <= before.cost[ok] * (1 + 1e-12))
+    assert np.all(np.maximum(after.max_violation, after.terminal_violation)[~after.feasible]
+                  <= np.maximum(before.max_violation, before.terminal_violation)[~after.feasible] + 1e-9)
+    assert set(np.unique(rep.last_best)) <= set(range(0, 2 * (1 + K2.projections) + 1))
+
+
+def test_safety_stays_the_checks(quad_loop):
+    """With the repair on, every applied sequence passes the independent check, whatever the proposal
+    (far-off noise, NaN); a NaN proposal comes back unchanged and is rejected."""
+    s, d, x, Vc, Vo, _ = quad_loop
+    tp = TubeProblem.default(s, d)
+    filt = SafetyFilter(s, d, repair=RepairConfig(iterations=1), repair_codegen=False)
+    wild = _noisy(tp, Vo, 0.2, seed=3)
+    wild[0, 2, 1] = np.nan
+    st = filt.select(x, Vc, wild)
+    assert not st.accepted[0] and st.state_fail[0]
+    # what is applied passes the check on its own: the repaired proposal where accepted, else the candidate
+    Vr = Repairer(tp, RepairConfig(iterations=1), CONSTRAINT_TOL, codegen=False)(x, wild)
+    applied = check_decisions(s, d, x, np.where(st.accepted[:, None, None], Vr, Vc), project=True)
+    assert np.all(applied.feasible)
+    np.testing.assert_allclose(st.X, applied.X, atol=1e-12)
+    rep = Repairer(tp, RepairConfig(iterations=1), CONSTRAINT_TOL, codegen=False)
+    out = rep(x[:1], wild[:1])
+    assert np.isnan(out[0, 2, 1]) and rep.last_best[0] == 0 and np.array_equal(np.isnan(out), np.isnan(wild[:1]))
+
+
+def test_the_filter_applies_what_it_checked(quad_loop):
+    """The repaired proposal the filter accepts is what it applies and shifts: its u and X are the rollout of
+    the repaired decisions, which pass the check on their own."""
+    s, d, x, Vc, Vo, _ = quad_loop
+    tp = TubeProblem.default(s, d)
+    Vp = _noisy(tp, Vo, 0.002)
+    filt = SafetyFilter(s, d, repair=K2, repair_codegen=False)
+    st = filt.select(x, Vc, Vp)
+    Vr = Repairer(tp, K2, CONSTRAINT_TOL, codegen=False)(x, Vp)
+    chk = check_decisions(s, d, x, Vr, project=True)
+    acc = st.accepted
+    assert acc.any() and np.all(chk.feasible[acc])
+    np.testing.assert_allclose(st.X[acc], chk.X[acc], atol=1e-12)
+    np.testing.assert_allclose(st.u[acc], chk.U[acc, 0], atol=1e-12)
+
+
+def test_zero_iterations_is_the_plain_wrapper(quad_loop):
+    s, d, x, Vc, Vo, _ = quad_loop
+    Vp = _noisy(TubeProblem.default(s, d), Vo, 0.002)
+    a = SafetyFilter(s, d).select(x, Vc, Vp)
+    b = SafetyFilter(s, d, repair=RepairConfig(iterations=0)).select(x, Vc, Vp)
+    for f in dataclasses.fields(a):
+        np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name))
+    with pytest.raises(SeqampcError, match="the repair is off"):
+        build_repair(TubeProblem.default(s, d), RepairConfig(), CONSTRAINT_TOL)
+
+
+def test_the_compiled_safe_step_repairs_as_the_numpy_filter(quad_loop):
+    """deploy's safe step with the repair (one function: repair, check, select) decides as the NumPy filter with
+    the repair, and its compiled C agrees with the virtual machine."""
+    from seqampc.deploy.filter import compile_filter, find_compiler
+
+    s, d, x, Vc, Vo, _ = quad_loop
+    Vp = _noisy(TubeProblem.default(s, d), Vo, 0.002)
+    cfg = RepairConfig(iterations=1)
+    ref = SafetyFilter(s, d, repair=cfg, repair_codegen=False).select(x, Vc, Vp)
+    vm = compile_filter(s, d, codegen=False, repair=cfg)
+    for i in range(len(x)):
+        st = vm.select(x[i], Vc[i], Vp[i])
+        assert bool(st.accepted) == bool(ref.accepted[i])
+        np.testing.assert_allclose(st.u, ref.u[i], atol=1e-9)
+    if find_compiler() is not None:
+        cc = compile_filter(s, d, repair=cfg)
+        assert cc.compiled
+        for i in range(4):
+            a, b = cc.select(x[i], Vc[i], Vp[i]), vm.select(x[i], Vc[i], Vp[i])
+            assert bool(a.accepted) == bool(b.accepted)
+            np.testing.assert_allclose(a.V_next, b.V_next, atol=1e-9)
+
+
+def test_the_repair_sees_the_rate_rows(design_cache):
+    """A problem with input-rate rows: the repair takes the previous input, and a proposal that only breaks the
+    rate row at stage 0 (its first input jumps) comes back passing the rate problem's check."""
+    from conftest import solver_warnings_ignored
+
+    systems.load_modules([str(EXAMPLES / "double_integrator.py")])
+    s = systems.make("double_integrator")
+    with solver_warnings_ignored():
+        d = design.get(s)
+    mpc = RobustNMPC(s, d, ExpertConfig(input_rate=(0.1,)), codegen=False)
+    tp = mpc.problem
+    x0, u_prev = np.array([0.2, 0.0]), np.array([0.0])  # tests/test_ocp.py's rate problem
+    r = mpc.solve(x0, u_prev=u_prev)
+    assert r.feasible
+    V = r.V.copy()
+    V[0] += 0.15  # the first input jumps by more than the rate allows
+    assert not check_decisions(s, d, x0, V, problem=tp, u_prev=u_prev, project=True).feasible
+    fn = build_repair(tp, RepairConfig(iterations=2), CONSTRAINT_TOL)
+    assert fn.name_in() == ["x", "p", "V", "u_prev"]
+    Vr = Repairer(tp, RepairConfig(iterations=2), CONSTRAINT_TOL, codegen=False)(x0, V, None, u_prev)
+    assert check_decisions(s, d, x0, Vr, problem=tp, u_prev=u_prev, project=True).feasible
+    # without a previous input there is no stage-0 rate row: the jump stands
+    Vn = Repairer(tp, RepairConfig(iterations=2), CONSTRAINT_TOL, codegen=False)(x0, V)
+    assert check_decisions(s, d, x0, Vn, problem=tp, project=True).feasible
+
+
+def test_the_evaluation_setting_keeps_old_identities():
+    """``EvalConfig.repair`` (0: off) leaves the identity of every evaluation without it as it was."""
+    from seqampc.evaluation import EvalConfig, evaluation_identity
+
+    assert "repair" not in evaluation_identity(EvalConfig(), "nowhere")["eval_config"]
+    assert evaluation_identity(EvalConfig(repair=2), "nowhere")["eval_config"]["repair"] == 2
+    with pytest.raises(SeqampcError, match="repair must be an integer >= 0"):
+        EvalConfig(repair=-1)
