@@ -146,6 +146,11 @@ def test_the_compiled_safe_step_repairs_as_the_numpy_filter(quad_loop):
         assert bool(st.accepted) == bool(ref.accepted[i])
         np.testing.assert_allclose(st.u, ref.u[i], atol=1e-9)
     if find_compiler() is not None:
+        tp = TubeProblem.default(s, d)
+        rc, rv = Repairer(tp, cfg, CONSTRAINT_TOL), Repairer(tp, cfg, CONSTRAINT_TOL, codegen=False)
+        assert rc.compiled and not rv.compiled
+        np.testing.assert_allclose(rc(x, Vp), rv(x, Vp), atol=1e-9)
+        assert np.array_equal(rc.last_best, rv.last_best)
         cc = compile_filter(s, d, repair=cfg)
         assert cc.compiled
         for i in range(4):

@@ -69,7 +69,7 @@ from seqampc.safety.gates import SX_OPS, make_gate
 from seqampc.safety.repair import RepairConfig, build_repair
 from seqampc.safety.wrapper import FilterStep
 from seqampc.systems.base import System
-from seqampc.utils.ccompile import find_compiler, load_library
+from seqampc.utils.ccompile import IEEE_FLAGS, find_compiler, load_library
 from seqampc.utils.identity import cache_root, design_artefact_hash, require_same
 
 __all__ = [
@@ -79,7 +79,6 @@ __all__ = [
     "CompiledFilter",
     "build_safe_step",
     "compile_filter",
-    "compile_function",
     "deploy_cache_dir",
     "find_compiler",
 ]
@@ -90,7 +89,7 @@ OUTPUTS = ("u", "V_next", "accepted", "state_ok", "terminal_ok", "cheaper", "can
            "candidate_cost", "cost", "stage_cost", "memory_next")
 """Output names of ``safe_step``, in order."""
 
-_CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-fno-fast-math")
+_CFLAGS = IEEE_FLAGS
 _FORMAT = 2  # bump when the meaning of the generated function changes (it also enters the cache key)
 
 
@@ -477,11 +476,10 @@ def step_from_raw(out, nu: int, copy: bool = True) -> FilterStep:
                       stage_cost=np.float64(l0.item()), memory=arr(mem).reshape(-1))
 
 
-def compile_function(fn: ca.Function, system: System, design: RobustDesign,
+def _cached_library(fn: ca.Function, system: System, design: RobustDesign,
                      directory: str | os.PathLike | None = None) -> Path | None:
-    """Generate C for ``fn`` (a function of ``system``'s safe step, e.g. :func:`seqampc.safety.repair.build_repair`)
-    and compile it into the deploy cache (``directory``; default :func:`deploy_cache_dir`), keyed like
-    :func:`compile_filter`'s libraries; None without a C compiler."""
+    """Generate C for the safe step ``fn`` and compile it into ``directory`` (default :func:`deploy_cache_dir`):
+    ``<system>-<system hash>-<design artefact hash>-v<format>``; None without a C compiler."""
     compiler = find_compiler()
     if compiler is None:
         return None
@@ -510,5 +508,5 @@ def compile_filter(system: System, design: RobustDesign, codegen: bool = True, t
             of the generated function.
     """
     fn = build_safe_step(system, design, tol, project, problem=problem, gate=gate, gamma=gamma, repair=repair)
-    library = compile_function(fn, system, design, directory) if codegen else None
+    library = _cached_library(fn, system, design, directory) if codegen else None
     return CompiledFilter(system, design, fn, library, tol, project, gate, gamma)

@@ -41,6 +41,7 @@ the typical case. ``benchmarks/repair.py`` times it against the expert's warm so
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -190,6 +191,77 @@ def _terminal(tp: TubeProblem, alg, xN, p, tol: float):
         tp.terminal_value(alg, xN, p)
 
 
+class _Graph:
+    """The symbols of one repair function and the two evaluations every phase needs: the merit of a point and
+    its stage-wise Gauss-Newton model."""
+
+    def __init__(self, tp: TubeProblem, cfg: RepairConfig, tol: float) -> None:
+        s = tp.system
+        self.tp, self.cfg, self.tol = tp, cfg, tol
+        self.N, self.nx, self.nu = tp.N, s.nx, s.nu
+        self.la = CasadiAlgebra(s)
+        self.x0, self.p = ca.MX.sym("x", s.nx), ca.MX.sym("p", s.n_p)
+        self.V = ca.MX.sym("V", tp.N, s.nu)
+        self.u_prev = ca.MX.sym("u_prev", s.nu) if tp.has_rate else None
+        # the stage-wise model's state: x_k, and with rate rows the previous input w_k too (w_{k+1} = u_k), so
+        # the rate rows, which couple two stages, are stage-local; its coordinates per stage are (state, v_k)
+        self.ns = s.nx + (s.nu if tp.has_rate else 0)
+        nz = self.ns + s.nu
+        self.sl, self.st = SensitivityAlgebra(s, nz), SensitivityAlgebra(s, s.nx)  # (x_k, (w_k,) v_k) and x_N
+        self.eye_z = ca.DM.eye(nz)
+
+    def start(self):
+        """The proposal projected as the check projects it (inputs clipped to the tightened box) ``[N nu]``."""
+        tp, la = self.tp, self.la
+        xs, us = tp.rollout(la, self.x0, [self.V[k, :].T for k in range(self.N)], self.p, tp.input_bounds())
+        return ca.vertcat(*[tp.decision(la, xk, uk) for xk, uk in zip(xs, us)])
+
+    def linearise(self, xs, vs, prev):
+        """The stage-wise Gauss-Newton model along the rollout ``xs`` of ``vs``: per stage ``(A, B, C, c, eq, g,
+        L)`` in the stage's state and ``v_k``, and ``(C, c, eq, g, L)`` of the terminal rows and cost in the
+        state at ``N``."""
+        tp, nx, ns, eye = self.tp, self.nx, self.ns, self.eye_z
+        stages = []
+        for k in range(self.N):
+            xk, vk = Sensitive(xs[k], eye[:nx, :]), Sensitive(vs[k], eye[ns:, :])
+            # w_0 = u_prev is fixed (its row is u_0 - u_0 without one: zero either way)
+            wk = None if prev[k] is None else Sensitive(prev[k], eye[nx:ns, :] * (k > 0))
+            uk, xn, rows, lk = tp.stage(self.sl, xk, vk, self.p, k, wk)
+            c = SensitivityAlgebra.cat([_scaled(viol, _scale(grp)) for grp, viol in rows])
+            nxt = ca.vertcat(xn.J, uk.J) if tp.has_rate else xn.J  # (x_{k+1}, w_{k+1} = u_k)
+            stages.append((nxt[:, :ns], nxt[:, ns:], c.J, c.v, ca.DM.zeros(c.v.numel(), 1), lk.J.T, lk.H))
+        cT, _, eqT, vf = _terminal(tp, self.st, Sensitive(xs[-1], ca.DM.eye(nx)), self.p, self.tol)
+        pad = ns - nx
+        return stages, (ca.horzcat(cT.J, ca.DM(cT.J.shape[0], pad)), cT.v, eqT,
+                        ca.vertcat(vf.J.T, ca.DM(pad, 1)), ca.diagcat(vf.H, ca.DM(pad, pad)))
+
+    def evaluate(self, v, jac: bool):
+        """The merit ``(cost, feasible, worst, phi)`` at the decision vector ``v [N nu]`` and, with ``jac``, the
+        stage-wise Gauss-Newton model."""
+        nu, cfg = self.nu, self.cfg
+        vs = [v[k * nu:(k + 1) * nu] for k in range(self.N)]
+        c, t, eq, cost, xs, prev = _pieces(self.tp, self.la, self.x0, vs, self.p, self.u_prev, self.tol)
+        ineq = 1 - eq  # constant 0/1 masks (if_else takes a scalar condition)
+        # CasADi's mmax/fmax drop NaN: a point is valid only if its rows and cost are finite (sums propagate NaN)
+        valid = ca.logic_and(_finite(ca.sum1(t) + ca.sum1(c)), _finite(cost))
+        feasible = ca.logic_and(ca.mmax(t) <= 0, valid)
+        worst = ca.if_else(valid, ca.mmax(eq * ca.fabs(c) + ineq * c), ca.inf)
+        excess = eq * c + ineq * ca.fmax(c + cfg.margin, 0)
+        merit = (cost, feasible, worst, cost + 0.5 * cfg.penalty * ca.sumsqr(excess))
+        return merit, (self.linearise(xs, vs, prev) if jac else None)
+
+
+def _keep_better(best, v, i, merit):
+    """``best = (v, iterate, cost, feasible, worst)`` updated with the point ``v`` of phase ``i``: passing beats
+    failing, then the cheaper, and of two failing ones the smaller worst violation."""
+    cost, feas, worst, _ = merit
+    b_v, b_i, b_cost, b_feas, b_worst = best
+    better = ca.if_else(feas, ca.logic_or(ca.logic_not(b_feas), cost < b_cost),
+                        ca.logic_and(ca.logic_not(b_feas), worst < b_worst))
+    return (ca.if_else(better, v, b_v), ca.if_else(better, i, b_i), ca.if_else(better, cost, b_cost),
+            ca.logic_or(b_feas, feas), ca.if_else(better, worst, b_worst))
+
+
 def build_repair(tp: TubeProblem, cfg: RepairConfig, tol: float, name: str = "repair") -> ca.Function:
     """The repair of one state's proposal as a :class:`casadi.Function` (MX graph over SX pieces)::
 
@@ -201,81 +273,21 @@ def build_repair(tp: TubeProblem, cfg: RepairConfig, tol: float, name: str = "re
     (its Gauss-Newton model). See the module docstring for the step."""
     if not cfg.active:
         raise SeqampcError("build_repair: the repair is off (iterations = 0)")
-    s = tp.system
-    N, nx, nu, n_p = tp.N, s.nx, s.nu, s.n_p
-    n = N * nu
-    la = CasadiAlgebra(s)
-    x0 = ca.MX.sym("x", nx)
-    p = ca.MX.sym("p", n_p)
-    Vin = ca.MX.sym("V", N, nu)
-    u_prev = ca.MX.sym("u_prev", nu) if tp.has_rate else None
-
-    # the stage-wise model's state: x_k, and with rate rows the previous input w_k too (w_{k+1} = u_k), so the rate
-    # rows, which couple two stages, are stage-local; its coordinates per stage are (state, v_k)
-    ns = nx + (nu if tp.has_rate else 0)
-    nz = ns + nu
-    sl, st = SensitivityAlgebra(s, nz), SensitivityAlgebra(s, nx)  # local coordinates (x_k, (w_k,) v_k) and x_N
-    eye_z = ca.DM.eye(nz)
-
-    def linearise(xs, vs, prev):
-        """The stage-wise Gauss-Newton model along the rollout ``xs`` of ``vs``: per stage ``(A, B, C, c, eq, g,
-        L)`` in the stage's state and ``v_k``, and ``(C, c, eq, g, L)`` of the terminal rows and cost in the
-        state at ``N``."""
-        stages = []
-        for k in range(N):
-            xk = Sensitive(xs[k], eye_z[:nx, :])
-            vk = Sensitive(vs[k], eye_z[ns:, :])
-            # w_0 = u_prev is fixed (its row is u_0 - u_0 without one: zero either way)
-            wk = None if prev[k] is None else Sensitive(prev[k], eye_z[nx:ns, :] * (k > 0))
-            uk, xn, rows, lk = tp.stage(sl, xk, vk, p, k, wk)
-            c = SensitivityAlgebra.cat([_scaled(viol, _scale(grp)) for grp, viol in rows])
-            nxt = ca.vertcat(xn.J, uk.J) if tp.has_rate else xn.J  # (x_{k+1}, w_{k+1} = u_k)
-            stages.append((nxt[:, :ns], nxt[:, ns:], c.J, c.v, ca.DM.zeros(c.v.numel(), 1), lk.J.T, lk.H))
-        cT, _, eqT, vf = _terminal(tp, st, Sensitive(xs[-1], ca.DM.eye(nx)), p, tol)
-        pad = ns - nx
-        return stages, (ca.horzcat(cT.J, ca.DM(cT.J.shape[0], pad)), cT.v, eqT,
-                        ca.vertcat(vf.J.T, ca.DM(pad, 1)), ca.diagcat(vf.H, ca.DM(pad, pad)))
-
-    def evaluate(v, jac: bool):
-        """The merit ``(cost, feasible, worst, phi)`` at the decision vector ``v [n]`` and, with ``jac``, the
-        stage-wise Gauss-Newton model."""
-        vs = [v[k * nu:(k + 1) * nu] for k in range(N)]
-        c, t, eq, cost, xs, prev = _pieces(tp, la, x0, vs, p, u_prev, tol)
-        ineq = 1 - eq  # constant 0/1 masks (if_else takes a scalar condition)
-        # CasADi's mmax/fmax drop NaN: a point is valid only if its rows and cost are finite (sums propagate NaN)
-        valid = ca.logic_and(_finite(ca.sum1(t) + ca.sum1(c)), _finite(cost))
-        feasible = ca.logic_and(ca.mmax(t) <= 0, valid)
-        worst = ca.if_else(valid, ca.mmax(eq * ca.fabs(c) + ineq * c), ca.inf)
-        excess = eq * c + ineq * ca.fmax(c + cfg.margin, 0)
-        merit = (cost, feasible, worst, cost + 0.5 * cfg.penalty * ca.sumsqr(excess))
-        return merit, (linearise(xs, vs, prev) if jac else None)
-
-    # the start: the proposal projected as the check projects it (inputs clipped to the tightened box)
-    xs, us = tp.rollout(la, x0, [Vin[k, :].T for k in range(N)], p, tp.input_bounds())
-    v = ca.vertcat(*[tp.decision(la, xk, uk) for xk, uk in zip(xs, us)])
-    merit, model_ = evaluate(v, jac=True)
-    best = (v, ca.MX(0), *merit[:3])  # (v, iterate, cost, feasible, worst)
-
-    def keep_better(best, v, i, merit):
-        cost, feas, worst, _ = merit
-        b_v, b_i, b_cost, b_feas, b_worst = best
-        better = ca.if_else(feas, ca.logic_or(ca.logic_not(b_feas), cost < b_cost),
-                            ca.logic_and(ca.logic_not(b_feas), worst < b_worst))
-        return (ca.if_else(better, v, b_v), ca.if_else(better, i, b_i), ca.if_else(better, cost, b_cost),
-                ca.logic_or(b_feas, feas), ca.if_else(better, worst, b_worst))
-
+    g = _Graph(tp, cfg, tol)
+    v = g.start()
+    merit, model_ = g.evaluate(v, jac=True)
+    best = (v, ca.MX(0), *merit[:3])
     # the schedule: each iteration is a Gauss-Newton step on the penalised problem (cost and rows, with the
     # fixed backtracking), then `projections` restoration steps (rows only: the minimum-norm correction onto the
     # linearised rows), each at a fresh linearisation; every point evaluated competes for the output
     phases = [kind for _ in range(cfg.iterations) for kind in ["step"] + ["project"] * cfg.projections]
     for i, kind in enumerate(phases, start=1):
-        step, alphas = _riccati_step(model_, cfg, ns, nu, kind == "project"), \
-            (cfg.step_sizes if kind == "step" else (1.0,))
+        step = _riccati_step(model_, cfg, g.ns, g.nu, kind == "project")
         trial_v, trial_phi = None, None
-        for alpha in alphas:
+        for alpha in (cfg.step_sizes if kind == "step" else (1.0,)):
             vt = v + alpha * step
-            mt, _ = evaluate(vt, jac=False)
-            best = keep_better(best, vt, i, mt)
+            mt, _ = g.evaluate(vt, jac=False)
+            best = _keep_better(best, vt, i, mt)
             if trial_v is None:
                 trial_v, trial_phi = vt, mt[3]
             else:
@@ -283,13 +295,13 @@ def build_repair(tp: TubeProblem, cfg: RepairConfig, tol: float, name: str = "re
                 trial_v, trial_phi = ca.if_else(lower, vt, trial_v), ca.if_else(lower, mt[3], trial_phi)
         v = trial_v
         if i < len(phases):
-            _, model_ = evaluate(v, jac=True)
+            _, model_ = g.evaluate(v, jac=True)
     best_v, best_i, best_cost, _, best_worst = best
-    finite = _finite(ca.sum1(ca.sum2(ca.fabs(Vin))))
-    V_out = ca.if_else(finite, ca.reshape(best_v, nu, N).T, Vin)
-    ins, names = [x0, p, Vin], list(REPAIR_INPUTS)
+    finite = _finite(ca.sum1(ca.sum2(ca.fabs(g.V))))
+    V_out = ca.if_else(finite, ca.reshape(best_v, g.nu, g.N).T, g.V)
+    ins, names = [g.x0, g.p, g.V], list(REPAIR_INPUTS)
     if tp.has_rate:
-        ins, names = ins + [u_prev], names + ["u_prev"]
+        ins, names = ins + [g.u_prev], names + ["u_prev"]
     return ca.Function(name, ins, [V_out, ca.if_else(finite, best_i, 0), best_cost, best_worst], names,
                        list(REPAIR_OUTPUTS))
 
@@ -347,6 +359,26 @@ def _riccati_step(model_, cfg: RepairConfig, nx: int, nu: int, project: bool):
     return ca.vertcat(*[z[nx:] for z in dz])
 
 
+def _compile(fn: ca.Function, tp: TubeProblem) -> Path | None:
+    """``fn`` compiled to C into the deploy cache (keyed like the compiled filter's libraries, and by the hash of
+    the generated source); None without a C compiler."""
+    from seqampc.utils.ccompile import IEEE_FLAGS, find_compiler, load_library
+    from seqampc.utils.identity import cache_root, design_artefact_hash
+
+    compiler = find_compiler()
+    if compiler is None:
+        return None
+    s = tp.system
+    directory = cache_root("deploy") / f"{s.name}-{s.config_hash()}-{design_artefact_hash(tp.design)}-repair"
+
+    def load(so: Path) -> Path:
+        ca.external(fn.name(), str(so))  # a library that does not load is rebuilt once (load_library)
+        return so
+
+    return load_library([fn], directory, fn.name(), compiler, IEEE_FLAGS,
+                        "Repairer(..., codegen=False) evaluates it on the CasADi virtual machine instead", load)
+
+
 class Repairer:
     """The repair of a batch of proposals: ``repairer(x [..., nx], V [..., N, nu], p, u_prev) -> V [..., N, nu]``
     (the :func:`build_repair` function, compiled to C and cached when a compiler is found, else evaluated by
@@ -357,9 +389,7 @@ class Repairer:
         self.function = build_repair(tp, cfg, tol)
         self.compiled = False
         if codegen:
-            from seqampc.deploy.filter import compile_function
-
-            lib = compile_function(self.function, tp.system, tp.design)
+            lib = _compile(self.function, tp)
             if lib is not None:
                 self.function = ca.external(self.function.name(), str(lib))
                 self.compiled = True

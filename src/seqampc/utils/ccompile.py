@@ -1,6 +1,7 @@
 """C compilation of CasADi functions into cached shared libraries.
 
-Used by the compiled safety filter (:func:`seqampc.deploy.compile_filter`) and the expert's compiled model step
+Used by the compiled safety filter (:func:`seqampc.deploy.compile_filter`), the repair step
+(:class:`seqampc.safety.repair.Repairer`) and the expert's compiled model step
 (:func:`seqampc.expert.codegen.compiled_step`). A library is named by the SHA-256 of its generated source, the
 flags and the compiler, so a changed function gives a new library and an existing one is loaded, not rebuilt;
 one process compiles a given library at a time (file lock) and publishes it atomically, with the SHA-256 of its
@@ -22,7 +23,11 @@ from pathlib import Path
 
 from seqampc.errors import SeqampcError
 
-__all__ = ["cache_error", "compile_library", "find_compiler", "load_library"]
+__all__ = ["IEEE_FLAGS", "cache_error", "compile_library", "find_compiler", "load_library"]
+
+IEEE_FLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-fno-fast-math")
+"""Flags of the safety step's libraries (the compiled filter, the repair): no fast-math, IEEE NaN/inf semantics
+are needed."""
 
 
 def find_compiler() -> str | None:
