@@ -193,3 +193,31 @@ def test_the_evaluation_setting_keeps_old_identities():
     assert evaluation_identity(EvalConfig(repair=2), "nowhere")["eval_config"]["repair"] == 2
     with pytest.raises(SeqampcError, match="repair must be an integer >= 0"):
         EvalConfig(repair=-1)
+
+
+def test_the_deployed_controller_runs_the_repair(quad_loop):
+    """``DeployedController`` on ``compile_filter(..., repair=)`` runs the same closed loop as ``SafeController``
+    on ``SafetyFilter(..., repair=)``: one loop, the repair inside the step, every applied input the same."""
+    from seqampc import deploy
+    from seqampc.safety import SafeController
+
+    s, d, x, Vc, Vo, _ = quad_loop
+    tp = TubeProblem.default(s, d)
+    cfg = RepairConfig(iterations=1)
+    noisy = lambda V, k: _noisy(tp, V, 0.002, seed=k)  # noqa: E731
+    step = [0]
+    ref = SafeController(SafetyFilter(s, d, repair=cfg, repair_codegen=False),
+                         lambda x, p: noisy(Vo[step[0]] if step[0] == 0 else ref.candidate, step[0]))
+    dep = deploy.DeployedController(deploy.compile_filter(s, d, codegen=False, repair=cfg),
+                                    lambda x, p: noisy(Vo[step[0]] if step[0] == 0 else dep.candidate, step[0]))
+    ref.reset(Vc[0])
+    dep.reset(Vc[0])
+    xr = xd = x[0]
+    accepted = []
+    for step[0] in range(4):
+        ur, ud = ref(xr), dep(xd)
+        np.testing.assert_allclose(ud, ur, rtol=1e-9, atol=1e-10)
+        assert dep.accepted == bool(ref.last.accepted)
+        accepted.append(dep.accepted)
+        xr, xd = s.step(xr, ur), s.step(xd, ud)
+    assert any(accepted)
