@@ -58,6 +58,13 @@ def test_a_bad_repair_config_is_one_line(field, value, match):
     assert not RepairConfig().active and RepairConfig(iterations=1).active
 
 
+def test_a_wrong_shape_is_one_line(quad_loop):
+    s, d, x, Vc, Vo, _ = quad_loop
+    rep = Repairer(TubeProblem.default(s, d), RepairConfig(iterations=1), CONSTRAINT_TOL, codegen=False)
+    with pytest.raises(SeqampcError, match=r"V \(\.\.\., 10, 3\)"):
+        rep(x, Vo[..., :2])
+
+
 def test_the_repair_restores_perturbed_expert_solutions(quad_loop):
     """Proposals 0.2% of each input's range away from the expert's optimum: most fail a row (the terminal set is
     steep), two repair iterations make Algorithm 1 accept nearly all, at a cost within 0.5% of the optimum, and

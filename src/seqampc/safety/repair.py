@@ -405,9 +405,17 @@ class Repairer:
         return self._maps[B]
 
     def __call__(self, x, V, p=None, u_prev=None) -> np.ndarray:
+        """The repaired decisions ``[..., N, nu]`` of proposals ``V [..., N, nu]`` at states ``x [..., nx]``
+        (``p [..., n_p]`` for systems with scenarios; ``u_prev [..., nu]``: the previously applied inputs of a
+        problem with rate rows, None or NaN for none)."""
         s, N = self.problem.system, self.problem.N
         x = np.asarray(x, dtype=float)
         V = np.asarray(V, dtype=float)
+        if x.shape[-1:] != (s.nx,) or V.shape[-2:] != (N, s.nu):
+            raise SeqampcError(f"repair: x must have shape (..., {s.nx}) and V (..., {N}, {s.nu}); got {x.shape} "
+                               f"and {V.shape}")
+        if s.n_p and p is None:
+            raise SeqampcError(f"repair: {s.name} needs scenario parameters p of shape (..., {s.n_p})")
         batch = np.broadcast_shapes(x.shape[:-1], V.shape[:-2])
         B = int(np.prod(batch))
         xb = np.broadcast_to(x, batch + (s.nx,)).reshape(B, s.nx)
