@@ -158,16 +158,22 @@ def _tube_lmi(system, cfg: DesignConfig, rho_lmi, A, B, rows, Bd_grid, eps):
             w = (Sxi @ Bi @ dv).reshape(nx, 1)
             cons.append(cp.bmat([[cp.reshape(gamma, (1, 1), order="C"), w.T], [w, X]]) >> 0)
     prob = cp.Problem(cp.Minimize(gamma), cons)
-    res = _solve(prob, cfg)
+    return _metric_and_gain(_solve(prob, cfg), X, Y, Sxi, Su)
+
+
+def _metric_and_gain(res, X, Y, Sxi, Su):
+    """``(P, K, res)`` of a solved ``X = P~^-1``, ``Y = K~ X`` LMI in the scaled coordinates (``Sxi``, ``Su``: the
+    state's inverse scaling and the input's scaling): ``P = Sxi X^-1 Sxi`` (symmetrised), ``K = Su Y X^-1 Sxi``;
+    ``(None, None, res)`` when the solver gave no usable ``X`` (not optimal, not finite, not positive
+    definite)."""
     if res.status not in ("optimal", "optimal_inaccurate") or X.value is None or Y.value is None:
         return None, None, res
     Xv = 0.5 * (X.value + X.value.T)
     if not np.all(np.isfinite(Xv)) or np.min(np.linalg.eigvalsh(Xv)) <= 0:
         return None, None, res
     Pt = np.linalg.inv(Xv)
-    P_delta = Sxi @ Pt @ Sxi
-    K = Su @ (Y.value @ Pt) @ Sxi
-    return 0.5 * (P_delta + P_delta.T), K, res
+    P = Sxi @ Pt @ Sxi
+    return 0.5 * (P + P.T), Su @ (Y.value @ Pt) @ Sxi, res
 
 
 def _rows_for_lmi(system, gx, gu, scale, max_rows: int = 8):
@@ -252,15 +258,7 @@ def _terminal_lmi(system, cfg: DesignConfig, A, B, backoff: float, scaling: str)
         ])
         cons.append(0.5 * (M + M.T) >> d * np.eye(3 * nx + nu))
     prob = cp.Problem(cp.Maximize(cp.log_det(X)), cons)
-    res = _solve(prob, cfg)
-    if res.status not in ("optimal", "optimal_inaccurate") or X.value is None or Y.value is None:
-        return None, None, res
-    Xv = 0.5 * (X.value + X.value.T)
-    if not np.all(np.isfinite(Xv)) or np.min(np.linalg.eigvalsh(Xv)) <= 0:
-        return None, None, res
-    Pt = np.linalg.inv(Xv)
-    P = Sxi @ Pt @ Sxi
-    return 0.5 * (P + P.T), Su @ (Y.value @ Pt) @ Sxi, res
+    return _metric_and_gain(_solve(prob, cfg), X, Y, Sxi, Su)
 
 
 def _terminal_certificate(system, P, K_f, A, B) -> float:
