@@ -21,7 +21,8 @@ ablation's). For each noise level and each configuration:
 Configurations: ``none`` (the paper's wrapper), ``repair k`` (:class:`seqampc.safety.repair.RepairConfig` with
 ``iterations = k``, the other fields at their defaults) and ``RTI`` (one Gauss-Newton iteration from the shifted
 candidate instead of the proposal: a real-time iteration of the same OCP, timed as a reference). Writes
-benchmarks/results/repair.{md,json}.
+benchmarks/results/repair.{md,json}; with ``--damping d1 d2 ...`` (``repair k (damping d)`` rows)
+benchmarks/results/repair_damping.{md,json}. The closed loop of a trained policy: ``benchmarks/repair_closed_loop.py``.
 """
 
 from __future__ import annotations
@@ -96,8 +97,11 @@ def run_system(name, args, rng):
     visits = [v for v in visits if v[3].feasible]
     warm_ms = float(np.median(warm_t) * 1e3)
     print(f"  {name}: {len(visits)} states, expert warm solve median {warm_ms:.2f} ms")
-    configs = [("none", None, False)] + [(f"repair {k}", RepairConfig(iterations=k), False) for k in args.k] + \
-              [("RTI", RepairConfig(iterations=1), True)]
+    dampings = args.damping or [RepairConfig.damping]
+    named = len(dampings) > 1 or dampings[0] != RepairConfig.damping  # the damping in the name when it varies
+    configs = [("none", None, False)] + [
+        (f"repair {k}" + (f" (damping {dmp:g})" if named else ""), RepairConfig(iterations=k, damping=dmp), False)
+        for dmp in dampings for k in args.k] + [("RTI", RepairConfig(iterations=1), True)]
     rows = []
     for cname, cfg, rti in configs:
         t_build = time.perf_counter()
@@ -146,6 +150,8 @@ def main() -> int:
     ap.add_argument("--noise", type=float, nargs="+", default=[0.002, 0.01],
                     help="noise std as a fraction of each input's tightened range")
     ap.add_argument("--k", type=int, nargs="+", default=[1, 2, 3], help="repair iterations to compare")
+    ap.add_argument("--damping", type=float, nargs="+", default=None,
+                    help="RepairConfig.damping values to compare (default: its default)")
     ap.add_argument("--quad-scale", type=float, default=0.3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="one start, three steps, one draw, k = 1")
@@ -161,7 +167,9 @@ def main() -> int:
     note = (f"\nSynthetic proposals: the expert's optimum plus i.i.d. noise (module docstring); candidate: the "
             f"shifted previous expert solution; strict gate. Repair defaults: {RepairConfig(iterations=1)}. "
             f"Wall time {time.perf_counter() - t0:.0f} s, seed {args.seed}.")
-    write_results("repair", tab + "\n" + note, {"rows": rows, "args": vars(args)})
+    # a damping comparison is its own result (benchmarks/results/repair_damping.md), not the defaults' table
+    write_results("repair_damping" if args.damping else "repair", tab + "\n" + note,
+                  {"rows": rows, "args": vars(args)})
     return 0
 
 

@@ -43,6 +43,11 @@ def compute() -> dict:
                     ec = st.eval_config(seed, progress=False, protocol=protocol, improved=imp)
                     key = f"evaluate s{seed} {protocol}{' improved' if imp else ''}"
                     h[key] = stable_hash(evaluation_identity(ec, Path("/nonexistent"))["eval_config"])
+                for k in st.repair:  # the repair evaluations (issue #28), plain and improved Seq-AMPC
+                    for imp in (False, True):
+                        ec = st.eval_config(seed, progress=False, improved=imp, repair=k)
+                        key = f"evaluate s{seed} paper{' improved' if imp else ''} repair{k}"
+                        h[key] = stable_hash(evaluation_identity(ec, Path("/nonexistent"))["eval_config"])
             per[st.system] = h
         out[name] = per
     return out

@@ -196,10 +196,78 @@ def test_the_evaluation_setting_keeps_old_identities():
     """``EvalConfig.repair`` (0: off) leaves the identity of every evaluation without it as it was."""
     from seqampc.evaluation import EvalConfig, evaluation_identity
 
-    assert "repair" not in evaluation_identity(EvalConfig(), "nowhere")["eval_config"]
-    assert evaluation_identity(EvalConfig(repair=2), "nowhere")["eval_config"]["repair"] == 2
+    assert not {"repair", "repair_settings", "step_timing"} & set(evaluation_identity(EvalConfig(), "nowhere")
+                                                                 ["eval_config"])
+    ident = evaluation_identity(EvalConfig(repair=2, step_timing=3), "nowhere")["eval_config"]
+    assert ident["repair"] == 2 and ident["step_timing"] == 3
+    # the repair's other settings are part of the identity: a changed RepairConfig default is another method
+    assert ident["repair_settings"] == RepairConfig(iterations=2).to_dict()
+    assert ident["repair_settings"]["step_sizes"] == list(RepairConfig.step_sizes)  # JSON, as stored
     with pytest.raises(SeqampcError, match="repair must be an integer >= 0"):
         EvalConfig(repair=-1)
+
+
+def test_an_evaluation_repaired_with_other_settings_is_not_current(tmp_path):
+    """``metrics.json`` stores the resolved repair settings; an evaluation whose stored settings differ from
+    today's RepairConfig (a changed default) is not current, while a stored one without repair stays current."""
+    import json
+
+    from seqampc.artefacts import EvaluationArtefact
+    from seqampc.evaluation import EvalConfig, evaluation_identity
+
+    cfg = EvalConfig(repair=1)
+    ident = evaluation_identity(cfg, tmp_path / "run")
+    stored = {"schema": 1, "eval_config": dict(ident["eval_config"])}
+    (tmp_path / "metrics.json").write_text(json.dumps(stored))
+    assert EvaluationArtefact.open(tmp_path).differs(ident) == ["run"]  # (no run.json here): only the run differs
+    stored["eval_config"]["repair_settings"] = dict(stored["eval_config"]["repair_settings"], projections=7)
+    (tmp_path / "metrics.json").write_text(json.dumps(stored))
+    assert "eval_config.repair_settings.projections" in EvaluationArtefact.open(tmp_path).differs(ident)
+    with pytest.raises(SeqampcError, match=r"step_timing must be an integer in \[0, rollouts=10\]"):
+        EvalConfig(rollouts=10, expert_rollouts=2, step_timing=11)
+
+
+def test_the_benchmarks_default_row_is_the_default():
+    """``benchmarks/repair_closed_loop.py`` names the row of RepairConfig's defaults; they stay in step."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("rcl", Path(__file__).resolve().parents[1] / "benchmarks"
+                                                  / "repair_closed_loop.py")
+    src = spec.loader.get_data(spec.origin).decode()
+    # the module runs single_thread() on import: read its CONFIGS without importing it
+    import ast
+
+    tree = ast.parse(src)
+    values = {t.id: ast.literal_eval(node.value) for node in tree.body if isinstance(node, ast.Assign)
+              for t in node.targets if isinstance(t, ast.Name) and t.id in ("CONFIGS", "DEFAULTS")}
+    fields = values["CONFIGS"][values["DEFAULTS"]]
+    assert RepairConfig(**fields) == RepairConfig(iterations=1)
+
+
+def test_the_deployed_step_is_timed_along_a_closed_loop(quad_loop, get_design):
+    """``time_steps``: every piece timed at every step of every rollout (the expert's warm solves after its first),
+    the fastest repeat never slower than the first call, a control step the policy plus the safe step, and the
+    timed closed loop the deployed controller's (its accepted share matches a plain rerun)."""
+    from seqampc import policies
+    from seqampc.evaluation.step_timing import PIECES, time_steps
+
+    s, d, x, Vc, _, _ = quad_loop
+    K = np.array(d.K_delta)
+    policy = policies.Policy(policies.make("mlp", s, K_delta=K), s, K)  # untrained: the timing
+    # does not depend on the weights
+    R, T = 2, 3
+    out = time_steps(policy, d, x[:R], Vc[:R], None, T, tol=CONSTRAINT_TOL, repair=RepairConfig(iterations=1),
+                     expert=RobustNMPC(s, d, codegen=False), repeats=2, codegen=False)
+    assert (out["rollouts"], out["steps"], out["repeats"], out["threads"]) == (R, T, 2, 1) and not out["compiled"]
+    for k in PIECES:
+        piece = out[k]
+        assert piece["n"] == (R * (T - 1) if k == "expert_warm" else R * T), k
+        assert 0 < piece["median_ms"] <= piece["p99_ms"] <= piece["max_ms"], k
+        assert piece["max_min_ms"] <= piece["max_ms"] + 1e-9, k
+    assert out["step"]["max_ms"] <= out["policy"]["max_ms"] + out["safe_step"]["max_ms"] + 1e-9
+    assert 0.0 <= out["accepted_pct"] <= 100.0
+    with pytest.raises(SeqampcError, match="repeats must be an integer >= 1"):
+        time_steps(policy, d, x[:1], Vc[:1], None, 1, tol=CONSTRAINT_TOL, repeats=0)
 
 
 def test_the_deployed_controller_runs_the_repair(quad_loop):

@@ -377,3 +377,59 @@ def test_a_progress_snapshot_copies_the_finished_work_and_counts_the_stages(tiny
     (tmp_path / "partial" / "stages.json").write_text(_json.dumps(rows[:3]))
     want = 3 + (0 if any(r["stage"].endswith(": design") for r in rows[:3]) else 1)  # (a cached design: no row)
     assert f"**{want} of {n} stages done**" in exp.progress(tmp_path / "partial", snap)
+
+
+@pytest.mark.slow
+def test_repair_evaluations_are_study_stages_with_their_own_rows(tiny_study, tmp_path_factory, monkeypatch):
+    """``SystemStudy.repair``: Seq-AMPC on the full set and the improved controller are also evaluated with the
+    repair step (``<run>_repair<k>``, paper protocol, the improved run with its gate), each with timed steps;
+    nothing else reruns; the plan names them; the report labels them and renders Table 6 beside the runs
+    without repair."""
+    import dataclasses
+    import shutil
+
+    from seqampc.evaluation.report import build_report
+    from seqampc.study import plan_stages, run_study
+
+    monkeypatch.setattr("seqampc.utils.ccompile.find_compiler", lambda: None)  # the SX virtual machine: fast
+    monkeypatch.setattr("seqampc.deploy.filter.find_compiler", lambda: None)
+    src, _, _ = tiny_study
+    out = tmp_path_factory.mktemp("study_second_repair")
+    for sub in ("data", "runs", "eval"):
+        shutil.copytree(src / sub, out / sub)
+    shutil.copy2(src / "study.json", out / "study.json")
+    cfg = _tiny()
+    cfg = dataclasses.replace(cfg, systems=(dataclasses.replace(cfg.systems[0], repair=(1,), repair_timing=1),))
+    logs: list[str] = []
+    res = run_study(cfg, out, device="cpu", progress=False, log=logs.append)
+    sys_ = "kinematic_vehicle"
+    stages = [line[len("[stage] "):] for line in logs if line.startswith("[stage]")]
+    assert stages == [f"{sys_}: evaluate rnn_s0_repair1", f"{sys_}: evaluate rnn_improved_s0_repair1", "report"]
+    assert plan_stages(cfg) == _stage_names(logs)
+    ev = out / "eval" / sys_
+    plain, imp = (json.loads((ev / n / "metrics.json").read_text()) for n in ("rnn_s0", "rnn_improved_s0"))
+    for name, base, gate in (("rnn_s0_repair1", plain, "strict"), ("rnn_improved_s0_repair1", imp, "decrease")):
+        m = json.loads((ev / name / "metrics.json").read_text())
+        assert m["run_identity"] == base["run_identity"] and m["protocol"]["name"] == "paper"
+        assert m["protocol"]["gate"] == gate and m["eval_config"]["repair"] == 1
+        assert m["eval_config"]["repair_settings"]["iterations"] == 1
+        assert m["closed_loop"]["wrapped_safe_pct"] == 100.0 == m["closed_loop_disturbed"]["wrapped_safe_pct"]
+        st = m["step_timing"]
+        assert st["rollouts"] == 1 and st["safe_step"]["n"] == st["steps"] and not st["compiled"]
+        assert st["worst_safe_step_of_expert_median_pct"] > 0
+    assert [e.name for e in res.evaluations][-2:] == ["rnn_improved_s0_anchor", "rnn_improved_s0_repair1"]
+    rep = build_report(res.evaluations, out / "REPORT2.md")
+    text = rep.path.read_text()
+    t6 = text.partition("## Table 6: the repair step")[2].partition("\n## ")[0]
+    rows = [r for r in t6.splitlines() if r.startswith("| ST-Vehicle Kinematic")]
+    labels = [r.split(" | ")[1] for r in rows]
+    base, repaired = "Seq-AMPC (RNN)", "Safe Seq-AMPC + repair (1) (RNN; not the paper's method)"
+    gated = "Safe Seq-AMPC + feasibility_weight 1, gate decrease (gamma 0.1)"
+    assert labels == [base, base, repaired, repaired, f"{gated} (RNN; not the paper's method)",
+                      f"{gated} (RNN; not the paper's method)", f"{gated}, repair (1) (RNN; not the paper's method)",
+                      f"{gated}, repair (1) (RNN; not the paper's method)"]  # nominal and disturbed, base first
+    nominal_repaired = rows[2].split(" | ")
+    assert nominal_repaired[5] == "nominal" and "—" not in nominal_repaired[14:19]  # its timing cells
+    again: list[str] = []
+    run_study(cfg, out, device="cpu", progress=False, write_report=False, log=again.append)
+    assert [line for line in again if line.startswith("[stage]")] == []

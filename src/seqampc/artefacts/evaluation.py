@@ -6,9 +6,11 @@ Layout ``schema`` :data:`SCHEMA`. Its identity fields are ``eval_config`` (the s
 (:attr:`EvaluationArtefact.eval_config`; :attr:`~EvaluationArtefact.metrics` stays what the file holds):
 
 * no ``gate`` / ``gamma`` (before the cost gate was recorded): the strict gate, ``gamma = 1``;
-* no ``protocol`` / ``first_candidate`` (before the anchor protocol) or ``repair`` (before the repair step):
-  :data:`OMITTED_DEFAULTS`, the paper protocol, its first candidate and no repair (which
-  :func:`evaluation_identity` leaves out too, so such an evaluation keeps the identity it always had);
+* no ``protocol`` / ``first_candidate`` (before the anchor protocol), ``repair`` (before the repair step) or
+  ``step_timing`` (before the deployed step was timed): :data:`OMITTED_DEFAULTS`, the paper protocol, its first
+  candidate, no repair and no timing (which :func:`evaluation_identity` leaves out too, so such an evaluation
+  keeps the identity it always had). An evaluation with a repair also records its resolved settings,
+  ``repair_settings`` (:meth:`seqampc.safety.repair.RepairConfig.to_dict`), which are part of its identity;
 * no ``run_identity`` (before it was recorded): the evaluated run is recognised by its ``n_train`` and
   ``best_val_loss`` (``metrics["training"]`` against ``run.json``).
 """
@@ -27,7 +29,7 @@ __all__ = ["OMITTED_DEFAULTS", "SCHEMA", "EvaluationArtefact", "evaluation_ident
 SCHEMA = 1
 """``metrics.json["schema"]`` (``seqampc.evaluation.records.METRICS_SCHEMA`` is this constant: the typed reading of the
 metrics that the report uses, ``records.read_record``, builds on this record's layer)."""
-OMITTED_DEFAULTS = {"protocol": "paper", "first_candidate": "auto", "repair": 0}
+OMITTED_DEFAULTS = {"protocol": "paper", "first_candidate": "auto", "repair": 0, "step_timing": 0}
 """Evaluation settings added after evaluations were first stored: :func:`evaluation_identity` leaves them out at
 these values, and the record reads metrics without them as these."""
 _LEGACY_GATE = {"gate": "strict", "gamma": 1.0}
@@ -47,6 +49,10 @@ def evaluation_identity(cfg, run_dir) -> dict:
         run = None
     want = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "progress" and v is not None
             and not (k in OMITTED_DEFAULTS and v == OMITTED_DEFAULTS[k])}
+    if cfg.repair:  # the repair's other settings are RepairConfig defaults: a changed default is another method
+        from seqampc.safety.repair import RepairConfig
+
+        want["repair_settings"] = RepairConfig(iterations=cfg.repair).to_dict()
     return {"eval_config": want, "run": run}
 
 

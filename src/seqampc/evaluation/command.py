@@ -2,7 +2,7 @@
 
     seqampc evaluate --run RUN --data TEST --out EVAL [--rollouts R] [--open-loop-points M] [--disturbance]
                      [--duration S] [--expert-rollouts K] [--seed S] [--gate G] [--gamma F] [--repair K]
-                     [--protocol paper|anchor] [--first-candidate C] [--no-figures] [--threads N] [--quiet]
+                     [--step-timing R] [--protocol paper|anchor] [--first-candidate C] [--no-figures] [--threads N] [--quiet]
     seqampc report EVAL [EVAL ...] --out REPORT.md
 """
 
@@ -13,8 +13,8 @@ from seqampc.utils.log import to_stderr
 
 EVAL_CONFIG = "seqampc.evaluation.evaluate:EvalConfig"
 EVAL_FIELDS = ("rollouts", "open_loop_points", "duration", "disturbance", "disturbance_bound", "expert_rollouts",
-               "seed", "naive_saturation", "project_inputs", "gate", "gamma", "repair", "protocol", "first_candidate",
-               "figures")
+               "seed", "naive_saturation", "project_inputs", "gate", "gamma", "repair", "step_timing", "protocol",
+               "first_candidate", "figures")
 """The :class:`~seqampc.evaluation.EvalConfig` fields ``seqampc evaluate`` takes as options (flag, type, default
 and help from the dataclass: :mod:`seqampc.utils.cli_fields`)."""
 EVAL_FLAGS = {"disturbance_bound": "--eps", "naive_saturation": "--no-saturation",

@@ -36,7 +36,12 @@ the per-step rate, for ``anchor``)}, ``protocol`` {``name`` (``paper``/``anchor`
 (``tightened``/``untightened``), ``check_kinds``, ``first_candidate``, ``intervention``, ``test_preset``}
 (:func:`protocol_settings`; a metrics file without it is ``paper``), ``content`` {``design_hash``, ``test`` (the test
 set's ``Dataset.content_record()``: path, manifest hash, content hash, size), ``run`` (the run's ``run.json``
-``content``: its design and training/validation data, None for runs trained before it was recorded)}.
+``content``: its design and training/validation data, None for runs trained before it was recorded)}; with
+``step_timing`` > 0 ``step_timing`` {``rollouts``, ``steps``, ``repeats``, ``compiled``, ``threads``,
+``accepted_pct``, per piece ``step`` / ``policy`` / ``safe_step`` / ``check`` / ``rti`` / ``expert_warm`` {``n``,
+``median_ms``, ``p99_ms``, ``max_ms``, ``max_min_ms``, ``median_min_ms``},
+``worst_safe_step_of_expert_median_pct``} (:mod:`seqampc.evaluation.step_timing`); with ``repair`` > 0
+``eval_config.repair_settings`` (the resolved :class:`~seqampc.safety.repair.RepairConfig`).
 """
 
 from __future__ import annotations
@@ -144,6 +149,11 @@ class EvalConfig:
     """Repair iterations k of the safety wrapper: k Gauss-Newton iterations on the tightened OCP from each proposal
     before the check (seqampc.safety.repair; 0: off, the paper's wrapper). The check and the gate decide on the
     repaired proposal, so safety is unchanged."""
+    step_timing: int = 0
+    """Rollouts (a prefix of the closed-loop ones, nominal plant) rerun one state at a time through the deployed
+    controller to time each control step (seqampc.evaluation.step_timing: policy forward, the compiled safe step
+    with its repair, the check alone, one real-time iteration and the expert's warm solve; median, p99, max);
+    0: not timed."""
     first_candidate: str = "auto"
     """First candidate of a wrapped rollout: auto (the protocol's), shifted (post-action state of the stored
     expert solution, shifted), unshifted (the test state with the stored solution itself) or proposal (the test
@@ -188,6 +198,10 @@ class EvalConfig:
         check_gate(self.gate, self.gamma)
         if isinstance(self.repair, bool) or not (isinstance(self.repair, int) and self.repair >= 0):
             raise SeqampcError(f"repair must be an integer >= 0 (Gauss-Newton iterations; 0: off); got {self.repair!r}")
+        if isinstance(self.step_timing, bool) or not (isinstance(self.step_timing, int)
+                                                      and 0 <= self.step_timing <= self.rollouts):
+            raise SeqampcError(f"step_timing must be an integer in [0, rollouts={self.rollouts}] (rollouts timed one "
+                               f"state at a time; 0: off); got {self.step_timing!r}")
         for f in ("examples", "seed"):  # a seed seeds numpy's generators, which refuse negative ones
             if not (isinstance(getattr(self, f), int) and getattr(self, f) >= 0):
                 raise SeqampcError(f"{f} must be an integer >= 0; got {getattr(self, f)!r}")
@@ -318,8 +332,7 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
     proto = protocol_settings(cfg, s)
     problem = TubeProblem.anchor(s, design) if cfg.protocol == "anchor" else None  # None: the design's own
     filt = SafetyFilter(s, design, tol=proto["tol"], project=cfg.project_inputs, problem=problem,
-                        gate=proto["gate"], gamma=cfg.gamma,
-                        repair=RepairConfig(iterations=cfg.repair) if cfg.repair else None)
+                        gate=proto["gate"], gamma=cfg.gamma, repair=repair_config(cfg))
     rng = np.random.default_rng(cfg.seed)
     perm = rng.permutation(M)
     n_ol = min(cfg.open_loop_points, M)
@@ -346,11 +359,18 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
     tol = cfg.target_tolerance or default_target_tolerance(s)
     eps = s.disturbance if cfg.disturbance_bound is None else cfg.disturbance_bound
     metrics_cl, examples = _closed_loops(cfg, filt, propose, x1, V1, p, steps, tol, eps, timings, say, outcomes)
+    step_times = None
+    if cfg.step_timing:
+        t3 = time.perf_counter()
+        step_times = _step_timing(cfg, policy, filt, x1, V1, p, steps, say)
+        timings["step_timing_s"] = time.perf_counter() - t3
 
     # ---- files
     for block in metrics_cl.values():
         block["headline_intervention"] = proto["intervention"]  # a key name, not a number
     metrics = _metrics(cfg, policy, run_dir, data_dir, ds, ol, metrics_cl, steps, tol, eps) | {"protocol": proto}
+    if step_times is not None:
+        metrics["step_timing"] = step_times
     curves = Path(run_dir) / "curves.json"
     rows = json.loads(curves.read_text()) if curves.exists() else []
     atomic_write_text(out / "curves.json", json.dumps(rows, indent=0))
@@ -369,6 +389,40 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
     metrics["timings_s"] = timings
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1, default=_json_default))
     return EvalResult(out_dir=str(out), metrics=metrics)
+
+
+def repair_config(cfg: EvalConfig) -> RepairConfig | None:
+    """The wrapper's repair step of ``cfg`` (``RepairConfig(iterations=cfg.repair)``, the other fields at their
+    defaults; None with ``repair = 0``)."""
+    return RepairConfig(iterations=cfg.repair) if cfg.repair else None
+
+
+def repair_settings(cfg: EvalConfig) -> dict | None:
+    """The resolved settings of :func:`repair_config` (:meth:`RepairConfig.to_dict`), as stored in
+    ``metrics.json["eval_config"]["repair_settings"]`` and in the evaluation's identity (None without repair)."""
+    rc = repair_config(cfg)
+    return None if rc is None else rc.to_dict()
+
+
+def _step_timing(cfg: EvalConfig, policy, filt: SafetyFilter, x1, V1, p, steps: int, say) -> dict:
+    """``metrics["step_timing"]``: the first ``cfg.step_timing`` wrapped rollouts timed one state at a time
+    (:func:`seqampc.evaluation.step_timing.time_steps`; the expert's warm solves from the same starts)."""
+    from seqampc import expert as sexpert
+    from seqampc.evaluation.step_timing import time_steps
+
+    R = cfg.step_timing
+    say(f"step timing: {R} rollouts one state at a time (compiling the deployed step)")
+    out = time_steps(policy, filt.design, x1[:R], None if V1 is None else V1[:R], None if p is None else p[:R],
+                     steps, tol=filt.tol, project=filt.project,
+                     problem=filt.problem, gate=filt.gate, gamma=filt.gamma,
+                     repair=repair_config(cfg), expert=sexpert.RobustNMPC(filt.system, filt.design))
+    ss, ex = out["safe_step"], out["expert_warm"]
+    if ex.get("n"):  # both sides as the fastest of their repeats: the compute times, without scheduling noise
+        out["worst_safe_step_of_expert_median_pct"] = 100 * ss["max_min_ms"] / ex["median_min_ms"]
+    say(f"step timing: safe step median {ss['median_ms']:.3f} ms, max {ss['max_ms']:.3f} ms (fastest of "
+        f"{out['repeats']}: {ss['max_min_ms']:.3f} ms), expert warm solve median "
+        f"{ex.get('median_min_ms', math.nan):.3f} ms")
+    return out
 
 
 def _first_candidates(mode: str, s, design, X, V, p):
@@ -440,7 +494,8 @@ def _metrics(cfg: EvalConfig, policy, run_dir, data_dir, ds, ol: dict, metrics_c
                     "run": run_info.get("content")},
         "open_loop": ol, **metrics_cl,
         "eval_config": dataclasses.asdict(cfg) | {"steps": steps, "target_tolerance": tol,
-                                                  "disturbance_bound": float(eps)},
+                                                  "disturbance_bound": float(eps)}
+        | ({"repair_settings": repair_settings(cfg)} if cfg.repair else {}),
         "provenance": provenance(cfg.seed) | {"command": " ".join(["seqampc"] + sys.argv[1:])
                                               if Path(sys.argv[0]).name == "seqampc" else " ".join(sys.argv)},
     }

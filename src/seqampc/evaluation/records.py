@@ -40,8 +40,8 @@ from seqampc.errors import SeqampcError
 from seqampc.policies.kinds import POLICY_LABELS
 
 __all__ = ["LEVER_FIELDS", "METRICS_SCHEMA", "MIGRATIONS", "ClosedLoop", "Content", "CostRatio", "EvalRecord",
-           "Expert", "Measure", "OpenLoop", "Protocol", "Provenance", "Reasons", "Training", "migrate",
-           "read_record", "record_from_dict"]
+           "Expert", "Measure", "OpenLoop", "PieceTime", "Protocol", "Provenance", "Reasons", "StepTiming",
+           "Training", "migrate", "read_record", "record_from_dict"]
 
 METRICS_SCHEMA = _EVALUATION_SCHEMA
 """The ``schema`` of the ``metrics.json`` files this version reads (and ``seqampc evaluate`` writes)."""
@@ -155,6 +155,37 @@ class ClosedLoop:
 
 
 @dataclass(frozen=True)
+class PieceTime:
+    """One timed piece of ``metrics["step_timing"]`` (:mod:`seqampc.evaluation.step_timing`), milliseconds."""
+
+    n: int | None
+    median_ms: float | None
+    p99_ms: float | None
+    max_ms: float | None
+    max_min_ms: float | None
+    """The largest over the calls of the fastest of the repeats."""
+    median_min_ms: float | None = None
+    """The median over the calls of the fastest of the repeats."""
+
+
+@dataclass(frozen=True)
+class StepTiming:
+    """``metrics["step_timing"]``: the deployed controller's control steps timed one state at a time."""
+
+    rollouts: int | None
+    steps: int | None
+    repeats: int | None
+    compiled: bool | None
+    accepted_pct: float | None
+    """% of the timed steps whose proposal was applied (the timed loop's own closed loop, nominal plant)."""
+    pieces: Mapping[str, PieceTime]
+    """``step``, ``policy``, ``safe_step``, ``check``, ``rti``, ``expert_warm`` (those recorded)."""
+    worst_safe_step_of_expert_median_pct: float | None
+    """``safe_step.max_min_ms`` over ``expert_warm.median_min_ms``, in %: the worst safe step against the expert's
+    median warm solve, both the fastest of their repeats."""
+
+
+@dataclass(frozen=True)
 class Protocol:
     """``metrics["protocol"]``: what the evaluation measured with (:func:`seqampc.evaluation.protocol_settings`);
     a field is None where the file does not record it."""
@@ -239,6 +270,10 @@ class EvalRecord:
     """The evaluation's ``EvalConfig`` fields as written."""
     gamma: float | None
     """The cost gate's gamma (``eval_config.gamma``)."""
+    repair: int
+    """Repair iterations ``k`` of the wrapper (``eval_config.repair``; 0: none, also for files before it)."""
+    step_timing: StepTiming | None
+    """The timed control steps (``metrics["step_timing"]``; None where not timed)."""
     trajectory_figure: str | None
     """File name of the trajectory figure beside the metrics (``figures.trajectory``)."""
     provenance: Provenance
@@ -428,6 +463,28 @@ def _closed_loop(v, where: str) -> ClosedLoop | None:
         wrapped_violations_pct=_violations(sec.get("wrapped_violations_pct"), f"{where}.wrapped_violations_pct"))
 
 
+def _step_timing(v) -> StepTiming | None:
+    sec = _dict(v, "step_timing")
+    if sec is None:
+        return None
+    pieces = {}
+    for name, piece in sec.items():
+        if not isinstance(piece, dict) or "n" not in piece:
+            continue
+        where = f"step_timing.{name}"
+        pieces[name] = PieceTime(_count(piece.get("n"), f"{where}.n"),
+                                 *(_number(piece.get(k), f"{where}.{k}")
+                                   for k in ("median_ms", "p99_ms", "max_ms", "max_min_ms", "median_min_ms")))
+    compiled = sec.get("compiled")
+    return StepTiming(rollouts=_count(sec.get("rollouts"), "step_timing.rollouts"),
+                      steps=_count(sec.get("steps"), "step_timing.steps"),
+                      repeats=_count(sec.get("repeats"), "step_timing.repeats"),
+                      compiled=None if compiled is None else bool(compiled),
+                      accepted_pct=_number(sec.get("accepted_pct"), "step_timing.accepted_pct"), pieces=pieces,
+                      worst_safe_step_of_expert_median_pct=_number(sec.get("worst_safe_step_of_expert_median_pct"),
+                                                                   "step_timing.worst_safe_step_of_expert_median_pct"))
+
+
 def _open_loop(v) -> OpenLoop | None:
     sec = _dict(v, "open_loop")
     if sec is None:
@@ -501,6 +558,8 @@ def record_from_dict(metrics: dict, path) -> EvalRecord:
             closed_loop_disturbed=_closed_loop(m.get("closed_loop_disturbed"), "closed_loop_disturbed"),
             protocol=_protocol_record(m["protocol"]), eval_config=ev,
             gamma=_number((ev or {}).get("gamma"), "eval_config.gamma"),
+            repair=_count((ev or {}).get("repair"), "eval_config.repair") or 0,
+            step_timing=_step_timing(m.get("step_timing")),
             trajectory_figure=_text((_dict(m.get("figures"), "figures") or {}).get("trajectory"),
                                     "figures.trajectory"),
             provenance=Provenance(git_commit=_text(prov.get("git_commit"), "provenance.git_commit"),

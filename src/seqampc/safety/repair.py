@@ -19,7 +19,7 @@ penalty at a margin ``m``: ``phi(V) = J(V) + mu/2 sum_i max(0, c_i(V) + m)^2``.
 One iteration (:class:`RepairConfig`):
 
 1. a **Gauss-Newton step** on ``phi``: the linearised dynamics ``dx_{k+1} = A_k dx_k + B_k dv_k``, the cost's
-   Gauss-Newton Hessian per stage, the active rows' ``mu C' C``, a relative damping of the cost's input block;
+   Gauss-Newton Hessian per stage, the active rows' ``mu C' C``, an optional relative damping of the cost's input block;
    solved by a Riccati recursion (``O(N (nx + nu)^3)``, not the ``O((N nu)^3)`` of a condensed solve) ``inner``
    times, each time with the rows active at the last solution (semismooth Newton on the linearised penalty);
    then a fixed backtracking: each of ``step_sizes`` is tried and the trial with the lowest ``phi`` goes on;
@@ -40,6 +40,7 @@ the typical case. ``benchmarks/repair.py`` times it against the expert's warm so
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,7 +66,9 @@ REPAIR_OUTPUTS = ("V_repaired", "best", "cost", "violation")
 class RepairConfig:
     """The repair step (module docstring). ``iterations = 0`` switches it off.
 
-    The defaults were chosen by measurement (``benchmarks/results/repair.md``)."""
+    The defaults were chosen by measurement: in the wrapped closed loop of trained Seq-AMPC policies
+    (``benchmarks/repair_closed_loop.py``: ``benchmarks/results/repair_closed_loop_<system>.md``, the second
+    edition's ``rnn_s0``) and on synthetic proposals (``benchmarks/results/repair.md``, ``repair_damping.md``)."""
 
     iterations: int = 0
     """Gauss-Newton iterations ``k`` (0: no repair; the proposal reaches the check as it is)."""
@@ -74,16 +77,25 @@ class RepairConfig:
     margin: float = 1e-3
     """Margin ``m`` the penalty pushes each normalised row to (``c_i <= -m``): the exterior penalty leaves an
     active row violated by about ``lambda_i / mu``, which the margin absorbs."""
-    damping: float = 10.0
-    """Levenberg-Marquardt damping of the cost's input block per stage, relative: ``damping tr(L_vv) / nu``. It
-    keeps the cost's part of a step short, where the rows' linearisation holds (a steep terminal set curves away
-    within a few percent of a long step); the rows' part is not damped (``mu``)."""
+    damping: float = 0.0
+    """Levenberg-Marquardt damping of the cost's input block per stage, relative: ``damping tr(L_vv) / nu`` (0: a
+    full Gauss-Newton step; ``1e-12`` is always added). In the closed loop each step's repaired proposal must
+    beat the shifted repaired plan of the step before, which is close to the optimum, so only a step that
+    reaches the linearised problem's minimiser passes the strict cost gate: on the quadcopter (k = 1, 100
+    rollouts, ``repair_closed_loop_quadcopter.md``) 77.2 / 10.9 / 3.6% intervention steps at damping 10 /
+    0.001 / 0. On synthetic proposals (the optimum plus i.i.d. noise, ``repair_damping.md``) a damped step
+    restores a few more rows, which a trained policy's closed loop does not need."""
     projections: int = 1
     """Restoration steps after each iteration's step (rows only, at a fresh linearisation): the rows of a
-    steep terminal set curve away from a step along them, and one projection brings them back."""
-    inner: int = 2
-    """Riccati passes per step (semismooth Newton on the linearised rows: each pass uses the rows active at the
-    last one's solution)."""
+    steep terminal set curve away from a step along them, and each projection brings them closer. On the
+    quadcopter (k = 1, inner 1) 1 / 2 / 4 / 6 projections left 3.7 / 1.7 / 0.9 / 0.4% intervention steps and a
+    mean cost ratio of 1.30 / 1.17 / 1.12 / 1.05 against the expert, the worst repaired step at 19 / 24 / 36 /
+    46% of the expert's median warm solve: one keeps issue #28's bound (25%) with a margin on a busy machine;
+    on the kinematic vehicle a second changed nothing."""
+    inner: int = 1
+    """Riccati passes per step (semismooth Newton on the linearised rows: each pass after the first uses the
+    rows active at the last one's solution). One: a second pass left the quadcopter's intervention steps at
+    3.6% (3.7% with one) for 1.5x the time, and the kinematic vehicle's at 87.0% (88.3%)."""
     step_sizes: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1)
     """The fixed backtracking of each iteration: every fraction of the Gauss-Newton step is tried (one rollout
     each), the trial with the lowest penalty function ``phi`` is the next iterate."""
@@ -110,6 +122,11 @@ class RepairConfig:
     @property
     def active(self) -> bool:
         return self.iterations > 0
+
+    def to_dict(self) -> dict:
+        """The fields as JSON values (tuples as lists): what an evaluation's identity records of its repair."""
+        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+                for f in dataclasses.fields(self)}
 
 
 def _finite(a):

@@ -81,7 +81,22 @@ class SystemStudy:
     improved runs. Margin-expert data (``stage_margin``, ``terminal_eta``) is refused: the study does not generate
     a second dataset yet."""
 
+    repair: tuple[int, ...] = ()
+    """Repair budgets ``k`` (``EvalConfig.repair``, issue #28) at which the study also evaluates Seq-AMPC on the full
+    set (``rnn_s<seed>``) and the improved controller (with its gate), paper protocol, into
+    ``eval/<system>/<run>_repair<k>``, nominal and disturbed like the run's own evaluation, with
+    ``repair_timing`` rollouts of each timed one state at a time (``EvalConfig.step_timing``). Empty: none."""
+    repair_timing: int = 5
+    """``EvalConfig.step_timing`` of the repair evaluations (0: not timed)."""
+
     def __post_init__(self) -> None:
+        object.__setattr__(self, "repair", tuple(self.repair))
+        if any(isinstance(k, bool) or not (isinstance(k, int) and k >= 1) for k in self.repair) \
+                or len(set(self.repair)) != len(self.repair):
+            raise SeqampcError(f"study {self.system}: repair must be distinct integers >= 1 (repair iterations of "
+                               f"the extra evaluations); got {self.repair!r}")
+        if isinstance(self.repair_timing, bool) or not (isinstance(self.repair_timing, int) and self.repair_timing >= 0):
+            raise SeqampcError(f"study {self.system}: repair_timing must be an integer >= 0; got {self.repair_timing!r}")
         for f in ("n_train", "n_val", "n_test"):
             v = getattr(self, f)
             if isinstance(v, bool) or not (isinstance(v, int) and v >= 1):
@@ -103,6 +118,8 @@ class SystemStudy:
             self.train_config(RNN, improved=True), self.eval_config(improved=True)
         if self.anchor_protocol:
             self.eval_config(protocol="anchor"), self.eval_config(protocol="anchor", improved=bool(self.improved))
+        for k in self.repair:
+            self.eval_config(repair=k), self.eval_config(repair=k, improved=bool(self.improved))
 
     def _check(self, what: str, cls, given: dict, per_run=()):
         """``given`` as keyword arguments of ``cls``: unknown or per-run fields raise, naming ``what``."""
@@ -189,10 +206,12 @@ class SystemStudy:
         return self._make("train", TrainConfig, dict(kw, policy=policy, fraction=fraction, seed=seed, device=device,
                                                      progress=progress))
 
-    def eval_config(self, seed: int = 0, progress: bool = True, protocol: str = "paper", improved: bool = False):
+    def eval_config(self, seed: int = 0, progress: bool = True, protocol: str = "paper", improved: bool = False,
+                    repair: int = 0):
         """The :class:`~seqampc.evaluation.EvalConfig` of the evaluation of a run trained with ``seed``, under
         ``protocol`` (``"anchor"``: the anchor protocol with its own gate); ``improved``: of an improved run (its
-        paper-protocol evaluation takes the gate of :attr:`improved`)."""
+        paper-protocol evaluation takes the gate of :attr:`improved`); ``repair``: with the repair step of ``k``
+        iterations and :attr:`repair_timing` timed rollouts (:attr:`repair`; paper protocol only)."""
         from seqampc.evaluation.evaluate import EvalConfig
 
         kw = self._eval_fields()
@@ -206,6 +225,11 @@ class SystemStudy:
         kw["expert_rollouts"] = min(kw.get("expert_rollouts", EvalConfig.expert_rollouts),
                                     kw.get("rollouts", EvalConfig.rollouts))
         what = "improved" if improved and protocol != "anchor" and self.improved else "evaluate"
+        if repair:
+            if protocol != "paper":
+                raise SeqampcError(f"study {self.system}: the repair evaluations use the paper protocol")
+            kw |= {"repair": repair, "step_timing": min(self.repair_timing, kw.get("rollouts", EvalConfig.rollouts))}
+            what = f"repair {repair}"
         return self._make(what, EvalConfig, dict(kw, seed=seed, progress=progress))
 
     def expert_config(self):
@@ -252,6 +276,10 @@ _FEASIBILITY_LOSS = {"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibi
 """The feasibility-aware loss at the ablation's settings (studies/ablation.py BUDGET; results/ABLATION.md)."""
 _DAGGER = {"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10}
 """The DAgger rounds at the ablation's settings (studies/ablation.py BUDGET ``dagger``; ``seqampc aggregate``)."""
+_REPAIR = (1,)
+"""The repair budget of the second edition's repair evaluations (issue #28): one iteration, the only ``k`` whose
+repair fits a quarter of the quadcopter's expert warm solve (``benchmarks/results/repair.md``: two iterations
+take 42-65% on the quadcopter, 33-47% on the kinematic vehicle)."""
 _STACKED = {"policy_config": {"topology": "stacked"}}
 """The Seq-AMPC the committed ``results/`` were trained with (``RNNConfig`` topology "stacked", the default before
 the paper's network was; the run identities are those of the runs in ``results/``)."""
@@ -345,7 +373,7 @@ PRESETS: dict[str, StudyConfig] = {
                         # warm-started epochs per round) from rnn_s<seed> + the decrease gate, gamma 0.1 (32%
                         # intervention steps in the ablation, against 45% with the gate alone); no training levers
                         # (they all raised the intervention steps with the gate)
-                        improved={"dagger": dict(_DAGGER), "gate": "decrease", "gamma": 0.1}),
+                        improved={"dagger": dict(_DAGGER), "gate": "decrease", "gamma": 0.1}, repair=_REPAIR),
             # the vehicles on the task the expert finishes (system preset "reach", issue #23; the default task
             # stays available as preset "arena"): the ablation's levers were chosen on the arena task
             SystemStudy("kinematic_vehicle", n_train=55000, n_val=2000, n_test=1000, preset="reach",
@@ -358,7 +386,7 @@ PRESETS: dict[str, StudyConfig] = {
                         # from 6 / 48 / 0% (seeds 0-2) to 90.5 / 92 / 90%, while the feasibility-aware loss, the
                         # ablation's choice on the arena task (results/ABLATION.md), left it at 0 / 57 / 0%; the
                         # decrease gate is not valid on the braking terminal set
-                        improved={"dagger": dict(_DAGGER)}),
+                        improved={"dagger": dict(_DAGGER)}, repair=_REPAIR),
             SystemStudy("dynamic_vehicle", n_train=116000, n_val=2000, n_test=1000, preset="reach",
                         train={"epochs": 20, "patience": 10}, rnn=_paper_rnn("dynamic_vehicle"),
                         evaluate={"rollouts": 1000, "open_loop_points": 1000, "expert_rollouts": 2},
@@ -367,7 +395,7 @@ PRESETS: dict[str, StudyConfig] = {
                         # part 3, seed 0) the naive closed loop's safety 86 -> 95%, the wrapped one's target
                         # reached 75 -> 90%, safety-driven interventions 90.5 -> 1.7% of the intervention steps;
                         # on the arena task the ablation's rule found no lever (results/ABLATION.md)
-                        improved={"dagger": dict(_DAGGER)}),
+                        improved={"dagger": dict(_DAGGER)}, repair=_REPAIR),
         ),
     ),
 }

@@ -13,6 +13,7 @@ Layout of ``OUT``::
                                                      aggregate): round_<k>/run, the last one evaluated
     eval/<system>/<run>                evaluations (seqampc evaluate), paper protocol
     eval/<system>/<run>_anchor         the same run under the anchor protocol (``anchor_protocol``)
+    eval/<system>/<run>_repair<k>      Seq-AMPC runs with the repair step of k iterations (``repair``)
     REPORT.md, figures/        seqampc report over every eval directory
 """
 
@@ -41,6 +42,9 @@ def run_name(policy: str, fraction: float, seed: int, improved: bool = False, da
     return f"{policy}{'_improved' if improved else ''}{'_dagger' if dagger else ''}{f}_s{seed}"
 
 
+REPAIR_SUFFIX = "_repair"
+"""``eval/<system>/<run>_repair<k>``: the run's evaluation with the repair step of ``k`` iterations
+(:attr:`SystemStudy.repair`)."""
 ANCHOR_SUFFIX = "_anchor"
 """``eval/<system>/<run>_anchor``: the run's evaluation under the anchor protocol; ``data/<system>/test_anchor``."""
 
@@ -180,10 +184,12 @@ def plan_stages(cfg: StudyConfig, write_report: bool = True) -> list[str]:
                     names.append(f"{name}: train {rn}")
                 if not (imp and st.dagger):
                     names += [f"{name}: evaluate {rn}{suffix}" for suffix in protocols]
+                    names += [f"{name}: evaluate {rn}{REPAIR_SUFFIX}{k}" for k in _repairs(st, pol, frac)]
             if st.dagger:
                 rn = run_name(RNN, 1.0, seed, improved=True, dagger=True)
                 names.append(f"{name}: dagger {rn}")
                 names += [f"{name}: evaluate {rn}{suffix}" for suffix in protocols]
+                names += [f"{name}: evaluate {rn}{REPAIR_SUFFIX}{k}" for k in st.repair]
     return names + (["report"] if write_report else [])
 
 
@@ -194,6 +200,12 @@ def _jobs(st: SystemStudy) -> list[tuple[str, float, bool]]:
     DAgger rounds): the same run is never trained twice."""
     jobs = [(pol, 1.0, False) for pol in KIND_NAMES] + [(RNN, f, False) for f in st.fractions if f != 1.0]
     return jobs + ([(RNN, 1.0, True)] if st.improved and (st.improved_trains or not st.dagger) else [])
+
+
+def _repairs(st: SystemStudy, policy: str, fraction: float) -> tuple[int, ...]:
+    """The repair budgets a run is also evaluated with (:attr:`SystemStudy.repair`): Seq-AMPC on the full set
+    (the plain and the improved run), nothing else."""
+    return st.repair if policy == RNN and fraction == 1.0 else ()
 
 
 def _anchor_system(system):
@@ -224,12 +236,13 @@ def _run_stages(cfg: StudyConfig, st: SystemStudy, out: Path, tests: dict, stage
                 _train_stage(st, stages, st.train_config(pol, frac, seed, device=device, progress=progress,
                                                          improved=imp), out, run, rn)
             if not (imp and st.dagger):  # a DAgger start is evaluated through its last round
-                evals += _eval_stages(st, stages, out, tests, run, rn, seed, imp, progress, say)
+                evals += _eval_stages(st, stages, out, tests, run, rn, seed, imp, progress, say,
+                                      _repairs(st, pol, frac))
         if st.dagger:
             start = out / "runs" / name / run_name(RNN, 1.0, seed, improved=st.improved_trains)
             rn = run_name(RNN, 1.0, seed, improved=True, dagger=True)
             run = _dagger_stage(cfg, st, stages, out, start, out / "runs" / name / rn, rn, seed, progress, say)
-            evals += _eval_stages(st, stages, out, tests, run, rn, seed, True, progress, say)
+            evals += _eval_stages(st, stages, out, tests, run, rn, seed, True, progress, say, st.repair)
     return evals
 
 
@@ -263,16 +276,19 @@ def _dagger_stage(cfg: StudyConfig, st: SystemStudy, stages: _Stages, out: Path,
 
 
 def _eval_stages(st: SystemStudy, stages: _Stages, out: Path, tests: dict, run: Path, rn: str, seed: int,
-                 imp: bool, progress: bool, say) -> list[Path]:
-    """``<system>: evaluate <run>[_anchor]`` of ``run`` under every protocol in ``tests``; returns the EVAL folders."""
+                 imp: bool, progress: bool, say, repairs: tuple[int, ...] = ()) -> list[Path]:
+    """``<system>: evaluate <run>[_anchor]`` of ``run`` under every protocol in ``tests``, then
+    ``<system>: evaluate <run>_repair<k>`` for every ``k`` in ``repairs`` (paper protocol); returns the EVAL
+    folders."""
     from seqampc.artefacts import is_current
     from seqampc.evaluation import evaluate, evaluation_identity
 
     evals = []
-    for proto, test in tests.items():
-        en = rn + (ANCHOR_SUFFIX if proto == "anchor" else "")
+    jobs = [(proto, test, 0) for proto, test in tests.items()] + [("paper", tests["paper"], k) for k in repairs]
+    for proto, test, k in jobs:
+        en = rn + (ANCHOR_SUFFIX if proto == "anchor" else "") + (f"{REPAIR_SUFFIX}{k}" if k else "")
         edir = out / "eval" / st.system / en
-        ecfg = st.eval_config(seed, progress=progress, protocol=proto, improved=imp)
+        ecfg = st.eval_config(seed, progress=progress, protocol=proto, improved=imp, repair=k)
         stages.run(f"{st.system}: evaluate {en}",
                    lambda ecfg=ecfg, edir=edir, test=test: evaluate(run, test, edir, ecfg, log=say),
                    skip=is_current("evaluation", edir, evaluation_identity(ecfg, run)))

@@ -93,14 +93,16 @@ class EvalEntry:
 
     @property
     def variant(self) -> str:
-        """What makes this evaluation's controller not the paper's method: :attr:`train_levers` and, under the
-        paper protocol, a cost gate other than the paper's strict one (``gate decrease (gamma 0.1)``); ''
-        for the paper's method. Rows of a variant are their own group, labelled "Safe Seq-AMPC + <variant>"."""
+        """What makes this evaluation's controller not the paper's method: :attr:`train_levers`, under the
+        paper protocol a cost gate other than the paper's strict one (``gate decrease (gamma 0.1)``), and the
+        wrapper's repair step (``repair (1)``: ``k`` iterations, issue #28); '' for the paper's method. Rows of a variant are their own group, labelled "Safe Seq-AMPC + <variant>"."""
         gate = self.record.protocol.gate
         parts = [self.train_levers] if self.train_levers else []
         if self.protocol == "paper" and gate != "strict":
             gamma = self.record.gamma
             parts.append(f"gate {gate}" + (f" (gamma {gamma:g})" if gate == "decrease" and finite(gamma) else ""))
+        if self.record.repair:
+            parts.append(f"repair ({self.record.repair})")
         return ", ".join(parts)
 
     def closed_loop_sections(self) -> dict:

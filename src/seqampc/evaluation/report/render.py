@@ -20,7 +20,7 @@ from seqampc.evaluation.report.entries import (DASH, POLICY_ORDER, SYSTEM_ORDER,
                                                load_entries, mean, order, pick, split_protocols)
 from seqampc.evaluation.report.paper import has_paper_system, is_paper_system
 from seqampc.evaluation.report.significance import significance_section
-from seqampc.evaluation.report.tables import table1, table2, table3, table4, table4b, table5
+from seqampc.evaluation.report.tables import table1, table2, table3, table4, table4b, table5, table6
 from seqampc.policies.kinds import POLICY_LABELS
 
 __all__ = ["ReportResult", "build_report"]
@@ -411,7 +411,7 @@ def build_report(eval_dirs, out_md, title: str | None = None) -> ReportResult:
     t3 = table3(groups, notes)
     t4 = table4(groups)
     t4 += table4b(groups)  # safety-driven vs cost-only interventions, beside the cost ratio
-    t5 = table5(groups)
+    t5 = table5(groups) + table6(groups)
     sig = significance_section(groups)  # Seq-AMPC vs AMPC with intervals over seeds and test points
     figs = _figures(groups, report_dir / "figures", report_dir, notes)
 

@@ -1,6 +1,7 @@
 """The report's tables: Table 1 (open loop), 2 and 2b (closed loop, nominal and disturbed plant, with the note on
 which Table 2b cells repeat Table 2's), 3 (data scaling), 4 (reasons for the safe candidate), 4b (safety-driven and
-cost-only interventions), 5 (constraints the naive policy violated), and the README's summary table.
+cost-only interventions), 5 (constraints the naive policy violated), 6 (the repair step and the time per control
+step), and the README's summary table.
 
 Each builder takes the groups of :func:`seqampc.evaluation.report.entries.group` and returns Markdown lines.
 Part of :mod:`seqampc.evaluation.report` (which re-exports :func:`summary_table`).
@@ -21,7 +22,7 @@ from seqampc.evaluation.report.paper import PAPER, has_paper_system, is_paper_sy
 from seqampc.policies.kinds import POLICY_LABELS
 
 __all__ = ["SPLIT_KEYS", "closed_loop_rows", "lookup", "per_plant", "summary_table", "table1", "table2", "table3",
-           "table4", "table4b", "table5"]
+           "table4", "table4b", "table5", "table6"]
 
 
 def lookup(sections: dict, key: str | None = None):
@@ -441,3 +442,72 @@ def table5(groups) -> list[str]:
               "never violated are left out). The naive policy's input is saturated at the actuator limits, so "
               "input bounds do not appear." + (" Not in the paper." if has_paper_system(groups) else "")), ""]
             + table(list(HEAD) + ["violated constraints [% rollouts]", "src"], rows) + [""])
+
+
+T6_TEXT = ("The wrapper with the repair step (`seqampc evaluate --repair K`, issue #28: K Gauss-Newton iterations on the "
+           "tightened OCP from each proposal before the unchanged check and gate) beside the same runs without it. "
+           "*Target reached*: the wrapped policy's, and the expert's own closed loop on its rollouts (*expert*). "
+           "*Time per control step* (nominal plant, from `--step-timing R`: R rollouts rerun one state at a time "
+           "through the deployed controller, one thread, in the same process as the expert's warm-started solves "
+           "from the same starts): the compiled safe step (repair -> check -> select; C through CasADi) median / "
+           "p99 / max over every step, *worst*: the largest over the steps of the fastest of the repeats (the "
+           "compute time without the machine's scheduling noise), and that worst case in % of the expert's median "
+           "warm solve (*Expert warm*: its median, each solve also the fastest of the repeats on the same warm "
+           "start); *RTI*: one real-time iteration from the shifted candidate, median; *policy*: the network's "
+           "forward pass, median. Mean over seeds.")
+
+
+def _timing_cells(ents) -> list[str]:
+    """The time-per-step cells of entries ``ents`` (seed means of the nominal plant's timed steps)."""
+    recs = [e.record.step_timing for e in ents if e.record.step_timing is not None]
+
+    def m(piece, key):
+        vals = [getattr(r.pieces[piece], key) for r in recs if piece in r.pieces]
+        vals = [v for v in vals if finite(v)]
+        return float(np.mean(vals)) if vals else None
+
+    def ms(v):
+        return DASH if v is None else f"{v:.3f}"
+
+    if not recs:
+        return [DASH] * 5
+    share = [r.worst_safe_step_of_expert_median_pct for r in recs if finite(r.worst_safe_step_of_expert_median_pct)]
+    return [f"{ms(m('safe_step', 'median_ms'))} / {ms(m('safe_step', 'p99_ms'))} / {ms(m('safe_step', 'max_ms'))}",
+            ms(m("safe_step", "max_min_ms")) + ("" if not share else f" ({np.mean(share):.0f}%)"),
+            ms(m("expert_warm", "median_min_ms")), ms(m("rti", "median_ms")), ms(m("policy", "median_ms"))]
+
+
+def table6(groups) -> list[str]:
+    """Table 6: every group evaluated with the repair step (issue #28) after the group of the same runs without
+    it (same system, training and gate), per plant: the interventions split as in Table 4b, the target reached
+    against the expert's, the cost ratio, and (nominal plant) the time per control step; [] without a repaired
+    evaluation."""
+    def base_key(key, es):
+        s, p, f = key
+        r = es[0].record.repair
+        return (s, p.replace(f", repair ({r})", "").replace(f"{VARIANT}repair ({r})", ""), f) if r else None
+
+    keys = list(groups)
+    pairs = sorted(((b, key) for key, es in groups.items() if (b := base_key(key, es)) is not None),
+                   key=lambda bk: (keys.index(bk[0]) if bk[0] in groups else len(keys), keys.index(bk[1])))
+    if not pairs:
+        return []
+    order_keys = list(dict.fromkeys(k for b, key in pairs for k in ((b, key) if b in groups else (key,))))
+    rows = []
+    sub = {k: groups[k] for k in order_keys}
+    for (s, p, f), _es, plant, eps, ents, by_id in per_plant(sub):
+        cl = lookup(by_id)
+        n = n_total(ents, cl)
+        pl_name = plant if plant == "nominal" else f"{plant} (eps {eps:g})"
+        row = head(s, p, f, ents) + [pl_name, DASH if n is None else str(n)]
+        row += [aggregate(ents, field_of(cl, k)).cell()
+                for k in ("wrapped_safe_pct", "intervention_steps_pct", *SPLIT_KEYS[:2], "target_reached_pct")]
+        row.append(aggregate(ents, field_of(lookup(by_id, "expert"), "target_reached_pct")).cell())
+        row.append(aggregate(ents, field_of(lookup(by_id, "cost_ratio"), "mean")).cell(3, row_n=n))
+        row += _timing_cells(ents) if plant == "nominal" else [DASH] * 5
+        rows.append(row + [src(ents)])
+    header = list(HEAD) + ["Plant", "n rollouts", "Wrapped safe [%]", "Interv. [% steps]", "Safety-driven [% steps]",
+                           "Cost-only [% steps]", "Target reached [%]", "Target reached, expert [%]",
+                           "Cost ratio (mean)", "Safe step [ms] median / p99 / max", "Worst [ms] (of expert)",
+                           "Expert warm [ms]", "RTI [ms]", "Policy [ms]", "src"]
+    return ["## Table 6: the repair step and the time per control step", "", T6_TEXT, ""] + table(header, rows) + [""]
