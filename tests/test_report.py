@@ -430,3 +430,26 @@ def test_export_report_only_rerenders_the_committed_report(tmp_path, capsys):
     empty.mkdir()
     assert exp.report_only(str(empty)) == 2
     assert "no study.json" in capsys.readouterr().err
+
+
+def test_the_paper_seq_ampc_loss_is_not_a_lever():
+    """The second edition trains Seq-AMPC with the paper's recipe (MAE loss): its rows are the paper's method, not
+    a variant; a repaired evaluation of the same run is the variant "repair (1)" alone."""
+    import copy
+
+    from seqampc.evaluation.records import record_from_dict
+    from seqampc.evaluation.report.entries import EvalEntry
+
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "results/second/eval/quadcopter/rnn_s0/metrics.json"
+    m = json.loads(path.read_text())
+    assert m["run_identity"]["config"]["loss"] == "mae"
+    e = EvalEntry(record_from_dict(m, path))
+    assert e.variant == "" and e.label == "Seq-AMPC"
+    r = copy.deepcopy(m)
+    r["eval_config"]["repair"] = 1
+    assert EvalEntry(record_from_dict(r, path)).variant == "repair (1)"
+    mlp = copy.deepcopy(m)
+    mlp["policy"] = "mlp"  # MAE is not AMPC's training in the paper: a lever there
+    assert EvalEntry(record_from_dict(mlp, path)).train_levers == "loss mae"

@@ -28,6 +28,9 @@ SYSTEM_ORDER = tuple(PAPER_ROW_NAMES)
 """The paper's systems in the order of its tables (other systems follow, by name)."""
 POLICY_ORDER = tuple(POLICY_LABELS)
 """AMPC (``mlp``) before Seq-AMPC (``rnn``)."""
+PAPER_LOSS = {"rnn": "mae"}
+"""The imitation loss of the paper's own training per policy kind (:func:`seqampc.training.paper_recipe`: its
+Seq-AMPC trains with MAE): not a lever, so the second edition's paper Seq-AMPC is not labelled a variant."""
 DASH = "—"
 """A cell without a value."""
 
@@ -84,8 +87,10 @@ class EvalEntry:
     def train_levers(self) -> str:
         """The training levers of the run, e.g. ``feasibility_weight 1`` (the record's
         :data:`~seqampc.evaluation.records.LEVER_FIELDS`; left out at their defaults) and ``DAgger (2 rounds)``
-        (a policy of ``seqampc aggregate``: ``training.dagger_rounds``), '' for the paper's training."""
-        parts = [f"{k} {v:g}" if finite(v) else f"{k} {v}" for k, v in self.record.levers]
+        (a policy of ``seqampc aggregate``: ``training.dagger_rounds``), '' for the paper's training (the MAE
+        loss of the paper's Seq-AMPC, :data:`PAPER_LOSS`, is not a lever)."""
+        parts = [f"{k} {v:g}" if finite(v) else f"{k} {v}" for k, v in self.record.levers
+                 if (k, v) != ("loss", PAPER_LOSS.get(self.policy))]
         rounds = self.record.training.dagger_rounds
         if rounds:
             parts.append(f"DAgger ({rounds} round{'s' if rounds != 1 else ''})")
