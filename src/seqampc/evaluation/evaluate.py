@@ -359,18 +359,13 @@ def evaluate(run_dir, data_dir, out_dir, cfg: EvalConfig | None = None, *,
     tol = cfg.target_tolerance or default_target_tolerance(s)
     eps = s.disturbance if cfg.disturbance_bound is None else cfg.disturbance_bound
     metrics_cl, examples = _closed_loops(cfg, filt, propose, x1, V1, p, steps, tol, eps, timings, say, outcomes)
-    step_times = None
-    if cfg.step_timing:
-        t3 = time.perf_counter()
-        step_times = _step_timing(cfg, policy, filt, x1, V1, p, steps, say)
-        timings["step_timing_s"] = time.perf_counter() - t3
+    step_times = _step_timing(cfg, policy, filt, x1, V1, p, steps, timings, say) if cfg.step_timing else None
 
     # ---- files
     for block in metrics_cl.values():
         block["headline_intervention"] = proto["intervention"]  # a key name, not a number
-    metrics = _metrics(cfg, policy, run_dir, data_dir, ds, ol, metrics_cl, steps, tol, eps) | {"protocol": proto}
-    if step_times is not None:
-        metrics["step_timing"] = step_times
+    metrics = _metrics(cfg, policy, run_dir, data_dir, ds, ol, metrics_cl, steps, tol, eps) | {"protocol": proto} \
+        | ({"step_timing": step_times} if step_times is not None else {})
     curves = Path(run_dir) / "curves.json"
     rows = json.loads(curves.read_text()) if curves.exists() else []
     atomic_write_text(out / "curves.json", json.dumps(rows, indent=0))
@@ -404,12 +399,14 @@ def repair_settings(cfg: EvalConfig) -> dict | None:
     return None if rc is None else rc.to_dict()
 
 
-def _step_timing(cfg: EvalConfig, policy, filt: SafetyFilter, x1, V1, p, steps: int, say) -> dict:
+def _step_timing(cfg: EvalConfig, policy, filt: SafetyFilter, x1, V1, p, steps: int, timings: dict, say) -> dict:
     """``metrics["step_timing"]``: the first ``cfg.step_timing`` wrapped rollouts timed one state at a time
-    (:func:`seqampc.evaluation.step_timing.time_steps`; the expert's warm solves from the same starts)."""
+    (:func:`seqampc.evaluation.step_timing.time_steps`; the expert's warm solves from the same starts); its wall
+    time goes into ``timings``."""
     from seqampc import expert as sexpert
     from seqampc.evaluation.step_timing import time_steps
 
+    t0 = time.perf_counter()
     R = cfg.step_timing
     say(f"step timing: {R} rollouts one state at a time (compiling the deployed step)")
     out = time_steps(policy, filt.design, x1[:R], None if V1 is None else V1[:R], None if p is None else p[:R],
@@ -422,6 +419,7 @@ def _step_timing(cfg: EvalConfig, policy, filt: SafetyFilter, x1, V1, p, steps: 
     say(f"step timing: safe step median {ss['median_ms']:.3f} ms, max {ss['max_ms']:.3f} ms (fastest of "
         f"{out['repeats']}: {ss['max_min_ms']:.3f} ms), expert warm solve median "
         f"{ex.get('median_min_ms', math.nan):.3f} ms")
+    timings["step_timing_s"] = time.perf_counter() - t0
     return out
 
 

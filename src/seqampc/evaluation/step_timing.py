@@ -65,6 +65,44 @@ def _timed(fn, repeats: int):
     return out, first, best
 
 
+def _deployed_loop(policy, tp, safe, check, rti, x0, V0, p, steps: int, repeats: int, first: dict, best: dict,
+                   accepted: list) -> None:
+    """One closed loop of the deployed controller from ``x0`` (candidate ``V0``; None: the first proposal) on the
+    nominal plant, every piece timed at every step into ``first`` / ``best`` (``{piece: [s]}``)."""
+    s = policy.system
+    pz = np.zeros(0)
+    x = np.array(x0, dtype=float)
+    for t in range(steps):
+        Vp, tf, bf = _timed(lambda x=x: policy.decisions(x[None], None if p is None else p[None])[0], repeats)
+        if t == 0:
+            safe.reset(Vp if V0 is None else V0)
+            if check is not safe:
+                check.reset(safe.candidate)
+        cand, mem, up = safe.candidate.copy(), safe.memory.copy(), safe.u_prev
+        # the step on the episode's state: the first call advances it, the repeats recompute it
+        u, ts, bs = _timed(lambda: safe.apply(x, Vp, p), 1)
+        for _ in range(repeats - 1):
+            t0 = time.perf_counter()
+            safe.raw(x, cand, Vp, p, mem, up)
+            bs = min(bs, time.perf_counter() - t0)
+        accepted.append(bool(safe.last.accepted))
+        if check is not safe:
+            _, tc, bc = _timed(lambda: check.raw(x, cand, Vp, p, mem, up), repeats)
+        else:
+            tc, bc = ts, bs
+        rargs = [x, pz if p is None else p, cand] + ([np.full(s.nu, np.nan) if up is None else up]
+                                                     if tp.has_rate else [])
+        _, tr, br = _timed(lambda: rti.function(*rargs), repeats)
+        for k, a, b in (("policy", tf, bf), ("safe_step", ts, bs), ("check", tc, bc), ("rti", tr, br),
+                        ("step", tf + ts, bf + bs)):
+            first[k].append(a)
+            best[k].append(b)
+        with np.errstate(all="ignore"):
+            x = s.numpy.step(x[None], np.asarray(u, dtype=float)[None], (pz if p is None else p)[None])[0]
+        if not np.all(np.isfinite(x)):
+            return
+
+
 def _expert_loop(mpc, x0, p, steps: int, repeats: int, first: list, best: list) -> None:
     """The expert's nominal closed loop from ``x0`` with warm starts (the first solve cold, not timed): each warm
     solve ``repeats`` times on the same warm start (``ExpertResult.solve_time``, the NLP solve alone), the first
@@ -102,7 +140,7 @@ def time_steps(policy, design, x1, V1, p, steps: int, *, tol: float, project: bo
         codegen: compile to C (False: the SX virtual machine, e.g. without a compiler).
 
     Returns ``{"rollouts", "steps", "repeats", "compiled", "accepted_pct", <piece>: {"n", "median_ms", "p99_ms",
-    "max_ms"[, "max_min_ms"]} for every piece of :data:`PIECES`, "threads": 1}``.
+    "max_ms", "max_min_ms", "median_min_ms"} for every piece of :data:`PIECES`, "threads": 1}``.
     """
     from seqampc.deploy import compile_filter
     from seqampc.design.tube import TubeProblem
@@ -121,46 +159,14 @@ def time_steps(policy, design, x1, V1, p, steps: int, *, tol: float, project: bo
     rti = Repairer(tp, rti_cfg, tol, codegen=codegen)
     x1 = np.asarray(x1, dtype=float)
     R = x1.shape[0]
-    pz = np.zeros(0)
     first = {k: [] for k in PIECES}
     best = {k: [] for k in PIECES}
-    accepted = []
+    accepted: list[bool] = []
     with limit_threads(1):
         for i in range(R):
             pi = None if p is None else np.asarray(p[i], dtype=float)
-            x = x1[i].copy()
             V0 = None if V1 is None else np.asarray(V1[i], dtype=float)
-            for t in range(steps):
-                Vp, tf, bf = _timed(lambda x=x: policy.decisions(x[None], None if pi is None else pi[None])[0],
-                                    repeats)
-                if t == 0:
-                    safe.reset(Vp if V0 is None else V0)
-                    if check is not safe:
-                        check.reset(safe.candidate)
-                cand, mem, up = safe.candidate.copy(), safe.memory.copy(), safe.u_prev
-                # the step on the episode's state: the first call advances it, the repeats recompute it
-                u, ts, bs = _timed(lambda: safe.apply(x, Vp, pi), 1)
-                for _ in range(repeats - 1):
-                    t0 = time.perf_counter()
-                    safe.raw(x, cand, Vp, pi, mem, up)
-                    bs = min(bs, time.perf_counter() - t0)
-                accepted.append(bool(safe.last.accepted))
-                if check is not safe:
-                    _, tc, bc = _timed(lambda: check.raw(x, cand, Vp, pi, mem, up), repeats)
-                else:
-                    tc, bc = ts, bs
-                rargs = [x, pz if pi is None else pi, cand] + ([np.full(s.nu, np.nan) if up is None else up]
-                                                               if tp.has_rate else [])
-                _, tr, br = _timed(lambda: rti.function(*rargs), repeats)
-                for k, a, b in (("policy", tf, bf), ("safe_step", ts, bs), ("check", tc, bc), ("rti", tr, br),
-                                ("step", tf + ts, bf + bs)):
-                    first[k].append(a)
-                    best[k].append(b)
-                with np.errstate(all="ignore"):
-                    x = s.numpy.step(x[None], np.asarray(u, dtype=float)[None],
-                                     (pz if pi is None else pi)[None])[0]
-                if not np.all(np.isfinite(x)):
-                    break
+            _deployed_loop(policy, tp, safe, check, rti, x1[i], V0, pi, steps, repeats, first, best, accepted)
             if expert is not None:
                 _expert_loop(expert, x1[i], pi, steps, repeats, first["expert_warm"], best["expert_warm"])
     out = {"rollouts": R, "steps": steps, "repeats": repeats, "compiled": bool(safe.compiled and rti.compiled),
