@@ -276,10 +276,12 @@ _FEASIBILITY_LOSS = {"feasibility_weight": 1.0, "terminal_weight": 1.0, "feasibi
 """The feasibility-aware loss at the ablation's settings (studies/ablation.py BUDGET; results/ABLATION.md)."""
 _DAGGER = {"rounds": 2, "rollouts": 32, "max_states": 500, "epochs": 10}
 """The DAgger rounds at the ablation's settings (studies/ablation.py BUDGET ``dagger``; ``seqampc aggregate``)."""
-_REPAIR = (1,)
-"""The repair budget of the second edition's repair evaluations (issue #28): one iteration, the only ``k`` whose
-repair fits a quarter of the quadcopter's expert warm solve (``benchmarks/results/repair.md``: two iterations
-take 42-65% on the quadcopter, 33-47% on the kinematic vehicle)."""
+_REPAIR = (1, 2)
+"""The repair budgets of the second edition's repair evaluations (issue #28), the ablation over ``k`` on the
+trained policies: one iteration, whose worst repaired step fits a quarter of the expert's median warm solve on
+the quadcopter and the kinematic vehicle (``benchmarks/results/repair_closed_loop_<system>.md``: 19% and 15%),
+and two, which the kinematic vehicle's DAgger-improved Seq-AMPC needs (seed 0, 200 rollouts: 76% of the steps
+intervened at k = 1, 10% at k = 2) at about 32% of its expert's solve."""
 _STACKED = {"policy_config": {"topology": "stacked"}}
 """The Seq-AMPC the committed ``results/`` were trained with (``RNNConfig`` topology "stacked", the default before
 the paper's network was; the run identities are those of the runs in ``results/``)."""
