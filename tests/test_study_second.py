@@ -245,6 +245,13 @@ def test_dagger_rounds_are_a_study_stage_and_their_last_round_is_evaluated(dagge
     for f in ("aggregate.json", "rounds.csv", "round_1/metrics.json", "round_1/run/run.json"):
         assert (dst / "runs" / sys_ / DAGGER_RUN / f).is_file(), f
     assert not (dst / "runs" / sys_ / DAGGER_RUN / "round_1" / "data").exists()  # no datasets exported
+    # the protocol comparison pairs the run's own evaluations, not a repaired one
+    cmp_rows = text.partition("### (a) vs (b)")[2].splitlines()
+    row = next(r for r in cmp_rows if r.startswith("| ST-Vehicle Kinematic | Seq-AMPC (RNN) |"))
+    rep1 = json.loads((ev / "rnn_s0_repair1" / "metrics.json").read_text())
+    a, r1 = plain["closed_loop"]["intervention_steps_pct"], rep1["closed_loop"]["intervention_steps_pct"]
+    cell = row.split(" | ")[9]  # Interv. steps: "a -> b (d)"
+    assert cell.startswith(f"{a:.1f} →"), (cell, a, r1)
     again: list[str] = []
     run_study(cfg, out, device="cpu", progress=False, write_report=False, log=again.append)
     assert [line for line in again if line.startswith("[stage]")] == []
@@ -430,6 +437,13 @@ def test_repair_evaluations_are_study_stages_with_their_own_rows(tiny_study, tmp
                       f"{gated}, repair (1) (RNN; not the paper's method)"]  # nominal and disturbed, base first
     nominal_repaired = rows[2].split(" | ")
     assert nominal_repaired[5] == "nominal" and "—" not in nominal_repaired[14:19]  # its timing cells
+    # the protocol comparison pairs the run's own evaluations, not a repaired one
+    cmp_rows = text.partition("### (a) vs (b)")[2].splitlines()
+    row = next(r for r in cmp_rows if r.startswith("| ST-Vehicle Kinematic | Seq-AMPC (RNN) |"))
+    rep1 = json.loads((ev / "rnn_s0_repair1" / "metrics.json").read_text())
+    a, r1 = plain["closed_loop"]["intervention_steps_pct"], rep1["closed_loop"]["intervention_steps_pct"]
+    cell = row.split(" | ")[9]  # Interv. steps: "a -> b (d)"
+    assert cell.startswith(f"{a:.1f} →"), (cell, a, r1)
     again: list[str] = []
     run_study(cfg, out, device="cpu", progress=False, write_report=False, log=again.append)
     assert [line for line in again if line.startswith("[stage]")] == []

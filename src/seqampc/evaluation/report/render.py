@@ -300,7 +300,8 @@ def _why(name: str, moves: list[str], a_es, b_es, tags) -> str:
 def _protocol_comparison(groups, other, tags) -> list[str]:
     """The (a) vs (b) table (seed means, nominal plant) and, for each group with a move of at least
     :data:`_LARGE_MOVE` points, the bullet of :func:`_why`."""
-    a_by = {_pair_key(k, es): es for k, es in groups.items()}
+    # the paper protocol's repaired evaluations (Table 6) are not the run's measurement under protocol (a)
+    a_by = {_pair_key(k, es): es for k, es in groups.items() if not es[0].record.repair}
     rows, bullets = [], []
     for key, b_es in other.items():
         pk = _pair_key(key, b_es)
