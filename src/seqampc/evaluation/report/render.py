@@ -353,7 +353,8 @@ def _variant_notes(groups) -> list[str]:
         return []
     return [(f"Rows \"Safe Seq-AMPC + ...\" are not the paper's method: Seq-AMPC trained and/or wrapped with the "
              f"levers named (TrainConfig loss fields recorded in the run identity; DAgger rounds of "
-             f"`seqampc aggregate`; a cost gate other than the paper's strict one), e.g. {names[0]}; they have "
+             f"`seqampc aggregate`; a cost gate other than the paper's strict one; `repair (k)`: k repair "
+             f"iterations before the check, Table 6), e.g. {names[0]}; they have "
              f"no paper numbers beside them.")]
 
 
