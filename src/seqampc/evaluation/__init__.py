@@ -17,10 +17,11 @@ import types
 
 _WHERE = {"ClosedLoopResult": "closed_loop", "ExpertProposer": "closed_loop", "simulate": "closed_loop",
           "EvalConfig": "evaluate", "EvalResult": "evaluate", "evaluate": "evaluate",
-          "evaluation_identity": "evaluate", "open_loop": "open_loop", "ReportResult": "report"}
+          "evaluation_identity": "evaluate", "open_loop": "open_loop", "ReportResult": "report",
+          "time_steps": "step_timing"}
 
 __all__ = ["ClosedLoopResult", "EvalConfig", "EvalResult", "ExpertProposer", "ReportResult", "evaluate",
-           "evaluation_identity", "open_loop", "simulate"]
+           "evaluation_identity", "open_loop", "simulate", "time_steps"]
 
 
 def __getattr__(name: str):
