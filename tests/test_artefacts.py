@@ -374,6 +374,12 @@ def test_the_second_editions_records_open_in_the_current_layout():
         rec = EvaluationArtefact.open(e)
         assert rec.run_identity is not None and rec.eval_config["protocol"] in ("paper", "anchor"), e
         assert rec.metrics == json.loads((e / "metrics.json").read_text())
+        if rec.eval_config.get("repair"):  # issue #28's rows: resolved repair settings and the timed steps
+            from seqampc.evaluation.records import read_record
+
+            assert rec.eval_config["repair_settings"]["iterations"] == rec.eval_config["repair"], e
+            timing = read_record(e).step_timing
+            assert timing is not None and timing.pieces["safe_step"].n == timing.rollouts * timing.steps, e
 
 
 def test_the_evaluation_artefact_and_the_report_record_read_one_schema():

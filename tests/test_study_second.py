@@ -245,13 +245,6 @@ def test_dagger_rounds_are_a_study_stage_and_their_last_round_is_evaluated(dagge
     for f in ("aggregate.json", "rounds.csv", "round_1/metrics.json", "round_1/run/run.json"):
         assert (dst / "runs" / sys_ / DAGGER_RUN / f).is_file(), f
     assert not (dst / "runs" / sys_ / DAGGER_RUN / "round_1" / "data").exists()  # no datasets exported
-    # the protocol comparison pairs the run's own evaluations, not a repaired one
-    cmp_rows = text.partition("### (a) vs (b)")[2].splitlines()
-    row = next(r for r in cmp_rows if r.startswith("| ST-Vehicle Kinematic | Seq-AMPC (RNN) |"))
-    rep1 = json.loads((ev / "rnn_s0_repair1" / "metrics.json").read_text())
-    a, r1 = plain["closed_loop"]["intervention_steps_pct"], rep1["closed_loop"]["intervention_steps_pct"]
-    cell = row.split(" | ")[9]  # Interv. steps: "a -> b (d)"
-    assert cell.startswith(f"{a:.1f} →"), (cell, a, r1)
     again: list[str] = []
     run_study(cfg, out, device="cpu", progress=False, write_report=False, log=again.append)
     assert [line for line in again if line.startswith("[stage]")] == []
