@@ -36,6 +36,7 @@ single_thread()
 import numpy as np
 
 from seqampc import expert
+from seqampc.errors import SeqampcError
 from seqampc.evaluation.closed_loop import disturbance_sequence, simulate
 from seqampc.evaluation.evaluate import _cached_expert, _first_candidates, _load, default_duration
 from seqampc.evaluation.step_timing import time_steps
@@ -143,7 +144,11 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="no repair and the defaults only")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    rows = run(args)
+    try:
+        rows = run(args)
+    except SeqampcError as exc:  # a wrong --run / --data: one line, nothing written
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     tab = table(rows)
     print(tab)
     note = (f"\nRun `{args.run}`, test set `{args.data}`, gate {args.gate} (gamma {args.gamma:g}), nominal plant. "
