@@ -20,7 +20,7 @@ from seqampc.policies.kinds import POLICY_LABELS
 
 __all__ = ["DASH", "POLICY_ORDER", "SYSTEM_ORDER", "VARIANT", "Agg", "EvalEntry", "aggregate", "field_of", "finite",
            "group", "group_policy", "load_entries", "load_eval", "mean", "n_total", "order", "pick", "rank",
-           "split_protocols", "unique"]
+           "split_protocols", "unique", "unrepaired_policy"]
 
 VARIANT = "+"
 """Separates the policy and the variant in a group key's policy, e.g. ``rnn+feasibility_weight 1``."""
@@ -107,8 +107,13 @@ class EvalEntry:
             gamma = self.record.gamma
             parts.append(f"gate {gate}" + (f" (gamma {gamma:g})" if gate == "decrease" and finite(gamma) else ""))
         if self.record.repair:
-            parts.append(f"repair ({self.record.repair})")
+            parts.append(self.repair_label)
         return ", ".join(parts)
+
+    @property
+    def repair_label(self) -> str:
+        """``repair (k)`` of a repaired evaluation, '' without repair (the last part of :attr:`variant`)."""
+        return f"repair ({self.record.repair})" if self.record.repair else ""
 
     def closed_loop_sections(self) -> dict:
         """``{(plant, disturbance): ClosedLoop}`` of the closed-loop evaluations in this directory."""
@@ -153,6 +158,12 @@ def order(values, preferred) -> list:
 def group_policy(e: EvalEntry) -> str:
     """The policy of ``e``'s group key: its policy, with ``+<variant>`` for a controller that is not the paper's."""
     return f"{e.policy}{VARIANT}{e.variant}" if e.variant else e.policy
+
+
+def unrepaired_policy(e: EvalEntry) -> str:
+    """:func:`group_policy` of ``e`` without its repair: the group of the same run and gate without repair."""
+    v = e.variant.removesuffix(e.repair_label).removesuffix(", ")
+    return f"{e.policy}{VARIANT}{v}" if v else e.policy
 
 
 def group(entries: list[EvalEntry]) -> dict[tuple[str, str, float], list[EvalEntry]]:

@@ -17,7 +17,8 @@ from seqampc.errors import SeqampcError
 from seqampc.evaluation.report.cells import (HEAD, fraction_label, head, n_cell, paper_cell, paper_epochs, pol_name,
                                              seeds, src, sys_name, table)
 from seqampc.evaluation.report.entries import (DASH, SYSTEM_ORDER, VARIANT, EvalEntry, aggregate, field_of, finite,
-                                               group, load_entries, n_total, rank, split_protocols)
+                                               group, load_entries, n_total, rank, split_protocols,
+                                               unrepaired_policy)
 from seqampc.evaluation.report.paper import PAPER, has_paper_system, is_paper_system, paper_row
 from seqampc.policies.kinds import POLICY_LABELS
 
@@ -483,9 +484,8 @@ def table6(groups) -> list[str]:
     against the expert's, the cost ratio, and (nominal plant) the time per control step; [] without a repaired
     evaluation."""
     def base_key(key, es):
-        s, p, f = key
-        r = es[0].record.repair
-        return (s, p.replace(f", repair ({r})", "").replace(f"{VARIANT}repair ({r})", ""), f) if r else None
+        s, _p, f = key
+        return (s, unrepaired_policy(es[0]), f) if es[0].record.repair else None
 
     keys = list(groups)
     pairs = sorted(((b, key) for key, es in groups.items() if (b := base_key(key, es)) is not None),
